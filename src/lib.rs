@@ -1,0 +1,10 @@
+//! ursa: unsupervised robotic sorting as a service.
+//!
+//! The crate has two halves (see ARCHITECTURE.md):
+//! - science without I/O: [`cluster`], [`metrics`], [`datagen`];
+//! - the service around it: [`service`] (the one core both transports call), [`store`]
+//!   (persistence behind a trait), [`http`] and [`grpc`] (the two faces), [`cli`].
+
+pub mod cluster;
+pub mod datagen;
+pub mod metrics;
