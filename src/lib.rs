@@ -7,4 +7,11 @@
 
 pub mod cluster;
 pub mod datagen;
+pub mod eval;
 pub mod metrics;
+pub mod model;
+pub mod service;
+pub mod store;
+pub mod http;
+pub mod grpc;
+pub mod server;

@@ -15,6 +15,7 @@
 pub mod agglomerative;
 pub mod dense;
 pub mod kmeans;
+pub mod spec;
 pub mod weights;
 
 use thiserror::Error;

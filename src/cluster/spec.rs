@@ -1,0 +1,93 @@
+//! One entry point for every clustering of a feature matrix: [`Algorithm`] says which, and
+//! [`cluster`] runs it. The service and the evaluation harness both go through here, so a
+//! request over HTTP, over gRPC or from `ursa eval` runs exactly the same code.
+
+use ndarray::{Array1, Array2, ArrayView2};
+
+use super::ClusterError;
+use super::agglomerative::{AgglomerativeParams, Linkage};
+use super::kmeans::KMeansParams;
+use super::weights::{WeightKind, feature_weights, standardize, weighted_feature_map};
+
+/// A fully specified clustering algorithm with its parameters.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Algorithm {
+    /// K-means on the features, z-scored first when `standardize` is set.
+    KMeans { params: KMeansParams, standardize: bool },
+    /// Weighted K-means (eq. 2.7): weights of `kind` on the raw data, then z-score and the
+    /// feature map of eq. 2.15 with `exponent`.
+    WeightedKMeans { params: KMeansParams, kind: WeightKind, exponent: f64 },
+    /// Agglomerative clustering into `k` clusters.
+    Agglomerative { k: usize, linkage: Linkage, standardize: bool },
+}
+
+impl Algorithm {
+    /// The name used in requests and stored runs.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Algorithm::KMeans { .. } => "kmeans",
+            Algorithm::WeightedKMeans { kind: WeightKind::GapRatio, .. } => "gr-kmeans",
+            Algorithm::WeightedKMeans { kind: WeightKind::CoefficientOfVariation, .. } => "cv-kmeans",
+            Algorithm::Agglomerative { .. } => "agglomerative",
+        }
+    }
+
+    pub fn k(&self) -> usize {
+        match self {
+            Algorithm::KMeans { params, .. } | Algorithm::WeightedKMeans { params, .. } => params.k,
+            Algorithm::Agglomerative { k, .. } => *k,
+        }
+    }
+}
+
+/// What a clustering produced. Fields that an algorithm does not produce are `None`.
+#[derive(Debug, Clone)]
+pub struct Outcome {
+    pub labels: Vec<usize>,
+    /// Feature weights (weighted K-means only), summing to one.
+    pub weights: Option<Array1<f64>>,
+    /// Cluster centres in the space the algorithm worked in (K-means family).
+    pub centroids: Option<Array2<f64>>,
+    /// Sum of squared distances to the centres in that space (K-means family).
+    pub inertia: Option<f64>,
+    /// Lloyd iterations of the kept restart (K-means family).
+    pub n_iter: Option<usize>,
+}
+
+/// Runs `algorithm` on the rows of `data`.
+pub fn cluster(algorithm: &Algorithm, data: ArrayView2<f64>) -> Result<Outcome, ClusterError> {
+    super::check_data(data, algorithm.k())?;
+    match algorithm {
+        Algorithm::KMeans { params, standardize: z } => {
+            let fitted = if *z {
+                params.fit(standardize(data).view())?
+            } else {
+                params.fit(data)?
+            };
+            Ok(kmeans_outcome(fitted, None))
+        }
+        Algorithm::WeightedKMeans { params, kind, exponent } => {
+            if !(exponent.is_finite() && *exponent > 0.0) {
+                return Err(ClusterError::param("exponent", "finite and > 0", exponent));
+            }
+            let weights = feature_weights(data, *kind);
+            let mapped = weighted_feature_map(data, &weights, *exponent);
+            Ok(kmeans_outcome(params.fit(mapped.view())?, Some(weights)))
+        }
+        Algorithm::Agglomerative { k, linkage, standardize: z } => {
+            let params = AgglomerativeParams { k: *k, linkage: *linkage };
+            let labels = if *z { params.fit(standardize(data).view())? } else { params.fit(data)? };
+            Ok(Outcome { labels, weights: None, centroids: None, inertia: None, n_iter: None })
+        }
+    }
+}
+
+fn kmeans_outcome(fitted: super::kmeans::KMeans, weights: Option<Array1<f64>>) -> Outcome {
+    Outcome {
+        labels: fitted.labels,
+        weights,
+        centroids: Some(fitted.centroids),
+        inertia: Some(fitted.inertia),
+        n_iter: Some(fitted.n_iter),
+    }
+}

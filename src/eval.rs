@@ -1,0 +1,61 @@
+//! Evaluation protocols of the thesis, as pure functions over in-memory data.
+//!
+//! [`table_2_2`] is the protocol of thesis Table 2.2: for each of K-means, GR, GR^2, CV and
+//! CV^2 K-means, the mean purity and NMI over many seeds of scikit-learn-default K-means
+//! (k-means++, `n_init = 10`) on z-scored data, weights computed on the raw data.
+
+use ndarray::ArrayView2;
+use rayon::prelude::*;
+
+use crate::cluster::ClusterError;
+use crate::cluster::kmeans::KMeansParams;
+use crate::cluster::spec::{Algorithm, cluster};
+use crate::cluster::weights::WeightKind;
+use crate::metrics;
+
+/// One row of Table 2.2: a method and its mean scores.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct MethodScore {
+    pub method: &'static str,
+    pub purity: f64,
+    pub nmi: f64,
+}
+
+/// The five methods of Table 2.2 for `k` clusters and a seed.
+pub fn table_2_2_methods(k: usize, seed: u64) -> Vec<(&'static str, Algorithm)> {
+    let params = KMeansParams { seed, ..KMeansParams::new(k) };
+    let weighted = |kind, exponent| Algorithm::WeightedKMeans { params: params.clone(), kind, exponent };
+    vec![
+        ("K-means", Algorithm::KMeans { params: params.clone(), standardize: true }),
+        ("GR K-means", weighted(WeightKind::GapRatio, 1.0)),
+        ("GR^2 K-means", weighted(WeightKind::GapRatio, 2.0)),
+        ("CV K-means", weighted(WeightKind::CoefficientOfVariation, 1.0)),
+        ("CV^2 K-means", weighted(WeightKind::CoefficientOfVariation, 2.0)),
+    ]
+}
+
+/// Mean purity and NMI of each method over `seeds` seeds (0..seeds), seeds run in parallel.
+pub fn table_2_2(data: ArrayView2<f64>, labels: &[usize], k: usize, seeds: u64) -> Result<Vec<MethodScore>, ClusterError> {
+    let per_seed: Vec<Vec<(f64, f64)>> = (0..seeds)
+        .into_par_iter()
+        .map(|seed| {
+            table_2_2_methods(k, seed)
+                .iter()
+                .map(|(_, algo)| {
+                    let out = cluster(algo, data)?;
+                    Ok((metrics::purity(labels, &out.labels), metrics::nmi(labels, &out.labels)))
+                })
+                .collect::<Result<Vec<_>, ClusterError>>()
+        })
+        .collect::<Result<_, _>>()?;
+    let n = seeds.max(1) as f64;
+    Ok(table_2_2_methods(k, 0)
+        .iter()
+        .enumerate()
+        .map(|(m, (method, _))| MethodScore {
+            method,
+            purity: per_seed.iter().map(|s| s[m].0).sum::<f64>() / n,
+            nmi: per_seed.iter().map(|s| s[m].1).sum::<f64>() / n,
+        })
+        .collect())
+}

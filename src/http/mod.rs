@@ -1,0 +1,188 @@
+//! The HTTP face (axum): JSON and CSV in, JSON out. Each handler converts the request, calls
+//! one method of [`Ursa`], and converts the answer; errors map to status codes in one place,
+//! [`ApiError`].
+
+use std::sync::Arc;
+
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::extract::{DefaultBodyLimit, Path, Query, State};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::{Json, Router};
+use serde::Deserialize;
+use serde::de::DeserializeOwned;
+use serde_json::json;
+
+use crate::service::{ClusterRequest, NewDataset, Ursa, UrsaError, page_request, parse_csv};
+
+/// Shared state of the handlers.
+#[derive(Clone)]
+pub struct HttpState {
+    pub ursa: Ursa,
+    pub max_body_bytes: usize,
+}
+
+/// The whole HTTP API as a router (tests drive it with `oneshot`, `serve` binds it).
+pub fn router(ursa: Ursa, max_body_bytes: usize) -> Router {
+    let state = Arc::new(HttpState { ursa, max_body_bytes });
+    Router::new()
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/v1/datasets", get(list_datasets).post(create_dataset))
+        .route("/v1/datasets/{id}", get(get_dataset).delete(delete_dataset))
+        .route("/v1/clusterings", get(list_clusterings).post(create_clustering))
+        .route("/v1/clusterings/{id}", get(get_clustering))
+        .fallback(|| async { ApiError(UrsaError::not_found("route", "")).into_response() })
+        .layer(DefaultBodyLimit::max(max_body_bytes))
+        .layer(tower_http::trace::TraceLayer::new_for_http())
+        .with_state(state)
+}
+
+/// An error on its way to the client: status code plus `{"error": {code, field?, message}}`.
+pub struct ApiError(pub UrsaError);
+
+impl From<UrsaError> for ApiError {
+    fn from(e: UrsaError) -> Self {
+        ApiError(e)
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let (status, code, field, message) = match &self.0 {
+            UrsaError::InvalidArgument { field, message } => (StatusCode::BAD_REQUEST, "invalid_argument", Some(field.clone()), message.clone()),
+            UrsaError::NotFound { resource: "route", .. } => (StatusCode::NOT_FOUND, "not_found", None, "no such route".to_string()),
+            UrsaError::NotFound { .. } => (StatusCode::NOT_FOUND, "not_found", None, self.0.to_string()),
+            UrsaError::TooLarge { .. } => (StatusCode::PAYLOAD_TOO_LARGE, "too_large", None, self.0.to_string()),
+            UrsaError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "unavailable", None, self.0.to_string()),
+            UrsaError::Internal(detail) => {
+                tracing::error!(%detail, "internal error");
+                (StatusCode::INTERNAL_SERVER_ERROR, "internal", None, "internal error, see the server log".to_string())
+            }
+        };
+        let body = json!({"error": {"code": code, "field": field, "message": message}});
+        (status, Json(body)).into_response()
+    }
+}
+
+type ApiResult<T> = Result<T, ApiError>;
+
+/// Reads the body, mapping "too large" to 413 with the configured limit.
+fn body_bytes(state: &HttpState, body: Result<Bytes, BytesRejection>) -> ApiResult<Bytes> {
+    body.map_err(|e| match e {
+        BytesRejection::FailedToBufferBody(_) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => {
+            ApiError(UrsaError::TooLarge { limit: state.max_body_bytes })
+        }
+        other => ApiError(UrsaError::invalid("body", other.body_text())),
+    })
+}
+
+/// Parses JSON with the path of the offending field in the error (`features[2][0]`, `k`).
+fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
+    let de = &mut serde_json::Deserializer::from_slice(bytes);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let field = if path == "." { "body".to_string() } else { path };
+        ApiError(UrsaError::invalid(field, e.into_inner().to_string()))
+    })
+}
+
+fn content_type(headers: &HeaderMap) -> &str {
+    headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("application/json")
+}
+
+async fn healthz() -> Json<serde_json::Value> {
+    Json(json!({"status": "ok"}))
+}
+
+async fn readyz(State(s): State<Arc<HttpState>>) -> ApiResult<Json<serde_json::Value>> {
+    s.ursa.ready().await?;
+    Ok(Json(json!({"status": "ready"})))
+}
+
+#[derive(Debug, Deserialize)]
+struct UploadQuery {
+    name: Option<String>,
+}
+
+async fn create_dataset(
+    State(s): State<Arc<HttpState>>,
+    Query(q): Query<UploadQuery>,
+    headers: HeaderMap,
+    body: Result<Bytes, BytesRejection>,
+) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
+    let bytes = body_bytes(&s, body)?;
+    let ctype = content_type(&headers);
+    let upload: NewDataset = if ctype.starts_with("text/csv") {
+        parse_csv(&bytes, q.name)?
+    } else if ctype.starts_with("application/json") {
+        let mut upload: NewDataset = parse_json(&bytes)?;
+        upload.name = upload.name.or(q.name);
+        upload
+    } else {
+        return Err(UrsaError::invalid("content-type", format!("'{ctype}' is not supported: send application/json or text/csv")).into());
+    };
+    let meta = s.ursa.create_dataset(upload).await?;
+    Ok((StatusCode::CREATED, Json(serde_json::to_value(meta).expect("meta serialises"))))
+}
+
+#[derive(Debug, Deserialize)]
+struct ListQuery {
+    limit: Option<usize>,
+    page_token: Option<String>,
+    dataset_id: Option<String>,
+}
+
+async fn list_datasets(State(s): State<Arc<HttpState>>, Query(q): Query<ListQuery>) -> ApiResult<Json<serde_json::Value>> {
+    let page = s.ursa.list_datasets(page_request(q.limit, q.page_token.as_deref())?).await?;
+    Ok(Json(json!({"datasets": page.items, "next_page_token": page.next_page_token})))
+}
+
+#[derive(Debug, Deserialize)]
+struct GetDatasetQuery {
+    #[serde(default)]
+    include_data: bool,
+}
+
+async fn get_dataset(
+    State(s): State<Arc<HttpState>>,
+    Path(id): Path<String>,
+    Query(q): Query<GetDatasetQuery>,
+) -> ApiResult<Json<serde_json::Value>> {
+    if !q.include_data {
+        return Ok(Json(serde_json::to_value(s.ursa.get_dataset_meta(&id).await?).expect("meta serialises")));
+    }
+    let d = s.ursa.get_dataset(&id).await?;
+    let mut body = serde_json::to_value(&d.meta).expect("meta serialises");
+    let rows: Vec<&[f64]> = d.features.chunks(d.meta.n_features).collect();
+    body["features"] = json!(rows);
+    body["labels"] = json!(d.labels);
+    body["object_ids"] = json!(d.object_ids);
+    Ok(Json(body))
+}
+
+async fn delete_dataset(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> ApiResult<StatusCode> {
+    s.ursa.delete_dataset(&id).await?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+async fn create_clustering(
+    State(s): State<Arc<HttpState>>,
+    body: Result<Bytes, BytesRejection>,
+) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
+    let request: ClusterRequest = parse_json(&body_bytes(&s, body)?)?;
+    let run = s.ursa.create_clustering(request).await?;
+    Ok((StatusCode::CREATED, Json(serde_json::to_value(run).expect("run serialises"))))
+}
+
+async fn get_clustering(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> ApiResult<Json<serde_json::Value>> {
+    Ok(Json(serde_json::to_value(s.ursa.get_clustering(&id).await?).expect("run serialises")))
+}
+
+async fn list_clusterings(State(s): State<Arc<HttpState>>, Query(q): Query<ListQuery>) -> ApiResult<Json<serde_json::Value>> {
+    let page = page_request(q.limit, q.page_token.as_deref())?;
+    let page = s.ursa.list_clusterings(q.dataset_id.as_deref(), page).await?;
+    Ok(Json(json!({"clusterings": page.items, "next_page_token": page.next_page_token})))
+}

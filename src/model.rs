@@ -1,0 +1,122 @@
+//! The resources ursa keeps, as plain data shared by the core, the store and the transports.
+//!
+//! These structs are also the JSON bodies of the HTTP API (a deliberate choice: the resource
+//! *is* its representation, so a field added here appears in the API, and gRPC converts from
+//! the same struct). Request types with validation live in [`crate::service`].
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::metrics::Scores;
+
+/// Summary of a numeric dataset, without its data.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DatasetMeta {
+    pub id: String,
+    pub name: String,
+    pub n_items: usize,
+    pub n_features: usize,
+    pub feature_names: Vec<String>,
+    pub has_labels: bool,
+    pub created_at: String,
+}
+
+/// A dataset with its data: `features` is row-major, `n_items x n_features`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Dataset {
+    pub meta: DatasetMeta,
+    pub features: Vec<f64>,
+    pub labels: Option<Vec<String>>,
+    pub object_ids: Option<Vec<String>>,
+}
+
+/// Life cycle of a run, as experiment trackers name it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RunStatus {
+    Queued,
+    Running,
+    Finished,
+    Failed,
+    Cancelled,
+    Interrupted,
+}
+
+impl RunStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RunStatus::Queued => "queued",
+            RunStatus::Running => "running",
+            RunStatus::Finished => "finished",
+            RunStatus::Failed => "failed",
+            RunStatus::Cancelled => "cancelled",
+            RunStatus::Interrupted => "interrupted",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<RunStatus> {
+        [
+            RunStatus::Queued,
+            RunStatus::Running,
+            RunStatus::Finished,
+            RunStatus::Failed,
+            RunStatus::Cancelled,
+            RunStatus::Interrupted,
+        ]
+        .into_iter()
+        .find(|st| st.as_str() == s)
+    }
+}
+
+/// A persisted clustering run: parameters (defaults and seed resolved), result and timings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClusteringRun {
+    pub id: String,
+    pub dataset_id: String,
+    pub algorithm: String,
+    pub k: usize,
+    pub status: RunStatus,
+    /// The resolved parameters, exactly what ran.
+    pub params: serde_json::Value,
+    pub assignments: Vec<usize>,
+    /// Present when the dataset has labels.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub metrics: Option<Scores>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub weights: Option<Vec<f64>>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub centroids: Option<Vec<Vec<f64>>>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub inertia: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub n_iter: Option<usize>,
+    /// Wall time of each phase in milliseconds (`load`, `cluster`, `metrics`, `total`).
+    pub timings_ms: BTreeMap<String, f64>,
+    pub created_at: String,
+}
+
+/// A page of a listing, newest first, with the token of the next page.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Page<T> {
+    pub items: Vec<T>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub next_page_token: Option<String>,
+}
+
+/// Which page to list: at most `limit` items older than `after` (an opaque token).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct PageRequest {
+    pub limit: usize,
+    pub after: Option<i64>,
+}
+
+/// Current time as RFC 3339 with milliseconds, UTC.
+pub fn now_rfc3339() -> String {
+    humantime::format_rfc3339_millis(std::time::SystemTime::now()).to_string()
+}
+
+/// A fresh opaque id.
+pub fn new_id() -> String {
+    uuid::Uuid::new_v4().simple().to_string()
+}

@@ -1,0 +1,123 @@
+//! Running the service: configuration, the two listeners, and graceful shutdown.
+//!
+//! HTTP and gRPC listen on two ports (simpler than multiplexing one port, which makes unknown
+//! REST paths answer 200 with a gRPC status). On SIGINT/SIGTERM both stop accepting, in-flight
+//! requests finish, then the database pools close: nothing is left half-written because every
+//! store write is one transaction.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::Context;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio_stream::wrappers::TcpListenerStream;
+
+use crate::grpc::pb::clustering_service_server::ClusteringServiceServer;
+use crate::grpc::pb::dataset_service_server::DatasetServiceServer;
+use crate::grpc::{self, GrpcApi};
+use crate::service::{DatasetLimits, Ursa};
+use crate::store::sqlite::SqliteStore;
+
+/// Settings of `ursa serve`; each flag also reads an environment variable.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServeConfig {
+    /// Address of the HTTP API.
+    #[arg(long, env = "URSA_HTTP_ADDR", default_value = "127.0.0.1:8080")]
+    pub http_addr: SocketAddr,
+    /// Address of the gRPC API.
+    #[arg(long, env = "URSA_GRPC_ADDR", default_value = "127.0.0.1:50051")]
+    pub grpc_addr: SocketAddr,
+    /// Directory of the SQLite database (created if missing).
+    #[arg(long, env = "URSA_DATA_DIR", default_value = "./var")]
+    pub data_dir: PathBuf,
+    /// Largest accepted request body (HTTP) or message (gRPC), in bytes.
+    #[arg(long, env = "URSA_MAX_BODY_BYTES", default_value_t = 64 * 1024 * 1024)]
+    pub max_body_bytes: usize,
+    /// Largest number of feature values (rows x columns) in one dataset.
+    #[arg(long, env = "URSA_MAX_DATASET_VALUES", default_value_t = 20_000_000)]
+    pub max_dataset_values: usize,
+}
+
+/// Bound listeners and the opened core, ready to serve.
+pub struct Server {
+    pub http: TcpListener,
+    pub grpc: TcpListener,
+    pub ursa: Ursa,
+    pub store: Arc<SqliteStore>,
+    pub max_body_bytes: usize,
+}
+
+impl Server {
+    /// Creates the data directory, opens and migrates the database, binds both addresses.
+    pub async fn bind(config: &ServeConfig) -> anyhow::Result<Server> {
+        std::fs::create_dir_all(&config.data_dir)
+            .with_context(|| format!("cannot create data dir {}", config.data_dir.display()))?;
+        let db = config.data_dir.join("ursa.db");
+        let store = Arc::new(SqliteStore::open(&db).await.with_context(|| format!("cannot open {}", db.display()))?);
+        let ursa = Ursa::new(store.clone(), DatasetLimits { max_values: config.max_dataset_values });
+        let http = TcpListener::bind(config.http_addr).await.with_context(|| format!("cannot bind HTTP {}", config.http_addr))?;
+        let grpc = TcpListener::bind(config.grpc_addr).await.with_context(|| format!("cannot bind gRPC {}", config.grpc_addr))?;
+        tracing::info!(database = %db.display(), "store ready");
+        Ok(Server { http, grpc, ursa, store, max_body_bytes: config.max_body_bytes })
+    }
+
+    /// Serves until `shutdown` resolves, then drains requests and closes the store.
+    pub async fn run(self, shutdown: impl std::future::Future<Output = ()> + Send + 'static) -> anyhow::Result<()> {
+        let (stop_tx, stop_rx) = watch::channel(false);
+        let stopped = |mut rx: watch::Receiver<bool>| async move {
+            let _ = rx.wait_for(|&s| s).await;
+        };
+        tracing::info!(http = %self.http.local_addr()?, grpc = %self.grpc.local_addr()?, "ursa listening");
+
+        let app = crate::http::router(self.ursa.clone(), self.max_body_bytes);
+        let http = axum::serve(self.http, app).with_graceful_shutdown(stopped(stop_rx.clone()));
+
+        let (health_reporter, health) = tonic_health::server::health_reporter();
+        health_reporter.set_serving::<DatasetServiceServer<GrpcApi>>().await;
+        health_reporter.set_serving::<ClusteringServiceServer<GrpcApi>>().await;
+        let reflection = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(grpc::pb::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .build_v1()?;
+        let (datasets, clusterings) = grpc::services(self.ursa.clone(), self.max_body_bytes);
+        let grpc = tonic::transport::Server::builder()
+            .add_service(health)
+            .add_service(reflection)
+            .add_service(datasets)
+            .add_service(clusterings)
+            .serve_with_incoming_shutdown(TcpListenerStream::new(self.grpc), stopped(stop_rx));
+
+        tokio::spawn(async move {
+            shutdown.await;
+            tracing::info!("shutting down: finishing in-flight requests");
+            let _ = stop_tx.send(true);
+        });
+        let (h, g) = tokio::join!(http, grpc);
+        h.context("HTTP server failed")?;
+        g.context("gRPC server failed")?;
+        self.store.close().await;
+        tracing::info!("ursa stopped");
+        Ok(())
+    }
+}
+
+/// Resolves on SIGINT (Ctrl-C) or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+}

@@ -1,0 +1,55 @@
+//! The core's error type: what went wrong, in terms both transports can map exhaustively.
+
+use crate::cluster::ClusterError;
+use crate::store::StoreError;
+
+#[derive(Debug, thiserror::Error)]
+pub enum UrsaError {
+    /// The client's request is wrong; `field` names what to fix (`features[3][1]`, `k`, ...).
+    #[error("{field}: {message}")]
+    InvalidArgument { field: String, message: String },
+    /// A referenced resource does not exist.
+    #[error("{resource} {id} not found")]
+    NotFound { resource: &'static str, id: String },
+    /// The request body is over the configured limit.
+    #[error("request body is larger than the limit of {limit} bytes")]
+    TooLarge { limit: usize },
+    /// A dependency (the database) is not usable right now.
+    #[error("unavailable: {0}")]
+    Unavailable(String),
+    /// A bug or a broken environment. The message is logged, not sent to clients.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl UrsaError {
+    pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> Self {
+        UrsaError::InvalidArgument { field: field.into(), message: message.into() }
+    }
+
+    pub fn not_found(resource: &'static str, id: impl Into<String>) -> Self {
+        UrsaError::NotFound { resource, id: id.into() }
+    }
+}
+
+impl From<StoreError> for UrsaError {
+    fn from(e: StoreError) -> Self {
+        match e {
+            StoreError::Database(sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed) => UrsaError::Unavailable(e.to_string()),
+            other => UrsaError::Internal(other.to_string()),
+        }
+    }
+}
+
+/// Clustering rules map to the request field that broke them.
+impl From<ClusterError> for UrsaError {
+    fn from(e: ClusterError) -> Self {
+        let field = match &e {
+            ClusterError::EmptyData | ClusterError::NoFeatures | ClusterError::NonFinite { .. } => "features".to_string(),
+            ClusterError::InvalidK { .. } => "k".to_string(),
+            ClusterError::InvalidParam { name, .. } => format!("params.{name}"),
+            ClusterError::InvalidDistances(_) => "distances".to_string(),
+        };
+        UrsaError::InvalidArgument { field, message: e.to_string() }
+    }
+}

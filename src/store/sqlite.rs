@@ -1,0 +1,218 @@
+//! SQLite implementation of [`Store`].
+//!
+//! One writer connection and a small reader pool over a WAL database: SQLite allows one
+//! writer at a time, and funnelling writes through one connection avoids "database is locked"
+//! under concurrent requests, while WAL lets reads proceed during a write.
+
+use std::path::Path;
+use std::str::FromStr;
+use std::time::Duration;
+
+use async_trait::async_trait;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow, SqliteSynchronous};
+use sqlx::Row;
+
+use super::{Store, StoreError};
+use crate::model::{ClusteringRun, Dataset, DatasetMeta, Page, PageRequest};
+
+static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
+
+pub struct SqliteStore {
+    writer: SqlitePool,
+    reader: SqlitePool,
+}
+
+impl SqliteStore {
+    /// Opens (creating if needed) the database file and applies pending migrations.
+    pub async fn open(path: &Path) -> Result<SqliteStore, StoreError> {
+        let options = SqliteConnectOptions::from_str("sqlite://")?
+            .filename(path)
+            .create_if_missing(true)
+            // busy_timeout must be in place before the journal-mode switch takes a lock.
+            .busy_timeout(Duration::from_secs(10))
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Normal)
+            .foreign_keys(true);
+        let writer = SqlitePoolOptions::new().max_connections(1).connect_with(options.clone()).await?;
+        MIGRATOR.run(&writer).await?;
+        let reader = SqlitePoolOptions::new()
+            .max_connections(4)
+            .connect_with(options.read_only(true))
+            .await?;
+        Ok(SqliteStore { writer, reader })
+    }
+
+    /// Closes both pools, waiting for connections in use (graceful shutdown).
+    pub async fn close(&self) {
+        self.writer.close().await;
+        self.reader.close().await;
+    }
+}
+
+fn features_to_blob(values: &[f64]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+fn blob_to_features(blob: &[u8]) -> Result<Vec<f64>, StoreError> {
+    if blob.len() % 8 != 0 {
+        return Err(StoreError::Corrupt(format!("feature blob of {} bytes", blob.len())));
+    }
+    Ok(blob.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect())
+}
+
+fn json<T: serde::de::DeserializeOwned>(text: &str, what: &str) -> Result<T, StoreError> {
+    serde_json::from_str(text).map_err(|e| StoreError::Corrupt(format!("{what}: {e}")))
+}
+
+fn optional_json<T: serde::de::DeserializeOwned>(text: Option<String>, what: &str) -> Result<Option<T>, StoreError> {
+    text.map(|t| json(&t, what)).transpose()
+}
+
+fn meta_from_row(row: &SqliteRow) -> Result<DatasetMeta, StoreError> {
+    Ok(DatasetMeta {
+        id: row.try_get("id")?,
+        name: row.try_get("name")?,
+        n_items: row.try_get::<i64, _>("n_items")? as usize,
+        n_features: row.try_get::<i64, _>("n_features")? as usize,
+        feature_names: json(&row.try_get::<String, _>("feature_names")?, "feature_names")?,
+        has_labels: row.try_get::<Option<String>, _>("labels")?.is_some(),
+        created_at: row.try_get("created_at")?,
+    })
+}
+
+/// Turns `limit + 1` fetched rows into a page: the extra row only says there is more.
+fn into_page<T>(mut rows: Vec<(i64, T)>, limit: usize) -> Page<T> {
+    let more = rows.len() > limit;
+    rows.truncate(limit);
+    let next_page_token = if more { rows.last().map(|(seq, _)| seq.to_string()) } else { None };
+    Page { items: rows.into_iter().map(|(_, t)| t).collect(), next_page_token }
+}
+
+const META_COLUMNS: &str = "seq, id, name, n_items, n_features, feature_names, labels, created_at";
+
+#[async_trait]
+impl Store for SqliteStore {
+    async fn ready(&self) -> Result<(), StoreError> {
+        let applied: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM _sqlx_migrations WHERE success = 1")
+            .fetch_one(&self.reader)
+            .await?;
+        if (applied as usize) < MIGRATOR.iter().count() {
+            return Err(StoreError::Corrupt("migrations are not all applied".into()));
+        }
+        Ok(())
+    }
+
+    async fn insert_dataset(&self, d: &Dataset) -> Result<(), StoreError> {
+        let to_json = |v: &Vec<String>| serde_json::to_string(v).expect("strings serialise");
+        sqlx::query(
+            "INSERT INTO datasets (id, name, n_items, n_features, feature_names, labels, object_ids, features, created_at)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(&d.meta.id)
+        .bind(&d.meta.name)
+        .bind(d.meta.n_items as i64)
+        .bind(d.meta.n_features as i64)
+        .bind(to_json(&d.meta.feature_names))
+        .bind(d.labels.as_ref().map(to_json))
+        .bind(d.object_ids.as_ref().map(to_json))
+        .bind(features_to_blob(&d.features))
+        .bind(&d.meta.created_at)
+        .execute(&self.writer)
+        .await?;
+        Ok(())
+    }
+
+    async fn get_dataset(&self, id: &str) -> Result<Option<Dataset>, StoreError> {
+        let row = sqlx::query(
+            "SELECT seq, id, name, n_items, n_features, feature_names, labels, object_ids, features, created_at
+             FROM datasets WHERE id = ?",
+        )
+        .bind(id)
+        .fetch_optional(&self.reader)
+        .await?;
+        let Some(row) = row else { return Ok(None) };
+        let meta = meta_from_row(&row)?;
+        let features = blob_to_features(&row.try_get::<Vec<u8>, _>("features")?)?;
+        if features.len() != meta.n_items * meta.n_features {
+            return Err(StoreError::Corrupt(format!("dataset {id}: {} values for {} x {}", features.len(), meta.n_items, meta.n_features)));
+        }
+        Ok(Some(Dataset {
+            labels: optional_json(row.try_get("labels")?, "labels")?,
+            object_ids: optional_json(row.try_get("object_ids")?, "object_ids")?,
+            features,
+            meta,
+        }))
+    }
+
+    async fn get_dataset_meta(&self, id: &str) -> Result<Option<DatasetMeta>, StoreError> {
+        let sql = format!("SELECT {META_COLUMNS} FROM datasets WHERE id = ?");
+        let row = sqlx::query(sqlx::AssertSqlSafe(sql)).bind(id).fetch_optional(&self.reader).await?;
+        row.as_ref().map(meta_from_row).transpose()
+    }
+
+    async fn list_datasets(&self, page: &PageRequest) -> Result<Page<DatasetMeta>, StoreError> {
+        let sql = format!("SELECT {META_COLUMNS} FROM datasets WHERE seq < ? ORDER BY seq DESC LIMIT ?");
+        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(page.after.unwrap_or(i64::MAX))
+            .bind(page.limit as i64 + 1)
+            .fetch_all(&self.reader)
+            .await?;
+        let rows = rows
+            .iter()
+            .map(|r| Ok((r.try_get::<i64, _>("seq")?, meta_from_row(r)?)))
+            .collect::<Result<Vec<_>, StoreError>>()?;
+        Ok(into_page(rows, page.limit))
+    }
+
+    async fn delete_dataset(&self, id: &str) -> Result<bool, StoreError> {
+        // Runs go with their dataset through ON DELETE CASCADE, in the same statement.
+        let done = sqlx::query("DELETE FROM datasets WHERE id = ?").bind(id).execute(&self.writer).await?;
+        Ok(done.rows_affected() > 0)
+    }
+
+    async fn insert_run(&self, run: &ClusteringRun) -> Result<(), StoreError> {
+        let params = serde_json::to_string(&run.params).expect("json value serialises");
+        let result = serde_json::to_string(run).map_err(|e| StoreError::Corrupt(format!("run {}: {e}", run.id)))?;
+        sqlx::query(
+            "INSERT INTO runs (id, dataset_id, algorithm, k, status, params, result, created_at)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(&run.id)
+        .bind(&run.dataset_id)
+        .bind(&run.algorithm)
+        .bind(run.k as i64)
+        .bind(run.status.as_str())
+        .bind(params)
+        .bind(result)
+        .bind(&run.created_at)
+        .execute(&self.writer)
+        .await?;
+        Ok(())
+    }
+
+    async fn get_run(&self, id: &str) -> Result<Option<ClusteringRun>, StoreError> {
+        let text: Option<String> = sqlx::query_scalar("SELECT result FROM runs WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.reader)
+            .await?;
+        text.map(|t| json(&t, "run")).transpose()
+    }
+
+    async fn list_runs(&self, dataset_id: Option<&str>, page: &PageRequest) -> Result<Page<ClusteringRun>, StoreError> {
+        let rows: Vec<(i64, String)> = sqlx::query_as(
+            "SELECT seq, result FROM runs WHERE seq < ? AND (? IS NULL OR dataset_id = ?)
+             ORDER BY seq DESC LIMIT ?",
+        )
+        .bind(page.after.unwrap_or(i64::MAX))
+        .bind(dataset_id)
+        .bind(dataset_id)
+        .bind(page.limit as i64 + 1)
+        .fetch_all(&self.reader)
+        .await?;
+        let rows = rows
+            .into_iter()
+            .map(|(seq, t)| Ok((seq, json(&t, "run")?)))
+            .collect::<Result<Vec<_>, StoreError>>()?;
+        Ok(into_page(rows, page.limit))
+    }
+}
