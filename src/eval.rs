@@ -59,3 +59,33 @@ pub fn table_2_2(data: ArrayView2<f64>, labels: &[usize], k: usize, seeds: u64) 
         })
         .collect())
 }
+
+/// Published figures for one method of Table 2.2: (purity, NMI) in the thesis (1000 runs) and
+/// with scikit-learn's K-means over 200 seeds (from `shared/datasets/README.md`). These are
+/// references to compare with, never used to compute anything.
+pub struct Reference {
+    pub thesis: (f64, f64),
+    pub sklearn: (f64, f64),
+}
+
+/// The reference rows for `"iris"` or `"wine"`, in the order of [`table_2_2_methods`].
+pub fn table_2_2_reference(dataset: &str) -> Vec<Reference> {
+    let r = |thesis, sklearn| Reference { thesis, sklearn };
+    match dataset {
+        "iris" => vec![
+            r((0.83, 0.65), (0.831, 0.657)),
+            r((0.88, 0.72), (0.900, 0.777)),
+            r((0.96, 0.86), (0.960, 0.864)),
+            r((0.96, 0.85), (0.959, 0.861)),
+            r((0.96, 0.87), (0.960, 0.864)),
+        ],
+        "wine" => vec![
+            r((0.97, 0.88), (0.966, 0.876)),
+            r((0.95, 0.84), (0.927, 0.762)),
+            r((0.86, 0.63), (0.900, 0.712)),
+            r((0.93, 0.79), (0.930, 0.786)),
+            r((0.87, 0.67), (0.927, 0.767)),
+        ],
+        _ => Vec::new(),
+    }
+}

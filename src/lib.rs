@@ -15,3 +15,5 @@ pub mod store;
 pub mod http;
 pub mod grpc;
 pub mod server;
+pub mod cli;
+pub mod bench;

@@ -1,0 +1,42 @@
+#!/usr/bin/env python3
+"""Reference side of `ursa bench clustering`: times scikit-learn KMeans or SciPy ward on a
+raw little-endian float64 matrix and prints one JSON line. Labels go to --labels-out."""
+import argparse
+import json
+import time
+
+import numpy as np
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--algo", choices=["kmeans", "ward"], required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--rows", type=int, required=True)
+    p.add_argument("--cols", type=int, required=True)
+    p.add_argument("--k", type=int, required=True)
+    p.add_argument("--n-init", type=int, default=10)
+    p.add_argument("--labels-out", required=True)
+    a = p.parse_args()
+    x = np.fromfile(a.data, dtype="<f8").reshape(a.rows, a.cols)
+    if a.algo == "kmeans":
+        import sklearn
+        from sklearn.cluster import KMeans
+        t = time.perf_counter()
+        km = KMeans(a.k, n_init=a.n_init, random_state=0).fit(x)
+        seconds = time.perf_counter() - t
+        labels, out = km.labels_, {"inertia": float(km.inertia_), "n_iter": int(km.n_iter_), "version": sklearn.__version__}
+    else:
+        import scipy
+        from scipy.cluster.hierarchy import fcluster, ward
+        t = time.perf_counter()
+        labels = fcluster(ward(x), a.k, criterion="maxclust")
+        seconds = time.perf_counter() - t
+        out = {"version": scipy.__version__}
+    np.savetxt(a.labels_out, labels, fmt="%d")
+    out["seconds"] = seconds
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

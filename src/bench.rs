@@ -1,0 +1,147 @@
+//! Benchmarks that run ursa and the reference implementation on the same data in one run and
+//! print the ratio. The reference is `benches/reference.py` (scikit-learn `KMeans`, SciPy
+//! `ward`), fed the exact same matrix through a temporary file.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use comfy_table::Table;
+use ndarray::Array2;
+use serde::Deserialize;
+
+use crate::cluster::agglomerative::{Linkage, linkage_from_features};
+use crate::cluster::kmeans::KMeansParams;
+use crate::datagen::blobs;
+use crate::metrics::adjusted_rand;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct ClusteringBench {
+    /// `quick` (small, for a smoke run) or `full` (the sizes of the issue).
+    #[arg(long, default_value = "full")]
+    pub preset: String,
+    /// Python interpreter with numpy, scipy and scikit-learn.
+    #[arg(long, default_value = "python3")]
+    pub python: String,
+    /// K-means restarts on both sides.
+    #[arg(long, default_value_t = 10)]
+    pub n_init: usize,
+    /// Also cluster a real feature matrix: a raw little-endian f64 file of `rows x cols`,
+    /// given as `PATH:ROWS:COLS:K`.
+    #[arg(long)]
+    pub features: Option<String>,
+}
+
+struct Case {
+    name: String,
+    data: Array2<f64>,
+    k: usize,
+}
+
+#[derive(Debug, Deserialize)]
+struct Reference {
+    seconds: f64,
+    inertia: Option<f64>,
+    n_iter: Option<usize>,
+    version: String,
+}
+
+fn cases(b: &ClusteringBench) -> anyhow::Result<Vec<Case>> {
+    let sizes: &[(usize, usize, usize)] = match b.preset.as_str() {
+        "quick" => &[(2_000, 64, 20)],
+        "full" => &[(10_000, 256, 100), (7_200, 1_280, 100)],
+        other => bail!("unknown preset '{other}', expected quick or full"),
+    };
+    let mut out: Vec<Case> = sizes
+        .iter()
+        .map(|&(n, d, k)| Case { name: format!("blobs {n}x{d}"), data: blobs(n, d, k, 6.0, 42).0, k })
+        .collect();
+    if let Some(spec) = &b.features {
+        let parts: Vec<&str> = spec.split(':').collect();
+        let [path, rows, cols, k] = parts[..] else { bail!("--features must be PATH:ROWS:COLS:K") };
+        let (rows, cols, k): (usize, usize, usize) = (rows.parse()?, cols.parse()?, k.parse()?);
+        let bytes = std::fs::read(path).with_context(|| format!("cannot read {path}"))?;
+        let values: Vec<f64> = bytes.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
+        out.push(Case { name: format!("features {rows}x{cols}"), data: Array2::from_shape_vec((rows, cols), values)?, k });
+    }
+    Ok(out)
+}
+
+fn write_matrix(x: &Array2<f64>, path: &Path) -> anyhow::Result<()> {
+    let bytes: Vec<u8> = x.iter().flat_map(|v| v.to_le_bytes()).collect();
+    std::fs::write(path, bytes)?;
+    Ok(())
+}
+
+fn reference_script() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/reference.py")
+}
+
+fn run_reference(b: &ClusteringBench, algo: &str, data: &Path, x: &Array2<f64>, k: usize, labels_out: &Path) -> anyhow::Result<Reference> {
+    let out = Command::new(&b.python)
+        .arg(reference_script())
+        .args(["--algo", algo, "--k", &k.to_string(), "--n-init", &b.n_init.to_string()])
+        .args(["--rows", &x.nrows().to_string(), "--cols", &x.ncols().to_string()])
+        .arg("--data")
+        .arg(data)
+        .arg("--labels-out")
+        .arg(labels_out)
+        .output()
+        .with_context(|| format!("cannot run {}", b.python))?;
+    if !out.status.success() {
+        bail!("reference failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    Ok(serde_json::from_slice(&out.stdout).context("reference printed no JSON")?)
+}
+
+fn read_labels(path: &Path) -> anyhow::Result<Vec<usize>> {
+    Ok(std::fs::read_to_string(path)?.split_whitespace().map(|s| s.parse()).collect::<Result<_, _>>()?)
+}
+
+/// Runs every case and prints one table; returns an error if the reference cannot run.
+pub fn run_clustering(b: &ClusteringBench) -> anyhow::Result<()> {
+    let dir = tempfile::tempdir()?;
+    let mut table = Table::new();
+    table.load_preset(comfy_table::presets::UTF8_BORDERS_ONLY);
+    table.set_header(vec!["case", "algorithm", "ursa s", "reference s", "speed-up", "quality", "iterations ursa / ref"]);
+    let threads = rayon::current_num_threads();
+    for case in cases(b)? {
+        let data_path = dir.path().join("x.f64");
+        let labels_path = dir.path().join("labels.txt");
+        write_matrix(&case.data, &data_path)?;
+
+        let reference = run_reference(b, "kmeans", &data_path, &case.data, case.k, &labels_path)?;
+        let t = Instant::now();
+        let ours = KMeansParams { n_init: b.n_init, seed: 0, ..KMeansParams::new(case.k) }.fit(case.data.view())?;
+        let ours_s = t.elapsed().as_secs_f64();
+        let ref_inertia = reference.inertia.unwrap_or(f64::NAN);
+        table.add_row(vec![
+            case.name.clone(),
+            format!("kmeans k={} n_init={}", case.k, b.n_init),
+            format!("{ours_s:.2}"),
+            format!("{:.2}", reference.seconds),
+            format!("{:.1}x", reference.seconds / ours_s),
+            format!("inertia {:+.3}% vs sklearn {}", 100.0 * (ours.inertia - ref_inertia) / ref_inertia, reference.version),
+            format!("{} / {}", ours.n_iter, reference.n_iter.map_or("-".into(), |n| n.to_string())),
+        ]);
+
+        let reference = run_reference(b, "ward", &data_path, &case.data, case.k, &labels_path)?;
+        let t = Instant::now();
+        let ours = linkage_from_features(case.data.view(), Linkage::Ward).cut(case.k);
+        let ours_s = t.elapsed().as_secs_f64();
+        let theirs = read_labels(&labels_path)?;
+        table.add_row(vec![
+            case.name.clone(),
+            format!("ward k={}", case.k),
+            format!("{ours_s:.2}"),
+            format!("{:.2}", reference.seconds),
+            format!("{:.1}x", reference.seconds / ours_s),
+            format!("ARI vs scipy {} = {:.6}", reference.version, adjusted_rand(&theirs, &ours)),
+            "-".into(),
+        ]);
+    }
+    println!("ursa vs reference on the same data, {threads} threads, same machine");
+    println!("{table}");
+    Ok(())
+}

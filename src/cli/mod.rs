@@ -1,0 +1,130 @@
+//! The `ursa` command line: the server, a client of its HTTP API, and the local tools
+//! (evaluation protocols and benchmarks) that need no server.
+
+mod client;
+mod local;
+
+use clap::{Parser, Subcommand};
+
+use crate::server::ServeConfig;
+
+#[derive(Debug, Parser)]
+#[command(name = "ursa", version, about = "Unsupervised robotic sorting: clustering, view selection, trajectory learning")]
+pub struct Cli {
+    /// Base URL of the ursa HTTP API (client commands).
+    #[arg(long, global = true, env = "URSA_SERVER", default_value = "http://127.0.0.1:8080")]
+    pub server: String,
+    /// Print JSON instead of tables.
+    #[arg(long, global = true)]
+    pub json: bool,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the HTTP + gRPC service.
+    Serve(ServeConfig),
+    /// Upload, list, show and delete numeric datasets.
+    #[command(subcommand)]
+    Datasets(DatasetsCommand),
+    /// Cluster a stored dataset and print the run.
+    Cluster(ClusterArgs),
+    /// List and show clustering runs.
+    #[command(subcommand)]
+    Runs(RunsCommand),
+    /// Run a thesis evaluation protocol locally.
+    #[command(subcommand)]
+    Eval(EvalCommand),
+    /// Benchmark ursa against the Python reference implementations in one run.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum DatasetsCommand {
+    /// Upload a CSV file (header row, optional `label` and `object_id` columns).
+    Upload {
+        file: std::path::PathBuf,
+        /// Dataset name (default: the file name).
+        #[arg(long)]
+        name: Option<String>,
+    },
+    List,
+    Show { id: String },
+    Delete { id: String },
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ClusterArgs {
+    #[arg(long)]
+    pub dataset: String,
+    /// kmeans, gr-kmeans, cv-kmeans or agglomerative.
+    #[arg(long, default_value = "kmeans")]
+    pub algorithm: String,
+    #[arg(long)]
+    pub k: i64,
+    #[arg(long)]
+    pub exponent: Option<f64>,
+    #[arg(long)]
+    pub linkage: Option<String>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    #[arg(long)]
+    pub n_init: Option<u64>,
+    #[arg(long)]
+    pub max_iter: Option<u64>,
+    #[arg(long)]
+    pub tol: Option<f64>,
+    /// Z-score the features first (kmeans, agglomerative).
+    #[arg(long)]
+    pub standardize: bool,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum RunsCommand {
+    List {
+        #[arg(long)]
+        dataset: Option<String>,
+        #[arg(long, default_value_t = 50)]
+        limit: usize,
+    },
+    Show { id: String },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum EvalCommand {
+    /// Thesis Table 2.2: K-means, GR, GR^2, CV, CV^2 on Iris and Wine, mean over seeds.
+    #[command(name = "table-2-2")]
+    Table22 {
+        /// Folder holding iris.csv and wine.csv.
+        #[arg(long, default_value = "../shared/datasets/uci")]
+        data_dir: std::path::PathBuf,
+        #[arg(long, default_value_t = 200)]
+        seeds: u64,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// K-means and ward: ursa vs scikit-learn / SciPy on the same Gaussian blobs.
+    Clustering(crate::bench::ClusteringBench),
+}
+
+/// Runs the parsed command line.
+pub async fn run(cli: Cli) -> anyhow::Result<()> {
+    let Cli { server, json, command } = cli;
+    match command {
+        Command::Serve(config) => {
+            let server = crate::server::Server::bind(&config).await?;
+            server.run(crate::server::shutdown_signal()).await
+        }
+        Command::Datasets(cmd) => client::datasets(&server, json, cmd).await,
+        Command::Cluster(args) => client::cluster(&server, json, args).await,
+        Command::Runs(cmd) => client::runs(&server, json, cmd).await,
+        Command::Eval(EvalCommand::Table22 { data_dir, seeds }) => {
+            tokio::task::spawn_blocking(move || local::table_2_2(&data_dir, seeds, json)).await?
+        }
+        Command::Bench(BenchCommand::Clustering(b)) => tokio::task::spawn_blocking(move || crate::bench::run_clustering(&b)).await?,
+    }
+}
