@@ -190,7 +190,7 @@ mod tests {
     #[test]
     fn malformed_csv_names_the_line() {
         let e = parse_csv(b"a,b\n1,2\n3\n", None).unwrap_err();
-        assert!(e.to_string().contains("line 3"), "{e}");
+        assert!(e.to_string().contains("line: 3"), "{e}");
         let e = parse_csv(b"a,b\n1,zz\n", None).unwrap_err();
         assert!(e.to_string().contains("'zz' is not a number"), "{e}");
     }
