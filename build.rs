@@ -4,7 +4,10 @@
 use prost::Message;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let protos = ["proto/ursa/v1/datasets.proto", "proto/ursa/v1/clustering.proto"];
+    let protos = [
+        "proto/ursa/v1/datasets.proto",
+        "proto/ursa/v1/clustering.proto",
+    ];
     println!("cargo:rerun-if-changed=proto");
     let fds = protox::compile(protos, ["proto"])?;
     let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);

@@ -55,15 +55,28 @@ fn cases(b: &ClusteringBench) -> anyhow::Result<Vec<Case>> {
     };
     let mut out: Vec<Case> = sizes
         .iter()
-        .map(|&(n, d, k)| Case { name: format!("blobs {n}x{d}"), data: blobs(n, d, k, 6.0, 42).0, k })
+        .map(|&(n, d, k)| Case {
+            name: format!("blobs {n}x{d}"),
+            data: blobs(n, d, k, 6.0, 42).0,
+            k,
+        })
         .collect();
     if let Some(spec) = &b.features {
         let parts: Vec<&str> = spec.split(':').collect();
-        let [path, rows, cols, k] = parts[..] else { bail!("--features must be PATH:ROWS:COLS:K") };
+        let [path, rows, cols, k] = parts[..] else {
+            bail!("--features must be PATH:ROWS:COLS:K")
+        };
         let (rows, cols, k): (usize, usize, usize) = (rows.parse()?, cols.parse()?, k.parse()?);
         let bytes = std::fs::read(path).with_context(|| format!("cannot read {path}"))?;
-        let values: Vec<f64> = bytes.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
-        out.push(Case { name: format!("features {rows}x{cols}"), data: Array2::from_shape_vec((rows, cols), values)?, k });
+        let values: Vec<f64> = bytes
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+            .collect();
+        out.push(Case {
+            name: format!("features {rows}x{cols}"),
+            data: Array2::from_shape_vec((rows, cols), values)?,
+            k,
+        });
     }
     Ok(out)
 }
@@ -78,11 +91,30 @@ fn reference_script() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/reference.py")
 }
 
-fn run_reference(b: &ClusteringBench, algo: &str, data: &Path, x: &Array2<f64>, k: usize, labels_out: &Path) -> anyhow::Result<Reference> {
+fn run_reference(
+    b: &ClusteringBench,
+    algo: &str,
+    data: &Path,
+    x: &Array2<f64>,
+    k: usize,
+    labels_out: &Path,
+) -> anyhow::Result<Reference> {
     let out = Command::new(&b.python)
         .arg(reference_script())
-        .args(["--algo", algo, "--k", &k.to_string(), "--n-init", &b.n_init.to_string()])
-        .args(["--rows", &x.nrows().to_string(), "--cols", &x.ncols().to_string()])
+        .args([
+            "--algo",
+            algo,
+            "--k",
+            &k.to_string(),
+            "--n-init",
+            &b.n_init.to_string(),
+        ])
+        .args([
+            "--rows",
+            &x.nrows().to_string(),
+            "--cols",
+            &x.ncols().to_string(),
+        ])
         .arg("--data")
         .arg(data)
         .arg("--labels-out")
@@ -92,11 +124,14 @@ fn run_reference(b: &ClusteringBench, algo: &str, data: &Path, x: &Array2<f64>, 
     if !out.status.success() {
         bail!("reference failed: {}", String::from_utf8_lossy(&out.stderr));
     }
-    Ok(serde_json::from_slice(&out.stdout).context("reference printed no JSON")?)
+    serde_json::from_slice(&out.stdout).context("reference printed no JSON")
 }
 
 fn read_labels(path: &Path) -> anyhow::Result<Vec<usize>> {
-    Ok(std::fs::read_to_string(path)?.split_whitespace().map(|s| s.parse()).collect::<Result<_, _>>()?)
+    Ok(std::fs::read_to_string(path)?
+        .split_whitespace()
+        .map(|s| s.parse())
+        .collect::<Result<_, _>>()?)
 }
 
 /// Runs every case and prints one table; returns an error if the reference cannot run.
@@ -104,7 +139,15 @@ pub fn run_clustering(b: &ClusteringBench) -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
     let mut table = Table::new();
     table.load_preset(comfy_table::presets::UTF8_BORDERS_ONLY);
-    table.set_header(vec!["case", "algorithm", "ursa s", "reference s", "speed-up", "quality", "iterations ursa / ref"]);
+    table.set_header(vec![
+        "case",
+        "algorithm",
+        "ursa s",
+        "reference s",
+        "speed-up",
+        "quality",
+        "iterations ursa / ref",
+    ]);
     let threads = rayon::current_num_threads();
     for case in cases(b)? {
         let data_path = dir.path().join("x.f64");
@@ -113,7 +156,12 @@ pub fn run_clustering(b: &ClusteringBench) -> anyhow::Result<()> {
 
         let reference = run_reference(b, "kmeans", &data_path, &case.data, case.k, &labels_path)?;
         let t = Instant::now();
-        let ours = KMeansParams { n_init: b.n_init, seed: 0, ..KMeansParams::new(case.k) }.fit(case.data.view())?;
+        let ours = KMeansParams {
+            n_init: b.n_init,
+            seed: 0,
+            ..KMeansParams::new(case.k)
+        }
+        .fit(case.data.view())?;
         let ours_s = t.elapsed().as_secs_f64();
         let ref_inertia = reference.inertia.unwrap_or(f64::NAN);
         table.add_row(vec![
@@ -122,8 +170,16 @@ pub fn run_clustering(b: &ClusteringBench) -> anyhow::Result<()> {
             format!("{ours_s:.2}"),
             format!("{:.2}", reference.seconds),
             format!("{:.1}x", reference.seconds / ours_s),
-            format!("inertia {:+.3}% vs sklearn {}", 100.0 * (ours.inertia - ref_inertia) / ref_inertia, reference.version),
-            format!("{} / {}", ours.n_iter, reference.n_iter.map_or("-".into(), |n| n.to_string())),
+            format!(
+                "inertia {:+.3}% vs sklearn {}",
+                100.0 * (ours.inertia - ref_inertia) / ref_inertia,
+                reference.version
+            ),
+            format!(
+                "{} / {}",
+                ours.n_iter,
+                reference.n_iter.map_or("-".into(), |n| n.to_string())
+            ),
         ]);
 
         let reference = run_reference(b, "ward", &data_path, &case.data, case.k, &labels_path)?;
@@ -137,7 +193,11 @@ pub fn run_clustering(b: &ClusteringBench) -> anyhow::Result<()> {
             format!("{ours_s:.2}"),
             format!("{:.2}", reference.seconds),
             format!("{:.1}x", reference.seconds / ours_s),
-            format!("ARI vs scipy {} = {:.6}", reference.version, adjusted_rand(&theirs, &ours)),
+            format!(
+                "ARI vs scipy {} = {:.6}",
+                reference.version,
+                adjusted_rand(&theirs, &ours)
+            ),
             "-".into(),
         ]);
     }

@@ -8,7 +8,13 @@ use rand_distr::StandardNormal;
 
 /// `n` points in `d` dimensions around `centers` random centres drawn uniformly in
 /// `[-10, 10]^d`, with standard deviation `spread`. Returns the points and their blob index.
-pub fn blobs(n: usize, d: usize, centers: usize, spread: f64, seed: u64) -> (Array2<f64>, Vec<usize>) {
+pub fn blobs(
+    n: usize,
+    d: usize,
+    centers: usize,
+    spread: f64,
+    seed: u64,
+) -> (Array2<f64>, Vec<usize>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let c = Array2::from_shape_fn((centers, d), |_| rng.random_range(-10.0..10.0));
     let labels: Vec<usize> = (0..n).map(|i| i % centers).collect();

@@ -23,19 +23,43 @@ pub struct MethodScore {
 
 /// The five methods of Table 2.2 for `k` clusters and a seed.
 pub fn table_2_2_methods(k: usize, seed: u64) -> Vec<(&'static str, Algorithm)> {
-    let params = KMeansParams { seed, ..KMeansParams::new(k) };
-    let weighted = |kind, exponent| Algorithm::WeightedKMeans { params: params.clone(), kind, exponent };
+    let params = KMeansParams {
+        seed,
+        ..KMeansParams::new(k)
+    };
+    let weighted = |kind, exponent| Algorithm::WeightedKMeans {
+        params: params.clone(),
+        kind,
+        exponent,
+    };
     vec![
-        ("K-means", Algorithm::KMeans { params: params.clone(), standardize: true }),
+        (
+            "K-means",
+            Algorithm::KMeans {
+                params: params.clone(),
+                standardize: true,
+            },
+        ),
         ("GR K-means", weighted(WeightKind::GapRatio, 1.0)),
         ("GR^2 K-means", weighted(WeightKind::GapRatio, 2.0)),
-        ("CV K-means", weighted(WeightKind::CoefficientOfVariation, 1.0)),
-        ("CV^2 K-means", weighted(WeightKind::CoefficientOfVariation, 2.0)),
+        (
+            "CV K-means",
+            weighted(WeightKind::CoefficientOfVariation, 1.0),
+        ),
+        (
+            "CV^2 K-means",
+            weighted(WeightKind::CoefficientOfVariation, 2.0),
+        ),
     ]
 }
 
 /// Mean purity and NMI of each method over `seeds` seeds (0..seeds), seeds run in parallel.
-pub fn table_2_2(data: ArrayView2<f64>, labels: &[usize], k: usize, seeds: u64) -> Result<Vec<MethodScore>, ClusterError> {
+pub fn table_2_2(
+    data: ArrayView2<f64>,
+    labels: &[usize],
+    k: usize,
+    seeds: u64,
+) -> Result<Vec<MethodScore>, ClusterError> {
     let per_seed: Vec<Vec<(f64, f64)>> = (0..seeds)
         .into_par_iter()
         .map(|seed| {
@@ -43,7 +67,10 @@ pub fn table_2_2(data: ArrayView2<f64>, labels: &[usize], k: usize, seeds: u64) 
                 .iter()
                 .map(|(_, algo)| {
                     let out = cluster(algo, data)?;
-                    Ok((metrics::purity(labels, &out.labels), metrics::nmi(labels, &out.labels)))
+                    Ok((
+                        metrics::purity(labels, &out.labels),
+                        metrics::nmi(labels, &out.labels),
+                    ))
                 })
                 .collect::<Result<Vec<_>, ClusterError>>()
         })

@@ -5,15 +5,15 @@
 //! - the service around it: [`service`] (the one core both transports call), [`store`]
 //!   (persistence behind a trait), [`http`] and [`grpc`] (the two faces), [`cli`].
 
+pub mod bench;
+pub mod cli;
 pub mod cluster;
 pub mod datagen;
 pub mod eval;
+pub mod grpc;
+pub mod http;
 pub mod metrics;
 pub mod model;
+pub mod server;
 pub mod service;
 pub mod store;
-pub mod http;
-pub mod grpc;
-pub mod server;
-pub mod cli;
-pub mod bench;

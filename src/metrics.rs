@@ -45,7 +45,12 @@ impl Contingency {
             class_sizes[t] += 1;
             cluster_sizes[p] += 1;
         }
-        Contingency { cells, class_sizes, cluster_sizes, n: truth.len() }
+        Contingency {
+            cells,
+            class_sizes,
+            cluster_sizes,
+            n: truth.len(),
+        }
     }
 }
 

@@ -55,16 +55,38 @@ impl Server {
         std::fs::create_dir_all(&config.data_dir)
             .with_context(|| format!("cannot create data dir {}", config.data_dir.display()))?;
         let db = config.data_dir.join("ursa.db");
-        let store = Arc::new(SqliteStore::open(&db).await.with_context(|| format!("cannot open {}", db.display()))?);
-        let ursa = Ursa::new(store.clone(), DatasetLimits { max_values: config.max_dataset_values });
-        let http = TcpListener::bind(config.http_addr).await.with_context(|| format!("cannot bind HTTP {}", config.http_addr))?;
-        let grpc = TcpListener::bind(config.grpc_addr).await.with_context(|| format!("cannot bind gRPC {}", config.grpc_addr))?;
+        let store = Arc::new(
+            SqliteStore::open(&db)
+                .await
+                .with_context(|| format!("cannot open {}", db.display()))?,
+        );
+        let ursa = Ursa::new(
+            store.clone(),
+            DatasetLimits {
+                max_values: config.max_dataset_values,
+            },
+        );
+        let http = TcpListener::bind(config.http_addr)
+            .await
+            .with_context(|| format!("cannot bind HTTP {}", config.http_addr))?;
+        let grpc = TcpListener::bind(config.grpc_addr)
+            .await
+            .with_context(|| format!("cannot bind gRPC {}", config.grpc_addr))?;
         tracing::info!(database = %db.display(), "store ready");
-        Ok(Server { http, grpc, ursa, store, max_body_bytes: config.max_body_bytes })
+        Ok(Server {
+            http,
+            grpc,
+            ursa,
+            store,
+            max_body_bytes: config.max_body_bytes,
+        })
     }
 
     /// Serves until `shutdown` resolves, then drains requests and closes the store.
-    pub async fn run(self, shutdown: impl std::future::Future<Output = ()> + Send + 'static) -> anyhow::Result<()> {
+    pub async fn run(
+        self,
+        shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+    ) -> anyhow::Result<()> {
         let (stop_tx, stop_rx) = watch::channel(false);
         let stopped = |mut rx: watch::Receiver<bool>| async move {
             let _ = rx.wait_for(|&s| s).await;
@@ -75,8 +97,12 @@ impl Server {
         let http = axum::serve(self.http, app).with_graceful_shutdown(stopped(stop_rx.clone()));
 
         let (health_reporter, health) = tonic_health::server::health_reporter();
-        health_reporter.set_serving::<DatasetServiceServer<GrpcApi>>().await;
-        health_reporter.set_serving::<ClusteringServiceServer<GrpcApi>>().await;
+        health_reporter
+            .set_serving::<DatasetServiceServer<GrpcApi>>()
+            .await;
+        health_reporter
+            .set_serving::<ClusteringServiceServer<GrpcApi>>()
+            .await;
         let reflection = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(grpc::pb::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)

@@ -4,10 +4,18 @@
 use tonic::Code;
 use ursa::grpc::pb::clustering_service_client::ClusteringServiceClient;
 use ursa::grpc::pb::dataset_service_client::DatasetServiceClient;
-use ursa::grpc::pb::{ClusteringParams, CreateClusteringRequest, CreateDatasetRequest, GetClusteringRequest, Row};
+use ursa::grpc::pb::{
+    ClusteringParams, CreateClusteringRequest, CreateDatasetRequest, GetClusteringRequest, Row,
+};
 use ursa::server::{ServeConfig, Server};
 
-async fn start() -> (String, String, tokio::sync::oneshot::Sender<()>, tokio::task::JoinHandle<anyhow::Result<()>>, tempfile::TempDir) {
+async fn start() -> (
+    String,
+    String,
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<anyhow::Result<()>>,
+    tempfile::TempDir,
+) {
     let dir = tempfile::tempdir().unwrap();
     let config = ServeConfig {
         http_addr: "127.0.0.1:0".parse().unwrap(),
@@ -30,10 +38,20 @@ async fn start() -> (String, String, tokio::sync::oneshot::Sender<()>, tokio::ta
 async fn grpc_round_trip_health_and_errors() {
     let (grpc, http, stop, handle, _dir) = start().await;
     let mut datasets = DatasetServiceClient::connect(grpc.clone()).await.unwrap();
-    let mut clusterings = ClusteringServiceClient::connect(grpc.clone()).await.unwrap();
+    let mut clusterings = ClusteringServiceClient::connect(grpc.clone())
+        .await
+        .unwrap();
 
     let csv = b"x,y,label\n0,0,a\n0,1,a\n10,10,b\n10,11,b\n".to_vec();
-    let ds = datasets.create_dataset(CreateDatasetRequest { name: "csv".into(), csv, ..Default::default() }).await.unwrap().into_inner();
+    let ds = datasets
+        .create_dataset(CreateDatasetRequest {
+            name: "csv".into(),
+            csv,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!((ds.n_items, ds.n_features, ds.has_labels), (4, 2, true));
 
     let run = clusterings
@@ -41,7 +59,11 @@ async fn grpc_round_trip_health_and_errors() {
             dataset_id: ds.id.clone(),
             algorithm: "gr-kmeans".into(),
             k: 2,
-            params: Some(ClusteringParams { seed: Some(3), exponent: Some(2.0), ..Default::default() }),
+            params: Some(ClusteringParams {
+                seed: Some(3),
+                exponent: Some(2.0),
+                ..Default::default()
+            }),
         })
         .await
         .unwrap()
@@ -49,39 +71,74 @@ async fn grpc_round_trip_health_and_errors() {
     assert_eq!(run.assignments.len(), 4);
     assert_eq!(run.metrics.unwrap().nmi, 1.0);
     assert_eq!(run.weights.len(), 2);
-    let again = clusterings.get_clustering(GetClusteringRequest { id: run.id.clone() }).await.unwrap().into_inner();
+    let again = clusterings
+        .get_clustering(GetClusteringRequest { id: run.id.clone() })
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(again.assignments, run.assignments);
 
     // The same run is visible over HTTP: one core behind both faces.
-    let body: serde_json::Value = reqwest::get(format!("{http}/v1/clusterings/{}", run.id)).await.unwrap().json().await.unwrap();
+    let body: serde_json::Value = reqwest::get(format!("{http}/v1/clusterings/{}", run.id))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(body["params"]["exponent"], 2.0);
 
     let bad = datasets
         .create_dataset(CreateDatasetRequest {
-            features: vec![Row { values: vec![1.0] }, Row { values: vec![f64::NAN] }],
+            features: vec![
+                Row { values: vec![1.0] },
+                Row {
+                    values: vec![f64::NAN],
+                },
+            ],
             ..Default::default()
         })
         .await
         .unwrap_err();
     assert_eq!(bad.code(), Code::InvalidArgument);
-    assert!(bad.message().starts_with("features[1][0]"), "{}", bad.message());
+    assert!(
+        bad.message().starts_with("features[1][0]"),
+        "{}",
+        bad.message()
+    );
     let bad = clusterings
-        .create_clustering(CreateClusteringRequest { dataset_id: ds.id.clone(), algorithm: "kmeans".into(), k: 9, params: None })
+        .create_clustering(CreateClusteringRequest {
+            dataset_id: ds.id.clone(),
+            algorithm: "kmeans".into(),
+            k: 9,
+            params: None,
+        })
         .await
         .unwrap_err();
     assert_eq!(bad.code(), Code::InvalidArgument);
     assert!(bad.message().starts_with("k:"));
-    let missing = clusterings.get_clustering(GetClusteringRequest { id: "nope".into() }).await.unwrap_err();
+    let missing = clusterings
+        .get_clustering(GetClusteringRequest { id: "nope".into() })
+        .await
+        .unwrap_err();
     assert_eq!(missing.code(), Code::NotFound);
 
-    let channel = tonic::transport::Endpoint::from_shared(grpc).unwrap().connect().await.unwrap();
+    let channel = tonic::transport::Endpoint::from_shared(grpc)
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
     let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
     let status = health
-        .check(tonic_health::pb::HealthCheckRequest { service: "ursa.v1.DatasetService".into() })
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "ursa.v1.DatasetService".into(),
+        })
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(status.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    assert_eq!(
+        status.status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
 
     stop.send(()).unwrap();
     handle.await.unwrap().unwrap();

@@ -10,12 +10,28 @@ use tower::ServiceExt;
 
 const LIMIT: usize = 1 << 20;
 
-async fn call(app: &axum::Router, method: &str, uri: &str, ctype: &str, body: impl Into<Body>) -> (StatusCode, Value) {
-    let req = Request::builder().method(method).uri(uri).header("content-type", ctype).body(body.into()).unwrap();
+async fn call(
+    app: &axum::Router,
+    method: &str,
+    uri: &str,
+    ctype: &str,
+    body: impl Into<Body>,
+) -> (StatusCode, Value) {
+    let req = Request::builder()
+        .method(method)
+        .uri(uri)
+        .header("content-type", ctype)
+        .body(body.into())
+        .unwrap();
     let resp = app.clone().oneshot(req).await.unwrap();
     let status = resp.status();
     let bytes = resp.into_body().collect().await.unwrap().to_bytes();
-    let v = if bytes.is_empty() { Value::Null } else { serde_json::from_slice(&bytes).unwrap_or(Value::String(String::from_utf8_lossy(&bytes).into())) };
+    let v = if bytes.is_empty() {
+        Value::Null
+    } else {
+        serde_json::from_slice(&bytes)
+            .unwrap_or(Value::String(String::from_utf8_lossy(&bytes).into()))
+    };
     (status, v)
 }
 
@@ -33,7 +49,10 @@ fn three_groups() -> Value {
     let mut labels = vec![];
     for g in 0..3 {
         for i in 0..10 {
-            features.push(vec![g as f64 * 10.0 + (i as f64) * 0.1, 100.0 + (i * 7 % 5) as f64 * 0.5]);
+            features.push(vec![
+                g as f64 * 10.0 + (i as f64) * 0.1,
+                100.0 + (i * 7 % 5) as f64 * 0.5,
+            ]);
             labels.push(format!("g{g}"));
         }
     }
@@ -43,8 +62,14 @@ fn three_groups() -> Value {
 async fn count_rows(core: &common::TestCore) -> (usize, usize) {
     use ursa::model::PageRequest;
     use ursa::store::Store;
-    let page = PageRequest { limit: 500, after: None };
-    (core.store.list_datasets(&page).await.unwrap().items.len(), core.store.list_runs(None, &page).await.unwrap().items.len())
+    let page = PageRequest {
+        limit: 500,
+        after: None,
+    };
+    (
+        core.store.list_datasets(&page).await.unwrap().items.len(),
+        core.store.list_runs(None, &page).await.unwrap().items.len(),
+    )
 }
 
 #[tokio::test]
@@ -65,7 +90,10 @@ async fn upload_cluster_and_list() {
     let app = ursa::http::router(core.ursa.clone(), LIMIT);
     let (s, ds) = post_json(&app, "/v1/datasets", three_groups()).await;
     assert_eq!(s, StatusCode::CREATED, "{ds}");
-    assert_eq!((ds["n_items"].as_u64(), ds["n_features"].as_u64()), (Some(30), Some(2)));
+    assert_eq!(
+        (ds["n_items"].as_u64(), ds["n_features"].as_u64()),
+        (Some(30), Some(2))
+    );
     let id = ds["id"].as_str().unwrap();
 
     for (algorithm, params) in [
@@ -74,32 +102,67 @@ async fn upload_cluster_and_list() {
         ("cv-kmeans", json!({})),
         ("agglomerative", json!({"linkage": "average"})),
     ] {
-        let (s, run) = post_json(&app, "/v1/clusterings", json!({"dataset_id": id, "algorithm": algorithm, "k": 3, "params": params})).await;
+        let (s, run) = post_json(
+            &app,
+            "/v1/clusterings",
+            json!({"dataset_id": id, "algorithm": algorithm, "k": 3, "params": params}),
+        )
+        .await;
         assert_eq!(s, StatusCode::CREATED, "{algorithm}: {run}");
         assert_eq!(run["assignments"].as_array().unwrap().len(), 30);
-        assert!((run["metrics"]["nmi"].as_f64().unwrap() - 1.0).abs() < 1e-9, "{algorithm}: {run}");
+        assert!(
+            (run["metrics"]["nmi"].as_f64().unwrap() - 1.0).abs() < 1e-9,
+            "{algorithm}: {run}"
+        );
         assert!(run["timings_ms"]["total"].as_f64().is_some());
-        let (s, again) = get(&app, &format!("/v1/clusterings/{}", run["id"].as_str().unwrap())).await;
+        let (s, again) = get(
+            &app,
+            &format!("/v1/clusterings/{}", run["id"].as_str().unwrap()),
+        )
+        .await;
         assert_eq!(s, StatusCode::OK);
         assert_eq!(again, run, "stored run equals the answer");
     }
     let (_, gr) = get(&app, "/v1/clusterings?limit=1").await;
     assert_eq!(gr["clusterings"].as_array().unwrap().len(), 1);
-    let token = gr["next_page_token"].as_str().expect("more pages").to_string();
-    let (_, rest) = get(&app, &format!("/v1/clusterings?limit=10&page_token={token}&dataset_id={id}")).await;
+    let token = gr["next_page_token"]
+        .as_str()
+        .expect("more pages")
+        .to_string();
+    let (_, rest) = get(
+        &app,
+        &format!("/v1/clusterings?limit=10&page_token={token}&dataset_id={id}"),
+    )
+    .await;
     assert_eq!(rest["clusterings"].as_array().unwrap().len(), 3);
     assert!(rest["next_page_token"].is_null());
 
     // The weighted run reports weights that favour the informative feature.
     let (_, all) = get(&app, "/v1/clusterings").await;
-    let gr = all["clusterings"].as_array().unwrap().iter().find(|r| r["algorithm"] == "gr-kmeans").unwrap();
+    let gr = all["clusterings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["algorithm"] == "gr-kmeans")
+        .unwrap();
     let w = gr["weights"].as_array().unwrap();
     assert!(w[0].as_f64().unwrap() > w[1].as_f64().unwrap());
     assert_eq!(gr["params"]["seed"], 1);
 
-    let (s, _) = call(&app, "DELETE", &format!("/v1/datasets/{id}"), "application/json", Body::empty()).await;
+    let (s, _) = call(
+        &app,
+        "DELETE",
+        &format!("/v1/datasets/{id}"),
+        "application/json",
+        Body::empty(),
+    )
+    .await;
     assert_eq!(s, StatusCode::NO_CONTENT);
-    assert_eq!(count_rows(&core).await, (0, 0), "runs go with their dataset");
+    assert_eq!(
+        count_rows(&core).await,
+        (0, 0),
+        "runs go with their dataset"
+    );
 }
 
 #[tokio::test]
@@ -117,7 +180,14 @@ async fn csv_upload_and_same_seed_reproduces() {
     assert_eq!(a["assignments"], b["assignments"]);
     assert_eq!(a["inertia"], b["inertia"]);
     assert_ne!(a["id"], b["id"]);
-    let (s, full) = get(&app, &format!("/v1/datasets/{}?include_data=true", ds["id"].as_str().unwrap())).await;
+    let (s, full) = get(
+        &app,
+        &format!(
+            "/v1/datasets/{}?include_data=true",
+            ds["id"].as_str().unwrap()
+        ),
+    )
+    .await;
     assert_eq!(s, StatusCode::OK);
     assert_eq!(full["features"][2], json!([5.0, 5.0]));
     assert_eq!(full["labels"][4], "z");
@@ -129,13 +199,41 @@ async fn bad_input_is_rejected_and_nothing_is_stored() {
     let core = common::core().await;
     let app = ursa::http::router(core.ursa.clone(), 4096);
     let bad_uploads: Vec<(&str, String, &str)> = vec![
-        ("application/json", json!({"features": []}).to_string(), "features"),
-        ("application/json", json!({"features": [[1.0, 2.0], [3.0]]}).to_string(), "features[1]"),
-        ("application/json", json!({"features": [[1.0], [2.0]], "labels": ["a"]}).to_string(), "labels"),
-        ("application/json", r#"{"features": [[1.0], [NaN]]}"#.to_string(), "features[1][0]"),
-        ("application/json", r#"{"features": [[1.0], [1e999]]}"#.to_string(), "features[1][0]"),
-        ("application/json", r#"{"features": [[1.0], ["x"]]}"#.to_string(), "features[1][0]"),
-        ("application/json", r#"{"features": [[1.0]], "colour": 1}"#.to_string(), "colour"),
+        (
+            "application/json",
+            json!({"features": []}).to_string(),
+            "features",
+        ),
+        (
+            "application/json",
+            json!({"features": [[1.0, 2.0], [3.0]]}).to_string(),
+            "features[1]",
+        ),
+        (
+            "application/json",
+            json!({"features": [[1.0], [2.0]], "labels": ["a"]}).to_string(),
+            "labels",
+        ),
+        (
+            "application/json",
+            r#"{"features": [[1.0], [NaN]]}"#.to_string(),
+            "features[1][0]",
+        ),
+        (
+            "application/json",
+            r#"{"features": [[1.0], [1e999]]}"#.to_string(),
+            "features[1][0]",
+        ),
+        (
+            "application/json",
+            r#"{"features": [[1.0], ["x"]]}"#.to_string(),
+            "features[1][0]",
+        ),
+        (
+            "application/json",
+            r#"{"features": [[1.0]], "colour": 1}"#.to_string(),
+            "colour",
+        ),
         ("application/json", "{not json".to_string(), "body"),
         ("text/csv", "a,b\n1,2\n3\n".to_string(), "csv"),
         ("text/csv", "a,b\n1,inf\n".to_string(), "features[0][1]"),
@@ -147,36 +245,82 @@ async fn bad_input_is_rejected_and_nothing_is_stored() {
         assert_eq!(s, StatusCode::BAD_REQUEST, "{body}: {e}");
         assert_eq!(e["error"]["code"], "invalid_argument");
         let got = e["error"]["field"].as_str().unwrap();
-        assert!(got == field || got.starts_with(field), "{body}: field {got}, expected {field} ({e})");
+        assert!(
+            got == field || got.starts_with(field),
+            "{body}: field {got}, expected {field} ({e})"
+        );
     }
     let big = json!({"features": vec![vec![1.0; 100]; 100]}).to_string();
     let (s, e) = call(&app, "POST", "/v1/datasets", "application/json", big).await;
     assert_eq!(s, StatusCode::PAYLOAD_TOO_LARGE, "{e}");
     assert_eq!(count_rows(&core).await, (0, 0));
 
-    let (_, ds) = post_json(&app, "/v1/datasets", json!({"features": [[0.0], [1.0], [2.0]]})).await;
+    let (_, ds) = post_json(
+        &app,
+        "/v1/datasets",
+        json!({"features": [[0.0], [1.0], [2.0]]}),
+    )
+    .await;
     let id = ds["id"].as_str().unwrap();
     let bad_runs = [
-        (json!({"dataset_id": id, "algorithm": "kmeans", "k": 0}), "k"),
-        (json!({"dataset_id": id, "algorithm": "kmeans", "k": 4}), "k"),
-        (json!({"dataset_id": id, "algorithm": "kmeans", "k": -2}), "k"),
-        (json!({"dataset_id": id, "algorithm": "magic", "k": 2}), "algorithm"),
-        (json!({"dataset_id": id, "algorithm": "kmeans", "k": 2, "params": {"exponent": 2}}), "params.exponent"),
-        (json!({"dataset_id": id, "algorithm": "gr-kmeans", "k": 2, "params": {"exponent": -1}}), "params.exponent"),
-        (json!({"dataset_id": id, "algorithm": "agglomerative", "k": 2, "params": {"linkage": "x"}}), "params.linkage"),
-        (json!({"dataset_id": id, "algorithm": "kmeans", "k": 2, "params": {"bogus": 1}}), "params"),
+        (
+            json!({"dataset_id": id, "algorithm": "kmeans", "k": 0}),
+            "k",
+        ),
+        (
+            json!({"dataset_id": id, "algorithm": "kmeans", "k": 4}),
+            "k",
+        ),
+        (
+            json!({"dataset_id": id, "algorithm": "kmeans", "k": -2}),
+            "k",
+        ),
+        (
+            json!({"dataset_id": id, "algorithm": "magic", "k": 2}),
+            "algorithm",
+        ),
+        (
+            json!({"dataset_id": id, "algorithm": "kmeans", "k": 2, "params": {"exponent": 2}}),
+            "params.exponent",
+        ),
+        (
+            json!({"dataset_id": id, "algorithm": "gr-kmeans", "k": 2, "params": {"exponent": -1}}),
+            "params.exponent",
+        ),
+        (
+            json!({"dataset_id": id, "algorithm": "agglomerative", "k": 2, "params": {"linkage": "x"}}),
+            "params.linkage",
+        ),
+        (
+            json!({"dataset_id": id, "algorithm": "kmeans", "k": 2, "params": {"bogus": 1}}),
+            "params",
+        ),
         (json!({"dataset_id": id, "algorithm": "kmeans"}), "body"),
-        (json!({"dataset_id": "", "algorithm": "kmeans", "k": 1}), "dataset_id"),
+        (
+            json!({"dataset_id": "", "algorithm": "kmeans", "k": 1}),
+            "dataset_id",
+        ),
     ];
     for (body, field) in bad_runs {
         let (s, e) = post_json(&app, "/v1/clusterings", body.clone()).await;
         assert_eq!(s, StatusCode::BAD_REQUEST, "{body}: {e}");
         let got = e["error"]["field"].as_str().unwrap();
-        assert!(got.starts_with(field), "{body}: field {got}, expected {field}");
+        assert!(
+            got.starts_with(field),
+            "{body}: field {got}, expected {field}"
+        );
     }
-    let (s, _) = post_json(&app, "/v1/clusterings", json!({"dataset_id": "missing", "algorithm": "kmeans", "k": 1})).await;
+    let (s, _) = post_json(
+        &app,
+        "/v1/clusterings",
+        json!({"dataset_id": "missing", "algorithm": "kmeans", "k": 1}),
+    )
+    .await;
     assert_eq!(s, StatusCode::NOT_FOUND);
     let (s, e) = get(&app, "/v1/clusterings?page_token=zz").await;
-    assert_eq!((s, e["error"]["field"].as_str()), (StatusCode::BAD_REQUEST, Some("page_token")));
+    assert_eq!(
+        (s, e["error"]["field"].as_str()),
+        (StatusCode::BAD_REQUEST, Some("page_token"))
+    );
     assert_eq!(count_rows(&core).await, (1, 0), "no run was stored");
 }

@@ -14,7 +14,11 @@ fn fixture(name: &str) -> Vec<Value> {
 }
 
 fn usizes(v: &Value) -> Vec<usize> {
-    v.as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as usize).collect()
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_u64().unwrap() as usize)
+        .collect()
 }
 
 fn matrix(v: &Value) -> Array2<f64> {
@@ -29,7 +33,11 @@ fn metrics_equal_scikit_learn() {
         let (t, p) = (usizes(&case["truth"]), usizes(&case["pred"]));
         let close = |a: f64, key: &str| {
             let b = case[key].as_f64().unwrap();
-            assert!((a - b).abs() < 1e-10, "{key}: ursa {a} vs sklearn {b} (n = {})", t.len());
+            assert!(
+                (a - b).abs() < 1e-10,
+                "{key}: ursa {a} vs sklearn {b} (n = {})",
+                t.len()
+            );
         };
         close(metrics::nmi(&t, &p), "nmi");
         close(metrics::fowlkes_mallows(&t, &p), "fmi");
@@ -47,13 +55,20 @@ fn agglomerative_equals_scipy_and_scikit_learn() {
             let dendrogram = linkage_from_features(x.view(), linkage);
             let z = matrix(&expected["z"]);
             for (i, m) in dendrogram.merges.iter().enumerate() {
-                assert!((m.height - z[(i, 2)]).abs() < 1e-8 * z[(i, 2)].max(1.0), "{name} merge {i} height");
+                assert!(
+                    (m.height - z[(i, 2)]).abs() < 1e-8 * z[(i, 2)].max(1.0),
+                    "{name} merge {i} height"
+                );
                 assert_eq!(m.size, z[(i, 3)] as usize, "{name} merge {i} size");
             }
             for (k, labels) in expected["labels"].as_object().unwrap() {
                 let ours = dendrogram.cut(k.parse().unwrap());
                 let theirs = usizes(labels);
-                assert_eq!(metrics::adjusted_rand(&theirs, &ours), 1.0, "{name}, k = {k}");
+                assert_eq!(
+                    metrics::adjusted_rand(&theirs, &ours),
+                    1.0,
+                    "{name}, k = {k}"
+                );
             }
         }
     }
@@ -65,7 +80,16 @@ fn kmeans_reaches_scikit_learn_inertia() {
         let x = matrix(&case["x"]);
         let k = case["k"].as_u64().unwrap() as usize;
         let sk = case["sklearn_inertia"].as_f64().unwrap();
-        let ours = KMeansParams { seed: 7, ..KMeansParams::new(k) }.fit(x.view()).unwrap();
-        assert!(ours.inertia <= sk * 1.001, "k = {k}: ursa {} vs sklearn {sk}", ours.inertia);
+        let ours = KMeansParams {
+            seed: 7,
+            ..KMeansParams::new(k)
+        }
+        .fit(x.view())
+        .unwrap();
+        assert!(
+            ours.inertia <= sk * 1.001,
+            "k = {k}: ursa {} vs sklearn {sk}",
+            ours.inertia
+        );
     }
 }

@@ -7,15 +7,31 @@ use serde_json::{Value, json};
 use super::{ClusterArgs, DatasetsCommand, RunsCommand};
 
 async fn send(request: reqwest::RequestBuilder) -> anyhow::Result<Value> {
-    let response = request.send().await.context("cannot reach the ursa server (is `ursa serve` running? see --server)")?;
+    let response = request
+        .send()
+        .await
+        .context("cannot reach the ursa server (is `ursa serve` running? see --server)")?;
     let status = response.status();
     let text = response.text().await?;
-    let body: Value = if text.is_empty() { Value::Null } else { serde_json::from_str(&text).unwrap_or(Value::String(text)) };
+    let body: Value = if text.is_empty() {
+        Value::Null
+    } else {
+        serde_json::from_str(&text).unwrap_or(Value::String(text))
+    };
     if !status.is_success() {
         let err = &body["error"];
         match err["field"].as_str() {
-            Some(field) => bail!("{status}: {field}: {}", err["message"].as_str().unwrap_or("")),
-            None => bail!("{status}: {}", err["message"].as_str().map(str::to_string).unwrap_or(body.to_string())),
+            Some(field) => bail!(
+                "{status}: {field}: {}",
+                err["message"].as_str().unwrap_or("")
+            ),
+            None => bail!(
+                "{status}: {}",
+                err["message"]
+                    .as_str()
+                    .map(str::to_string)
+                    .unwrap_or(body.to_string())
+            ),
         }
     }
     Ok(body)
@@ -39,8 +55,12 @@ pub async fn datasets(server: &str, json_out: bool, cmd: DatasetsCommand) -> any
     let http = reqwest::Client::new();
     let body = match cmd {
         DatasetsCommand::Upload { file, name } => {
-            let bytes = std::fs::read(&file).with_context(|| format!("cannot read {}", file.display()))?;
-            let name = name.unwrap_or_else(|| file.file_stem().map_or("dataset".into(), |s| s.to_string_lossy().into_owned()));
+            let bytes =
+                std::fs::read(&file).with_context(|| format!("cannot read {}", file.display()))?;
+            let name = name.unwrap_or_else(|| {
+                file.file_stem()
+                    .map_or("dataset".into(), |s| s.to_string_lossy().into_owned())
+            });
             let req = http
                 .post(format!("{server}/v1/datasets"))
                 .query(&[("name", name)])
@@ -49,7 +69,9 @@ pub async fn datasets(server: &str, json_out: bool, cmd: DatasetsCommand) -> any
             send(req).await?
         }
         DatasetsCommand::List => send(http.get(format!("{server}/v1/datasets"))).await?,
-        DatasetsCommand::Show { id } => send(http.get(format!("{server}/v1/datasets/{id}"))).await?,
+        DatasetsCommand::Show { id } => {
+            send(http.get(format!("{server}/v1/datasets/{id}"))).await?
+        }
         DatasetsCommand::Delete { id } => {
             send(http.delete(format!("{server}/v1/datasets/{id}"))).await?;
             json!({"deleted": id})
@@ -59,7 +81,10 @@ pub async fn datasets(server: &str, json_out: bool, cmd: DatasetsCommand) -> any
         println!("{}", serde_json::to_string_pretty(&body)?);
         return Ok(());
     }
-    let items = body["datasets"].as_array().cloned().unwrap_or_else(|| vec![body.clone()]);
+    let items = body["datasets"]
+        .as_array()
+        .cloned()
+        .unwrap_or_else(|| vec![body.clone()]);
     if items.iter().all(|d| d.get("id").is_none()) {
         println!("{body}");
         return Ok(());
@@ -77,7 +102,10 @@ pub async fn datasets(server: &str, json_out: bool, cmd: DatasetsCommand) -> any
             ]
         })
         .collect();
-    print_table(&["id", "name", "items", "features", "labels", "created"], rows);
+    print_table(
+        &["id", "name", "items", "features", "labels", "created"],
+        rows,
+    );
     Ok(())
 }
 
@@ -99,7 +127,20 @@ fn print_runs(runs: &[Value]) {
             ]
         })
         .collect();
-    print_table(&["id", "algorithm", "k", "nmi", "purity", "fmi", "inertia", "ms", "params"], rows);
+    print_table(
+        &[
+            "id",
+            "algorithm",
+            "k",
+            "nmi",
+            "purity",
+            "fmi",
+            "inertia",
+            "ms",
+            "params",
+        ],
+        rows,
+    );
 }
 
 pub async fn cluster(server: &str, json_out: bool, a: ClusterArgs) -> anyhow::Result<()> {
@@ -116,8 +157,14 @@ pub async fn cluster(server: &str, json_out: bool, a: ClusterArgs) -> anyhow::Re
     put("max_iter", a.max_iter.map(Value::from));
     put("tol", a.tol.map(Value::from));
     put("standardize", a.standardize.then_some(Value::Bool(true)));
-    let body = json!({"dataset_id": a.dataset, "algorithm": a.algorithm, "k": a.k, "params": params});
-    let run = send(reqwest::Client::new().post(format!("{server}/v1/clusterings")).json(&body)).await?;
+    let body =
+        json!({"dataset_id": a.dataset, "algorithm": a.algorithm, "k": a.k, "params": params});
+    let run = send(
+        reqwest::Client::new()
+            .post(format!("{server}/v1/clusterings"))
+            .json(&body),
+    )
+    .await?;
     if json_out {
         println!("{}", serde_json::to_string_pretty(&run)?);
     } else {
@@ -134,7 +181,9 @@ pub async fn runs(server: &str, json_out: bool, cmd: RunsCommand) -> anyhow::Res
     let http = reqwest::Client::new();
     let body = match cmd {
         RunsCommand::List { dataset, limit } => {
-            let mut req = http.get(format!("{server}/v1/clusterings")).query(&[("limit", limit.to_string())]);
+            let mut req = http
+                .get(format!("{server}/v1/clusterings"))
+                .query(&[("limit", limit.to_string())]);
             if let Some(d) = dataset {
                 req = req.query(&[("dataset_id", d)]);
             }
@@ -145,7 +194,10 @@ pub async fn runs(server: &str, json_out: bool, cmd: RunsCommand) -> anyhow::Res
     if json_out {
         println!("{}", serde_json::to_string_pretty(&body)?);
     } else {
-        let runs = body["clusterings"].as_array().cloned().unwrap_or_else(|| vec![body.clone()]);
+        let runs = body["clusterings"]
+            .as_array()
+            .cloned()
+            .unwrap_or_else(|| vec![body.clone()]);
         print_runs(&runs);
     }
     Ok(())

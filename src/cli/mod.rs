@@ -9,10 +9,19 @@ use clap::{Parser, Subcommand};
 use crate::server::ServeConfig;
 
 #[derive(Debug, Parser)]
-#[command(name = "ursa", version, about = "Unsupervised robotic sorting: clustering, view selection, trajectory learning")]
+#[command(
+    name = "ursa",
+    version,
+    about = "Unsupervised robotic sorting: clustering, view selection, trajectory learning"
+)]
 pub struct Cli {
     /// Base URL of the ursa HTTP API (client commands).
-    #[arg(long, global = true, env = "URSA_SERVER", default_value = "http://127.0.0.1:8080")]
+    #[arg(
+        long,
+        global = true,
+        env = "URSA_SERVER",
+        default_value = "http://127.0.0.1:8080"
+    )]
     pub server: String,
     /// Print JSON instead of tables.
     #[arg(long, global = true)]
@@ -51,8 +60,12 @@ pub enum DatasetsCommand {
         name: Option<String>,
     },
     List,
-    Show { id: String },
-    Delete { id: String },
+    Show {
+        id: String,
+    },
+    Delete {
+        id: String,
+    },
 }
 
 #[derive(Debug, clap::Args)]
@@ -89,7 +102,9 @@ pub enum RunsCommand {
         #[arg(long, default_value_t = 50)]
         limit: usize,
     },
-    Show { id: String },
+    Show {
+        id: String,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -113,7 +128,11 @@ pub enum BenchCommand {
 
 /// Runs the parsed command line.
 pub async fn run(cli: Cli) -> anyhow::Result<()> {
-    let Cli { server, json, command } = cli;
+    let Cli {
+        server,
+        json,
+        command,
+    } = cli;
     match command {
         Command::Serve(config) => {
             let server = crate::server::Server::bind(&config).await?;
@@ -125,6 +144,8 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(EvalCommand::Table22 { data_dir, seeds }) => {
             tokio::task::spawn_blocking(move || local::table_2_2(&data_dir, seeds, json)).await?
         }
-        Command::Bench(BenchCommand::Clustering(b)) => tokio::task::spawn_blocking(move || crate::bench::run_clustering(&b)).await?,
+        Command::Bench(BenchCommand::Clustering(b)) => {
+            tokio::task::spawn_blocking(move || crate::bench::run_clustering(&b)).await?
+        }
     }
 }

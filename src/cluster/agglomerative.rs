@@ -60,7 +60,9 @@ impl Linkage {
     /// For ward the arguments are squared distances.
     fn update(self, d_ki: f64, d_kj: f64, d_ij: f64, n_i: f64, n_j: f64, n_k: f64) -> f64 {
         match self {
-            Linkage::Ward => ((n_i + n_k) * d_ki + (n_j + n_k) * d_kj - n_k * d_ij) / (n_i + n_j + n_k),
+            Linkage::Ward => {
+                ((n_i + n_k) * d_ki + (n_j + n_k) * d_kj - n_k * d_ij) / (n_i + n_j + n_k)
+            }
             Linkage::Average => (n_i * d_ki + n_j * d_kj) / (n_i + n_j),
             Linkage::Complete => d_ki.max(d_kj),
             Linkage::Single => d_ki.min(d_kj),
@@ -96,7 +98,10 @@ pub struct AgglomerativeParams {
 
 impl AgglomerativeParams {
     pub fn new(k: usize) -> Self {
-        AgglomerativeParams { k, linkage: Linkage::Ward }
+        AgglomerativeParams {
+            k,
+            linkage: Linkage::Ward,
+        }
     }
 
     /// Clusters the rows of `data` (Euclidean distances) into `k` clusters.
@@ -112,7 +117,10 @@ impl AgglomerativeParams {
             return Err(ClusterError::EmptyData);
         }
         if self.k < 1 || self.k > n {
-            return Err(ClusterError::InvalidK { k: self.k, n_items: n });
+            return Err(ClusterError::InvalidK {
+                k: self.k,
+                n_items: n,
+            });
         }
         Ok(linkage_from_distances(distances, self.linkage)?.cut(self.k))
     }
@@ -131,7 +139,10 @@ pub fn linkage_from_features(data: ArrayView2<f64>, linkage: Linkage) -> Dendrog
 /// Dendrogram from a precomputed distance matrix (for example `1 - A` of a co-association
 /// matrix). The matrix must be square, finite, non-negative and symmetric with a zero diagonal;
 /// for ward the distances are taken as Euclidean.
-pub fn linkage_from_distances(mut d: Array2<f64>, linkage: Linkage) -> Result<Dendrogram, ClusterError> {
+pub fn linkage_from_distances(
+    mut d: Array2<f64>,
+    linkage: Linkage,
+) -> Result<Dendrogram, ClusterError> {
     check_distances(d.view())?;
     if linkage == Linkage::Ward {
         d.mapv_inplace(|v| v * v);
@@ -142,11 +153,18 @@ pub fn linkage_from_distances(mut d: Array2<f64>, linkage: Linkage) -> Result<De
 fn check_distances(d: ArrayView2<f64>) -> Result<(), ClusterError> {
     let n = d.nrows();
     if d.ncols() != n {
-        return Err(ClusterError::InvalidDistances(format!("shape {} x {}", n, d.ncols())));
+        return Err(ClusterError::InvalidDistances(format!(
+            "shape {} x {}",
+            n,
+            d.ncols()
+        )));
     }
     for i in 0..n {
         if d[(i, i)] != 0.0 {
-            return Err(ClusterError::InvalidDistances(format!("d[{i}][{i}] = {}", d[(i, i)])));
+            return Err(ClusterError::InvalidDistances(format!(
+                "d[{i}][{i}] = {}",
+                d[(i, i)]
+            )));
         }
         for j in 0..i {
             let (a, b) = (d[(i, j)], d[(j, i)]);
@@ -154,7 +172,9 @@ fn check_distances(d: ArrayView2<f64>) -> Result<(), ClusterError> {
                 return Err(ClusterError::InvalidDistances(format!("d[{i}][{j}] = {a}")));
             }
             if (a - b).abs() > 1e-9 * a.abs().max(1.0) {
-                return Err(ClusterError::InvalidDistances(format!("d[{i}][{j}] = {a} but d[{j}][{i}] = {b}")));
+                return Err(ClusterError::InvalidDistances(format!(
+                    "d[{i}][{j}] = {a} but d[{j}][{i}] = {b}"
+                )));
             }
         }
     }
@@ -213,7 +233,11 @@ fn nn_chain(mut d: Array2<f64>, linkage: Linkage) -> Dendrogram {
         }
         active[a] = false;
         size[b] += size[a];
-        let height = if linkage == Linkage::Ward { dist.max(0.0).sqrt() } else { dist };
+        let height = if linkage == Linkage::Ward {
+            dist.max(0.0).sqrt()
+        } else {
+            dist
+        };
         raw.push((a, b, height));
     }
     Dendrogram::from_unsorted(n, raw)
@@ -227,7 +251,10 @@ struct ClusterIds {
 
 impl ClusterIds {
     fn new(n: usize) -> Self {
-        ClusterIds { parent: (0..2 * n.max(1) - 1).collect(), next: n }
+        ClusterIds {
+            parent: (0..2 * n.max(1) - 1).collect(),
+            next: n,
+        }
     }
     fn find(&mut self, mut x: usize) -> usize {
         let mut root = x;
@@ -263,10 +290,18 @@ impl Dendrogram {
                 let (ra, rb) = (ids.find(a), ids.find(b));
                 let id = ids.union(ra, rb);
                 sizes[id] = sizes[ra] + sizes[rb];
-                Merge { left: ra.min(rb), right: ra.max(rb), height, size: sizes[id] }
+                Merge {
+                    left: ra.min(rb),
+                    right: ra.max(rb),
+                    height,
+                    size: sizes[id],
+                }
             })
             .collect();
-        Dendrogram { n_leaves: n, merges }
+        Dendrogram {
+            n_leaves: n,
+            merges,
+        }
     }
 
     /// Flat clustering into `k` clusters (1 <= k <= n): the first `n - k` merges. Clusters are
@@ -310,7 +345,10 @@ mod tests {
         let d = linkage_from_features(x.view(), Linkage::Ward);
         assert_eq!((d.merges[0].left, d.merges[0].right), (0, 1));
         assert!((d.merges[0].height - 1.0).abs() < 1e-12);
-        assert_eq!((d.merges[1].left, d.merges[1].right, d.merges[1].size), (2, 3, 3));
+        assert_eq!(
+            (d.merges[1].left, d.merges[1].right, d.merges[1].size),
+            (2, 3, 3)
+        );
         assert!((d.merges[1].height - 9.5 * (4.0f64 / 3.0).sqrt()).abs() < 1e-9);
         assert_eq!(d.cut(2), vec![0, 0, 1]);
     }
@@ -329,7 +367,12 @@ mod tests {
     fn precomputed_matches_features() {
         let x = array![[0.0, 0.0], [0.0, 1.0], [5.0, 5.0], [5.0, 6.5], [9.0, 0.0]];
         let sq = pairwise_sq_distances(x.view());
-        for l in [Linkage::Ward, Linkage::Average, Linkage::Complete, Linkage::Single] {
+        for l in [
+            Linkage::Ward,
+            Linkage::Average,
+            Linkage::Complete,
+            Linkage::Single,
+        ] {
             let a = linkage_from_features(x.view(), l);
             let b = linkage_from_distances(sq.mapv(f64::sqrt), l).unwrap();
             for (ma, mb) in a.merges.iter().zip(&b.merges) {

@@ -46,7 +46,13 @@ pub fn pairwise_sq_distances(x: ArrayView2<f64>) -> Array2<f64> {
         .for_each(|(b, block)| {
             let start = b * ROW_BLOCK;
             let rows = x.slice(s![start..start + block.nrows(), ..]);
-            sq_distances_into(rows, &norms.as_slice().unwrap()[start..], x, norms.as_slice().unwrap(), block);
+            sq_distances_into(
+                rows,
+                &norms.as_slice().unwrap()[start..],
+                x,
+                norms.as_slice().unwrap(),
+                block,
+            );
         });
     // The product is not exactly symmetric in floating point; make it so (lower := upper) so
     // that the linkage never sees d(i, j) != d(j, i).

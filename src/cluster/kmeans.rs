@@ -138,7 +138,10 @@ pub fn kmeans_plus_plus(
                     .sum();
                 (t, pot)
             })
-            .fold((0, f64::INFINITY), |acc, x| if x.1 < acc.1 { x } else { acc });
+            .fold(
+                (0, f64::INFINITY),
+                |acc, x| if x.1 < acc.1 { x } else { acc },
+            );
         for (cl, &dv) in closest.iter_mut().zip(dist.column(best_trial)) {
             *cl = cl.min(dv);
         }
@@ -160,7 +163,11 @@ fn cumsum(values: &[f64]) -> Vec<f64> {
 }
 
 /// `n x m` squared distances from every row of `data` to every row of `points`.
-fn distances_to(data: ArrayView2<f64>, norms: &Array1<f64>, points: ArrayView2<f64>) -> Array2<f64> {
+fn distances_to(
+    data: ArrayView2<f64>,
+    norms: &Array1<f64>,
+    points: ArrayView2<f64>,
+) -> Array2<f64> {
     let p_norms = row_norms_sq(points);
     let mut out = Array2::<f64>::zeros((data.nrows(), points.nrows()));
     let norms = norms.as_slice().expect("contiguous norms");
@@ -170,13 +177,23 @@ fn distances_to(data: ArrayView2<f64>, norms: &Array1<f64>, points: ArrayView2<f
         .for_each(|(b, block)| {
             let start = b * ROW_BLOCK;
             let rows = data.slice(s![start..start + block.nrows(), ..]);
-            sq_distances_into(rows, &norms[start..], points, p_norms.as_slice().unwrap(), block);
+            sq_distances_into(
+                rows,
+                &norms[start..],
+                points,
+                p_norms.as_slice().unwrap(),
+                block,
+            );
         });
     out
 }
 
 /// Nearest centre of every row and the squared distance to it.
-pub fn assign(data: ArrayView2<f64>, norms: &Array1<f64>, centers: ArrayView2<f64>) -> (Vec<usize>, Vec<f64>) {
+pub fn assign(
+    data: ArrayView2<f64>,
+    norms: &Array1<f64>,
+    centers: ArrayView2<f64>,
+) -> (Vec<usize>, Vec<f64>) {
     let k = centers.nrows();
     let c_norms = row_norms_sq(centers);
     let norms = norms.as_slice().expect("contiguous norms");
@@ -187,13 +204,22 @@ pub fn assign(data: ArrayView2<f64>, norms: &Array1<f64>, centers: ArrayView2<f6
         .map(|(b, rows)| {
             let start = b * ROW_BLOCK;
             let mut dist = Array2::<f64>::zeros((rows.nrows(), k));
-            sq_distances_into(rows, &norms[start..], centers, c_norms.as_slice().unwrap(), dist.view_mut());
+            sq_distances_into(
+                rows,
+                &norms[start..],
+                centers,
+                c_norms.as_slice().unwrap(),
+                dist.view_mut(),
+            );
             dist.rows()
                 .into_iter()
                 .map(|r| {
                     r.iter()
                         .enumerate()
-                        .fold((0, f64::INFINITY), |acc, (j, &v)| if v < acc.1 { (j, v) } else { acc })
+                        .fold(
+                            (0, f64::INFINITY),
+                            |acc, (j, &v)| if v < acc.1 { (j, v) } else { acc },
+                        )
                 })
                 .unzip()
         })
@@ -262,7 +288,13 @@ fn update_centers(data: ArrayView2<f64>, labels: &[usize], dists: &[f64], k: usi
 
 /// Lloyd iterations from `centers` until labels stop changing, the centre shift falls under
 /// `tol`, or `max_iter` is reached.
-fn lloyd(data: ArrayView2<f64>, norms: &Array1<f64>, mut centers: Array2<f64>, max_iter: usize, tol: f64) -> KMeans {
+fn lloyd(
+    data: ArrayView2<f64>,
+    norms: &Array1<f64>,
+    mut centers: Array2<f64>,
+    max_iter: usize,
+    tol: f64,
+) -> KMeans {
     let k = centers.nrows();
     let mut labels_old: Vec<usize> = Vec::new();
     let mut labels = Vec::new();
@@ -323,7 +355,12 @@ mod tests {
     #[test]
     fn separates_well_separated_blobs() {
         let (x, truth) = blobs(300, 5, 3, 0.3, 7);
-        let model = KMeansParams { seed: 1, ..KMeansParams::new(3) }.fit(x.view()).unwrap();
+        let model = KMeansParams {
+            seed: 1,
+            ..KMeansParams::new(3)
+        }
+        .fit(x.view())
+        .unwrap();
         let ari = crate::metrics::adjusted_rand(&truth, &model.labels);
         assert!(ari > 0.99, "ari {ari}");
     }
@@ -331,7 +368,10 @@ mod tests {
     #[test]
     fn same_seed_same_result() {
         let (x, _) = blobs(200, 4, 5, 1.5, 3);
-        let p = KMeansParams { seed: 42, ..KMeansParams::new(5) };
+        let p = KMeansParams {
+            seed: 42,
+            ..KMeansParams::new(5)
+        };
         let a = p.fit(x.view()).unwrap();
         let b = p.fit(x.view()).unwrap();
         assert_eq!(a.labels, b.labels);
@@ -341,8 +381,20 @@ mod tests {
     #[test]
     fn more_restarts_never_increase_inertia() {
         let (x, _) = blobs(200, 4, 6, 2.0, 5);
-        let one = KMeansParams { n_init: 1, seed: 3, ..KMeansParams::new(6) }.fit(x.view()).unwrap();
-        let ten = KMeansParams { n_init: 10, seed: 3, ..KMeansParams::new(6) }.fit(x.view()).unwrap();
+        let one = KMeansParams {
+            n_init: 1,
+            seed: 3,
+            ..KMeansParams::new(6)
+        }
+        .fit(x.view())
+        .unwrap();
+        let ten = KMeansParams {
+            n_init: 10,
+            seed: 3,
+            ..KMeansParams::new(6)
+        }
+        .fit(x.view())
+        .unwrap();
         assert!(ten.inertia <= one.inertia + 1e-9);
     }
 
@@ -369,7 +421,10 @@ mod tests {
     #[test]
     fn k_zero_is_rejected() {
         let x = Array2::<f64>::ones((4, 2));
-        assert!(matches!(KMeansParams::new(0).fit(x.view()), Err(ClusterError::InvalidK { .. })));
+        assert!(matches!(
+            KMeansParams::new(0).fit(x.view()),
+            Err(ClusterError::InvalidK { .. })
+        ));
     }
 
     #[test]

@@ -13,12 +13,23 @@ use super::weights::{WeightKind, feature_weights, standardize, weighted_feature_
 #[derive(Debug, Clone, PartialEq)]
 pub enum Algorithm {
     /// K-means on the features, z-scored first when `standardize` is set.
-    KMeans { params: KMeansParams, standardize: bool },
+    KMeans {
+        params: KMeansParams,
+        standardize: bool,
+    },
     /// Weighted K-means (eq. 2.7): weights of `kind` on the raw data, then z-score and the
     /// feature map of eq. 2.15 with `exponent`.
-    WeightedKMeans { params: KMeansParams, kind: WeightKind, exponent: f64 },
+    WeightedKMeans {
+        params: KMeansParams,
+        kind: WeightKind,
+        exponent: f64,
+    },
     /// Agglomerative clustering into `k` clusters.
-    Agglomerative { k: usize, linkage: Linkage, standardize: bool },
+    Agglomerative {
+        k: usize,
+        linkage: Linkage,
+        standardize: bool,
+    },
 }
 
 impl Algorithm {
@@ -26,8 +37,14 @@ impl Algorithm {
     pub fn name(&self) -> &'static str {
         match self {
             Algorithm::KMeans { .. } => "kmeans",
-            Algorithm::WeightedKMeans { kind: WeightKind::GapRatio, .. } => "gr-kmeans",
-            Algorithm::WeightedKMeans { kind: WeightKind::CoefficientOfVariation, .. } => "cv-kmeans",
+            Algorithm::WeightedKMeans {
+                kind: WeightKind::GapRatio,
+                ..
+            } => "gr-kmeans",
+            Algorithm::WeightedKMeans {
+                kind: WeightKind::CoefficientOfVariation,
+                ..
+            } => "cv-kmeans",
             Algorithm::Agglomerative { .. } => "agglomerative",
         }
     }
@@ -58,7 +75,10 @@ pub struct Outcome {
 pub fn cluster(algorithm: &Algorithm, data: ArrayView2<f64>) -> Result<Outcome, ClusterError> {
     super::check_data(data, algorithm.k())?;
     match algorithm {
-        Algorithm::KMeans { params, standardize: z } => {
+        Algorithm::KMeans {
+            params,
+            standardize: z,
+        } => {
             let fitted = if *z {
                 params.fit(standardize(data).view())?
             } else {
@@ -66,7 +86,11 @@ pub fn cluster(algorithm: &Algorithm, data: ArrayView2<f64>) -> Result<Outcome, 
             };
             Ok(kmeans_outcome(fitted, None))
         }
-        Algorithm::WeightedKMeans { params, kind, exponent } => {
+        Algorithm::WeightedKMeans {
+            params,
+            kind,
+            exponent,
+        } => {
             if !(exponent.is_finite() && *exponent > 0.0) {
                 return Err(ClusterError::param("exponent", "finite and > 0", exponent));
             }
@@ -74,10 +98,27 @@ pub fn cluster(algorithm: &Algorithm, data: ArrayView2<f64>) -> Result<Outcome, 
             let mapped = weighted_feature_map(data, &weights, *exponent);
             Ok(kmeans_outcome(params.fit(mapped.view())?, Some(weights)))
         }
-        Algorithm::Agglomerative { k, linkage, standardize: z } => {
-            let params = AgglomerativeParams { k: *k, linkage: *linkage };
-            let labels = if *z { params.fit(standardize(data).view())? } else { params.fit(data)? };
-            Ok(Outcome { labels, weights: None, centroids: None, inertia: None, n_iter: None })
+        Algorithm::Agglomerative {
+            k,
+            linkage,
+            standardize: z,
+        } => {
+            let params = AgglomerativeParams {
+                k: *k,
+                linkage: *linkage,
+            };
+            let labels = if *z {
+                params.fit(standardize(data).view())?
+            } else {
+                params.fit(data)?
+            };
+            Ok(Outcome {
+                labels,
+                weights: None,
+                centroids: None,
+                inertia: None,
+                n_iter: None,
+            })
         }
     }
 }

@@ -38,10 +38,13 @@ pub fn gap_ratios(data: ArrayView2<f64>) -> Array1<f64> {
             v.sort_by(f64::total_cmp);
             let gaps: Vec<f64> = v.windows(2).map(|w| w[1] - w[0]).collect();
             // First index of the largest gap (eq. 2.10); ties keep the first, as argmax does.
-            let (_, largest) = gaps
-                .iter()
-                .enumerate()
-                .fold((0, f64::NEG_INFINITY), |acc, (i, &g)| if g > acc.1 { (i, g) } else { acc });
+            let (_, largest) =
+                gaps.iter()
+                    .enumerate()
+                    .fold(
+                        (0, f64::NEG_INFINITY),
+                        |acc, (i, &g)| if g > acc.1 { (i, g) } else { acc },
+                    );
             if largest == 0.0 {
                 return 0.0;
             }
@@ -84,7 +87,13 @@ pub fn normalise(scores: &Array1<f64>) -> Array1<f64> {
     let n = scores.len() as f64;
     let infinite = scores.iter().filter(|v| v.is_infinite()).count();
     if infinite > 0 {
-        return scores.mapv(|v| if v.is_infinite() { 1.0 / infinite as f64 } else { 0.0 });
+        return scores.mapv(|v| {
+            if v.is_infinite() {
+                1.0 / infinite as f64
+            } else {
+                0.0
+            }
+        });
     }
     let total: f64 = scores.sum();
     if total <= 0.0 {
@@ -106,13 +115,19 @@ pub fn feature_weights(data: ArrayView2<f64>, kind: WeightKind) -> Array1<f64> {
 /// `StandardScaler`. A constant column becomes all zeros.
 pub fn standardize(data: ArrayView2<f64>) -> Array2<f64> {
     let mean = data.mean_axis(Axis(0)).expect("non-empty data");
-    let std = data.std_axis(Axis(0), 0.0).mapv(|s| if s > 0.0 { s } else { 1.0 });
+    let std = data
+        .std_axis(Axis(0), 0.0)
+        .mapv(|s| if s > 0.0 { s } else { 1.0 });
     (&data - &mean) / &std
 }
 
 /// The feature map of eq. 2.15 with exponent `p` (eq. 2.7): z-score, then scale column `j` by
 /// `sqrt(w_j^p)`.
-pub fn weighted_feature_map(data: ArrayView2<f64>, weights: &Array1<f64>, exponent: f64) -> Array2<f64> {
+pub fn weighted_feature_map(
+    data: ArrayView2<f64>,
+    weights: &Array1<f64>,
+    exponent: f64,
+) -> Array2<f64> {
     let scale = weights.mapv(|w| w.powf(exponent).sqrt());
     standardize(data) * &scale
 }
@@ -144,27 +159,40 @@ mod tests {
             let w = feature_weights(x.view(), kind);
             assert_eq!(w[0], 0.0);
             assert_eq!(w[1], 1.0);
-            assert!(weighted_feature_map(x.view(), &w, 2.0).iter().all(|v| v.is_finite()));
+            assert!(
+                weighted_feature_map(x.view(), &w, 2.0)
+                    .iter()
+                    .all(|v| v.is_finite())
+            );
         }
     }
 
     #[test]
     fn all_constant_gives_equal_weights() {
         let x = array![[1.0, 2.0], [1.0, 2.0], [1.0, 2.0]];
-        assert_eq!(feature_weights(x.view(), WeightKind::GapRatio), array![0.5, 0.5]);
+        assert_eq!(
+            feature_weights(x.view(), WeightKind::GapRatio),
+            array![0.5, 0.5]
+        );
     }
 
     #[test]
     fn fewer_than_three_rows_gives_equal_weights() {
         let x = array![[1.0, 2.0], [3.0, 7.0]];
-        assert_eq!(feature_weights(x.view(), WeightKind::GapRatio), array![0.5, 0.5]);
+        assert_eq!(
+            feature_weights(x.view(), WeightKind::GapRatio),
+            array![0.5, 0.5]
+        );
     }
 
     #[test]
     fn two_valued_feature_takes_the_weight() {
         // Column 0 has values {0, 1}: all gaps but one are zero, an infinite ratio.
         let x = array![[0.0, 1.0], [0.0, 2.5], [1.0, 3.0], [1.0, 7.0]];
-        assert_eq!(feature_weights(x.view(), WeightKind::GapRatio), array![1.0, 0.0]);
+        assert_eq!(
+            feature_weights(x.view(), WeightKind::GapRatio),
+            array![1.0, 0.0]
+        );
     }
 
     #[test]
@@ -178,6 +206,9 @@ mod tests {
     #[test]
     fn zero_mean_column_gets_the_weight() {
         let x = array![[-1.0, 1.0], [1.0, 2.0], [0.0, 3.0]];
-        assert_eq!(feature_weights(x.view(), WeightKind::CoefficientOfVariation), array![1.0, 0.0]);
+        assert_eq!(
+            feature_weights(x.view(), WeightKind::CoefficientOfVariation),
+            array![1.0, 0.0]
+        );
     }
 }

@@ -8,14 +8,17 @@ pub mod pb {
     tonic::include_proto!("ursa.v1");
 
     /// Encoded descriptors of `proto/`, served by reflection so `grpcurl` needs no proto files.
-    pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/ursa_descriptor.bin"));
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        include_bytes!(concat!(env!("OUT_DIR"), "/ursa_descriptor.bin"));
 }
 
 use tonic::{Request, Response, Status};
 
 use crate::metrics::Scores;
 use crate::model::{ClusteringRun, DatasetMeta};
-use crate::service::{ClusterParams, ClusterRequest, NewDataset, Ursa, UrsaError, page_request, parse_csv};
+use crate::service::{
+    ClusterParams, ClusterRequest, NewDataset, Ursa, UrsaError, page_request, parse_csv,
+};
 use pb::clustering_service_server::{ClusteringService, ClusteringServiceServer};
 use pb::dataset_service_server::{DatasetService, DatasetServiceServer};
 
@@ -34,7 +37,13 @@ pub fn status(e: UrsaError) -> Status {
 }
 
 /// The two ursa services, ready to add to a tonic router.
-pub fn services(ursa: Ursa, max_message_bytes: usize) -> (DatasetServiceServer<GrpcApi>, ClusteringServiceServer<GrpcApi>) {
+pub fn services(
+    ursa: Ursa,
+    max_message_bytes: usize,
+) -> (
+    DatasetServiceServer<GrpcApi>,
+    ClusteringServiceServer<GrpcApi>,
+) {
     let api = GrpcApi { ursa };
     (
         DatasetServiceServer::new(api.clone()).max_decoding_message_size(max_message_bytes),
@@ -48,8 +57,24 @@ pub struct GrpcApi {
 }
 
 fn dataset_to_pb(m: DatasetMeta) -> pb::Dataset {
-    let DatasetMeta { id, name, n_items, n_features, feature_names, has_labels, created_at } = m;
-    pb::Dataset { id, name, n_items: n_items as u64, n_features: n_features as u64, feature_names, has_labels, created_at }
+    let DatasetMeta {
+        id,
+        name,
+        n_items,
+        n_features,
+        feature_names,
+        has_labels,
+        created_at,
+    } = m;
+    pb::Dataset {
+        id,
+        name,
+        n_items: n_items as u64,
+        n_features: n_features as u64,
+        feature_names,
+        has_labels,
+        created_at,
+    }
 }
 
 fn run_to_pb(r: ClusteringRun) -> pb::Clustering {
@@ -75,9 +100,25 @@ fn run_to_pb(r: ClusteringRun) -> pb::Clustering {
         algorithm,
         k: k as u32,
         assignments: assignments.into_iter().map(|a| a as u32).collect(),
-        metrics: metrics.map(|Scores { nmi, purity, fmi, ari }| pb::Metrics { nmi, purity, fmi, ari }),
+        metrics: metrics.map(
+            |Scores {
+                 nmi,
+                 purity,
+                 fmi,
+                 ari,
+             }| pb::Metrics {
+                nmi,
+                purity,
+                fmi,
+                ari,
+            },
+        ),
         weights: weights.unwrap_or_default(),
-        centroids: centroids.unwrap_or_default().into_iter().map(|values| pb::Row { values }).collect(),
+        centroids: centroids
+            .unwrap_or_default()
+            .into_iter()
+            .map(|values| pb::Row { values })
+            .collect(),
         inertia,
         n_iter: n_iter.map(|n| n as u32),
         timings_ms: timings_ms.into_iter().collect(),
@@ -92,8 +133,18 @@ fn non_empty(v: Vec<String>) -> Option<Vec<String>> {
 
 #[tonic::async_trait]
 impl DatasetService for GrpcApi {
-    async fn create_dataset(&self, request: Request<pb::CreateDatasetRequest>) -> Result<Response<pb::Dataset>, Status> {
-        let pb::CreateDatasetRequest { name, features, labels, feature_names, object_ids, csv } = request.into_inner();
+    async fn create_dataset(
+        &self,
+        request: Request<pb::CreateDatasetRequest>,
+    ) -> Result<Response<pb::Dataset>, Status> {
+        let pb::CreateDatasetRequest {
+            name,
+            features,
+            labels,
+            feature_names,
+            object_ids,
+            csv,
+        } = request.into_inner();
         let name = if name.is_empty() { None } else { Some(name) };
         let upload = if !csv.is_empty() {
             parse_csv(&csv, name).map_err(status)?
@@ -101,7 +152,8 @@ impl DatasetService for GrpcApi {
             NewDataset {
                 name,
                 features: features.into_iter().map(|r| r.values).collect(),
-                labels: non_empty(labels).map(|l| l.into_iter().map(serde_json::Value::String).collect()),
+                labels: non_empty(labels)
+                    .map(|l| l.into_iter().map(serde_json::Value::String).collect()),
                 feature_names: non_empty(feature_names),
                 object_ids: non_empty(object_ids),
             }
@@ -110,14 +162,24 @@ impl DatasetService for GrpcApi {
         Ok(Response::new(dataset_to_pb(meta)))
     }
 
-    async fn get_dataset(&self, request: Request<pb::GetDatasetRequest>) -> Result<Response<pb::GetDatasetResponse>, Status> {
+    async fn get_dataset(
+        &self,
+        request: Request<pb::GetDatasetRequest>,
+    ) -> Result<Response<pb::GetDatasetResponse>, Status> {
         let pb::GetDatasetRequest { id, include_data } = request.into_inner();
         if !include_data {
             let meta = self.ursa.get_dataset_meta(&id).await.map_err(status)?;
-            return Ok(Response::new(pb::GetDatasetResponse { dataset: Some(dataset_to_pb(meta)), ..Default::default() }));
+            return Ok(Response::new(pb::GetDatasetResponse {
+                dataset: Some(dataset_to_pb(meta)),
+                ..Default::default()
+            }));
         }
         let d = self.ursa.get_dataset(&id).await.map_err(status)?;
-        let features = d.features.chunks(d.meta.n_features).map(|r| pb::Row { values: r.to_vec() }).collect();
+        let features = d
+            .features
+            .chunks(d.meta.n_features)
+            .map(|r| pb::Row { values: r.to_vec() })
+            .collect();
         Ok(Response::new(pb::GetDatasetResponse {
             features,
             labels: d.labels.unwrap_or_default(),
@@ -126,8 +188,14 @@ impl DatasetService for GrpcApi {
         }))
     }
 
-    async fn list_datasets(&self, request: Request<pb::ListDatasetsRequest>) -> Result<Response<pb::ListDatasetsResponse>, Status> {
-        let pb::ListDatasetsRequest { page_size, page_token } = request.into_inner();
+    async fn list_datasets(
+        &self,
+        request: Request<pb::ListDatasetsRequest>,
+    ) -> Result<Response<pb::ListDatasetsResponse>, Status> {
+        let pb::ListDatasetsRequest {
+            page_size,
+            page_token,
+        } = request.into_inner();
         let page = page_request(Some(page_size as usize), Some(&page_token)).map_err(status)?;
         let page = self.ursa.list_datasets(page).await.map_err(status)?;
         Ok(Response::new(pb::ListDatasetsResponse {
@@ -136,7 +204,10 @@ impl DatasetService for GrpcApi {
         }))
     }
 
-    async fn delete_dataset(&self, request: Request<pb::DeleteDatasetRequest>) -> Result<Response<pb::DeleteDatasetResponse>, Status> {
+    async fn delete_dataset(
+        &self,
+        request: Request<pb::DeleteDatasetRequest>,
+    ) -> Result<Response<pb::DeleteDatasetResponse>, Status> {
         let pb::DeleteDatasetRequest { id } = request.into_inner();
         self.ursa.delete_dataset(&id).await.map_err(status)?;
         Ok(Response::new(pb::DeleteDatasetResponse {}))
@@ -145,11 +216,27 @@ impl DatasetService for GrpcApi {
 
 #[tonic::async_trait]
 impl ClusteringService for GrpcApi {
-    async fn create_clustering(&self, request: Request<pb::CreateClusteringRequest>) -> Result<Response<pb::Clustering>, Status> {
-        let pb::CreateClusteringRequest { dataset_id, algorithm, k, params } = request.into_inner();
+    async fn create_clustering(
+        &self,
+        request: Request<pb::CreateClusteringRequest>,
+    ) -> Result<Response<pb::Clustering>, Status> {
+        let pb::CreateClusteringRequest {
+            dataset_id,
+            algorithm,
+            k,
+            params,
+        } = request.into_inner();
         let params = params
             .map(|p| {
-                let pb::ClusteringParams { n_init, max_iter, tol, seed, exponent, linkage, standardize } = p;
+                let pb::ClusteringParams {
+                    n_init,
+                    max_iter,
+                    tol,
+                    seed,
+                    exponent,
+                    linkage,
+                    standardize,
+                } = p;
                 ClusterParams {
                     n_init: n_init.map(u64::from),
                     max_iter: max_iter.map(u64::from),
@@ -161,22 +248,45 @@ impl ClusteringService for GrpcApi {
                 }
             })
             .unwrap_or_default();
-        let request = ClusterRequest { dataset_id, algorithm, k: i64::from(k), params };
+        let request = ClusterRequest {
+            dataset_id,
+            algorithm,
+            k: i64::from(k),
+            params,
+        };
         let run = self.ursa.create_clustering(request).await.map_err(status)?;
         Ok(Response::new(run_to_pb(run)))
     }
 
-    async fn get_clustering(&self, request: Request<pb::GetClusteringRequest>) -> Result<Response<pb::Clustering>, Status> {
+    async fn get_clustering(
+        &self,
+        request: Request<pb::GetClusteringRequest>,
+    ) -> Result<Response<pb::Clustering>, Status> {
         let pb::GetClusteringRequest { id } = request.into_inner();
         let run = self.ursa.get_clustering(&id).await.map_err(status)?;
         Ok(Response::new(run_to_pb(run)))
     }
 
-    async fn list_clusterings(&self, request: Request<pb::ListClusteringsRequest>) -> Result<Response<pb::ListClusteringsResponse>, Status> {
-        let pb::ListClusteringsRequest { dataset_id, page_size, page_token } = request.into_inner();
+    async fn list_clusterings(
+        &self,
+        request: Request<pb::ListClusteringsRequest>,
+    ) -> Result<Response<pb::ListClusteringsResponse>, Status> {
+        let pb::ListClusteringsRequest {
+            dataset_id,
+            page_size,
+            page_token,
+        } = request.into_inner();
         let page = page_request(Some(page_size as usize), Some(&page_token)).map_err(status)?;
-        let filter = if dataset_id.is_empty() { None } else { Some(dataset_id.as_str()) };
-        let page = self.ursa.list_clusterings(filter, page).await.map_err(status)?;
+        let filter = if dataset_id.is_empty() {
+            None
+        } else {
+            Some(dataset_id.as_str())
+        };
+        let page = self
+            .ursa
+            .list_clusterings(filter, page)
+            .await
+            .map_err(status)?;
         Ok(Response::new(pb::ListClusteringsResponse {
             clusterings: page.items.into_iter().map(run_to_pb).collect(),
             next_page_token: page.next_page_token.unwrap_or_default(),

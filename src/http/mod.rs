@@ -26,13 +26,19 @@ pub struct HttpState {
 
 /// The whole HTTP API as a router (tests drive it with `oneshot`, `serve` binds it).
 pub fn router(ursa: Ursa, max_body_bytes: usize) -> Router {
-    let state = Arc::new(HttpState { ursa, max_body_bytes });
+    let state = Arc::new(HttpState {
+        ursa,
+        max_body_bytes,
+    });
     Router::new()
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/v1/datasets", get(list_datasets).post(create_dataset))
         .route("/v1/datasets/{id}", get(get_dataset).delete(delete_dataset))
-        .route("/v1/clusterings", get(list_clusterings).post(create_clustering))
+        .route(
+            "/v1/clusterings",
+            get(list_clusterings).post(create_clustering),
+        )
         .route("/v1/clusterings/{id}", get(get_clustering))
         .fallback(|| async { ApiError(UrsaError::not_found("route", "")).into_response() })
         .layer(DefaultBodyLimit::max(max_body_bytes))
@@ -52,14 +58,43 @@ impl From<UrsaError> for ApiError {
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let (status, code, field, message) = match &self.0 {
-            UrsaError::InvalidArgument { field, message } => (StatusCode::BAD_REQUEST, "invalid_argument", Some(field.clone()), message.clone()),
-            UrsaError::NotFound { resource: "route", .. } => (StatusCode::NOT_FOUND, "not_found", None, "no such route".to_string()),
-            UrsaError::NotFound { .. } => (StatusCode::NOT_FOUND, "not_found", None, self.0.to_string()),
-            UrsaError::TooLarge { .. } => (StatusCode::PAYLOAD_TOO_LARGE, "too_large", None, self.0.to_string()),
-            UrsaError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "unavailable", None, self.0.to_string()),
+            UrsaError::InvalidArgument { field, message } => (
+                StatusCode::BAD_REQUEST,
+                "invalid_argument",
+                Some(field.clone()),
+                message.clone(),
+            ),
+            UrsaError::NotFound {
+                resource: "route", ..
+            } => (
+                StatusCode::NOT_FOUND,
+                "not_found",
+                None,
+                "no such route".to_string(),
+            ),
+            UrsaError::NotFound { .. } => {
+                (StatusCode::NOT_FOUND, "not_found", None, self.0.to_string())
+            }
+            UrsaError::TooLarge { .. } => (
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "too_large",
+                None,
+                self.0.to_string(),
+            ),
+            UrsaError::Unavailable(_) => (
+                StatusCode::SERVICE_UNAVAILABLE,
+                "unavailable",
+                None,
+                self.0.to_string(),
+            ),
             UrsaError::Internal(detail) => {
                 tracing::error!(%detail, "internal error");
-                (StatusCode::INTERNAL_SERVER_ERROR, "internal", None, "internal error, see the server log".to_string())
+                (
+                    StatusCode::INTERNAL_SERVER_ERROR,
+                    "internal",
+                    None,
+                    "internal error, see the server log".to_string(),
+                )
             }
         };
         let body = json!({"error": {"code": code, "field": field, "message": message}});
@@ -73,7 +108,9 @@ type ApiResult<T> = Result<T, ApiError>;
 fn body_bytes(state: &HttpState, body: Result<Bytes, BytesRejection>) -> ApiResult<Bytes> {
     body.map_err(|e| match e {
         BytesRejection::FailedToBufferBody(_) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => {
-            ApiError(UrsaError::TooLarge { limit: state.max_body_bytes })
+            ApiError(UrsaError::TooLarge {
+                limit: state.max_body_bytes,
+            })
         }
         other => ApiError(UrsaError::invalid("body", other.body_text())),
     })
@@ -84,13 +121,20 @@ fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
     let de = &mut serde_json::Deserializer::from_slice(bytes);
     serde_path_to_error::deserialize(de).map_err(|e| {
         let path = e.path().to_string();
-        let field = if path == "." || path == "?" { "body".to_string() } else { path };
+        let field = if path == "." || path == "?" {
+            "body".to_string()
+        } else {
+            path
+        };
         ApiError(UrsaError::invalid(field, e.into_inner().to_string()))
     })
 }
 
 fn content_type(headers: &HeaderMap) -> &str {
-    headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("application/json")
+    headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("application/json")
 }
 
 async fn healthz() -> Json<serde_json::Value> {
@@ -122,10 +166,17 @@ async fn create_dataset(
         upload.name = upload.name.or(q.name);
         upload
     } else {
-        return Err(UrsaError::invalid("content-type", format!("'{ctype}' is not supported: send application/json or text/csv")).into());
+        return Err(UrsaError::invalid(
+            "content-type",
+            format!("'{ctype}' is not supported: send application/json or text/csv"),
+        )
+        .into());
     };
     let meta = s.ursa.create_dataset(upload).await?;
-    Ok((StatusCode::CREATED, Json(serde_json::to_value(meta).expect("meta serialises"))))
+    Ok((
+        StatusCode::CREATED,
+        Json(serde_json::to_value(meta).expect("meta serialises")),
+    ))
 }
 
 #[derive(Debug, Deserialize)]
@@ -135,9 +186,17 @@ struct ListQuery {
     dataset_id: Option<String>,
 }
 
-async fn list_datasets(State(s): State<Arc<HttpState>>, Query(q): Query<ListQuery>) -> ApiResult<Json<serde_json::Value>> {
-    let page = s.ursa.list_datasets(page_request(q.limit, q.page_token.as_deref())?).await?;
-    Ok(Json(json!({"datasets": page.items, "next_page_token": page.next_page_token})))
+async fn list_datasets(
+    State(s): State<Arc<HttpState>>,
+    Query(q): Query<ListQuery>,
+) -> ApiResult<Json<serde_json::Value>> {
+    let page = s
+        .ursa
+        .list_datasets(page_request(q.limit, q.page_token.as_deref())?)
+        .await?;
+    Ok(Json(
+        json!({"datasets": page.items, "next_page_token": page.next_page_token}),
+    ))
 }
 
 #[derive(Debug, Deserialize)]
@@ -152,7 +211,9 @@ async fn get_dataset(
     Query(q): Query<GetDatasetQuery>,
 ) -> ApiResult<Json<serde_json::Value>> {
     if !q.include_data {
-        return Ok(Json(serde_json::to_value(s.ursa.get_dataset_meta(&id).await?).expect("meta serialises")));
+        return Ok(Json(
+            serde_json::to_value(s.ursa.get_dataset_meta(&id).await?).expect("meta serialises"),
+        ));
     }
     let d = s.ursa.get_dataset(&id).await?;
     let mut body = serde_json::to_value(&d.meta).expect("meta serialises");
@@ -163,7 +224,10 @@ async fn get_dataset(
     Ok(Json(body))
 }
 
-async fn delete_dataset(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> ApiResult<StatusCode> {
+async fn delete_dataset(
+    State(s): State<Arc<HttpState>>,
+    Path(id): Path<String>,
+) -> ApiResult<StatusCode> {
     s.ursa.delete_dataset(&id).await?;
     Ok(StatusCode::NO_CONTENT)
 }
@@ -174,15 +238,31 @@ async fn create_clustering(
 ) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
     let request: ClusterRequest = parse_json(&body_bytes(&s, body)?)?;
     let run = s.ursa.create_clustering(request).await?;
-    Ok((StatusCode::CREATED, Json(serde_json::to_value(run).expect("run serialises"))))
+    Ok((
+        StatusCode::CREATED,
+        Json(serde_json::to_value(run).expect("run serialises")),
+    ))
 }
 
-async fn get_clustering(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> ApiResult<Json<serde_json::Value>> {
-    Ok(Json(serde_json::to_value(s.ursa.get_clustering(&id).await?).expect("run serialises")))
+async fn get_clustering(
+    State(s): State<Arc<HttpState>>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    Ok(Json(
+        serde_json::to_value(s.ursa.get_clustering(&id).await?).expect("run serialises"),
+    ))
 }
 
-async fn list_clusterings(State(s): State<Arc<HttpState>>, Query(q): Query<ListQuery>) -> ApiResult<Json<serde_json::Value>> {
+async fn list_clusterings(
+    State(s): State<Arc<HttpState>>,
+    Query(q): Query<ListQuery>,
+) -> ApiResult<Json<serde_json::Value>> {
     let page = page_request(q.limit, q.page_token.as_deref())?;
-    let page = s.ursa.list_clusterings(q.dataset_id.as_deref(), page).await?;
-    Ok(Json(json!({"clusterings": page.items, "next_page_token": page.next_page_token})))
+    let page = s
+        .ursa
+        .list_clusterings(q.dataset_id.as_deref(), page)
+        .await?;
+    Ok(Json(
+        json!({"clusterings": page.items, "next_page_token": page.next_page_token}),
+    ))
 }

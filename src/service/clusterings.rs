@@ -53,7 +53,11 @@ fn positive(value: Option<u64>, default: usize, field: &str) -> Result<usize, Ur
 }
 
 /// Rejects parameters that the algorithm would silently ignore.
-fn reject_unused(params: &ClusterParams, algorithm: &str, allowed: &[&str]) -> Result<(), UrsaError> {
+fn reject_unused(
+    params: &ClusterParams,
+    algorithm: &str,
+    allowed: &[&str],
+) -> Result<(), UrsaError> {
     let given = [
         ("n_init", params.n_init.is_some()),
         ("max_iter", params.max_iter.is_some()),
@@ -63,8 +67,14 @@ fn reject_unused(params: &ClusterParams, algorithm: &str, allowed: &[&str]) -> R
         ("linkage", params.linkage.is_some()),
         ("standardize", params.standardize.is_some()),
     ];
-    match given.iter().find(|(name, set)| *set && !allowed.contains(name)) {
-        Some((name, _)) => Err(UrsaError::invalid(format!("params.{name}"), format!("is not a parameter of {algorithm}"))),
+    match given
+        .iter()
+        .find(|(name, set)| *set && !allowed.contains(name))
+    {
+        Some((name, _)) => Err(UrsaError::invalid(
+            format!("params.{name}"),
+            format!("is not a parameter of {algorithm}"),
+        )),
         None => Ok(()),
     }
 }
@@ -76,10 +86,20 @@ impl ClusterRequest {
             return Err(UrsaError::invalid("dataset_id", "is required"));
         }
         if !ALGORITHMS.contains(&self.algorithm.as_str()) {
-            return Err(UrsaError::invalid("algorithm", format!("unknown algorithm '{}', expected one of {}", self.algorithm, ALGORITHMS.join(", "))));
+            return Err(UrsaError::invalid(
+                "algorithm",
+                format!(
+                    "unknown algorithm '{}', expected one of {}",
+                    self.algorithm,
+                    ALGORITHMS.join(", ")
+                ),
+            ));
         }
         if self.k < 1 {
-            return Err(UrsaError::invalid("k", format!("must be at least 1, got {}", self.k)));
+            return Err(UrsaError::invalid(
+                "k",
+                format!("must be at least 1, got {}", self.k),
+            ));
         }
         Ok(())
     }
@@ -90,18 +110,28 @@ impl ClusterRequest {
         self.check_shape()?;
         let k = self.k as usize;
         if k > n_items {
-            return Err(UrsaError::invalid("k", format!("must be at most the number of items ({n_items}), got {k}")));
+            return Err(UrsaError::invalid(
+                "k",
+                format!("must be at most the number of items ({n_items}), got {k}"),
+            ));
         }
         let p = &self.params;
         let kmeans_params = || -> Result<KMeansParams, UrsaError> {
             let tol = p.tol.unwrap_or(KMeansParams::DEFAULT_TOL);
             if !(tol.is_finite() && tol >= 0.0) {
-                return Err(UrsaError::invalid("params.tol", "must be a finite number >= 0"));
+                return Err(UrsaError::invalid(
+                    "params.tol",
+                    "must be a finite number >= 0",
+                ));
             }
             Ok(KMeansParams {
                 k,
                 n_init: positive(p.n_init, KMeansParams::DEFAULT_N_INIT, "params.n_init")?,
-                max_iter: positive(p.max_iter, KMeansParams::DEFAULT_MAX_ITER, "params.max_iter")?,
+                max_iter: positive(
+                    p.max_iter,
+                    KMeansParams::DEFAULT_MAX_ITER,
+                    "params.max_iter",
+                )?,
                 tol,
                 seed: p.seed.unwrap_or_else(fresh_seed),
             })
@@ -110,34 +140,74 @@ impl ClusterRequest {
         let algorithm = self.algorithm.as_str();
         match algorithm {
             "kmeans" => {
-                reject_unused(p, algorithm, &["n_init", "max_iter", "tol", "seed", "standardize"])?;
+                reject_unused(
+                    p,
+                    algorithm,
+                    &["n_init", "max_iter", "tol", "seed", "standardize"],
+                )?;
                 let params = kmeans_params()?;
                 let standardize = p.standardize.unwrap_or(false);
                 let mut resolved = kmeans_json(&params);
                 resolved["standardize"] = json!(standardize);
-                Ok((Algorithm::KMeans { params, standardize }, resolved))
+                Ok((
+                    Algorithm::KMeans {
+                        params,
+                        standardize,
+                    },
+                    resolved,
+                ))
             }
             "gr-kmeans" | "cv-kmeans" => {
-                reject_unused(p, algorithm, &["n_init", "max_iter", "tol", "seed", "exponent"])?;
+                reject_unused(
+                    p,
+                    algorithm,
+                    &["n_init", "max_iter", "tol", "seed", "exponent"],
+                )?;
                 let params = kmeans_params()?;
                 let exponent = p.exponent.unwrap_or(1.0);
                 if !(exponent.is_finite() && exponent > 0.0 && exponent <= 100.0) {
-                    return Err(UrsaError::invalid("params.exponent", "must be a number in (0, 100]"));
+                    return Err(UrsaError::invalid(
+                        "params.exponent",
+                        "must be a number in (0, 100]",
+                    ));
                 }
-                let kind = if algorithm == "gr-kmeans" { WeightKind::GapRatio } else { WeightKind::CoefficientOfVariation };
+                let kind = if algorithm == "gr-kmeans" {
+                    WeightKind::GapRatio
+                } else {
+                    WeightKind::CoefficientOfVariation
+                };
                 let mut resolved = kmeans_json(&params);
                 resolved["exponent"] = json!(exponent);
-                Ok((Algorithm::WeightedKMeans { params, kind, exponent }, resolved))
+                Ok((
+                    Algorithm::WeightedKMeans {
+                        params,
+                        kind,
+                        exponent,
+                    },
+                    resolved,
+                ))
             }
             "agglomerative" => {
                 reject_unused(p, algorithm, &["linkage", "standardize"])?;
                 let name = p.linkage.as_deref().unwrap_or("ward");
                 let linkage = Linkage::parse(name).ok_or_else(|| {
-                    UrsaError::invalid("params.linkage", format!("unknown linkage '{name}', expected ward, average, complete or single"))
+                    UrsaError::invalid(
+                        "params.linkage",
+                        format!(
+                            "unknown linkage '{name}', expected ward, average, complete or single"
+                        ),
+                    )
                 })?;
                 let standardize = p.standardize.unwrap_or(false);
                 let resolved = json!({"linkage": linkage.name(), "standardize": standardize});
-                Ok((Algorithm::Agglomerative { k, linkage, standardize }, resolved))
+                Ok((
+                    Algorithm::Agglomerative {
+                        k,
+                        linkage,
+                        standardize,
+                    },
+                    resolved,
+                ))
             }
             _ => unreachable!("check_shape accepted only known algorithms"),
         }
@@ -149,7 +219,12 @@ mod tests {
     use super::*;
 
     fn request(algorithm: &str, k: i64, params: ClusterParams) -> ClusterRequest {
-        ClusterRequest { dataset_id: "d".into(), algorithm: algorithm.into(), k, params }
+        ClusterRequest {
+            dataset_id: "d".into(),
+            algorithm: algorithm.into(),
+            k,
+            params,
+        }
     }
 
     fn field(r: Result<(Algorithm, serde_json::Value), UrsaError>) -> String {
@@ -161,7 +236,9 @@ mod tests {
 
     #[test]
     fn defaults_are_resolved_and_seed_persisted() {
-        let (algo, resolved) = request("gr-kmeans", 3, ClusterParams::default()).resolve(10).unwrap();
+        let (algo, resolved) = request("gr-kmeans", 3, ClusterParams::default())
+            .resolve(10)
+            .unwrap();
         assert_eq!(algo.name(), "gr-kmeans");
         assert_eq!(resolved["n_init"], 10);
         assert_eq!(resolved["exponent"], 1.0);
@@ -170,16 +247,46 @@ mod tests {
 
     #[test]
     fn rules_name_their_field() {
-        assert_eq!(field(request("nope", 3, Default::default()).resolve(10)), "algorithm");
-        assert_eq!(field(request("kmeans", 0, Default::default()).resolve(10)), "k");
-        assert_eq!(field(request("kmeans", 11, Default::default()).resolve(10)), "k");
-        let p = ClusterParams { exponent: Some(2.0), ..Default::default() };
-        assert_eq!(field(request("kmeans", 2, p).resolve(10)), "params.exponent");
-        let p = ClusterParams { linkage: Some("centroid".into()), ..Default::default() };
-        assert_eq!(field(request("agglomerative", 2, p).resolve(10)), "params.linkage");
-        let p = ClusterParams { n_init: Some(0), ..Default::default() };
-        assert_eq!(field(request("cv-kmeans", 2, p).resolve(10)), "params.n_init");
-        let p = ClusterParams { tol: Some(f64::NAN), ..Default::default() };
+        assert_eq!(
+            field(request("nope", 3, Default::default()).resolve(10)),
+            "algorithm"
+        );
+        assert_eq!(
+            field(request("kmeans", 0, Default::default()).resolve(10)),
+            "k"
+        );
+        assert_eq!(
+            field(request("kmeans", 11, Default::default()).resolve(10)),
+            "k"
+        );
+        let p = ClusterParams {
+            exponent: Some(2.0),
+            ..Default::default()
+        };
+        assert_eq!(
+            field(request("kmeans", 2, p).resolve(10)),
+            "params.exponent"
+        );
+        let p = ClusterParams {
+            linkage: Some("centroid".into()),
+            ..Default::default()
+        };
+        assert_eq!(
+            field(request("agglomerative", 2, p).resolve(10)),
+            "params.linkage"
+        );
+        let p = ClusterParams {
+            n_init: Some(0),
+            ..Default::default()
+        };
+        assert_eq!(
+            field(request("cv-kmeans", 2, p).resolve(10)),
+            "params.n_init"
+        );
+        let p = ClusterParams {
+            tol: Some(f64::NAN),
+            ..Default::default()
+        };
         assert_eq!(field(request("kmeans", 2, p).resolve(10)), "params.tol");
     }
 }

@@ -33,10 +33,19 @@ const MAX_NAME_CHARS: usize = 200;
 impl NewDataset {
     /// Checks every rule and builds the dataset to store. Errors name the offending field.
     pub fn validate(self, limits: DatasetLimits) -> Result<Dataset, UrsaError> {
-        let NewDataset { name, features, labels, feature_names, object_ids } = self;
+        let NewDataset {
+            name,
+            features,
+            labels,
+            feature_names,
+            object_ids,
+        } = self;
         let name = name.unwrap_or_else(|| "dataset".to_string());
         if name.trim().is_empty() || name.chars().count() > MAX_NAME_CHARS {
-            return Err(UrsaError::invalid("name", format!("must be 1 to {MAX_NAME_CHARS} characters")));
+            return Err(UrsaError::invalid(
+                "name",
+                format!("must be 1 to {MAX_NAME_CHARS} characters"),
+            ));
         }
         let n = features.len();
         let d = features.first().map_or(0, Vec::len);
@@ -44,28 +53,43 @@ impl NewDataset {
             return Err(UrsaError::invalid("features", "must hold at least one row"));
         }
         if d == 0 {
-            return Err(UrsaError::invalid("features[0]", "must hold at least one value"));
+            return Err(UrsaError::invalid(
+                "features[0]",
+                "must hold at least one value",
+            ));
         }
         if n.saturating_mul(d) > limits.max_values {
             return Err(UrsaError::invalid(
                 "features",
-                format!("{n} x {d} values exceed the limit of {} values", limits.max_values),
+                format!(
+                    "{n} x {d} values exceed the limit of {} values",
+                    limits.max_values
+                ),
             ));
         }
         let mut flat = Vec::with_capacity(n * d);
         for (i, row) in features.iter().enumerate() {
             if row.len() != d {
-                return Err(UrsaError::invalid(format!("features[{i}]"), format!("has {} values, expected {d}", row.len())));
+                return Err(UrsaError::invalid(
+                    format!("features[{i}]"),
+                    format!("has {} values, expected {d}", row.len()),
+                ));
             }
             if let Some(j) = row.iter().position(|v| !v.is_finite()) {
-                return Err(UrsaError::invalid(format!("features[{i}][{j}]"), "is not a finite number"));
+                return Err(UrsaError::invalid(
+                    format!("features[{i}][{j}]"),
+                    "is not a finite number",
+                ));
             }
             flat.extend_from_slice(row);
         }
         let labels = labels.map(|l| label_strings(l, n)).transpose()?;
         let feature_names = match feature_names {
             Some(names) if names.len() != d => {
-                return Err(UrsaError::invalid("feature_names", format!("has {} names for {d} features", names.len())));
+                return Err(UrsaError::invalid(
+                    "feature_names",
+                    format!("has {} names for {d} features", names.len()),
+                ));
             }
             Some(names) => names,
             None => (0..d).map(|j| format!("f{j}")).collect(),
@@ -73,7 +97,10 @@ impl NewDataset {
         if let Some(ids) = &object_ids
             && ids.len() != n
         {
-            return Err(UrsaError::invalid("object_ids", format!("has {} ids for {n} rows", ids.len())));
+            return Err(UrsaError::invalid(
+                "object_ids",
+                format!("has {} ids for {n} rows", ids.len()),
+            ));
         }
         Ok(Dataset {
             meta: DatasetMeta {
@@ -94,7 +121,10 @@ impl NewDataset {
 
 fn label_strings(labels: Vec<Value>, n: usize) -> Result<Vec<String>, UrsaError> {
     if labels.len() != n {
-        return Err(UrsaError::invalid("labels", format!("has {} labels for {n} rows", labels.len())));
+        return Err(UrsaError::invalid(
+            "labels",
+            format!("has {} labels for {n} rows", labels.len()),
+        ));
     }
     labels
         .into_iter()
@@ -103,7 +133,10 @@ fn label_strings(labels: Vec<Value>, n: usize) -> Result<Vec<String>, UrsaError>
             Value::String(s) => Ok(s),
             Value::Number(num) => Ok(num.to_string()),
             Value::Bool(b) => Ok(b.to_string()),
-            _ => Err(UrsaError::invalid(format!("labels[{i}]"), "must be a string or a number")),
+            _ => Err(UrsaError::invalid(
+                format!("labels[{i}]"),
+                "must be a string or a number",
+            )),
         })
         .collect()
 }
@@ -111,17 +144,30 @@ fn label_strings(labels: Vec<Value>, n: usize) -> Result<Vec<String>, UrsaError>
 /// Parses a CSV document: a header row, numeric feature columns, an optional `label` column
 /// (ground truth) and an optional `object_id` column.
 pub fn parse_csv(bytes: &[u8], name: Option<String>) -> Result<NewDataset, UrsaError> {
-    let mut reader = csv::ReaderBuilder::new().has_headers(true).trim(csv::Trim::All).from_reader(bytes);
-    let headers = reader.headers().map_err(|e| UrsaError::invalid("csv", format!("header row: {e}")))?.clone();
+    let mut reader = csv::ReaderBuilder::new()
+        .has_headers(true)
+        .trim(csv::Trim::All)
+        .from_reader(bytes);
+    let headers = reader
+        .headers()
+        .map_err(|e| UrsaError::invalid("csv", format!("header row: {e}")))?
+        .clone();
     if headers.is_empty() || headers.iter().all(str::is_empty) {
         return Err(UrsaError::invalid("csv", "the header row is empty"));
     }
     let label_col = headers.iter().position(|h| h == "label");
     let id_col = headers.iter().position(|h| h == "object_id");
-    let feature_cols: Vec<usize> = (0..headers.len()).filter(|&c| Some(c) != label_col && Some(c) != id_col).collect();
+    let feature_cols: Vec<usize> = (0..headers.len())
+        .filter(|&c| Some(c) != label_col && Some(c) != id_col)
+        .collect();
     let mut out = NewDataset {
         name,
-        feature_names: Some(feature_cols.iter().map(|&c| headers[c].to_string()).collect()),
+        feature_names: Some(
+            feature_cols
+                .iter()
+                .map(|&c| headers[c].to_string())
+                .collect(),
+        ),
         labels: label_col.map(|_| Vec::new()),
         object_ids: id_col.map(|_| Vec::new()),
         ..NewDataset::default()
@@ -133,7 +179,13 @@ pub fn parse_csv(bytes: &[u8], name: Option<String>) -> Result<NewDataset, UrsaE
             .iter()
             .map(|&c| {
                 record[c].parse::<f64>().map_err(|_| {
-                    UrsaError::invalid("csv", format!("line {line}, column '{}': '{}' is not a number", &headers[c], &record[c]))
+                    UrsaError::invalid(
+                        "csv",
+                        format!(
+                            "line {line}, column '{}': '{}' is not a number",
+                            &headers[c], &record[c]
+                        ),
+                    )
                 })
             })
             .collect::<Result<Vec<f64>, _>>()?;
@@ -163,19 +215,29 @@ mod tests {
 
     #[test]
     fn ragged_rows_name_the_row() {
-        let d = NewDataset { features: vec![vec![1.0, 2.0], vec![3.0]], ..Default::default() };
+        let d = NewDataset {
+            features: vec![vec![1.0, 2.0], vec![3.0]],
+            ..Default::default()
+        };
         assert_eq!(field_of(d.validate(LIMITS).unwrap_err()), "features[1]");
     }
 
     #[test]
     fn label_count_must_match() {
-        let d = NewDataset { features: vec![vec![1.0], vec![2.0]], labels: Some(vec![Value::from(1)]), ..Default::default() };
+        let d = NewDataset {
+            features: vec![vec![1.0], vec![2.0]],
+            labels: Some(vec![Value::from(1)]),
+            ..Default::default()
+        };
         assert_eq!(field_of(d.validate(LIMITS).unwrap_err()), "labels");
     }
 
     #[test]
     fn csv_with_label_column() {
-        let d = parse_csv(b"a,b,label\n1,2,x\n3,4,y\n", None).unwrap().validate(LIMITS).unwrap();
+        let d = parse_csv(b"a,b,label\n1,2,x\n3,4,y\n", None)
+            .unwrap()
+            .validate(LIMITS)
+            .unwrap();
         assert_eq!(d.meta.feature_names, vec!["a", "b"]);
         assert_eq!(d.features, vec![1.0, 2.0, 3.0, 4.0]);
         assert_eq!(d.labels, Some(vec!["x".to_string(), "y".to_string()]));
@@ -197,7 +259,10 @@ mod tests {
 
     #[test]
     fn too_many_values_rejected() {
-        let d = NewDataset { features: vec![vec![0.0; 100]; 11], ..Default::default() };
+        let d = NewDataset {
+            features: vec![vec![0.0; 100]; 11],
+            ..Default::default()
+        };
         assert_eq!(field_of(d.validate(LIMITS).unwrap_err()), "features");
     }
 }

@@ -24,18 +24,26 @@ pub enum UrsaError {
 
 impl UrsaError {
     pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> Self {
-        UrsaError::InvalidArgument { field: field.into(), message: message.into() }
+        UrsaError::InvalidArgument {
+            field: field.into(),
+            message: message.into(),
+        }
     }
 
     pub fn not_found(resource: &'static str, id: impl Into<String>) -> Self {
-        UrsaError::NotFound { resource, id: id.into() }
+        UrsaError::NotFound {
+            resource,
+            id: id.into(),
+        }
     }
 }
 
 impl From<StoreError> for UrsaError {
     fn from(e: StoreError) -> Self {
         match e {
-            StoreError::Database(sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed) => UrsaError::Unavailable(e.to_string()),
+            StoreError::Database(sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed) => {
+                UrsaError::Unavailable(e.to_string())
+            }
             other => UrsaError::Internal(other.to_string()),
         }
     }
@@ -45,11 +53,16 @@ impl From<StoreError> for UrsaError {
 impl From<ClusterError> for UrsaError {
     fn from(e: ClusterError) -> Self {
         let field = match &e {
-            ClusterError::EmptyData | ClusterError::NoFeatures | ClusterError::NonFinite { .. } => "features".to_string(),
+            ClusterError::EmptyData | ClusterError::NoFeatures | ClusterError::NonFinite { .. } => {
+                "features".to_string()
+            }
             ClusterError::InvalidK { .. } => "k".to_string(),
             ClusterError::InvalidParam { name, .. } => format!("params.{name}"),
             ClusterError::InvalidDistances(_) => "distances".to_string(),
         };
-        UrsaError::InvalidArgument { field, message: e.to_string() }
+        UrsaError::InvalidArgument {
+            field,
+            message: e.to_string(),
+        }
     }
 }

@@ -21,7 +21,9 @@ pub use error::UrsaError;
 
 use crate::cluster::spec::cluster;
 use crate::metrics::{self, Scores};
-use crate::model::{ClusteringRun, Dataset, DatasetMeta, Page, PageRequest, RunStatus, new_id, now_rfc3339};
+use crate::model::{
+    ClusteringRun, Dataset, DatasetMeta, Page, PageRequest, RunStatus, new_id, now_rfc3339,
+};
 use crate::store::Store;
 
 /// Default and largest page sizes of listings.
@@ -39,12 +41,19 @@ pub struct Ursa {
 pub fn page_request(limit: Option<usize>, token: Option<&str>) -> Result<PageRequest, UrsaError> {
     let limit = match limit {
         None | Some(0) => DEFAULT_PAGE_SIZE,
-        Some(l) if l > MAX_PAGE_SIZE => return Err(UrsaError::invalid("limit", format!("must be at most {MAX_PAGE_SIZE}"))),
+        Some(l) if l > MAX_PAGE_SIZE => {
+            return Err(UrsaError::invalid(
+                "limit",
+                format!("must be at most {MAX_PAGE_SIZE}"),
+            ));
+        }
         Some(l) => l,
     };
     let after = match token.filter(|t| !t.is_empty()) {
         None => None,
-        Some(t) => Some(t.parse::<i64>().map_err(|_| UrsaError::invalid("page_token", "is not a token from a previous page"))?),
+        Some(t) => Some(t.parse::<i64>().map_err(|_| {
+            UrsaError::invalid("page_token", "is not a token from a previous page")
+        })?),
     };
     Ok(PageRequest { limit, after })
 }
@@ -59,7 +68,10 @@ impl Ursa {
     }
 
     pub async fn ready(&self) -> Result<(), UrsaError> {
-        self.store.ready().await.map_err(|e| UrsaError::Unavailable(e.to_string()))
+        self.store
+            .ready()
+            .await
+            .map_err(|e| UrsaError::Unavailable(e.to_string()))
     }
 
     pub async fn create_dataset(&self, upload: NewDataset) -> Result<DatasetMeta, UrsaError> {
@@ -70,11 +82,17 @@ impl Ursa {
     }
 
     pub async fn get_dataset(&self, id: &str) -> Result<Dataset, UrsaError> {
-        self.store.get_dataset(id).await?.ok_or_else(|| UrsaError::not_found("dataset", id))
+        self.store
+            .get_dataset(id)
+            .await?
+            .ok_or_else(|| UrsaError::not_found("dataset", id))
     }
 
     pub async fn get_dataset_meta(&self, id: &str) -> Result<DatasetMeta, UrsaError> {
-        self.store.get_dataset_meta(id).await?.ok_or_else(|| UrsaError::not_found("dataset", id))
+        self.store
+            .get_dataset_meta(id)
+            .await?
+            .ok_or_else(|| UrsaError::not_found("dataset", id))
     }
 
     pub async fn list_datasets(&self, page: PageRequest) -> Result<Page<DatasetMeta>, UrsaError> {
@@ -82,11 +100,18 @@ impl Ursa {
     }
 
     pub async fn delete_dataset(&self, id: &str) -> Result<(), UrsaError> {
-        if self.store.delete_dataset(id).await? { Ok(()) } else { Err(UrsaError::not_found("dataset", id)) }
+        if self.store.delete_dataset(id).await? {
+            Ok(())
+        } else {
+            Err(UrsaError::not_found("dataset", id))
+        }
     }
 
     /// Clusters a stored dataset, persists the run and returns it.
-    pub async fn create_clustering(&self, request: ClusterRequest) -> Result<ClusteringRun, UrsaError> {
+    pub async fn create_clustering(
+        &self,
+        request: ClusterRequest,
+    ) -> Result<ClusteringRun, UrsaError> {
         let started = Instant::now();
         request.check_shape()?;
         let dataset = self.get_dataset(&request.dataset_id).await?;
@@ -96,11 +121,15 @@ impl Ursa {
         let (outcome, cluster_ms, scores, metrics_ms) = tokio::task::spawn_blocking(move || {
             let t = Instant::now();
             let (n, d) = (dataset.meta.n_items, dataset.meta.n_features);
-            let data = ArrayView2::from_shape((n, d), &dataset.features).expect("store checked the shape");
+            let data =
+                ArrayView2::from_shape((n, d), &dataset.features).expect("store checked the shape");
             let outcome = cluster(&algorithm, data)?;
             let cluster_ms = elapsed_ms(t);
             let t = Instant::now();
-            let scores = dataset.labels.as_ref().map(|l| Scores::compute(&metrics::encode(l), &outcome.labels));
+            let scores = dataset
+                .labels
+                .as_ref()
+                .map(|l| Scores::compute(&metrics::encode(l), &outcome.labels));
             Ok::<_, UrsaError>((outcome, cluster_ms, scores, elapsed_ms(t)))
         })
         .await
@@ -122,7 +151,9 @@ impl Ursa {
             assignments: outcome.labels,
             metrics: scores,
             weights: outcome.weights.map(|w| w.to_vec()),
-            centroids: outcome.centroids.map(|c| c.rows().into_iter().map(|r| r.to_vec()).collect()),
+            centroids: outcome
+                .centroids
+                .map(|c| c.rows().into_iter().map(|r| r.to_vec()).collect()),
             inertia: outcome.inertia,
             n_iter: outcome.n_iter,
             timings_ms,
@@ -134,10 +165,17 @@ impl Ursa {
     }
 
     pub async fn get_clustering(&self, id: &str) -> Result<ClusteringRun, UrsaError> {
-        self.store.get_run(id).await?.ok_or_else(|| UrsaError::not_found("clustering", id))
+        self.store
+            .get_run(id)
+            .await?
+            .ok_or_else(|| UrsaError::not_found("clustering", id))
     }
 
-    pub async fn list_clusterings(&self, dataset_id: Option<&str>, page: PageRequest) -> Result<Page<ClusteringRun>, UrsaError> {
+    pub async fn list_clusterings(
+        &self,
+        dataset_id: Option<&str>,
+        page: PageRequest,
+    ) -> Result<Page<ClusteringRun>, UrsaError> {
         Ok(self.store.list_runs(dataset_id, &page).await?)
     }
 }

@@ -38,5 +38,9 @@ pub trait Store: Send + Sync + 'static {
 
     async fn insert_run(&self, run: &ClusteringRun) -> Result<(), StoreError>;
     async fn get_run(&self, id: &str) -> Result<Option<ClusteringRun>, StoreError>;
-    async fn list_runs(&self, dataset_id: Option<&str>, page: &PageRequest) -> Result<Page<ClusteringRun>, StoreError>;
+    async fn list_runs(
+        &self,
+        dataset_id: Option<&str>,
+        page: &PageRequest,
+    ) -> Result<Page<ClusteringRun>, StoreError>;
 }

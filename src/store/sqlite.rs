@@ -9,8 +9,11 @@ use std::str::FromStr;
 use std::time::Duration;
 
 use async_trait::async_trait;
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow, SqliteSynchronous};
 use sqlx::Row;
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
+    SqliteSynchronous,
+};
 
 use super::{Store, StoreError};
 use crate::model::{ClusteringRun, Dataset, DatasetMeta, Page, PageRequest};
@@ -33,7 +36,10 @@ impl SqliteStore {
             .journal_mode(SqliteJournalMode::Wal)
             .synchronous(SqliteSynchronous::Normal)
             .foreign_keys(true);
-        let writer = SqlitePoolOptions::new().max_connections(1).connect_with(options.clone()).await?;
+        let writer = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(options.clone())
+            .await?;
         MIGRATOR.run(&writer).await?;
         let reader = SqlitePoolOptions::new()
             .max_connections(4)
@@ -54,17 +60,26 @@ fn features_to_blob(values: &[f64]) -> Vec<u8> {
 }
 
 fn blob_to_features(blob: &[u8]) -> Result<Vec<f64>, StoreError> {
-    if blob.len() % 8 != 0 {
-        return Err(StoreError::Corrupt(format!("feature blob of {} bytes", blob.len())));
+    if !blob.len().is_multiple_of(8) {
+        return Err(StoreError::Corrupt(format!(
+            "feature blob of {} bytes",
+            blob.len()
+        )));
     }
-    Ok(blob.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect())
+    Ok(blob
+        .chunks_exact(8)
+        .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+        .collect())
 }
 
 fn json<T: serde::de::DeserializeOwned>(text: &str, what: &str) -> Result<T, StoreError> {
     serde_json::from_str(text).map_err(|e| StoreError::Corrupt(format!("{what}: {e}")))
 }
 
-fn optional_json<T: serde::de::DeserializeOwned>(text: Option<String>, what: &str) -> Result<Option<T>, StoreError> {
+fn optional_json<T: serde::de::DeserializeOwned>(
+    text: Option<String>,
+    what: &str,
+) -> Result<Option<T>, StoreError> {
     text.map(|t| json(&t, what)).transpose()
 }
 
@@ -84,8 +99,15 @@ fn meta_from_row(row: &SqliteRow) -> Result<DatasetMeta, StoreError> {
 fn into_page<T>(mut rows: Vec<(i64, T)>, limit: usize) -> Page<T> {
     let more = rows.len() > limit;
     rows.truncate(limit);
-    let next_page_token = if more { rows.last().map(|(seq, _)| seq.to_string()) } else { None };
-    Page { items: rows.into_iter().map(|(_, t)| t).collect(), next_page_token }
+    let next_page_token = if more {
+        rows.last().map(|(seq, _)| seq.to_string())
+    } else {
+        None
+    };
+    Page {
+        items: rows.into_iter().map(|(_, t)| t).collect(),
+        next_page_token,
+    }
 }
 
 const META_COLUMNS: &str = "seq, id, name, n_items, n_features, feature_names, labels, created_at";
@@ -93,9 +115,10 @@ const META_COLUMNS: &str = "seq, id, name, n_items, n_features, feature_names, l
 #[async_trait]
 impl Store for SqliteStore {
     async fn ready(&self) -> Result<(), StoreError> {
-        let applied: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM _sqlx_migrations WHERE success = 1")
-            .fetch_one(&self.reader)
-            .await?;
+        let applied: i64 =
+            sqlx::query_scalar("SELECT COUNT(*) FROM _sqlx_migrations WHERE success = 1")
+                .fetch_one(&self.reader)
+                .await?;
         if (applied as usize) < MIGRATOR.iter().count() {
             return Err(StoreError::Corrupt("migrations are not all applied".into()));
         }
@@ -134,7 +157,12 @@ impl Store for SqliteStore {
         let meta = meta_from_row(&row)?;
         let features = blob_to_features(&row.try_get::<Vec<u8>, _>("features")?)?;
         if features.len() != meta.n_items * meta.n_features {
-            return Err(StoreError::Corrupt(format!("dataset {id}: {} values for {} x {}", features.len(), meta.n_items, meta.n_features)));
+            return Err(StoreError::Corrupt(format!(
+                "dataset {id}: {} values for {} x {}",
+                features.len(),
+                meta.n_items,
+                meta.n_features
+            )));
         }
         Ok(Some(Dataset {
             labels: optional_json(row.try_get("labels")?, "labels")?,
@@ -146,12 +174,16 @@ impl Store for SqliteStore {
 
     async fn get_dataset_meta(&self, id: &str) -> Result<Option<DatasetMeta>, StoreError> {
         let sql = format!("SELECT {META_COLUMNS} FROM datasets WHERE id = ?");
-        let row = sqlx::query(sqlx::AssertSqlSafe(sql)).bind(id).fetch_optional(&self.reader).await?;
+        let row = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(id)
+            .fetch_optional(&self.reader)
+            .await?;
         row.as_ref().map(meta_from_row).transpose()
     }
 
     async fn list_datasets(&self, page: &PageRequest) -> Result<Page<DatasetMeta>, StoreError> {
-        let sql = format!("SELECT {META_COLUMNS} FROM datasets WHERE seq < ? ORDER BY seq DESC LIMIT ?");
+        let sql =
+            format!("SELECT {META_COLUMNS} FROM datasets WHERE seq < ? ORDER BY seq DESC LIMIT ?");
         let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
             .bind(page.after.unwrap_or(i64::MAX))
             .bind(page.limit as i64 + 1)
@@ -166,13 +198,17 @@ impl Store for SqliteStore {
 
     async fn delete_dataset(&self, id: &str) -> Result<bool, StoreError> {
         // Runs go with their dataset through ON DELETE CASCADE, in the same statement.
-        let done = sqlx::query("DELETE FROM datasets WHERE id = ?").bind(id).execute(&self.writer).await?;
+        let done = sqlx::query("DELETE FROM datasets WHERE id = ?")
+            .bind(id)
+            .execute(&self.writer)
+            .await?;
         Ok(done.rows_affected() > 0)
     }
 
     async fn insert_run(&self, run: &ClusteringRun) -> Result<(), StoreError> {
         let params = serde_json::to_string(&run.params).expect("json value serialises");
-        let result = serde_json::to_string(run).map_err(|e| StoreError::Corrupt(format!("run {}: {e}", run.id)))?;
+        let result = serde_json::to_string(run)
+            .map_err(|e| StoreError::Corrupt(format!("run {}: {e}", run.id)))?;
         sqlx::query(
             "INSERT INTO runs (id, dataset_id, algorithm, k, status, params, result, created_at)
              VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
@@ -198,7 +234,11 @@ impl Store for SqliteStore {
         text.map(|t| json(&t, "run")).transpose()
     }
 
-    async fn list_runs(&self, dataset_id: Option<&str>, page: &PageRequest) -> Result<Page<ClusteringRun>, StoreError> {
+    async fn list_runs(
+        &self,
+        dataset_id: Option<&str>,
+        page: &PageRequest,
+    ) -> Result<Page<ClusteringRun>, StoreError> {
         let rows: Vec<(i64, String)> = sqlx::query_as(
             "SELECT seq, result FROM runs WHERE seq < ? AND (? IS NULL OR dataset_id = ?)
              ORDER BY seq DESC LIMIT ?",

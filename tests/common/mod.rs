@@ -15,18 +15,36 @@ pub struct TestCore {
 
 pub async fn core() -> TestCore {
     let dir = tempfile::tempdir().unwrap();
-    let store = Arc::new(SqliteStore::open(&dir.path().join("ursa.db")).await.unwrap());
-    let ursa = Ursa::new(store.clone(), DatasetLimits { max_values: 1_000_000 });
-    TestCore { ursa, store, _dir: dir }
+    let store = Arc::new(
+        SqliteStore::open(&dir.path().join("ursa.db"))
+            .await
+            .unwrap(),
+    );
+    let ursa = Ursa::new(
+        store.clone(),
+        DatasetLimits {
+            max_values: 1_000_000,
+        },
+    );
+    TestCore {
+        ursa,
+        store,
+        _dir: dir,
+    }
 }
 
 /// Path of a file under ../shared/datasets, or None (and a message) when it is absent.
 pub fn shared_dataset(rel: &str) -> Option<std::path::PathBuf> {
-    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/datasets").join(rel);
+    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/datasets")
+        .join(rel);
     if p.exists() {
         Some(p)
     } else {
-        eprintln!("skipping: {} is absent (the shared datasets are not on this machine)", p.display());
+        eprintln!(
+            "skipping: {} is absent (the shared datasets are not on this machine)",
+            p.display()
+        );
         None
     }
 }
