@@ -181,32 +181,33 @@ fn check_distances(d: ArrayView2<f64>) -> Result<(), ClusterError> {
     Ok(())
 }
 
-/// The NN-chain loop on a full symmetric working matrix (consumed). Inactive clusters have
-/// their row and column set to infinity, so a row scan needs no liveness test.
+/// The NN-chain loop on a full symmetric working matrix (consumed). Only active clusters
+/// are scanned and updated (a sorted index list), so the work shrinks as clusters merge: about
+/// `n^2 / 2` reads and writes in total besides the chain walks.
 fn nn_chain(mut d: Array2<f64>, linkage: Linkage) -> Dendrogram {
     let n = d.nrows();
-    let mut size = vec![1usize; n];
-    let mut active = vec![true; n];
+    let dm = d.as_slice_mut().expect("standard layout");
     for i in 0..n {
-        d[(i, i)] = f64::INFINITY;
+        // A cluster is never its own neighbour.
+        dm[i * n + i] = f64::INFINITY;
     }
+    let mut size = vec![1usize; n];
+    let mut active: Vec<usize> = (0..n).collect();
     let mut chain: Vec<usize> = Vec::with_capacity(n);
     let mut raw: Vec<(usize, usize, f64)> = Vec::with_capacity(n.saturating_sub(1));
-    let mut first_active = 0;
     for _ in 1..n {
         if chain.is_empty() {
-            while !active[first_active] {
-                first_active += 1;
-            }
-            chain.push(first_active);
+            chain.push(active[0]);
         }
         let (a, b, dist) = loop {
             let a = *chain.last().expect("chain is not empty");
             let prev = chain.len().checked_sub(2).map(|p| chain[p]);
+            let row = &dm[a * n..(a + 1) * n];
             // Start from the previous element so that ties keep the chain going back, which
             // is what guarantees termination.
-            let (mut b, mut best) = prev.map_or((usize::MAX, f64::INFINITY), |p| (p, d[(a, p)]));
-            for (j, &v) in d.row(a).iter().enumerate() {
+            let (mut b, mut best) = prev.map_or((usize::MAX, f64::INFINITY), |p| (p, row[p]));
+            for &j in &active {
+                let v = row[j];
                 if v < best {
                     best = v;
                     b = j;
@@ -220,18 +221,16 @@ fn nn_chain(mut d: Array2<f64>, linkage: Linkage) -> Dendrogram {
         };
         // The union lives on in slot `b`; slot `a` is retired.
         let (n_a, n_b) = (size[a] as f64, size[b] as f64);
-        for k in 0..n {
-            if k != a && k != b && active[k] {
-                let v = linkage.update(d[(a, k)], d[(b, k)], dist, n_a, n_b, size[k] as f64);
-                d[(b, k)] = v;
-                d[(k, b)] = v;
+        for &k in &active {
+            if k != a && k != b {
+                let v =
+                    linkage.update(dm[a * n + k], dm[b * n + k], dist, n_a, n_b, size[k] as f64);
+                dm[b * n + k] = v;
+                dm[k * n + b] = v;
             }
         }
-        for k in 0..n {
-            d[(a, k)] = f64::INFINITY;
-            d[(k, a)] = f64::INFINITY;
-        }
-        active[a] = false;
+        let pos = active.binary_search(&a).expect("a is active");
+        active.remove(pos);
         size[b] += size[a];
         let height = if linkage == Linkage::Ward {
             dist.max(0.0).sqrt()

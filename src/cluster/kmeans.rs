@@ -102,7 +102,13 @@ fn mean_variance(data: ArrayView2<f64>) -> f64 {
 
 /// Greedy k-means++ (Arthur and Vassilvitskii 2007, with scikit-learn's `2 + ln k` candidate
 /// trials per centre): each new centre is the best, by resulting potential, of a few points
-/// drawn with probability proportional to their squared distance to the chosen centres.
+/// drawn with probability proportional to their squared distance to the chosen centres. The
+/// distances of all trials to all points are one blocked matrix product per centre.
+///
+/// No triangle-inequality pruning here: it was tried (grouping points by closest centre, after
+/// Raff 2021) and pruned nothing on 256- and 1280-dimensional data, where a group's radius is
+/// larger than half the distance between centres, while its per-point products ran 3x slower
+/// than the blocked product.
 pub fn kmeans_plus_plus(
     data: ArrayView2<f64>,
     norms: &Array1<f64>,
@@ -149,6 +155,10 @@ pub fn kmeans_plus_plus(
         centers.row_mut(c).assign(&cand_rows.row(best_trial));
     }
     centers
+}
+
+fn sq_dist(a: ndarray::ArrayView1<f64>, b: ndarray::ArrayView1<f64>) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
 }
 
 fn cumsum(values: &[f64]) -> Vec<f64> {
@@ -262,10 +272,16 @@ fn cluster_sums(data: ArrayView2<f64>, labels: &[usize], k: usize) -> (Array2<f6
 
 /// New centres as cluster means; an empty cluster takes the row farthest from its centre (and
 /// that row leaves its old cluster), as scikit-learn does.
-fn update_centers(data: ArrayView2<f64>, labels: &[usize], dists: &[f64], k: usize) -> Array2<f64> {
+fn update_centers(
+    data: ArrayView2<f64>,
+    labels: &[usize],
+    dists: impl FnOnce() -> Vec<f64>,
+    k: usize,
+) -> Array2<f64> {
     let (mut sums, mut counts) = cluster_sums(data, labels, k);
     let empty: Vec<usize> = (0..k).filter(|&j| counts[j] == 0).collect();
     if !empty.is_empty() {
+        let dists = dists();
         let mut far: Vec<usize> = (0..data.nrows()).collect();
         far.sort_by(|&a, &b| dists[b].total_cmp(&dists[a]));
         for (&j, &i) in empty.iter().zip(&far) {
@@ -286,9 +302,10 @@ fn update_centers(data: ArrayView2<f64>, labels: &[usize], dists: &[f64], k: usi
     sums
 }
 
-/// Lloyd iterations from `centers` until labels stop changing, the centre shift falls under
-/// `tol`, or `max_iter` is reached.
-fn lloyd(
+/// Plain Lloyd iterations from `centers` until labels stop changing, the centre shift falls
+/// under `tol`, or `max_iter` is reached: the reference that [`lloyd`] must reproduce.
+#[cfg(test)]
+fn lloyd_plain(
     data: ArrayView2<f64>,
     norms: &Array1<f64>,
     mut centers: Array2<f64>,
@@ -304,7 +321,7 @@ fn lloyd(
         n_iter = it + 1;
         let (l, dists) = assign(data, norms, centers.view());
         labels = l;
-        let new_centers = update_centers(data, &labels, &dists, k);
+        let new_centers = update_centers(data, &labels, || dists, k);
         let shift: f64 = (&new_centers - &centers).mapv(|v| v * v).sum();
         centers = new_centers;
         if labels == labels_old {
@@ -326,6 +343,192 @@ fn lloyd(
         inertia,
         n_iter,
     }
+}
+
+/// Bounds of Hamerly's algorithm for one point: an upper bound on the distance to its
+/// centre and a lower bound on the distance to every other centre (not squared).
+#[derive(Clone, Copy)]
+struct Bounds {
+    upper: f64,
+    lower: f64,
+}
+
+/// Nearest and second-nearest centre of each of `points`, with their distances, by blocked
+/// matrix products over the gathered rows.
+fn assign_two(
+    data: ArrayView2<f64>,
+    norms: &Array1<f64>,
+    centers: ArrayView2<f64>,
+    c_norms: &[f64],
+    points: &[usize],
+) -> Vec<(usize, usize, Bounds)> {
+    let k = centers.nrows();
+    points
+        .par_chunks(ROW_BLOCK)
+        .flat_map_iter(|chunk| {
+            let rows = data.select(Axis(0), chunk);
+            let row_norms: Vec<f64> = chunk.iter().map(|&x| norms[x]).collect();
+            let mut dist = Array2::<f64>::zeros((chunk.len(), k));
+            sq_distances_into(rows.view(), &row_norms, centers, c_norms, dist.view_mut());
+            let out: Vec<(usize, usize, Bounds)> = chunk
+                .iter()
+                .zip(dist.rows())
+                .map(|(&x, r)| {
+                    let (mut best, mut bd, mut second) = (0, f64::INFINITY, f64::INFINITY);
+                    for (j, &v) in r.iter().enumerate() {
+                        if v < bd {
+                            second = bd;
+                            bd = v;
+                            best = j;
+                        } else if v < second {
+                            second = v;
+                        }
+                    }
+                    (
+                        x,
+                        best,
+                        Bounds {
+                            upper: bd.sqrt(),
+                            lower: second.sqrt(),
+                        },
+                    )
+                })
+                .collect();
+            out
+        })
+        .collect()
+}
+
+/// Half the distance from each centre to its nearest other centre: a point closer than that
+/// to its centre cannot be closer to any other.
+fn half_separation(centers: ArrayView2<f64>) -> Vec<f64> {
+    let k = centers.nrows();
+    (0..k)
+        .into_par_iter()
+        .map(|j| {
+            let nearest = (0..k)
+                .filter(|&i| i != j)
+                .map(|i| sq_dist(centers.row(i), centers.row(j)))
+                .fold(f64::INFINITY, f64::min);
+            0.5 * nearest.sqrt()
+        })
+        .collect()
+}
+
+/// Lloyd iterations from `centers` until labels stop changing, the centre shift falls under
+/// `tol`, or `max_iter` is reached, with the stopping rules of scikit-learn.
+///
+/// Hamerly's algorithm (2010, "Making k-means even faster") gives the same assignments as
+/// plain Lloyd while skipping most distance computations: bounds kept per point move with the
+/// centres, and only points whose bounds overlap are compared with all centres.
+fn lloyd(
+    data: ArrayView2<f64>,
+    norms: &Array1<f64>,
+    mut centers: Array2<f64>,
+    max_iter: usize,
+    tol: f64,
+) -> KMeans {
+    let (n, k) = (data.nrows(), centers.nrows());
+    let mut labels = vec![0usize; n];
+    let mut bounds = vec![
+        Bounds {
+            upper: f64::INFINITY,
+            lower: 0.0
+        };
+        n
+    ];
+    let mut labels_old: Vec<usize> = Vec::new();
+    let mut strict = false;
+    let mut n_iter = 0;
+    for it in 0..max_iter {
+        n_iter = it + 1;
+        let c_norms = row_norms_sq(centers.view());
+        let c_norms = c_norms.as_slice().expect("contiguous");
+        let half = half_separation(centers.view());
+        // Points whose bounds cannot rule out a change of centre, after tightening the upper
+        // bound to the exact distance.
+        let unsure: Vec<usize> = bounds
+            .par_iter_mut()
+            .enumerate()
+            .with_min_len(1024)
+            .filter_map(|(x, b)| {
+                let a = labels[x];
+                let m = half[a].max(b.lower);
+                if b.upper <= m {
+                    return None;
+                }
+                if b.upper.is_infinite() {
+                    return Some(x); // first iteration: no bounds yet
+                }
+                b.upper = (norms[x] + c_norms[a] - 2.0 * data.row(x).dot(&centers.row(a)))
+                    .max(0.0)
+                    .sqrt();
+                (b.upper > m).then_some(x)
+            })
+            .collect();
+        for (x, label, b) in assign_two(data, norms, centers.view(), c_norms, &unsure) {
+            labels[x] = label;
+            bounds[x] = b;
+        }
+        let exact_dists = || {
+            let all: Vec<usize> = (0..n).collect();
+            assign_two(data, norms, centers.view(), c_norms, &all)
+                .into_iter()
+                .map(|(_, _, b)| b.upper * b.upper)
+                .collect()
+        };
+        let new_centers = update_centers(data, &labels, exact_dists, k);
+        let moves: Vec<f64> = (0..k)
+            .map(|j| sq_dist(new_centers.row(j), centers.row(j)).sqrt())
+            .collect();
+        let shift: f64 = moves.iter().map(|m| m * m).sum();
+        centers = new_centers;
+        let (first, second) = two_largest(&moves);
+        bounds
+            .par_iter_mut()
+            .zip(labels.par_iter())
+            .for_each(|(b, &a)| {
+                b.upper += moves[a];
+                b.lower -= if moves[a] == first.0 && a == first.1 {
+                    second
+                } else {
+                    first.0
+                };
+            });
+        if labels == labels_old {
+            strict = true;
+            break;
+        }
+        if shift <= tol {
+            break;
+        }
+        labels_old.clone_from(&labels);
+    }
+    if !strict {
+        labels = assign(data, norms, centers.view()).0;
+    }
+    let inertia = exact_inertia(data, centers.view(), &labels);
+    KMeans {
+        centroids: centers,
+        labels,
+        inertia,
+        n_iter,
+    }
+}
+
+/// The largest value with its index, and the second largest value.
+fn two_largest(values: &[f64]) -> ((f64, usize), f64) {
+    let mut first = (f64::NEG_INFINITY, usize::MAX);
+    let mut second = f64::NEG_INFINITY;
+    for (i, &v) in values.iter().enumerate() {
+        if v > first.0 {
+            second = first.0;
+            first = (v, i);
+        } else if v > second {
+            second = v;
+        }
+    }
+    (first, second.max(0.0))
 }
 
 /// Inertia computed directly as sums of squared differences (the product expansion used for
@@ -435,6 +638,25 @@ mod tests {
             KMeansParams::new(2).fit(x.view()).unwrap_err(),
             ClusterError::NonFinite { row: 2, col: 1 }
         );
+    }
+
+    #[test]
+    fn hamerly_equals_plain_lloyd() {
+        for (n, d, k, spread, seed) in [
+            (500, 4, 6, 3.0, 1u64),
+            (2000, 20, 25, 6.0, 2),
+            (300, 2, 3, 0.5, 3),
+        ] {
+            let (x, _) = blobs(n, d, k, spread, seed);
+            let norms = row_norms_sq(x.view());
+            let init = kmeans_plus_plus(x.view(), &norms, k, &mut ChaCha8Rng::seed_from_u64(seed));
+            let tol = 1e-4 * mean_variance(x.view());
+            let fast = lloyd(x.view(), &norms, init.clone(), 300, tol);
+            let plain = lloyd_plain(x.view(), &norms, init, 300, tol);
+            assert_eq!(fast.labels, plain.labels);
+            assert_eq!(fast.n_iter, plain.n_iter);
+            assert!((fast.inertia - plain.inertia).abs() <= 1e-9 * plain.inertia.max(1.0));
+        }
     }
 
     #[test]
