@@ -9,23 +9,60 @@
 use ndarray::{Array1, Array2, ArrayView2, ArrayViewMut2, Axis, s};
 use rayon::prelude::*;
 
+/// The floating-point types the kernels run in: `f64`, and `f32` where twice the speed is worth
+/// seven fewer digits (K-means assignments; see [`super::kmeans::Precision`]).
+pub trait Real:
+    num_traits::Float
+    + ndarray::LinalgScalar
+    + ndarray::ScalarOperand
+    + std::iter::Sum
+    + std::ops::AddAssign
+    + std::ops::SubAssign
+    + std::ops::DivAssign
+    + std::fmt::Debug
+    + Send
+    + Sync
+    + 'static
+{
+    fn of(v: f64) -> Self;
+    fn f64(self) -> f64;
+}
+
+impl Real for f64 {
+    fn of(v: f64) -> Self {
+        v
+    }
+    fn f64(self) -> f64 {
+        self
+    }
+}
+
+impl Real for f32 {
+    fn of(v: f64) -> Self {
+        v as f32
+    }
+    fn f64(self) -> f64 {
+        self as f64
+    }
+}
+
 /// Rows per block: large enough for an efficient product, small enough for the cache and for
 /// load balancing over the cores.
 pub const ROW_BLOCK: usize = 256;
 
 /// Squared L2 norm of each row.
-pub fn row_norms_sq(x: ArrayView2<f64>) -> Array1<f64> {
+pub fn row_norms_sq<T: Real>(x: ArrayView2<T>) -> Array1<T> {
     x.rows().into_iter().map(|r| r.dot(&r)).collect()
 }
 
 /// Writes `|x_i - c_j|^2` for the rows of `x` and `c` into `out` (`x.nrows() x c.nrows()`),
 /// clamped at zero (the expansion can go slightly negative through rounding).
-pub fn sq_distances_into(
-    x: ArrayView2<f64>,
-    x_norms: &[f64],
-    c: ArrayView2<f64>,
-    c_norms: &[f64],
-    mut out: ArrayViewMut2<f64>,
+pub fn sq_distances_into<T: Real>(
+    x: ArrayView2<T>,
+    x_norms: &[T],
+    c: ArrayView2<T>,
+    c_norms: &[T],
+    mut out: ArrayViewMut2<T>,
 ) {
     let (m, p, d) = (x.nrows(), c.nrows(), x.ncols());
     assert_eq!(out.dim(), (m, p), "output shape");
@@ -51,8 +88,8 @@ pub fn sq_distances_into(
             c.as_ptr(),
             c.stride_of(ndarray::Axis(0)),
             c.stride_of(ndarray::Axis(1)),
-            0.0,
-            -2.0,
+            T::zero(),
+            T::of(-2.0),
             false,
             false,
             false,
@@ -61,7 +98,7 @@ pub fn sq_distances_into(
     }
     for (mut row, &xn) in out.rows_mut().into_iter().zip(x_norms) {
         for (v, &cn) in row.iter_mut().zip(c_norms) {
-            *v = (*v + xn + cn).max(0.0);
+            *v = (*v + xn + cn).max(T::zero());
         }
     }
 }

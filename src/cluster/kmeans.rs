@@ -4,16 +4,52 @@
 //! k-means++ with `2 + ln k` local trials, tolerance relative to the mean feature variance,
 //! strict convergence when labels stop changing, relocation of empty clusters to the farthest
 //! points) so that results are comparable with the thesis, which used scikit-learn. The
-//! distances of the assignment step are one matrix product per block of rows
-//! ([`super::dense`]); blocks run in parallel.
+//! distances are matrix products per block of rows ([`super::dense`]); blocks run in parallel.
+//!
+//! Three things make it fast without changing what it computes:
+//! - the restarts are seeded in lockstep, so one pass over the data measures the candidates of
+//!   all of them ([`kmeans_plus_plus_batch`]);
+//! - Lloyd iterations keep Hamerly's bounds and skip points that cannot change cluster;
+//! - distances are computed in single precision by default ([`Precision`]) on centred data;
+//!   the centroids and the inertia reported are recomputed in double precision from the data.
 
-use ndarray::{Array1, Array2, ArrayView2, Axis, s};
+use ndarray::{Array1, Array2, ArrayView2, Axis};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use super::ClusterError;
-use super::dense::{ROW_BLOCK, row_norms_sq, sq_distances_into};
+use super::dense::{ROW_BLOCK, Real, row_norms_sq, sq_distances_into};
+
+/// Floating-point precision of the distance computations (the data and the results stay in
+/// double precision).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Precision {
+    /// `f32` products on mean-centred data: twice the arithmetic rate and half the memory
+    /// traffic. Assignments can differ from `f64` only between centres whose distances agree
+    /// to about seven digits, which changes the inertia by far less than a restart does.
+    #[default]
+    Single,
+    /// `f64` everywhere, for bit-for-bit comparisons with a double-precision reference.
+    Double,
+}
+
+impl Precision {
+    pub fn parse(name: &str) -> Option<Precision> {
+        match name {
+            "single" | "f32" => Some(Precision::Single),
+            "double" | "f64" => Some(Precision::Double),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::Single => "single",
+            Precision::Double => "double",
+        }
+    }
+}
 
 /// Parameters of [`KMeansParams::fit`]. Defaults are scikit-learn's.
 #[derive(Debug, Clone, PartialEq)]
@@ -29,12 +65,14 @@ pub struct KMeansParams {
     pub tol: f64,
     /// Seed of the random generator: equal seeds give equal results. Default 0.
     pub seed: u64,
+    /// Precision of the distance computations. Default single.
+    pub precision: Precision,
 }
 
 /// A fitted K-means model.
 #[derive(Debug, Clone)]
 pub struct KMeans {
-    /// `k x n_features` cluster centres.
+    /// `k x n_features` cluster centres: the means of their clusters.
     pub centroids: Array2<f64>,
     /// Cluster of each row, in `0..k`.
     pub labels: Vec<usize>,
@@ -56,6 +94,7 @@ impl KMeansParams {
             max_iter: Self::DEFAULT_MAX_ITER,
             tol: Self::DEFAULT_TOL,
             seed: 0,
+            precision: Precision::default(),
         }
     }
 
@@ -77,95 +116,187 @@ impl KMeansParams {
     /// Fits K-means to the rows of `data`.
     pub fn fit(&self, data: ArrayView2<f64>) -> Result<KMeans, ClusterError> {
         self.check(data)?;
+        // Distances do not change under translation, and centring keeps the expansion
+        // |x|^2 + |c|^2 - 2 x.c from cancelling catastrophically in single precision.
+        let mean = data.mean_axis(Axis(0)).expect("non-empty data");
+        let centred = &data - &mean;
+        let runs = match self.precision {
+            Precision::Single => self.restarts(centred.mapv(|v| v as f32).view()),
+            Precision::Double => self.restarts(centred.view()),
+        };
+        let best = runs
+            .into_iter()
+            .map(|(labels, n_iter)| {
+                let centroids = cluster_means(data, &labels, self.k);
+                let inertia = exact_inertia(data, centroids.view(), &labels);
+                KMeans {
+                    centroids,
+                    labels,
+                    inertia,
+                    n_iter,
+                }
+            })
+            .reduce(|best, run| {
+                if run.inertia < best.inertia {
+                    run
+                } else {
+                    best
+                }
+            })
+            .expect("n_init >= 1");
+        Ok(best)
+    }
+
+    /// Labels and iteration counts of every restart, computed in `T`.
+    fn restarts<T: Real>(&self, data: ArrayView2<T>) -> Vec<(Vec<usize>, usize)> {
         let norms = row_norms_sq(data);
-        let tol = self.tol * mean_variance(data);
-        let mut best: Option<KMeans> = None;
-        for init in 0..self.n_init {
-            // One generator per restart, derived from the seed: restarts are independent of
-            // each other and of the thread count.
-            let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
-            rng.set_stream(init as u64);
-            let centers = kmeans_plus_plus(data, &norms, self.k, &mut rng);
-            let run = lloyd(data, &norms, centers, self.max_iter, tol);
-            if best.as_ref().is_none_or(|b| run.inertia < b.inertia) {
-                best = Some(run);
-            }
-        }
-        Ok(best.expect("n_init >= 1"))
+        let tol = T::of(self.tol * mean_variance(data));
+        // One generator per restart, derived from the seed: restarts are independent of each
+        // other and of the thread count.
+        let mut rngs: Vec<ChaCha8Rng> = (0..self.n_init)
+            .map(|init| {
+                let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
+                rng.set_stream(init as u64);
+                rng
+            })
+            .collect();
+        kmeans_plus_plus_batch(data, &norms, self.k, &mut rngs)
+            .into_iter()
+            .map(|centers| {
+                let run = lloyd(data, &norms, centers, self.max_iter, tol);
+                (run.labels, run.n_iter)
+            })
+            .collect()
     }
 }
 
 /// Mean over features of the (population) variance.
-fn mean_variance(data: ArrayView2<f64>) -> f64 {
-    data.var_axis(Axis(0), 0.0).mean().unwrap_or(0.0)
+fn mean_variance<T: Real>(data: ArrayView2<T>) -> f64 {
+    let n = data.nrows() as f64;
+    let d = data.ncols();
+    let mut sum = vec![0.0f64; d];
+    let mut sum_sq = vec![0.0f64; d];
+    for row in data.rows() {
+        for ((s, q), &v) in sum.iter_mut().zip(&mut sum_sq).zip(row) {
+            let v = v.f64();
+            *s += v;
+            *q += v * v;
+        }
+    }
+    let total: f64 = sum
+        .iter()
+        .zip(&sum_sq)
+        .map(|(s, q)| (q / n - (s / n) * (s / n)).max(0.0))
+        .sum();
+    total / d.max(1) as f64
+}
+
+/// The result of Lloyd iterations in the working precision.
+struct LloydRun<T> {
+    labels: Vec<usize>,
+    #[cfg_attr(not(test), allow(dead_code))]
+    centers: Array2<T>,
+    n_iter: usize,
 }
 
 /// Greedy k-means++ (Arthur and Vassilvitskii 2007, with scikit-learn's `2 + ln k` candidate
 /// trials per centre): each new centre is the best, by resulting potential, of a few points
-/// drawn with probability proportional to their squared distance to the chosen centres. The
-/// distances of all trials to all points are one blocked matrix product per centre.
-///
-/// No triangle-inequality pruning here: it was tried (grouping points by closest centre, after
-/// Raff 2021) and pruned nothing on 256- and 1280-dimensional data, where a group's radius is
-/// larger than half the distance between centres, while its per-point products ran 3x slower
-/// than the blocked product.
-pub fn kmeans_plus_plus(
-    data: ArrayView2<f64>,
-    norms: &Array1<f64>,
+/// drawn with probability proportional to their squared distance to the chosen centres.
+pub fn kmeans_plus_plus<T: Real>(
+    data: ArrayView2<T>,
+    norms: &Array1<T>,
     k: usize,
     rng: &mut ChaCha8Rng,
-) -> Array2<f64> {
+) -> Array2<T> {
+    kmeans_plus_plus_batch(data, norms, k, std::slice::from_mut(rng))
+        .pop()
+        .expect("one seeding")
+}
+
+/// Largest distance matrix one batched seeding step may hold (rows x candidates), in values.
+const SEEDING_BATCH_VALUES: usize = 32 << 20;
+
+/// k-means++ for several restarts at once, one generator each; the result for each generator
+/// is exactly what [`kmeans_plus_plus`] alone would give.
+///
+/// Seeding is bound by memory bandwidth, not arithmetic: each step reads the whole data to
+/// measure a handful of candidates (a product with 6 columns). Running the restarts in
+/// lockstep measures all their candidates in one pass, 10 restarts reading the data once
+/// instead of 10 times. (Triangle-inequality pruning of points, after Raff 2021, was tried
+/// and pruned nothing on 256- and 1280-dimensional data, where a cluster's radius exceeds half
+/// the distance between centres.)
+pub fn kmeans_plus_plus_batch<T: Real>(
+    data: ArrayView2<T>,
+    norms: &Array1<T>,
+    k: usize,
+    rngs: &mut [ChaCha8Rng],
+) -> Vec<Array2<T>> {
     let (n, d) = data.dim();
     let trials = 2 + (k as f64).ln() as usize;
-    let mut centers = Array2::<f64>::zeros((k, d));
-    let first = rng.random_range(0..n);
-    centers.row_mut(0).assign(&data.row(first));
-    let mut closest: Vec<f64> = distances_to(data, norms, data.slice(s![first..first + 1, ..]))
-        .column(0)
-        .to_vec();
-    let mut potential: f64 = closest.iter().sum();
-    for c in 1..k {
-        let cumulative = cumsum(&closest);
-        let candidates: Vec<usize> = (0..trials)
-            .map(|_| {
-                let target = rng.random::<f64>() * potential;
-                cumulative.partition_point(|&v| v < target).min(n - 1)
-            })
-            .collect();
-        let cand_rows = data.select(Axis(0), &candidates);
-        let dist = distances_to(data, norms, cand_rows.view());
-        let (best_trial, best_pot) = (0..trials)
-            .map(|t| {
-                let pot: f64 = dist
-                    .column(t)
-                    .iter()
-                    .zip(&closest)
-                    .map(|(&a, &b)| a.min(b))
-                    .sum();
-                (t, pot)
-            })
-            .fold(
-                (0, f64::INFINITY),
-                |acc, x| if x.1 < acc.1 { x } else { acc },
-            );
-        for (cl, &dv) in closest.iter_mut().zip(dist.column(best_trial)) {
-            *cl = cl.min(dv);
+    let per_group = (SEEDING_BATCH_VALUES / (n * trials).max(1)).max(1);
+    let mut out = Vec::with_capacity(rngs.len());
+    for group in rngs.chunks_mut(per_group) {
+        let r = group.len();
+        let mut centers = vec![Array2::<T>::zeros((k, d)); r];
+        let firsts: Vec<usize> = group.iter_mut().map(|rng| rng.random_range(0..n)).collect();
+        let first_dist = distances_to(data, norms, data.select(Axis(0), &firsts).view());
+        let mut closest: Vec<Vec<T>> = (0..r).map(|i| first_dist.column(i).to_vec()).collect();
+        for (i, &f) in firsts.iter().enumerate() {
+            centers[i].row_mut(0).assign(&data.row(f));
         }
-        potential = best_pot;
-        centers.row_mut(c).assign(&cand_rows.row(best_trial));
+        let mut potential: Vec<T> = closest.iter().map(|c| c.iter().copied().sum()).collect();
+        for c in 1..k {
+            // Candidates of every restart, restart i's in columns i*trials .. (i+1)*trials.
+            let candidates: Vec<usize> = group
+                .iter_mut()
+                .zip(&closest)
+                .zip(&potential)
+                .flat_map(|((rng, cl), &pot)| {
+                    let cumulative = cumsum(cl);
+                    (0..trials)
+                        .map(|_| {
+                            let target = T::of(rng.random::<f64>()) * pot;
+                            cumulative.partition_point(|&v| v < target).min(n - 1)
+                        })
+                        .collect::<Vec<_>>()
+                })
+                .collect();
+            let dist = distances_to(data, norms, data.select(Axis(0), &candidates).view());
+            // Potential of each candidate, summed over points in index order (as a lone
+            // seeding does, so that both choose identically).
+            let mut pots = vec![T::zero(); r * trials];
+            for (x, row) in dist.rows().into_iter().enumerate() {
+                for (col, (&dv, pot)) in row.iter().zip(pots.iter_mut()).enumerate() {
+                    *pot += dv.min(closest[col / trials][x]);
+                }
+            }
+            for i in 0..r {
+                let (best, best_pot) = (0..trials).map(|t| (t, pots[i * trials + t])).fold(
+                    (0, T::infinity()),
+                    |acc, x| if x.1 < acc.1 { x } else { acc },
+                );
+                let col = i * trials + best;
+                for (cl, &dv) in closest[i].iter_mut().zip(dist.column(col)) {
+                    *cl = cl.min(dv);
+                }
+                potential[i] = best_pot;
+                centers[i].row_mut(c).assign(&data.row(candidates[col]));
+            }
+        }
+        out.extend(centers);
     }
-    centers
+    out
 }
 
-fn sq_dist(a: ndarray::ArrayView1<f64>, b: ndarray::ArrayView1<f64>) -> f64 {
-    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+fn sq_dist<T: Real>(a: ndarray::ArrayView1<T>, b: ndarray::ArrayView1<T>) -> T {
+    a.iter().zip(b).map(|(&x, &y)| (x - y) * (x - y)).sum()
 }
 
-fn cumsum(values: &[f64]) -> Vec<f64> {
-    let mut acc = 0.0;
+fn cumsum<T: Real>(values: &[T]) -> Vec<T> {
+    let mut acc = T::zero();
     values
         .iter()
-        .map(|v| {
+        .map(|&v| {
             acc += v;
             acc
         })
@@ -173,95 +304,69 @@ fn cumsum(values: &[f64]) -> Vec<f64> {
 }
 
 /// `n x m` squared distances from every row of `data` to every row of `points`.
-fn distances_to(
-    data: ArrayView2<f64>,
-    norms: &Array1<f64>,
-    points: ArrayView2<f64>,
-) -> Array2<f64> {
+fn distances_to<T: Real>(
+    data: ArrayView2<T>,
+    norms: &Array1<T>,
+    points: ArrayView2<T>,
+) -> Array2<T> {
     let p_norms = row_norms_sq(points);
-    let mut out = Array2::<f64>::zeros((data.nrows(), points.nrows()));
+    let p_norms = p_norms.as_slice().expect("contiguous");
+    let mut out = Array2::<T>::zeros((data.nrows(), points.nrows()));
     let norms = norms.as_slice().expect("contiguous norms");
     out.axis_chunks_iter_mut(Axis(0), ROW_BLOCK)
         .into_par_iter()
         .enumerate()
         .for_each(|(b, block)| {
             let start = b * ROW_BLOCK;
-            let rows = data.slice(s![start..start + block.nrows(), ..]);
-            sq_distances_into(
-                rows,
-                &norms[start..],
-                points,
-                p_norms.as_slice().unwrap(),
-                block,
-            );
+            let rows = data.slice(ndarray::s![start..start + block.nrows(), ..]);
+            sq_distances_into(rows, &norms[start..], points, p_norms, block);
         });
     out
 }
 
 /// Nearest centre of every row and the squared distance to it.
-pub fn assign(
-    data: ArrayView2<f64>,
-    norms: &Array1<f64>,
-    centers: ArrayView2<f64>,
-) -> (Vec<usize>, Vec<f64>) {
-    let k = centers.nrows();
+pub fn assign<T: Real>(
+    data: ArrayView2<T>,
+    norms: &Array1<T>,
+    centers: ArrayView2<T>,
+) -> (Vec<usize>, Vec<T>) {
+    let all: Vec<usize> = (0..data.nrows()).collect();
     let c_norms = row_norms_sq(centers);
-    let norms = norms.as_slice().expect("contiguous norms");
-    let blocks: Vec<(Vec<usize>, Vec<f64>)> = data
-        .axis_chunks_iter(Axis(0), ROW_BLOCK)
-        .into_par_iter()
-        .enumerate()
-        .map(|(b, rows)| {
-            let start = b * ROW_BLOCK;
-            let mut dist = Array2::<f64>::zeros((rows.nrows(), k));
-            sq_distances_into(
-                rows,
-                &norms[start..],
-                centers,
-                c_norms.as_slice().unwrap(),
-                dist.view_mut(),
-            );
-            dist.rows()
-                .into_iter()
-                .map(|r| {
-                    r.iter()
-                        .enumerate()
-                        .fold(
-                            (0, f64::INFINITY),
-                            |acc, (j, &v)| if v < acc.1 { (j, v) } else { acc },
-                        )
-                })
-                .unzip()
-        })
-        .collect();
-    let mut labels = Vec::with_capacity(data.nrows());
-    let mut mins = Vec::with_capacity(data.nrows());
-    for (l, m) in blocks {
-        labels.extend(l);
-        mins.extend(m);
-    }
-    (labels, mins)
+    assign_two(
+        data,
+        norms,
+        centers,
+        c_norms.as_slice().expect("contiguous"),
+        &all,
+    )
+    .into_iter()
+    .map(|(_, label, b)| (label, b.upper * b.upper))
+    .unzip()
 }
 
 /// Per-cluster sums of rows and counts, reduced over row blocks in parallel.
-fn cluster_sums(data: ArrayView2<f64>, labels: &[usize], k: usize) -> (Array2<f64>, Vec<usize>) {
+fn cluster_sums<T: Real>(
+    data: ArrayView2<T>,
+    labels: &[usize],
+    k: usize,
+) -> (Array2<T>, Vec<usize>) {
     let d = data.ncols();
     data.axis_chunks_iter(Axis(0), ROW_BLOCK * 4)
         .into_par_iter()
         .enumerate()
         .map(|(b, rows)| {
-            let mut sums = Array2::<f64>::zeros((k, d));
+            let mut sums = Array2::<T>::zeros((k, d));
             let mut counts = vec![0usize; k];
             let start = b * ROW_BLOCK * 4;
             for (i, row) in rows.rows().into_iter().enumerate() {
                 let l = labels[start + i];
                 counts[l] += 1;
-                sums.row_mut(l).scaled_add(1.0, &row);
+                sums.row_mut(l).scaled_add(T::one(), &row);
             }
             (sums, counts)
         })
         .reduce(
-            || (Array2::<f64>::zeros((k, d)), vec![0usize; k]),
+            || (Array2::<T>::zeros((k, d)), vec![0usize; k]),
             |(mut sa, mut ca), (sb, cb)| {
                 sa += &sb;
                 ca.iter_mut().zip(cb).for_each(|(a, b)| *a += b);
@@ -270,24 +375,39 @@ fn cluster_sums(data: ArrayView2<f64>, labels: &[usize], k: usize) -> (Array2<f6
         )
 }
 
+/// Means of the clusters (an empty cluster keeps a zero centre).
+fn cluster_means<T: Real>(data: ArrayView2<T>, labels: &[usize], k: usize) -> Array2<T> {
+    let (mut sums, counts) = cluster_sums(data, labels, k);
+    for (mut row, &c) in sums.rows_mut().into_iter().zip(&counts) {
+        if c > 0 {
+            row /= T::of(c as f64);
+        }
+    }
+    sums
+}
+
 /// New centres as cluster means; an empty cluster takes the row farthest from its centre (and
 /// that row leaves its old cluster), as scikit-learn does.
-fn update_centers(
-    data: ArrayView2<f64>,
+fn update_centers<T: Real>(
+    data: ArrayView2<T>,
     labels: &[usize],
-    dists: impl FnOnce() -> Vec<f64>,
+    dists: impl FnOnce() -> Vec<T>,
     k: usize,
-) -> Array2<f64> {
+) -> Array2<T> {
     let (mut sums, mut counts) = cluster_sums(data, labels, k);
     let empty: Vec<usize> = (0..k).filter(|&j| counts[j] == 0).collect();
     if !empty.is_empty() {
         let dists = dists();
         let mut far: Vec<usize> = (0..data.nrows()).collect();
-        far.sort_by(|&a, &b| dists[b].total_cmp(&dists[a]));
+        far.sort_by(|&a, &b| {
+            dists[b]
+                .partial_cmp(&dists[a])
+                .unwrap_or(std::cmp::Ordering::Equal)
+        });
         for (&j, &i) in empty.iter().zip(&far) {
             let old = labels[i];
             if counts[old] > 1 {
-                sums.row_mut(old).scaled_add(-1.0, &data.row(i));
+                sums.row_mut(old).scaled_add(-T::one(), &data.row(i));
                 counts[old] -= 1;
             }
             sums.row_mut(j).assign(&data.row(i));
@@ -296,7 +416,7 @@ fn update_centers(
     }
     for (mut row, &c) in sums.rows_mut().into_iter().zip(&counts) {
         if c > 0 {
-            row /= c as f64;
+            row /= T::of(c as f64);
         }
     }
     sums
@@ -305,13 +425,13 @@ fn update_centers(
 /// Plain Lloyd iterations from `centers` until labels stop changing, the centre shift falls
 /// under `tol`, or `max_iter` is reached: the reference that [`lloyd`] must reproduce.
 #[cfg(test)]
-fn lloyd_plain(
-    data: ArrayView2<f64>,
-    norms: &Array1<f64>,
-    mut centers: Array2<f64>,
+fn lloyd_plain<T: Real>(
+    data: ArrayView2<T>,
+    norms: &Array1<T>,
+    mut centers: Array2<T>,
     max_iter: usize,
-    tol: f64,
-) -> KMeans {
+    tol: T,
+) -> LloydRun<T> {
     let k = centers.nrows();
     let mut labels_old: Vec<usize> = Vec::new();
     let mut labels = Vec::new();
@@ -322,7 +442,7 @@ fn lloyd_plain(
         let (l, dists) = assign(data, norms, centers.view());
         labels = l;
         let new_centers = update_centers(data, &labels, || dists, k);
-        let shift: f64 = (&new_centers - &centers).mapv(|v| v * v).sum();
+        let shift: T = (&new_centers - &centers).mapv(|v| v * v).sum();
         centers = new_centers;
         if labels == labels_old {
             strict = true;
@@ -336,11 +456,9 @@ fn lloyd_plain(
     if !strict {
         labels = assign(data, norms, centers.view()).0;
     }
-    let inertia = exact_inertia(data, centers.view(), &labels);
-    KMeans {
-        centroids: centers,
+    LloydRun {
         labels,
-        inertia,
+        centers,
         n_iter,
     }
 }
@@ -348,33 +466,33 @@ fn lloyd_plain(
 /// Bounds of Hamerly's algorithm for one point: an upper bound on the distance to its
 /// centre and a lower bound on the distance to every other centre (not squared).
 #[derive(Clone, Copy)]
-struct Bounds {
-    upper: f64,
-    lower: f64,
+struct Bounds<T> {
+    upper: T,
+    lower: T,
 }
 
 /// Nearest and second-nearest centre of each of `points`, with their distances, by blocked
 /// matrix products over the gathered rows.
-fn assign_two(
-    data: ArrayView2<f64>,
-    norms: &Array1<f64>,
-    centers: ArrayView2<f64>,
-    c_norms: &[f64],
+fn assign_two<T: Real>(
+    data: ArrayView2<T>,
+    norms: &Array1<T>,
+    centers: ArrayView2<T>,
+    c_norms: &[T],
     points: &[usize],
-) -> Vec<(usize, usize, Bounds)> {
+) -> Vec<(usize, usize, Bounds<T>)> {
     let k = centers.nrows();
     points
         .par_chunks(ROW_BLOCK)
         .flat_map_iter(|chunk| {
             let rows = data.select(Axis(0), chunk);
-            let row_norms: Vec<f64> = chunk.iter().map(|&x| norms[x]).collect();
-            let mut dist = Array2::<f64>::zeros((chunk.len(), k));
+            let row_norms: Vec<T> = chunk.iter().map(|&x| norms[x]).collect();
+            let mut dist = Array2::<T>::zeros((chunk.len(), k));
             sq_distances_into(rows.view(), &row_norms, centers, c_norms, dist.view_mut());
-            let out: Vec<(usize, usize, Bounds)> = chunk
+            let out: Vec<(usize, usize, Bounds<T>)> = chunk
                 .iter()
                 .zip(dist.rows())
                 .map(|(&x, r)| {
-                    let (mut best, mut bd, mut second) = (0, f64::INFINITY, f64::INFINITY);
+                    let (mut best, mut bd, mut second) = (0, T::infinity(), T::infinity());
                     for (j, &v) in r.iter().enumerate() {
                         if v < bd {
                             second = bd;
@@ -401,7 +519,7 @@ fn assign_two(
 
 /// Half the distance from each centre to its nearest other centre: a point closer than that
 /// to its centre cannot be closer to any other.
-fn half_separation(centers: ArrayView2<f64>) -> Vec<f64> {
+fn half_separation<T: Real>(centers: ArrayView2<T>) -> Vec<T> {
     let k = centers.nrows();
     (0..k)
         .into_par_iter()
@@ -409,8 +527,8 @@ fn half_separation(centers: ArrayView2<f64>) -> Vec<f64> {
             let nearest = (0..k)
                 .filter(|&i| i != j)
                 .map(|i| sq_dist(centers.row(i), centers.row(j)))
-                .fold(f64::INFINITY, f64::min);
-            0.5 * nearest.sqrt()
+                .fold(T::infinity(), T::min);
+            T::of(0.5) * nearest.sqrt()
         })
         .collect()
 }
@@ -421,19 +539,19 @@ fn half_separation(centers: ArrayView2<f64>) -> Vec<f64> {
 /// Hamerly's algorithm (2010, "Making k-means even faster") gives the same assignments as
 /// plain Lloyd while skipping most distance computations: bounds kept per point move with the
 /// centres, and only points whose bounds overlap are compared with all centres.
-fn lloyd(
-    data: ArrayView2<f64>,
-    norms: &Array1<f64>,
-    mut centers: Array2<f64>,
+fn lloyd<T: Real>(
+    data: ArrayView2<T>,
+    norms: &Array1<T>,
+    mut centers: Array2<T>,
     max_iter: usize,
-    tol: f64,
-) -> KMeans {
+    tol: T,
+) -> LloydRun<T> {
     let (n, k) = (data.nrows(), centers.nrows());
     let mut labels = vec![0usize; n];
     let mut bounds = vec![
         Bounds {
-            upper: f64::INFINITY,
-            lower: 0.0
+            upper: T::infinity(),
+            lower: T::zero()
         };
         n
     ];
@@ -460,8 +578,9 @@ fn lloyd(
                 if b.upper.is_infinite() {
                     return Some(x); // first iteration: no bounds yet
                 }
-                b.upper = (norms[x] + c_norms[a] - 2.0 * data.row(x).dot(&centers.row(a)))
-                    .max(0.0)
+                let dot = data.row(x).dot(&centers.row(a));
+                b.upper = (norms[x] + c_norms[a] - T::of(2.0) * dot)
+                    .max(T::zero())
                     .sqrt();
                 (b.upper > m).then_some(x)
             })
@@ -470,18 +589,12 @@ fn lloyd(
             labels[x] = label;
             bounds[x] = b;
         }
-        let exact_dists = || {
-            let all: Vec<usize> = (0..n).collect();
-            assign_two(data, norms, centers.view(), c_norms, &all)
-                .into_iter()
-                .map(|(_, _, b)| b.upper * b.upper)
-                .collect()
-        };
+        let exact_dists = || assign(data, norms, centers.view()).1;
         let new_centers = update_centers(data, &labels, exact_dists, k);
-        let moves: Vec<f64> = (0..k)
+        let moves: Vec<T> = (0..k)
             .map(|j| sq_dist(new_centers.row(j), centers.row(j)).sqrt())
             .collect();
-        let shift: f64 = moves.iter().map(|m| m * m).sum();
+        let shift: T = moves.iter().map(|&m| m * m).sum();
         centers = new_centers;
         let (first, second) = two_largest(&moves);
         bounds
@@ -489,11 +602,7 @@ fn lloyd(
             .zip(labels.par_iter())
             .for_each(|(b, &a)| {
                 b.upper += moves[a];
-                b.lower -= if moves[a] == first.0 && a == first.1 {
-                    second
-                } else {
-                    first.0
-                };
+                b.lower -= if a == first.1 { second } else { first.0 };
             });
         if labels == labels_old {
             strict = true;
@@ -507,19 +616,17 @@ fn lloyd(
     if !strict {
         labels = assign(data, norms, centers.view()).0;
     }
-    let inertia = exact_inertia(data, centers.view(), &labels);
-    KMeans {
-        centroids: centers,
+    LloydRun {
         labels,
-        inertia,
+        centers,
         n_iter,
     }
 }
 
 /// The largest value with its index, and the second largest value.
-fn two_largest(values: &[f64]) -> ((f64, usize), f64) {
-    let mut first = (f64::NEG_INFINITY, usize::MAX);
-    let mut second = f64::NEG_INFINITY;
+fn two_largest<T: Real>(values: &[T]) -> ((T, usize), T) {
+    let mut first = (T::neg_infinity(), usize::MAX);
+    let mut second = T::neg_infinity();
     for (i, &v) in values.iter().enumerate() {
         if v > first.0 {
             second = first.0;
@@ -528,7 +635,7 @@ fn two_largest(values: &[f64]) -> ((f64, usize), f64) {
             second = v;
         }
     }
-    (first, second.max(0.0))
+    (first, second.max(T::zero()))
 }
 
 /// Inertia computed directly as sums of squared differences (the product expansion used for
@@ -541,10 +648,7 @@ pub fn exact_inertia(data: ArrayView2<f64>, centers: ArrayView2<f64>, labels: &[
             rows.rows()
                 .into_iter()
                 .enumerate()
-                .map(|(i, r)| {
-                    let c = centers.row(labels[b * ROW_BLOCK + i]);
-                    r.iter().zip(c).map(|(a, b)| (a - b) * (a - b)).sum::<f64>()
-                })
+                .map(|(i, r)| sq_dist(r, centers.row(labels[b * ROW_BLOCK + i])))
                 .sum::<f64>()
         })
         .sum()
@@ -641,6 +745,24 @@ mod tests {
     }
 
     #[test]
+    fn batched_seeding_equals_lone_seedings() {
+        let (x, _) = blobs(700, 6, 9, 2.0, 5);
+        let norms = row_norms_sq(x.view());
+        let mut rngs: Vec<ChaCha8Rng> =
+            (0..4).map(|i| ChaCha8Rng::seed_from_u64(100 + i)).collect();
+        let batch = kmeans_plus_plus_batch(x.view(), &norms, 9, &mut rngs);
+        for (i, centers) in batch.iter().enumerate() {
+            let lone = kmeans_plus_plus(
+                x.view(),
+                &norms,
+                9,
+                &mut ChaCha8Rng::seed_from_u64(100 + i as u64),
+            );
+            assert_eq!(centers, &lone, "restart {i}");
+        }
+    }
+
+    #[test]
     fn hamerly_equals_plain_lloyd() {
         for (n, d, k, spread, seed) in [
             (500, 4, 6, 3.0, 1u64),
@@ -655,7 +777,7 @@ mod tests {
             let plain = lloyd_plain(x.view(), &norms, init, 300, tol);
             assert_eq!(fast.labels, plain.labels);
             assert_eq!(fast.n_iter, plain.n_iter);
-            assert!((fast.inertia - plain.inertia).abs() <= 1e-9 * plain.inertia.max(1.0));
+            assert_eq!(fast.centers, plain.centers);
         }
     }
 
@@ -663,7 +785,7 @@ mod tests {
     fn lloyd_step_matches_naive_assignment() {
         let (x, _) = blobs(500, 7, 4, 2.0, 11);
         let norms = row_norms_sq(x.view());
-        let centers = x.slice(s![0..4, ..]).to_owned();
+        let centers = x.slice(ndarray::s![0..4, ..]).to_owned();
         let (labels, _) = assign(x.view(), &norms, centers.view());
         for (i, row) in x.rows().into_iter().enumerate() {
             let naive = (0..4)
@@ -675,5 +797,34 @@ mod tests {
                 .unwrap();
             assert_eq!(labels[i], naive);
         }
+    }
+
+    #[test]
+    fn single_and_double_precision_agree() {
+        // A large offset would wreck the single-precision expansion without centring.
+        let (mut x, truth) = blobs(1500, 12, 8, 1.0, 21);
+        x += 1.0e4;
+        let run = |precision| {
+            KMeansParams {
+                seed: 5,
+                precision,
+                ..KMeansParams::new(8)
+            }
+            .fit(x.view())
+            .unwrap()
+        };
+        let (single, double) = (run(Precision::Single), run(Precision::Double));
+        assert!(
+            (single.inertia - double.inertia).abs() <= 1e-6 * double.inertia,
+            "{} vs {}",
+            single.inertia,
+            double.inertia
+        );
+        assert_eq!(crate::metrics::adjusted_rand(&truth, &single.labels), 1.0);
+        assert_eq!(Precision::parse(single_name()), Some(Precision::Single));
+    }
+
+    fn single_name() -> &'static str {
+        Precision::Single.name()
     }
 }

@@ -236,6 +236,7 @@ impl ClusteringService for GrpcApi {
                     exponent,
                     linkage,
                     standardize,
+                    precision,
                 } = p;
                 ClusterParams {
                     n_init: n_init.map(u64::from),
@@ -245,6 +246,7 @@ impl ClusteringService for GrpcApi {
                     exponent,
                     linkage,
                     standardize,
+                    precision,
                 }
             })
             .unwrap_or_default();

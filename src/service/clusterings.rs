@@ -6,7 +6,7 @@ use serde_json::json;
 
 use super::UrsaError;
 use crate::cluster::agglomerative::Linkage;
-use crate::cluster::kmeans::KMeansParams;
+use crate::cluster::kmeans::{KMeansParams, Precision};
 use crate::cluster::spec::Algorithm;
 use crate::cluster::weights::WeightKind;
 
@@ -32,6 +32,8 @@ pub struct ClusterParams {
     pub exponent: Option<f64>,
     pub linkage: Option<String>,
     pub standardize: Option<bool>,
+    /// "single" (default) or "double": precision of the K-means distance computations.
+    pub precision: Option<String>,
 }
 
 /// The algorithm names accepted in requests.
@@ -66,6 +68,7 @@ fn reject_unused(
         ("exponent", params.exponent.is_some()),
         ("linkage", params.linkage.is_some()),
         ("standardize", params.standardize.is_some()),
+        ("precision", params.precision.is_some()),
     ];
     match given
         .iter()
@@ -124,8 +127,18 @@ impl ClusterRequest {
                     "must be a finite number >= 0",
                 ));
             }
+            let precision = match p.precision.as_deref() {
+                None => Precision::default(),
+                Some(name) => Precision::parse(name).ok_or_else(|| {
+                    UrsaError::invalid(
+                        "params.precision",
+                        format!("unknown precision '{name}', expected single or double"),
+                    )
+                })?,
+            };
             Ok(KMeansParams {
                 k,
+                precision,
                 n_init: positive(p.n_init, KMeansParams::DEFAULT_N_INIT, "params.n_init")?,
                 max_iter: positive(
                     p.max_iter,
@@ -136,14 +149,21 @@ impl ClusterRequest {
                 seed: p.seed.unwrap_or_else(fresh_seed),
             })
         };
-        let kmeans_json = |kp: &KMeansParams| json!({"n_init": kp.n_init, "max_iter": kp.max_iter, "tol": kp.tol, "seed": kp.seed});
+        let kmeans_json = |kp: &KMeansParams| json!({"n_init": kp.n_init, "max_iter": kp.max_iter, "tol": kp.tol, "seed": kp.seed, "precision": kp.precision.name()});
         let algorithm = self.algorithm.as_str();
         match algorithm {
             "kmeans" => {
                 reject_unused(
                     p,
                     algorithm,
-                    &["n_init", "max_iter", "tol", "seed", "standardize"],
+                    &[
+                        "n_init",
+                        "max_iter",
+                        "tol",
+                        "seed",
+                        "standardize",
+                        "precision",
+                    ],
                 )?;
                 let params = kmeans_params()?;
                 let standardize = p.standardize.unwrap_or(false);
@@ -161,7 +181,7 @@ impl ClusterRequest {
                 reject_unused(
                     p,
                     algorithm,
-                    &["n_init", "max_iter", "tol", "seed", "exponent"],
+                    &["n_init", "max_iter", "tol", "seed", "exponent", "precision"],
                 )?;
                 let params = kmeans_params()?;
                 let exponent = p.exponent.unwrap_or(1.0);
