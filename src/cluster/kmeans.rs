@@ -239,14 +239,14 @@ pub fn kmeans_plus_plus_batch<T: Real>(
         let r = group.len();
         let mut centers = vec![Array2::<T>::zeros((k, d)); r];
         let firsts: Vec<usize> = group.iter_mut().map(|rng| rng.random_range(0..n)).collect();
-        let first_dist = distances_to(data, norms, data.select(Axis(0), &firsts).view());
-        let mut closest: Vec<Vec<T>> = (0..r).map(|i| first_dist.column(i).to_vec()).collect();
+        let first_dist = distances_from(data.select(Axis(0), &firsts).view(), data, norms);
+        let mut closest: Vec<Vec<T>> = first_dist.rows().into_iter().map(|r| r.to_vec()).collect();
         for (i, &f) in firsts.iter().enumerate() {
             centers[i].row_mut(0).assign(&data.row(f));
         }
         let mut potential: Vec<T> = closest.iter().map(|c| c.iter().copied().sum()).collect();
         for c in 1..k {
-            // Candidates of every restart, restart i's in columns i*trials .. (i+1)*trials.
+            // Candidates of every restart, restart i's in rows i*trials .. (i+1)*trials.
             let candidates: Vec<usize> = group
                 .iter_mut()
                 .zip(&closest)
@@ -261,26 +261,31 @@ pub fn kmeans_plus_plus_batch<T: Real>(
                         .collect::<Vec<_>>()
                 })
                 .collect();
-            let dist = distances_to(data, norms, data.select(Axis(0), &candidates).view());
+            let dist = distances_from(data.select(Axis(0), &candidates).view(), data, norms);
             // Potential of each candidate, summed over points in index order (as a lone
             // seeding does, so that both choose identically).
-            let mut pots = vec![T::zero(); r * trials];
-            for (x, row) in dist.rows().into_iter().enumerate() {
-                for (col, (&dv, pot)) in row.iter().zip(pots.iter_mut()).enumerate() {
-                    *pot += dv.min(closest[col / trials][x]);
-                }
-            }
+            let pots: Vec<T> = (0..r * trials)
+                .into_par_iter()
+                .map(|row| {
+                    let cl = &closest[row / trials];
+                    dist.row(row)
+                        .iter()
+                        .zip(cl)
+                        .map(|(&dv, &c)| dv.min(c))
+                        .fold(T::zero(), |a, v| a + v)
+                })
+                .collect();
             for i in 0..r {
                 let (best, best_pot) = (0..trials).map(|t| (t, pots[i * trials + t])).fold(
                     (0, T::infinity()),
                     |acc, x| if x.1 < acc.1 { x } else { acc },
                 );
-                let col = i * trials + best;
-                for (cl, &dv) in closest[i].iter_mut().zip(dist.column(col)) {
+                let row = i * trials + best;
+                for (cl, &dv) in closest[i].iter_mut().zip(dist.row(row)) {
                     *cl = cl.min(dv);
                 }
                 potential[i] = best_pot;
-                centers[i].row_mut(c).assign(&data.row(candidates[col]));
+                centers[i].row_mut(c).assign(&data.row(candidates[row]));
             }
         }
         out.extend(centers);
@@ -303,23 +308,24 @@ fn cumsum<T: Real>(values: &[T]) -> Vec<T> {
         .collect()
 }
 
-/// `n x m` squared distances from every row of `data` to every row of `points`.
-fn distances_to<T: Real>(
+/// `m x n` squared distances from every row of `points` to every row of `data`: one
+/// contiguous row per point, which is how seeding reads them.
+fn distances_from<T: Real>(
+    points: ArrayView2<T>,
     data: ArrayView2<T>,
     norms: &Array1<T>,
-    points: ArrayView2<T>,
 ) -> Array2<T> {
     let p_norms = row_norms_sq(points);
     let p_norms = p_norms.as_slice().expect("contiguous");
-    let mut out = Array2::<T>::zeros((data.nrows(), points.nrows()));
+    let mut out = Array2::<T>::zeros((points.nrows(), data.nrows()));
     let norms = norms.as_slice().expect("contiguous norms");
-    out.axis_chunks_iter_mut(Axis(0), ROW_BLOCK)
+    out.axis_chunks_iter_mut(Axis(1), ROW_BLOCK)
         .into_par_iter()
         .enumerate()
         .for_each(|(b, block)| {
             let start = b * ROW_BLOCK;
-            let rows = data.slice(ndarray::s![start..start + block.nrows(), ..]);
-            sq_distances_into(rows, &norms[start..], points, p_norms, block);
+            let rows = data.slice(ndarray::s![start..start + block.ncols(), ..]);
+            sq_distances_into(points, p_norms, rows, &norms[start..], block);
         });
     out
 }
