@@ -17,15 +17,22 @@ def main():
     p.add_argument("--k", type=int, required=True)
     p.add_argument("--n-init", type=int, default=10)
     p.add_argument("--labels-out", required=True)
+    p.add_argument("--seeds", type=int, default=1, help="K-means runs (random_state 0..seeds-1)")
     a = p.parse_args()
     x = np.fromfile(a.data, dtype="<f8").reshape(a.rows, a.cols)
     if a.algo == "kmeans":
         import sklearn
         from sklearn.cluster import KMeans
-        t = time.perf_counter()
-        km = KMeans(a.k, n_init=a.n_init, random_state=0).fit(x)
-        seconds = time.perf_counter() - t
-        labels, out = km.labels_, {"inertia": float(km.inertia_), "n_iter": int(km.n_iter_), "version": sklearn.__version__}
+        times, inertias, iters = [], [], []
+        for seed in range(a.seeds):
+            t = time.perf_counter()
+            km = KMeans(a.k, n_init=a.n_init, random_state=seed).fit(x)
+            times.append(time.perf_counter() - t)
+            inertias.append(float(km.inertia_))
+            iters.append(int(km.n_iter_))
+        seconds = float(np.mean(times))
+        labels = km.labels_
+        out = {"inertia": float(np.mean(inertias)), "n_iter": int(np.median(iters)), "version": sklearn.__version__}
     else:
         import scipy
         from scipy.cluster.hierarchy import fcluster, ward

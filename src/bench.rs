@@ -27,6 +27,10 @@ pub struct ClusteringBench {
     /// K-means restarts on both sides.
     #[arg(long, default_value_t = 10)]
     pub n_init: usize,
+    /// K-means runs per side with different seeds; times and inertias are their means, so
+    /// that the quality comparison is not one lucky or unlucky seeding.
+    #[arg(long, default_value_t = 3)]
+    pub seeds: u64,
     /// Also cluster a real feature matrix: a raw little-endian f64 file of `rows x cols`,
     /// given as `PATH:ROWS:COLS:K`.
     #[arg(long)]
@@ -155,14 +159,22 @@ pub fn run_clustering(b: &ClusteringBench) -> anyhow::Result<()> {
         write_matrix(&case.data, &data_path)?;
 
         let reference = run_reference(b, "kmeans", &data_path, &case.data, case.k, &labels_path)?;
+        let seeds = b.seeds.max(1);
         let t = Instant::now();
-        let ours = KMeansParams {
-            n_init: b.n_init,
-            seed: 0,
-            ..KMeansParams::new(case.k)
-        }
-        .fit(case.data.view())?;
-        let ours_s = t.elapsed().as_secs_f64();
+        let runs = (0..seeds)
+            .map(|seed| {
+                KMeansParams {
+                    n_init: b.n_init,
+                    seed,
+                    ..KMeansParams::new(case.k)
+                }
+                .fit(case.data.view())
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let ours_s = t.elapsed().as_secs_f64() / seeds as f64;
+        let ours_inertia = runs.iter().map(|r| r.inertia).sum::<f64>() / seeds as f64;
+        let mut iters: Vec<usize> = runs.iter().map(|r| r.n_iter).collect();
+        iters.sort_unstable();
         let ref_inertia = reference.inertia.unwrap_or(f64::NAN);
         table.add_row(vec![
             case.name.clone(),
@@ -171,13 +183,13 @@ pub fn run_clustering(b: &ClusteringBench) -> anyhow::Result<()> {
             format!("{:.2}", reference.seconds),
             format!("{:.1}x", reference.seconds / ours_s),
             format!(
-                "inertia {:+.3}% vs sklearn {}",
-                100.0 * (ours.inertia - ref_inertia) / ref_inertia,
+                "mean inertia {:+.3}% vs sklearn {}",
+                100.0 * (ours_inertia - ref_inertia) / ref_inertia,
                 reference.version
             ),
             format!(
                 "{} / {}",
-                ours.n_iter,
+                iters[iters.len() / 2],
                 reference.n_iter.map_or("-".into(), |n| n.to_string())
             ),
         ]);
@@ -201,7 +213,10 @@ pub fn run_clustering(b: &ClusteringBench) -> anyhow::Result<()> {
             "-".into(),
         ]);
     }
-    println!("ursa vs reference on the same data, {threads} threads, same machine");
+    println!(
+        "ursa vs reference on the same data, {threads} threads, same machine; K-means: mean over {} seeds per side, median iterations",
+        b.seeds.max(1)
+    );
     println!("{table}");
     Ok(())
 }

@@ -317,6 +317,12 @@ async fn bad_input_is_rejected_and_nothing_is_stored() {
     )
     .await;
     assert_eq!(s, StatusCode::NOT_FOUND);
+    let (s, e) = get(&app, "/v1/clusterings?limit=many").await;
+    assert_eq!(
+        (s, e["error"]["field"].as_str()),
+        (StatusCode::BAD_REQUEST, Some("query")),
+        "{e}"
+    );
     let (s, e) = get(&app, "/v1/clusterings?page_token=zz").await;
     assert_eq!(
         (s, e["error"]["field"].as_str()),

@@ -5,7 +5,7 @@
 use std::sync::Arc;
 
 use axum::body::Bytes;
-use axum::extract::rejection::BytesRejection;
+use axum::extract::rejection::{BytesRejection, QueryRejection};
 use axum::extract::{DefaultBodyLimit, Path, Query, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -130,6 +130,12 @@ fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
     })
 }
 
+/// Query-string errors as JSON 400s like every other rule (axum's own answer is plain text).
+fn query<T>(q: Result<Query<T>, QueryRejection>) -> ApiResult<T> {
+    q.map(|Query(v)| v)
+        .map_err(|e| ApiError(UrsaError::invalid("query", e.body_text())))
+}
+
 fn content_type(headers: &HeaderMap) -> &str {
     headers
         .get(header::CONTENT_TYPE)
@@ -153,10 +159,11 @@ struct UploadQuery {
 
 async fn create_dataset(
     State(s): State<Arc<HttpState>>,
-    Query(q): Query<UploadQuery>,
+    q: Result<Query<UploadQuery>, QueryRejection>,
     headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
 ) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
+    let q = query(q)?;
     let bytes = body_bytes(&s, body)?;
     let ctype = content_type(&headers);
     let upload: NewDataset = if ctype.starts_with("text/csv") {
@@ -188,8 +195,9 @@ struct ListQuery {
 
 async fn list_datasets(
     State(s): State<Arc<HttpState>>,
-    Query(q): Query<ListQuery>,
+    q: Result<Query<ListQuery>, QueryRejection>,
 ) -> ApiResult<Json<serde_json::Value>> {
+    let q = query(q)?;
     let page = s
         .ursa
         .list_datasets(page_request(q.limit, q.page_token.as_deref())?)
@@ -208,8 +216,9 @@ struct GetDatasetQuery {
 async fn get_dataset(
     State(s): State<Arc<HttpState>>,
     Path(id): Path<String>,
-    Query(q): Query<GetDatasetQuery>,
+    q: Result<Query<GetDatasetQuery>, QueryRejection>,
 ) -> ApiResult<Json<serde_json::Value>> {
+    let q = query(q)?;
     if !q.include_data {
         return Ok(Json(
             serde_json::to_value(s.ursa.get_dataset_meta(&id).await?).expect("meta serialises"),
@@ -255,8 +264,9 @@ async fn get_clustering(
 
 async fn list_clusterings(
     State(s): State<Arc<HttpState>>,
-    Query(q): Query<ListQuery>,
+    q: Result<Query<ListQuery>, QueryRejection>,
 ) -> ApiResult<Json<serde_json::Value>> {
+    let q = query(q)?;
     let page = page_request(q.limit, q.page_token.as_deref())?;
     let page = s
         .ursa
