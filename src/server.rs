@@ -38,6 +38,9 @@ pub struct ServeConfig {
     /// Largest number of feature values (rows x columns) in one dataset.
     #[arg(long, env = "URSA_MAX_DATASET_VALUES", default_value_t = 20_000_000)]
     pub max_dataset_values: usize,
+    /// Clusterings computed at the same time (each uses all cores); more requests queue.
+    #[arg(long, env = "URSA_MAX_CONCURRENT_JOBS", default_value_t = 2)]
+    pub max_concurrent_jobs: usize,
 }
 
 /// Bound listeners and the opened core, ready to serve.
@@ -65,6 +68,7 @@ impl Server {
             DatasetLimits {
                 max_values: config.max_dataset_values,
             },
+            config.max_concurrent_jobs,
         );
         let http = TcpListener::bind(config.http_addr)
             .await

@@ -23,6 +23,7 @@ async fn start() -> (
         data_dir: dir.path().join("data"),
         max_body_bytes: 1 << 20,
         max_dataset_values: 1_000_000,
+        max_concurrent_jobs: 2,
     };
     let server = Server::bind(&config).await.unwrap();
     let grpc = format!("http://{}", server.grpc.local_addr().unwrap());

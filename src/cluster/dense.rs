@@ -119,6 +119,9 @@ pub fn pairwise_sq_distances(x: ArrayView2<f64>) -> Array2<f64> {
         .for_each(|(b, mut block)| {
             let start = b * ROW_BLOCK;
             let rows = x.slice(s![start..start + block.nrows(), ..]);
+            // Touch the lower part of these rows now, so that its first-touch page faults
+            // happen here in parallel rather than in the serial mirror pass below.
+            block.slice_mut(s![.., ..start]).fill(0.0);
             let upper = block.slice_mut(s![.., start..]);
             sq_distances_into(
                 rows,

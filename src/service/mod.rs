@@ -35,6 +35,9 @@ pub const MAX_PAGE_SIZE: usize = 500;
 pub struct Ursa {
     store: Arc<dyn Store>,
     limits: DatasetLimits,
+    /// Clusterings running at once. Each one already uses every core (rayon), so more would
+    /// only add memory (a copy of the data and a distance matrix each), not throughput.
+    compute: Arc<tokio::sync::Semaphore>,
 }
 
 /// Builds a [`PageRequest`] from the optional size and token of a listing request.
@@ -63,8 +66,14 @@ fn elapsed_ms(since: Instant) -> f64 {
 }
 
 impl Ursa {
-    pub fn new(store: Arc<dyn Store>, limits: DatasetLimits) -> Ursa {
-        Ursa { store, limits }
+    /// A core over `store`; at most `max_concurrent_jobs` clusterings compute at once.
+    pub fn new(store: Arc<dyn Store>, limits: DatasetLimits, max_concurrent_jobs: usize) -> Ursa {
+        let compute = Arc::new(tokio::sync::Semaphore::new(max_concurrent_jobs.max(1)));
+        Ursa {
+            store,
+            limits,
+            compute,
+        }
     }
 
     pub async fn ready(&self) -> Result<(), UrsaError> {
@@ -117,6 +126,11 @@ impl Ursa {
         let dataset = self.get_dataset(&request.dataset_id).await?;
         let (algorithm, params) = request.resolve(dataset.meta.n_items)?;
         let load_ms = elapsed_ms(started);
+        let _permit = self
+            .compute
+            .acquire()
+            .await
+            .map_err(|_| UrsaError::Unavailable("shutting down".into()))?;
 
         let (outcome, cluster_ms, scores, metrics_ms) = tokio::task::spawn_blocking(move || {
             let t = Instant::now();

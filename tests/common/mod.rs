@@ -25,6 +25,7 @@ pub async fn core() -> TestCore {
         DatasetLimits {
             max_values: 1_000_000,
         },
+        2,
     );
     TestCore {
         ursa,
