@@ -120,3 +120,61 @@ pub fn now_rfc3339() -> String {
 pub fn new_id() -> String {
     uuid::Uuid::new_v4().simple().to_string()
 }
+
+/// Summary of an image set.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ImageSetMeta {
+    pub id: String,
+    pub name: String,
+    pub n_images: usize,
+    pub created_at: String,
+}
+
+/// The camera view of a picture: an index into a set of views, or angles on the half-sphere.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum View {
+    Index(u32),
+    Angles { theta_deg: f64, phi_deg: f64 },
+}
+
+/// What is known about one picture besides its pixels (all optional).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImageMetadata {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub object_id: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub view: Option<View>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scene: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub condition: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub label: Option<String>,
+}
+
+/// One stored picture: where its bytes are (`sha256` in the blob store) and what it shows.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ImageRecord {
+    pub id: String,
+    pub image_set_id: String,
+    /// Order in the set, from 0.
+    pub position: usize,
+    pub file_name: String,
+    pub sha256: String,
+    pub format: String,
+    pub width: u32,
+    pub height: u32,
+    pub bytes: usize,
+    #[serde(flatten)]
+    pub metadata: ImageMetadata,
+}
+
+/// An image set with its pictures, in order.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ImageSet {
+    #[serde(flatten)]
+    pub meta: ImageSetMeta,
+    pub images: Vec<ImageRecord>,
+}

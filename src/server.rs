@@ -17,7 +17,8 @@ use tokio_stream::wrappers::TcpListenerStream;
 use crate::grpc::pb::clustering_service_server::ClusteringServiceServer;
 use crate::grpc::pb::dataset_service_server::DatasetServiceServer;
 use crate::grpc::{self, GrpcApi};
-use crate::service::{DatasetLimits, Ursa};
+use crate::service::{DatasetLimits, ImageLimits, Limits, Ursa};
+use crate::store::blobs::DiskBlobStore;
 use crate::store::sqlite::SqliteStore;
 
 /// Settings of `ursa serve`; each flag also reads an environment variable.
@@ -41,6 +42,12 @@ pub struct ServeConfig {
     /// Clusterings computed at the same time (each uses all cores); more requests queue.
     #[arg(long, env = "URSA_MAX_CONCURRENT_JOBS", default_value_t = 2)]
     pub max_concurrent_jobs: usize,
+    /// Largest accepted image file, in bytes.
+    #[arg(long, env = "URSA_MAX_IMAGE_BYTES", default_value_t = 32 * 1024 * 1024)]
+    pub max_image_bytes: usize,
+    /// Largest accepted image, in pixels (width x height, read from the header).
+    #[arg(long, env = "URSA_MAX_IMAGE_PIXELS", default_value_t = 40_000_000)]
+    pub max_image_pixels: u64,
 }
 
 /// Bound listeners and the opened core, ready to serve.
@@ -63,13 +70,13 @@ impl Server {
                 .await
                 .with_context(|| format!("cannot open {}", db.display()))?,
         );
-        let ursa = Ursa::new(
-            store.clone(),
-            DatasetLimits {
-                max_values: config.max_dataset_values,
-            },
-            config.max_concurrent_jobs,
-        );
+        let blobs = Arc::new(DiskBlobStore::new(config.data_dir.join("blobs")));
+        let limits = Limits {
+            dataset: DatasetLimits { max_values: config.max_dataset_values },
+            image: ImageLimits { max_bytes: config.max_image_bytes, max_pixels: config.max_image_pixels },
+            max_concurrent_jobs: config.max_concurrent_jobs,
+        };
+        let ursa = Ursa::new(store.clone(), blobs, limits);
         let http = TcpListener::bind(config.http_addr)
             .await
             .with_context(|| format!("cannot bind HTTP {}", config.http_addr))?;

@@ -24,6 +24,8 @@ async fn start() -> (
         max_body_bytes: 1 << 20,
         max_dataset_values: 1_000_000,
         max_concurrent_jobs: 2,
+        max_image_bytes: 1 << 20,
+        max_image_pixels: 1 << 22,
     };
     let server = Server::bind(&config).await.unwrap();
     let grpc = format!("http://{}", server.grpc.local_addr().unwrap());

@@ -8,6 +8,7 @@
 pub mod clusterings;
 pub mod datasets;
 pub mod error;
+pub mod images;
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -18,13 +19,16 @@ use ndarray::ArrayView2;
 pub use clusterings::{ClusterParams, ClusterRequest};
 pub use datasets::{DatasetLimits, NewDataset, parse_csv};
 pub use error::UrsaError;
+pub use images::{ImageLimits, UploadedImage, parse_metadata};
 
 use crate::cluster::spec::cluster;
 use crate::metrics::{self, Scores};
 use crate::model::{
-    ClusteringRun, Dataset, DatasetMeta, Page, PageRequest, RunStatus, new_id, now_rfc3339,
+    ClusteringRun, Dataset, DatasetMeta, ImageMetadata, ImageRecord, ImageSet, ImageSetMeta, Page, PageRequest, RunStatus,
+    new_id, now_rfc3339,
 };
 use crate::store::Store;
+use crate::store::blobs::BlobStore;
 
 /// Default and largest page sizes of listings.
 pub const DEFAULT_PAGE_SIZE: usize = 50;
@@ -34,10 +38,26 @@ pub const MAX_PAGE_SIZE: usize = 500;
 #[derive(Clone)]
 pub struct Ursa {
     store: Arc<dyn Store>,
-    limits: DatasetLimits,
+    blobs: Arc<dyn BlobStore>,
+    limits: Limits,
     /// Clusterings running at once. Each one already uses every core (rayon), so more would
     /// only add memory (a copy of the data and a distance matrix each), not throughput.
     compute: Arc<tokio::sync::Semaphore>,
+}
+
+/// The core's limits.
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    pub dataset: DatasetLimits,
+    pub image: ImageLimits,
+    /// Clusterings computed at the same time; later requests wait their turn.
+    pub max_concurrent_jobs: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits { dataset: DatasetLimits { max_values: 20_000_000 }, image: ImageLimits::default(), max_concurrent_jobs: 2 }
+    }
 }
 
 /// Builds a [`PageRequest`] from the optional size and token of a listing request.
@@ -66,14 +86,10 @@ fn elapsed_ms(since: Instant) -> f64 {
 }
 
 impl Ursa {
-    /// A core over `store`; at most `max_concurrent_jobs` clusterings compute at once.
-    pub fn new(store: Arc<dyn Store>, limits: DatasetLimits, max_concurrent_jobs: usize) -> Ursa {
-        let compute = Arc::new(tokio::sync::Semaphore::new(max_concurrent_jobs.max(1)));
-        Ursa {
-            store,
-            limits,
-            compute,
-        }
+    /// A core over `store` (records) and `blobs` (image bytes).
+    pub fn new(store: Arc<dyn Store>, blobs: Arc<dyn BlobStore>, limits: Limits) -> Ursa {
+        let compute = Arc::new(tokio::sync::Semaphore::new(limits.max_concurrent_jobs.max(1)));
+        Ursa { store, blobs, limits, compute }
     }
 
     pub async fn ready(&self) -> Result<(), UrsaError> {
@@ -84,7 +100,7 @@ impl Ursa {
     }
 
     pub async fn create_dataset(&self, upload: NewDataset) -> Result<DatasetMeta, UrsaError> {
-        let dataset = upload.validate(self.limits)?;
+        let dataset = upload.validate(self.limits.dataset)?;
         self.store.insert_dataset(&dataset).await?;
         tracing::info!(id = %dataset.meta.id, n_items = dataset.meta.n_items, n_features = dataset.meta.n_features, "dataset created");
         Ok(dataset.meta)
@@ -176,6 +192,93 @@ impl Ursa {
         self.store.insert_run(&run).await?;
         tracing::info!(id = %run.id, algorithm = %run.algorithm, k = run.k, ms = run.timings_ms["total"], "clustering finished");
         Ok(run)
+    }
+
+    /// Checks every picture, stores the bytes (content-addressed, so a retry after a failure
+    /// stores nothing twice), then the records in one transaction.
+    async fn checked_images(
+        &self,
+        set_id: &str,
+        files: Vec<UploadedImage>,
+        metadata: Option<Vec<ImageMetadata>>,
+    ) -> Result<Vec<ImageRecord>, UrsaError> {
+        let (id, limits) = (set_id.to_string(), self.limits.image);
+        let checked = tokio::task::spawn_blocking(move || images::check_images(&id, files, metadata, limits))
+            .await
+            .map_err(|e| UrsaError::Internal(format!("image check failed: {e}")))??;
+        for im in &checked {
+            self.blobs
+                .put(&im.record.sha256, &im.bytes)
+                .await
+                .map_err(|e| UrsaError::Internal(format!("blob store: {e}")))?;
+        }
+        Ok(checked.into_iter().map(|c| c.record).collect())
+    }
+
+    pub async fn create_image_set(
+        &self,
+        name: Option<String>,
+        files: Vec<UploadedImage>,
+        metadata: Option<Vec<ImageMetadata>>,
+    ) -> Result<ImageSetMeta, UrsaError> {
+        let name = name.unwrap_or_else(|| "images".to_string());
+        if name.trim().is_empty() || name.chars().count() > 200 {
+            return Err(UrsaError::invalid("name", "must be 1 to 200 characters"));
+        }
+        let id = new_id();
+        let records = self.checked_images(&id, files, metadata).await?;
+        let meta = ImageSetMeta { id, name, n_images: records.len(), created_at: now_rfc3339() };
+        self.store.insert_image_set(&meta, &records).await?;
+        tracing::info!(id = %meta.id, n_images = meta.n_images, "image set created");
+        Ok(meta)
+    }
+
+    pub async fn add_images(
+        &self,
+        set_id: &str,
+        files: Vec<UploadedImage>,
+        metadata: Option<Vec<ImageMetadata>>,
+    ) -> Result<ImageSetMeta, UrsaError> {
+        self.get_image_set_meta(set_id).await?;
+        let records = self.checked_images(set_id, files, metadata).await?;
+        self.store.append_images(set_id, &records).await?.ok_or_else(|| UrsaError::not_found("image set", set_id))?;
+        self.get_image_set_meta(set_id).await
+    }
+
+    pub async fn get_image_set_meta(&self, id: &str) -> Result<ImageSetMeta, UrsaError> {
+        self.store.get_image_set(id).await?.ok_or_else(|| UrsaError::not_found("image set", id))
+    }
+
+    pub async fn get_image_set(&self, id: &str) -> Result<ImageSet, UrsaError> {
+        let meta = self.get_image_set_meta(id).await?;
+        let images = self.store.list_images(id).await?;
+        Ok(ImageSet { meta, images })
+    }
+
+    pub async fn list_image_sets(&self, page: PageRequest) -> Result<Page<ImageSetMeta>, UrsaError> {
+        Ok(self.store.list_image_sets(&page).await?)
+    }
+
+    pub async fn delete_image_set(&self, id: &str) -> Result<(), UrsaError> {
+        if self.store.delete_image_set(id).await? { Ok(()) } else { Err(UrsaError::not_found("image set", id)) }
+    }
+
+    /// The stored bytes of an image of a set.
+    pub async fn image_bytes(&self, set_id: &str, image_id: &str) -> Result<(ImageRecord, Vec<u8>), UrsaError> {
+        let record = self
+            .store
+            .list_images(set_id)
+            .await?
+            .into_iter()
+            .find(|im| im.id == image_id)
+            .ok_or_else(|| UrsaError::not_found("image", image_id))?;
+        let bytes = self
+            .blobs
+            .get(&record.sha256)
+            .await
+            .map_err(|e| UrsaError::Internal(format!("blob store: {e}")))?
+            .ok_or_else(|| UrsaError::Internal(format!("blob {} is missing", record.sha256)))?;
+        Ok((record, bytes))
     }
 
     pub async fn get_clustering(&self, id: &str) -> Result<ClusteringRun, UrsaError> {

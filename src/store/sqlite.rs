@@ -16,7 +16,7 @@ use sqlx::sqlite::{
 };
 
 use super::{Store, StoreError};
-use crate::model::{ClusteringRun, Dataset, DatasetMeta, Page, PageRequest};
+use crate::model::{ClusteringRun, Dataset, DatasetMeta, ImageMetadata, ImageRecord, ImageSetMeta, Page, PageRequest};
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 
@@ -108,6 +108,65 @@ fn into_page<T>(mut rows: Vec<(i64, T)>, limit: usize) -> Page<T> {
         items: rows.into_iter().map(|(_, t)| t).collect(),
         next_page_token,
     }
+}
+
+fn image_set_from_row(row: &SqliteRow) -> Result<ImageSetMeta, StoreError> {
+    Ok(ImageSetMeta {
+        id: row.try_get("id")?,
+        name: row.try_get("name")?,
+        n_images: row.try_get::<i64, _>("n_images")? as usize,
+        created_at: row.try_get("created_at")?,
+    })
+}
+
+fn image_from_row(row: &SqliteRow) -> Result<ImageRecord, StoreError> {
+    Ok(ImageRecord {
+        id: row.try_get("id")?,
+        image_set_id: row.try_get("image_set_id")?,
+        position: row.try_get::<i64, _>("position")? as usize,
+        file_name: row.try_get("file_name")?,
+        sha256: row.try_get("sha256")?,
+        format: row.try_get("format")?,
+        width: row.try_get::<i64, _>("width")? as u32,
+        height: row.try_get::<i64, _>("height")? as u32,
+        bytes: row.try_get::<i64, _>("bytes")? as usize,
+        metadata: ImageMetadata {
+            object_id: row.try_get("object_id")?,
+            view: optional_json(row.try_get("view")?, "view")?,
+            scene: row.try_get("scene")?,
+            condition: row.try_get("condition")?,
+            label: row.try_get("label")?,
+        },
+    })
+}
+
+/// Inserts image records inside an open transaction.
+async fn insert_images(tx: &mut sqlx::SqliteConnection, images: &[ImageRecord]) -> Result<(), StoreError> {
+    for im in images {
+        let view = im.metadata.view.as_ref().map(|v| serde_json::to_string(v).expect("view serialises"));
+        sqlx::query(
+            "INSERT INTO images (id, image_set_id, position, file_name, sha256, format, width, height, bytes,
+                                 object_id, view, scene, condition, label)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+        )
+        .bind(&im.id)
+        .bind(&im.image_set_id)
+        .bind(im.position as i64)
+        .bind(&im.file_name)
+        .bind(&im.sha256)
+        .bind(&im.format)
+        .bind(im.width as i64)
+        .bind(im.height as i64)
+        .bind(im.bytes as i64)
+        .bind(&im.metadata.object_id)
+        .bind(view)
+        .bind(&im.metadata.scene)
+        .bind(&im.metadata.condition)
+        .bind(&im.metadata.label)
+        .execute(&mut *tx)
+        .await?;
+    }
+    Ok(())
 }
 
 const META_COLUMNS: &str = "seq, id, name, n_items, n_features, feature_names, labels, created_at";
@@ -232,6 +291,75 @@ impl Store for SqliteStore {
             .fetch_optional(&self.reader)
             .await?;
         text.map(|t| json(&t, "run")).transpose()
+    }
+
+    async fn insert_image_set(&self, set: &ImageSetMeta, images: &[ImageRecord]) -> Result<(), StoreError> {
+        let mut tx = self.writer.begin().await?;
+        sqlx::query("INSERT INTO image_sets (id, name, n_images, created_at) VALUES (?, ?, ?, ?)")
+            .bind(&set.id)
+            .bind(&set.name)
+            .bind(set.n_images as i64)
+            .bind(&set.created_at)
+            .execute(&mut *tx)
+            .await?;
+        insert_images(&mut tx, images).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    async fn append_images(&self, set_id: &str, images: &[ImageRecord]) -> Result<Option<usize>, StoreError> {
+        let mut tx = self.writer.begin().await?;
+        let updated: Option<i64> = sqlx::query_scalar("UPDATE image_sets SET n_images = n_images + ? WHERE id = ? RETURNING n_images")
+            .bind(images.len() as i64)
+            .bind(set_id)
+            .fetch_optional(&mut *tx)
+            .await?;
+        let Some(count) = updated else { return Ok(None) };
+        // Positions continue the set's, read inside the transaction (one writer connection,
+        // so concurrent appends cannot interleave).
+        let base = count as usize - images.len();
+        let placed: Vec<ImageRecord> = images
+            .iter()
+            .enumerate()
+            .map(|(i, im)| ImageRecord { position: base + i, ..im.clone() })
+            .collect();
+        insert_images(&mut tx, &placed).await?;
+        tx.commit().await?;
+        Ok(Some(count as usize))
+    }
+
+    async fn get_image_set(&self, id: &str) -> Result<Option<ImageSetMeta>, StoreError> {
+        let row = sqlx::query("SELECT id, name, n_images, created_at FROM image_sets WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.reader)
+            .await?;
+        row.as_ref().map(image_set_from_row).transpose()
+    }
+
+    async fn list_image_sets(&self, page: &PageRequest) -> Result<Page<ImageSetMeta>, StoreError> {
+        let rows = sqlx::query("SELECT seq, id, name, n_images, created_at FROM image_sets WHERE seq < ? ORDER BY seq DESC LIMIT ?")
+            .bind(page.after.unwrap_or(i64::MAX))
+            .bind(page.limit as i64 + 1)
+            .fetch_all(&self.reader)
+            .await?;
+        let rows = rows
+            .iter()
+            .map(|r| Ok((r.try_get::<i64, _>("seq")?, image_set_from_row(r)?)))
+            .collect::<Result<Vec<_>, StoreError>>()?;
+        Ok(into_page(rows, page.limit))
+    }
+
+    async fn list_images(&self, set_id: &str) -> Result<Vec<ImageRecord>, StoreError> {
+        let rows = sqlx::query("SELECT * FROM images WHERE image_set_id = ? ORDER BY position")
+            .bind(set_id)
+            .fetch_all(&self.reader)
+            .await?;
+        rows.iter().map(image_from_row).collect()
+    }
+
+    async fn delete_image_set(&self, id: &str) -> Result<bool, StoreError> {
+        let done = sqlx::query("DELETE FROM image_sets WHERE id = ?").bind(id).execute(&self.writer).await?;
+        Ok(done.rows_affected() > 0)
     }
 
     async fn list_runs(

@@ -4,13 +4,16 @@
 
 use std::sync::Arc;
 
-use ursa::service::{DatasetLimits, Ursa};
+use ursa::service::{DatasetLimits, ImageLimits, Limits, Ursa};
+use ursa::store::blobs::DiskBlobStore;
 use ursa::store::sqlite::SqliteStore;
 
 pub struct TestCore {
     pub ursa: Ursa,
     pub store: Arc<SqliteStore>,
     pub _dir: tempfile::TempDir,
+    /// Where the blob store keeps image bytes.
+    pub blob_dir: std::path::PathBuf,
 }
 
 pub async fn core() -> TestCore {
@@ -20,14 +23,15 @@ pub async fn core() -> TestCore {
             .await
             .unwrap(),
     );
-    let ursa = Ursa::new(
-        store.clone(),
-        DatasetLimits {
-            max_values: 1_000_000,
-        },
-        2,
-    );
+    let blobs = Arc::new(DiskBlobStore::new(dir.path().join("blobs")));
+    let limits = Limits {
+        dataset: DatasetLimits { max_values: 1_000_000 },
+        image: ImageLimits { max_bytes: 1 << 20, max_pixels: 4_000_000 },
+        max_concurrent_jobs: 2,
+    };
+    let ursa = Ursa::new(store.clone(), blobs, limits);
     TestCore {
+        blob_dir: dir.path().join("blobs"),
         ursa,
         store,
         _dir: dir,
