@@ -7,6 +7,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let protos = [
         "proto/ursa/v1/datasets.proto",
         "proto/ursa/v1/clustering.proto",
+        "proto/ursa/v1/images.proto",
     ];
     println!("cargo:rerun-if-changed=proto");
     let fds = protox::compile(protos, ["proto"])?;

@@ -16,6 +16,7 @@ use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::grpc::pb::clustering_service_server::ClusteringServiceServer;
 use crate::grpc::pb::dataset_service_server::DatasetServiceServer;
+use crate::grpc::pb::image_set_service_server::ImageSetServiceServer;
 use crate::grpc::{self, GrpcApi};
 use crate::service::{DatasetLimits, ImageLimits, Limits, Ursa};
 use crate::store::blobs::DiskBlobStore;
@@ -72,8 +73,13 @@ impl Server {
         );
         let blobs = Arc::new(DiskBlobStore::new(config.data_dir.join("blobs")));
         let limits = Limits {
-            dataset: DatasetLimits { max_values: config.max_dataset_values },
-            image: ImageLimits { max_bytes: config.max_image_bytes, max_pixels: config.max_image_pixels },
+            dataset: DatasetLimits {
+                max_values: config.max_dataset_values,
+            },
+            image: ImageLimits {
+                max_bytes: config.max_image_bytes,
+                max_pixels: config.max_image_pixels,
+            },
             max_concurrent_jobs: config.max_concurrent_jobs,
         };
         let ursa = Ursa::new(store.clone(), blobs, limits);
@@ -114,16 +120,24 @@ impl Server {
         health_reporter
             .set_serving::<ClusteringServiceServer<GrpcApi>>()
             .await;
+        health_reporter
+            .set_serving::<ImageSetServiceServer<GrpcApi>>()
+            .await;
         let reflection = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(grpc::pb::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
             .build_v1()?;
-        let (datasets, clusterings) = grpc::services(self.ursa.clone(), self.max_body_bytes);
+        let grpc::Services {
+            datasets,
+            clusterings,
+            image_sets,
+        } = grpc::services(self.ursa.clone(), self.max_body_bytes);
         let grpc = tonic::transport::Server::builder()
             .add_service(health)
             .add_service(reflection)
             .add_service(datasets)
             .add_service(clusterings)
+            .add_service(image_sets)
             .serve_with_incoming_shutdown(TcpListenerStream::new(self.grpc), stopped(stop_rx));
 
         tokio::spawn(async move {

@@ -178,3 +178,100 @@ async fn grpc_round_trip_health_and_errors() {
     stop.send(()).unwrap();
     handle.await.unwrap().unwrap();
 }
+
+fn tiny_png(shade: u8) -> Vec<u8> {
+    let img = image::RgbImage::from_fn(8, 8, |x, y| image::Rgb([x as u8 * shade, y as u8, shade]));
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+    out.into_inner()
+}
+
+#[tokio::test]
+async fn grpc_streaming_image_upload() {
+    use ursa::grpc::pb::image_set_service_client::ImageSetServiceClient;
+    use ursa::grpc::pb::upload_images_request::Part;
+    use ursa::grpc::pb::{
+        Angles, GetImageSetRequest, ImageMetadata, ImageUpload, UploadHeader, UploadImagesRequest,
+        View, view,
+    };
+
+    let (grpc, _http, stop, handle, _dir) = start().await;
+    let mut client = ImageSetServiceClient::connect(grpc).await.unwrap();
+    let header = |image_set_id: &str| UploadImagesRequest {
+        part: Some(Part::Header(UploadHeader {
+            image_set_id: image_set_id.into(),
+            name: String::new(),
+        })),
+    };
+    let image = |name: &str, data: Vec<u8>, object: &str| UploadImagesRequest {
+        part: Some(Part::Image(ImageUpload {
+            file_name: name.into(),
+            data,
+            metadata: Some(ImageMetadata {
+                object_id: Some(object.into()),
+                view: Some(View {
+                    view: Some(view::View::Angles(Angles {
+                        theta_deg: 15.0,
+                        phi_deg: 30.0,
+                    })),
+                }),
+                ..Default::default()
+            }),
+        })),
+    };
+    let set = client
+        .upload_images(tokio_stream::iter(vec![
+            header(""),
+            image("a.png", tiny_png(1), "o1"),
+            image("b.png", tiny_png(2), "o2"),
+        ]))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(set.n_images, 2);
+    let more = client
+        .upload_images(tokio_stream::iter(vec![
+            header(&set.id),
+            image("c.png", tiny_png(3), "o1"),
+        ]))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(more.n_images, 3);
+    let full = client
+        .get_image_set(GetImageSetRequest { id: set.id.clone() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(full.images.len(), 3);
+    assert_eq!(
+        full.images[2]
+            .metadata
+            .as_ref()
+            .unwrap()
+            .object_id
+            .as_deref(),
+        Some("o1")
+    );
+    assert_eq!(full.images[2].position, 2);
+
+    let bad = client
+        .upload_images(tokio_stream::iter(vec![
+            header(&set.id),
+            image("d.png", tiny_png(4), "o3"),
+            image("e.png", b"junk".to_vec(), "o3"),
+        ]))
+        .await
+        .unwrap_err();
+    assert_eq!(bad.code(), Code::InvalidArgument);
+    assert!(bad.message().contains("e.png"), "{}", bad.message());
+    let full = client
+        .get_image_set(GetImageSetRequest { id: set.id })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(full.images.len(), 3, "the failed upload stored nothing");
+
+    stop.send(()).unwrap();
+    handle.await.unwrap().unwrap();
+}

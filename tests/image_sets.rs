@@ -25,7 +25,10 @@ fn multipart(parts: Vec<Part>) -> Vec<u8> {
                 body.extend(bytes);
             }
             Part::Text(name, text) => {
-                body.extend(format!("Content-Disposition: form-data; name=\"{name}\"\r\n\r\n{text}").as_bytes());
+                body.extend(
+                    format!("Content-Disposition: form-data; name=\"{name}\"\r\n\r\n{text}")
+                        .as_bytes(),
+                );
             }
         }
         body.extend(b"\r\n");
@@ -41,24 +44,48 @@ fn encode(img: image::RgbImage, format: image::ImageFormat) -> Vec<u8> {
 }
 
 fn png(seed: u8) -> Vec<u8> {
-    encode(image::RgbImage::from_fn(16, 12, |x, y| image::Rgb([x as u8 * seed, y as u8, seed])), image::ImageFormat::Png)
+    encode(
+        image::RgbImage::from_fn(16, 12, |x, y| image::Rgb([x as u8 * seed, y as u8, seed])),
+        image::ImageFormat::Png,
+    )
 }
 
 fn jpeg() -> Vec<u8> {
-    encode(image::RgbImage::from_fn(20, 10, |x, _| image::Rgb([x as u8 * 10, 100, 50])), image::ImageFormat::Jpeg)
+    encode(
+        image::RgbImage::from_fn(20, 10, |x, _| image::Rgb([x as u8 * 10, 100, 50])),
+        image::ImageFormat::Jpeg,
+    )
 }
 
-async fn send(app: &axum::Router, method: &str, uri: &str, body: Vec<u8>) -> (StatusCode, Value, Vec<u8>) {
+async fn send(
+    app: &axum::Router,
+    method: &str,
+    uri: &str,
+    body: Vec<u8>,
+) -> (StatusCode, Value, Vec<u8>) {
     let req = Request::builder()
         .method(method)
         .uri(uri)
-        .header("content-type", format!("multipart/form-data; boundary={BOUNDARY}"))
+        .header(
+            "content-type",
+            format!("multipart/form-data; boundary={BOUNDARY}"),
+        )
         .body(Body::from(body))
         .unwrap();
     let resp = app.clone().oneshot(req).await.unwrap();
     let status = resp.status();
-    let bytes = resp.into_body().collect().await.unwrap().to_bytes().to_vec();
-    (status, serde_json::from_slice(&bytes).unwrap_or(Value::Null), bytes)
+    let bytes = resp
+        .into_body()
+        .collect()
+        .await
+        .unwrap()
+        .to_bytes()
+        .to_vec();
+    (
+        status,
+        serde_json::from_slice(&bytes).unwrap_or(Value::Null),
+        bytes,
+    )
 }
 
 fn blob_count(dir: &std::path::Path) -> usize {
@@ -66,8 +93,19 @@ fn blob_count(dir: &std::path::Path) -> usize {
 }
 
 fn walk(dir: &std::path::Path) -> usize {
-    let Ok(entries) = std::fs::read_dir(dir) else { return 0 };
-    entries.flatten().map(|e| if e.path().is_dir() { walk(&e.path()) } else { 1 }).sum()
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    entries
+        .flatten()
+        .map(|e| {
+            if e.path().is_dir() {
+                walk(&e.path())
+            } else {
+                1
+            }
+        })
+        .sum()
 }
 
 #[tokio::test]
@@ -88,7 +126,10 @@ async fn upload_list_get_append_and_delete() {
     ]);
     let (s, set, _) = send(&app, "POST", "/v1/image-sets", body).await;
     assert_eq!(s, StatusCode::CREATED, "{set}");
-    assert_eq!((set["name"].as_str(), set["n_images"].as_u64()), (Some("desk"), Some(3)));
+    assert_eq!(
+        (set["name"].as_str(), set["n_images"].as_u64()),
+        (Some("desk"), Some(3))
+    );
     let id = set["id"].as_str().unwrap();
     // Identical bytes are stored once.
     assert_eq!(blob_count(&core.blob_dir), 2);
@@ -98,17 +139,42 @@ async fn upload_list_get_append_and_delete() {
     let images = full["images"].as_array().unwrap();
     assert_eq!(images.len(), 3);
     assert_eq!(images[1]["format"], "jpeg");
-    assert_eq!((images[1]["width"].as_u64(), images[1]["height"].as_u64()), (Some(20), Some(10)));
-    assert_eq!(images[1]["view"], json!({"theta_deg": 30.0, "phi_deg": 10.0}));
+    assert_eq!(
+        (images[1]["width"].as_u64(), images[1]["height"].as_u64()),
+        (Some(20), Some(10))
+    );
+    assert_eq!(
+        images[1]["view"],
+        json!({"theta_deg": 30.0, "phi_deg": 10.0})
+    );
     assert_eq!(images[0]["view"], 0);
     assert_eq!(images[2]["condition"], "dim");
     assert_eq!(images[0]["sha256"], images[2]["sha256"]);
 
-    let (s, _, bytes) = send(&app, "GET", &format!("/v1/image-sets/{id}/images/{}", images[0]["id"].as_str().unwrap()), vec![]).await;
+    let (s, _, bytes) = send(
+        &app,
+        "GET",
+        &format!(
+            "/v1/image-sets/{id}/images/{}",
+            images[0]["id"].as_str().unwrap()
+        ),
+        vec![],
+    )
+    .await;
     assert_eq!((s, bytes), (StatusCode::OK, png(1)));
 
-    let (s, more, _) = send(&app, "POST", &format!("/v1/image-sets/{id}/images"), multipart(vec![Part::File("image", "c.png", png(2))])).await;
-    assert_eq!((s, more["n_images"].as_u64()), (StatusCode::OK, Some(4)), "{more}");
+    let (s, more, _) = send(
+        &app,
+        "POST",
+        &format!("/v1/image-sets/{id}/images"),
+        multipart(vec![Part::File("image", "c.png", png(2))]),
+    )
+    .await;
+    assert_eq!(
+        (s, more["n_images"].as_u64()),
+        (StatusCode::OK, Some(4)),
+        "{more}"
+    );
     let (_, full, _) = send(&app, "GET", &format!("/v1/image-sets/{id}"), vec![]).await;
     assert_eq!(full["images"][3]["position"], 3);
     assert_eq!(full["images"][3]["file_name"], "c.png");
@@ -130,7 +196,11 @@ fn huge_png_header() -> Vec<u8> {
     for &b in &bytes[12..29] {
         crc ^= u32::from(b);
         for _ in 0..8 {
-            crc = if crc & 1 == 1 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+            crc = if crc & 1 == 1 {
+                (crc >> 1) ^ 0xEDB8_8320
+            } else {
+                crc >> 1
+            };
         }
     }
     bytes[29..33].copy_from_slice(&(!crc).to_be_bytes());
@@ -144,28 +214,96 @@ async fn bad_uploads_are_rejected_and_nothing_is_stored() {
     let mut truncated = png(3);
     truncated.truncate(truncated.len() - 20);
     let cases: Vec<(Vec<Part>, &str, &str)> = vec![
-        (vec![Part::File("image", "ok.png", png(1)), Part::File("image", "broken.png", b"\x89PNG\r\n\x1a\nrubbish".to_vec())], "image[1]", "broken.png"),
-        (vec![Part::File("image", "ok.png", png(1)), Part::File("image", "zero.png", vec![])], "image[1]", "zero.png: the file is empty"),
-        (vec![Part::File("image", "huge.png", huge_png_header())], "image[0]", "50000 x 50000 pixels exceed"),
-        (vec![Part::File("image", "cut.png", truncated)], "image[0]", "cut.png: corrupt or truncated"),
-        (vec![Part::File("image", "notes.txt", b"hello".to_vec())], "image[0]", "not a PNG or JPEG"),
-        (vec![Part::File("image", "a.png", png(1)), Part::Text("metadata", "[{}, {}]".into())], "metadata", "has 2 entries for 1 images"),
-        (vec![Part::File("image", "a.png", png(1)), Part::Text("metadata", "[{\"colour\": 1}]".into())], "metadata[0]", "unknown field"),
-        (vec![Part::File("photo", "a.png", png(1))], "multipart", "unknown part 'photo'"),
-        (vec![Part::Text("name", "empty".into())], "image", "no part named 'image'"),
+        (
+            vec![
+                Part::File("image", "ok.png", png(1)),
+                Part::File("image", "broken.png", b"\x89PNG\r\n\x1a\nrubbish".to_vec()),
+            ],
+            "image[1]",
+            "broken.png",
+        ),
+        (
+            vec![
+                Part::File("image", "ok.png", png(1)),
+                Part::File("image", "zero.png", vec![]),
+            ],
+            "image[1]",
+            "zero.png: the file is empty",
+        ),
+        (
+            vec![Part::File("image", "huge.png", huge_png_header())],
+            "image[0]",
+            "50000 x 50000 pixels exceed",
+        ),
+        (
+            vec![Part::File("image", "cut.png", truncated)],
+            "image[0]",
+            "cut.png: corrupt or truncated",
+        ),
+        (
+            vec![Part::File("image", "notes.txt", b"hello".to_vec())],
+            "image[0]",
+            "not a PNG or JPEG",
+        ),
+        (
+            vec![
+                Part::File("image", "a.png", png(1)),
+                Part::Text("metadata", "[{}, {}]".into()),
+            ],
+            "metadata",
+            "has 2 entries for 1 images",
+        ),
+        (
+            vec![
+                Part::File("image", "a.png", png(1)),
+                Part::Text("metadata", "[{\"colour\": 1}]".into()),
+            ],
+            "metadata[0]",
+            "unknown field",
+        ),
+        (
+            vec![Part::File("photo", "a.png", png(1))],
+            "multipart",
+            "unknown part 'photo'",
+        ),
+        (
+            vec![Part::Text("name", "empty".into())],
+            "image",
+            "no part named 'image'",
+        ),
     ];
     for (parts, field, message) in cases {
         let (s, e, _) = send(&app, "POST", "/v1/image-sets", multipart(parts)).await;
         assert_eq!(s, StatusCode::BAD_REQUEST, "{e}");
-        assert!(e["error"]["field"].as_str().unwrap().starts_with(field), "{e}");
-        assert!(e["error"]["message"].as_str().unwrap().contains(message), "{e}");
+        assert!(
+            e["error"]["field"].as_str().unwrap().starts_with(field),
+            "{e}"
+        );
+        assert!(
+            e["error"]["message"].as_str().unwrap().contains(message),
+            "{e}"
+        );
     }
     // Not multipart at all.
-    let req = Request::builder().method("POST").uri("/v1/image-sets").header("content-type", "application/json").body(Body::from("{}")).unwrap();
-    assert_eq!(app.clone().oneshot(req).await.unwrap().status(), StatusCode::BAD_REQUEST);
+    let req = Request::builder()
+        .method("POST")
+        .uri("/v1/image-sets")
+        .header("content-type", "application/json")
+        .body(Body::from("{}"))
+        .unwrap();
+    assert_eq!(
+        app.clone().oneshot(req).await.unwrap().status(),
+        StatusCode::BAD_REQUEST
+    );
     // Over the body limit.
     let small = ursa::http::router(core.ursa.clone(), 1024);
-    let (s, _, _) = send(&small, "POST", "/v1/image-sets", multipart(vec![Part::File("image", "big.png", vec![0u8; 4096])])).await;
+    let (s, _, _) = send(
+        &small,
+        "POST",
+        "/v1/image-sets",
+        multipart(vec![Part::File("image", "big.png", vec![0u8; 4096])]),
+    )
+    .await;
     assert_eq!(s, StatusCode::PAYLOAD_TOO_LARGE);
 
     let (_, list, _) = send(&app, "GET", "/v1/image-sets", vec![]).await;
@@ -173,9 +311,18 @@ async fn bad_uploads_are_rejected_and_nothing_is_stored() {
     assert_eq!(blob_count(&core.blob_dir), 0, "no blob was written");
 
     // A failed append leaves the set as it was.
-    let (_, set, _) = send(&app, "POST", "/v1/image-sets", multipart(vec![Part::File("image", "a.png", png(1))])).await;
+    let (_, set, _) = send(
+        &app,
+        "POST",
+        "/v1/image-sets",
+        multipart(vec![Part::File("image", "a.png", png(1))]),
+    )
+    .await;
     let id = set["id"].as_str().unwrap();
-    let bad = multipart(vec![Part::File("image", "b.png", png(2)), Part::File("image", "zero.png", vec![])]);
+    let bad = multipart(vec![
+        Part::File("image", "b.png", png(2)),
+        Part::File("image", "zero.png", vec![]),
+    ]);
     let (s, _, _) = send(&app, "POST", &format!("/v1/image-sets/{id}/images"), bad).await;
     assert_eq!(s, StatusCode::BAD_REQUEST);
     let (_, full, _) = send(&app, "GET", &format!("/v1/image-sets/{id}"), vec![]).await;
@@ -186,20 +333,43 @@ async fn bad_uploads_are_rejected_and_nothing_is_stored() {
 
 #[tokio::test]
 async fn real_photographs_upload() {
-    let Some(dir) = common::shared_dataset("tools/conditions1") else { return };
+    let Some(dir) = common::shared_dataset("tools/conditions1") else {
+        return;
+    };
     let core = common::core().await;
     let app = ursa::http::router(core.ursa.clone(), 16 << 20);
-    let mut files: Vec<std::path::PathBuf> = walk_files(&dir).into_iter().filter(|p| p.extension().is_some_and(|e| e == "jpg")).collect();
+    let mut files: Vec<std::path::PathBuf> = walk_files(&dir)
+        .into_iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "jpg"))
+        .collect();
     files.sort();
     files.truncate(8);
     let parts = files
         .iter()
-        .map(|p| Part::File("image", p.file_name().unwrap().to_str().unwrap(), std::fs::read(p).unwrap()))
+        .map(|p| {
+            Part::File(
+                "image",
+                p.file_name().unwrap().to_str().unwrap(),
+                std::fs::read(p).unwrap(),
+            )
+        })
         .collect();
     let (s, set, _) = send(&app, "POST", "/v1/image-sets", multipart(parts)).await;
     assert_eq!(s, StatusCode::CREATED, "{set}");
-    let (_, full, _) = send(&app, "GET", &format!("/v1/image-sets/{}", set["id"].as_str().unwrap()), vec![]).await;
-    assert_eq!((full["images"][0]["width"].as_u64(), full["images"][0]["height"].as_u64()), (Some(640), Some(480)));
+    let (_, full, _) = send(
+        &app,
+        "GET",
+        &format!("/v1/image-sets/{}", set["id"].as_str().unwrap()),
+        vec![],
+    )
+    .await;
+    assert_eq!(
+        (
+            full["images"][0]["width"].as_u64(),
+            full["images"][0]["height"].as_u64()
+        ),
+        (Some(640), Some(480))
+    );
 }
 
 fn walk_files(dir: &std::path::Path) -> Vec<std::path::PathBuf> {

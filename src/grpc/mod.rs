@@ -12,6 +12,8 @@ pub mod pb {
         include_bytes!(concat!(env!("OUT_DIR"), "/ursa_descriptor.bin"));
 }
 
+mod images;
+
 use tonic::{Request, Response, Status};
 
 use crate::metrics::Scores;
@@ -21,6 +23,7 @@ use crate::service::{
 };
 use pb::clustering_service_server::{ClusteringService, ClusteringServiceServer};
 use pb::dataset_service_server::{DatasetService, DatasetServiceServer};
+use pb::image_set_service_server::ImageSetServiceServer;
 
 /// Maps a core error to a gRPC status, exhaustively.
 pub fn status(e: UrsaError) -> Status {
@@ -36,19 +39,22 @@ pub fn status(e: UrsaError) -> Status {
     }
 }
 
-/// The two ursa services, ready to add to a tonic router.
-pub fn services(
-    ursa: Ursa,
-    max_message_bytes: usize,
-) -> (
-    DatasetServiceServer<GrpcApi>,
-    ClusteringServiceServer<GrpcApi>,
-) {
+/// The ursa services, ready to add to a tonic router.
+pub struct Services {
+    pub datasets: DatasetServiceServer<GrpcApi>,
+    pub clusterings: ClusteringServiceServer<GrpcApi>,
+    pub image_sets: ImageSetServiceServer<GrpcApi>,
+}
+
+pub fn services(ursa: Ursa, max_message_bytes: usize) -> Services {
     let api = GrpcApi { ursa };
-    (
-        DatasetServiceServer::new(api.clone()).max_decoding_message_size(max_message_bytes),
-        ClusteringServiceServer::new(api).max_decoding_message_size(max_message_bytes),
-    )
+    Services {
+        datasets: DatasetServiceServer::new(api.clone())
+            .max_decoding_message_size(max_message_bytes),
+        clusterings: ClusteringServiceServer::new(api.clone())
+            .max_decoding_message_size(max_message_bytes),
+        image_sets: ImageSetServiceServer::new(api).max_decoding_message_size(max_message_bytes),
+    }
 }
 
 #[derive(Clone)]

@@ -17,7 +17,10 @@ use serde::de::DeserializeOwned;
 use serde_json::json;
 
 use crate::model::ImageMetadata;
-use crate::service::{ClusterRequest, NewDataset, UploadedImage, Ursa, UrsaError, page_request, parse_csv, parse_metadata};
+use crate::service::{
+    ClusterRequest, NewDataset, UploadedImage, Ursa, UrsaError, page_request, parse_csv,
+    parse_metadata,
+};
 
 /// Shared state of the handlers.
 #[derive(Clone)]
@@ -42,10 +45,22 @@ pub fn router(ursa: Ursa, max_body_bytes: usize) -> Router {
             get(list_clusterings).post(create_clustering),
         )
         .route("/v1/clusterings/{id}", get(get_clustering))
-        .route("/v1/image-sets", get(list_image_sets).post(create_image_set))
-        .route("/v1/image-sets/{id}", get(get_image_set).delete(delete_image_set))
-        .route("/v1/image-sets/{id}/images", axum::routing::post(add_images))
-        .route("/v1/image-sets/{id}/images/{image_id}", get(get_image_bytes))
+        .route(
+            "/v1/image-sets",
+            get(list_image_sets).post(create_image_set),
+        )
+        .route(
+            "/v1/image-sets/{id}",
+            get(get_image_set).delete(delete_image_set),
+        )
+        .route(
+            "/v1/image-sets/{id}/images",
+            axum::routing::post(add_images),
+        )
+        .route(
+            "/v1/image-sets/{id}/images/{image_id}",
+            get(get_image_bytes),
+        )
         .fallback(|| async { ApiError(UrsaError::not_found("route", "")).into_response() })
         .layer(DefaultBodyLimit::max(max_body_bytes))
         .layer(tower_http::trace::TraceLayer::new_for_http())
@@ -291,12 +306,21 @@ struct ImageUpload {
     metadata: Option<Vec<ImageMetadata>>,
 }
 
-async fn read_image_upload(state: &HttpState, form: Result<Multipart, MultipartRejection>) -> ApiResult<ImageUpload> {
+async fn read_image_upload(
+    state: &HttpState,
+    form: Result<Multipart, MultipartRejection>,
+) -> ApiResult<ImageUpload> {
     let mut form = form.map_err(|e| ApiError(UrsaError::invalid("content-type", e.body_text())))?;
-    let mut upload = ImageUpload { name: None, files: Vec::new(), metadata: None };
+    let mut upload = ImageUpload {
+        name: None,
+        files: Vec::new(),
+        metadata: None,
+    };
     let part_error = |e: axum::extract::multipart::MultipartError| {
         if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            ApiError(UrsaError::TooLarge { limit: state.max_body_bytes })
+            ApiError(UrsaError::TooLarge {
+                limit: state.max_body_bytes,
+            })
         } else {
             ApiError(UrsaError::invalid("multipart", e.body_text()))
         }
@@ -304,13 +328,24 @@ async fn read_image_upload(state: &HttpState, form: Result<Multipart, MultipartR
     while let Some(field) = form.next_field().await.map_err(part_error)? {
         match field.name().unwrap_or("") {
             "image" => {
-                let file_name = field.file_name().map(str::to_string).unwrap_or_else(|| format!("image-{}", upload.files.len()));
+                let file_name = field
+                    .file_name()
+                    .map(str::to_string)
+                    .unwrap_or_else(|| format!("image-{}", upload.files.len()));
                 let bytes = field.bytes().await.map_err(part_error)?.to_vec();
                 upload.files.push(UploadedImage { file_name, bytes });
             }
             "name" => upload.name = Some(field.text().await.map_err(part_error)?),
-            "metadata" => upload.metadata = Some(parse_metadata(&field.text().await.map_err(part_error)?)?),
-            other => return Err(UrsaError::invalid("multipart", format!("unknown part '{other}': expected image, name or metadata")).into()),
+            "metadata" => {
+                upload.metadata = Some(parse_metadata(&field.text().await.map_err(part_error)?)?)
+            }
+            other => {
+                return Err(UrsaError::invalid(
+                    "multipart",
+                    format!("unknown part '{other}': expected image, name or metadata"),
+                )
+                .into());
+            }
         }
     }
     Ok(upload)
@@ -320,9 +355,16 @@ async fn create_image_set(
     State(s): State<Arc<HttpState>>,
     form: Result<Multipart, MultipartRejection>,
 ) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
-    let ImageUpload { name, files, metadata } = read_image_upload(&s, form).await?;
+    let ImageUpload {
+        name,
+        files,
+        metadata,
+    } = read_image_upload(&s, form).await?;
     let meta = s.ursa.create_image_set(name, files, metadata).await?;
-    Ok((StatusCode::CREATED, Json(serde_json::to_value(meta).expect("meta serialises"))))
+    Ok((
+        StatusCode::CREATED,
+        Json(serde_json::to_value(meta).expect("meta serialises")),
+    ))
 }
 
 async fn add_images(
@@ -330,7 +372,11 @@ async fn add_images(
     Path(id): Path<String>,
     form: Result<Multipart, MultipartRejection>,
 ) -> ApiResult<Json<serde_json::Value>> {
-    let ImageUpload { name, files, metadata } = read_image_upload(&s, form).await?;
+    let ImageUpload {
+        name,
+        files,
+        metadata,
+    } = read_image_upload(&s, form).await?;
     if name.is_some() {
         return Err(UrsaError::invalid("name", "cannot be changed when adding images").into());
     }
@@ -343,15 +389,28 @@ async fn list_image_sets(
     q: Result<Query<ListQuery>, QueryRejection>,
 ) -> ApiResult<Json<serde_json::Value>> {
     let q = query(q)?;
-    let page = s.ursa.list_image_sets(page_request(q.limit, q.page_token.as_deref())?).await?;
-    Ok(Json(json!({"image_sets": page.items, "next_page_token": page.next_page_token})))
+    let page = s
+        .ursa
+        .list_image_sets(page_request(q.limit, q.page_token.as_deref())?)
+        .await?;
+    Ok(Json(
+        json!({"image_sets": page.items, "next_page_token": page.next_page_token}),
+    ))
 }
 
-async fn get_image_set(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> ApiResult<Json<serde_json::Value>> {
-    Ok(Json(serde_json::to_value(s.ursa.get_image_set(&id).await?).expect("set serialises")))
+async fn get_image_set(
+    State(s): State<Arc<HttpState>>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    Ok(Json(
+        serde_json::to_value(s.ursa.get_image_set(&id).await?).expect("set serialises"),
+    ))
 }
 
-async fn delete_image_set(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> ApiResult<StatusCode> {
+async fn delete_image_set(
+    State(s): State<Arc<HttpState>>,
+    Path(id): Path<String>,
+) -> ApiResult<StatusCode> {
     s.ursa.delete_image_set(&id).await?;
     Ok(StatusCode::NO_CONTENT)
 }
@@ -361,6 +420,10 @@ async fn get_image_bytes(
     Path((id, image_id)): Path<(String, String)>,
 ) -> ApiResult<Response> {
     let (record, bytes) = s.ursa.image_bytes(&id, &image_id).await?;
-    let ctype = if record.format == "png" { "image/png" } else { "image/jpeg" };
+    let ctype = if record.format == "png" {
+        "image/png"
+    } else {
+        "image/jpeg"
+    };
     Ok(([(header::CONTENT_TYPE, ctype)], bytes).into_response())
 }

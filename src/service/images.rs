@@ -26,7 +26,10 @@ pub struct ImageLimits {
 
 impl Default for ImageLimits {
     fn default() -> Self {
-        ImageLimits { max_bytes: 32 << 20, max_pixels: 40_000_000 }
+        ImageLimits {
+            max_bytes: 32 << 20,
+            max_pixels: 40_000_000,
+        }
     }
 }
 
@@ -42,19 +45,37 @@ pub fn parse_metadata(text: &str) -> Result<Vec<ImageMetadata>, UrsaError> {
     let de = &mut serde_json::Deserializer::from_str(text);
     serde_path_to_error::deserialize(de).map_err(|e| {
         let path = e.path().to_string();
-        let field = if path == "." || path == "?" { "metadata".to_string() } else { format!("metadata{path}") };
+        let field = if path == "." || path == "?" {
+            "metadata".to_string()
+        } else {
+            format!("metadata{path}")
+        };
         UrsaError::invalid(field, e.into_inner().to_string())
     })
 }
 
-fn check_one(i: usize, file: &UploadedImage, limits: ImageLimits) -> Result<(String, u32, u32), UrsaError> {
+fn check_one(
+    i: usize,
+    file: &UploadedImage,
+    limits: ImageLimits,
+) -> Result<(String, u32, u32), UrsaError> {
     let field = || format!("image[{i}]");
     let name = &file.file_name;
     if file.bytes.is_empty() {
-        return Err(UrsaError::invalid(field(), format!("{name}: the file is empty")));
+        return Err(UrsaError::invalid(
+            field(),
+            format!("{name}: the file is empty"),
+        ));
     }
     if file.bytes.len() > limits.max_bytes {
-        return Err(UrsaError::invalid(field(), format!("{name}: {} bytes exceed the limit of {}", file.bytes.len(), limits.max_bytes)));
+        return Err(UrsaError::invalid(
+            field(),
+            format!(
+                "{name}: {} bytes exceed the limit of {}",
+                file.bytes.len(),
+                limits.max_bytes
+            ),
+        ));
     }
     let reader = ImageReader::new(std::io::Cursor::new(&file.bytes))
         .with_guessed_format()
@@ -62,7 +83,12 @@ fn check_one(i: usize, file: &UploadedImage, limits: ImageLimits) -> Result<(Str
     let format = match reader.format() {
         Some(image::ImageFormat::Png) => "png",
         Some(image::ImageFormat::Jpeg) => "jpeg",
-        _ => return Err(UrsaError::invalid(field(), format!("{name}: not a PNG or JPEG image"))),
+        _ => {
+            return Err(UrsaError::invalid(
+                field(),
+                format!("{name}: not a PNG or JPEG image"),
+            ));
+        }
     };
     // Dimensions come from the header, so a huge declared size is refused before any pixel
     // buffer is allocated.
@@ -70,9 +96,17 @@ fn check_one(i: usize, file: &UploadedImage, limits: ImageLimits) -> Result<(Str
         .into_dimensions()
         .map_err(|e| UrsaError::invalid(field(), format!("{name}: unreadable header: {e}")))?;
     if u64::from(w) * u64::from(h) > limits.max_pixels {
-        return Err(UrsaError::invalid(field(), format!("{name}: {w} x {h} pixels exceed the limit of {}", limits.max_pixels)));
+        return Err(UrsaError::invalid(
+            field(),
+            format!(
+                "{name}: {w} x {h} pixels exceed the limit of {}",
+                limits.max_pixels
+            ),
+        ));
     }
-    let mut reader = ImageReader::new(std::io::Cursor::new(&file.bytes)).with_guessed_format().expect("read above");
+    let mut reader = ImageReader::new(std::io::Cursor::new(&file.bytes))
+        .with_guessed_format()
+        .expect("read above");
     reader.no_limits();
     reader
         .decode()
@@ -88,17 +122,26 @@ pub fn check_images(
     limits: ImageLimits,
 ) -> Result<Vec<CheckedImage>, UrsaError> {
     if files.is_empty() {
-        return Err(UrsaError::invalid("image", "the upload holds no part named 'image'"));
+        return Err(UrsaError::invalid(
+            "image",
+            "the upload holds no part named 'image'",
+        ));
     }
     let metadata = match metadata {
         Some(m) if m.len() != files.len() => {
-            return Err(UrsaError::invalid("metadata", format!("has {} entries for {} images", m.len(), files.len())));
+            return Err(UrsaError::invalid(
+                "metadata",
+                format!("has {} entries for {} images", m.len(), files.len()),
+            ));
         }
         Some(m) => m,
         None => vec![ImageMetadata::default(); files.len()],
     };
-    let checked: Vec<Result<(String, u32, u32), UrsaError>> =
-        files.par_iter().enumerate().map(|(i, f)| check_one(i, f, limits)).collect();
+    let checked: Vec<Result<(String, u32, u32), UrsaError>> = files
+        .par_iter()
+        .enumerate()
+        .map(|(i, f)| check_one(i, f, limits))
+        .collect();
     files
         .into_iter()
         .zip(metadata)
@@ -118,7 +161,10 @@ pub fn check_images(
                 bytes: file.bytes.len(),
                 metadata,
             };
-            Ok(CheckedImage { record, bytes: file.bytes })
+            Ok(CheckedImage {
+                record,
+                bytes: file.bytes,
+            })
         })
         .collect()
 }
@@ -135,7 +181,10 @@ mod tests {
     }
 
     fn upload(name: &str, bytes: Vec<u8>) -> UploadedImage {
-        UploadedImage { file_name: name.into(), bytes }
+        UploadedImage {
+            file_name: name.into(),
+            bytes,
+        }
     }
 
     fn message(r: Result<Vec<CheckedImage>, UrsaError>) -> String {
@@ -147,8 +196,21 @@ mod tests {
 
     #[test]
     fn good_png_is_accepted_with_its_size() {
-        let out = check_images("s", vec![upload("a.png", png(5, 3))], None, ImageLimits::default()).unwrap();
-        assert_eq!((out[0].record.width, out[0].record.height, out[0].record.format.as_str()), (5, 3, "png"));
+        let out = check_images(
+            "s",
+            vec![upload("a.png", png(5, 3))],
+            None,
+            ImageLimits::default(),
+        )
+        .unwrap();
+        assert_eq!(
+            (
+                out[0].record.width,
+                out[0].record.height,
+                out[0].record.format.as_str()
+            ),
+            (5, 3, "png")
+        );
         assert_eq!(out[0].record.sha256.len(), 64);
     }
 
@@ -159,11 +221,25 @@ mod tests {
         truncated.truncate(truncated.len() / 2);
         for (file, expected) in [
             (upload("empty.png", vec![]), "empty.png: the file is empty"),
-            (upload("junk.bin", b"not an image at all".to_vec()), "junk.bin: not a PNG or JPEG"),
-            (upload("half.png", truncated), "half.png: corrupt or truncated"),
+            (
+                upload("junk.bin", b"not an image at all".to_vec()),
+                "junk.bin: not a PNG or JPEG",
+            ),
+            (
+                upload("half.png", truncated),
+                "half.png: corrupt or truncated",
+            ),
         ] {
-            let msg = message(check_images("s", vec![upload("ok.png", png(2, 2)), file], None, limits));
-            assert!(msg.starts_with("image[1]: ") && msg.contains(expected), "{msg}");
+            let msg = message(check_images(
+                "s",
+                vec![upload("ok.png", png(2, 2)), file],
+                None,
+                limits,
+            ));
+            assert!(
+                msg.starts_with("image[1]: ") && msg.contains(expected),
+                "{msg}"
+            );
         }
     }
 
@@ -173,7 +249,11 @@ mod tests {
         for &b in data {
             crc ^= u32::from(b);
             for _ in 0..8 {
-                crc = if crc & 1 == 1 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+                crc = if crc & 1 == 1 {
+                    (crc >> 1) ^ 0xEDB8_8320
+                } else {
+                    crc >> 1
+                };
             }
         }
         !crc
@@ -187,16 +267,37 @@ mod tests {
         bytes[20..24].copy_from_slice(&50_000u32.to_be_bytes());
         let crc = crc32(&bytes[12..29]);
         bytes[29..33].copy_from_slice(&crc.to_be_bytes());
-        let msg = message(check_images("s", vec![upload("big.png", bytes)], None, ImageLimits::default()));
+        let msg = message(check_images(
+            "s",
+            vec![upload("big.png", bytes)],
+            None,
+            ImageLimits::default(),
+        ));
         assert!(msg.contains("50000 x 50000 pixels exceed"), "{msg}");
     }
 
     #[test]
     fn metadata_must_align() {
-        let meta = parse_metadata(r#"[{"object_id": "a", "view": {"theta_deg": 10, "phi_deg": 20}}, {"label": "x"}]"#).unwrap();
-        let msg = message(check_images("s", vec![upload("a.png", png(2, 2))], Some(meta), ImageLimits::default()));
-        assert!(msg.starts_with("metadata: has 2 entries for 1 images"), "{msg}");
-        let e = parse_metadata(r#"[{"colour": 1}]"#).unwrap_err().to_string();
-        assert!(e.starts_with("metadata[0].colour") || e.starts_with("metadata[0]"), "{e}");
+        let meta = parse_metadata(
+            r#"[{"object_id": "a", "view": {"theta_deg": 10, "phi_deg": 20}}, {"label": "x"}]"#,
+        )
+        .unwrap();
+        let msg = message(check_images(
+            "s",
+            vec![upload("a.png", png(2, 2))],
+            Some(meta),
+            ImageLimits::default(),
+        ));
+        assert!(
+            msg.starts_with("metadata: has 2 entries for 1 images"),
+            "{msg}"
+        );
+        let e = parse_metadata(r#"[{"colour": 1}]"#)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("metadata[0].colour") || e.starts_with("metadata[0]"),
+            "{e}"
+        );
     }
 }

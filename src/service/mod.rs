@@ -24,8 +24,8 @@ pub use images::{ImageLimits, UploadedImage, parse_metadata};
 use crate::cluster::spec::cluster;
 use crate::metrics::{self, Scores};
 use crate::model::{
-    ClusteringRun, Dataset, DatasetMeta, ImageMetadata, ImageRecord, ImageSet, ImageSetMeta, Page, PageRequest, RunStatus,
-    new_id, now_rfc3339,
+    ClusteringRun, Dataset, DatasetMeta, ImageMetadata, ImageRecord, ImageSet, ImageSetMeta, Page,
+    PageRequest, RunStatus, new_id, now_rfc3339,
 };
 use crate::store::Store;
 use crate::store::blobs::BlobStore;
@@ -56,7 +56,13 @@ pub struct Limits {
 
 impl Default for Limits {
     fn default() -> Self {
-        Limits { dataset: DatasetLimits { max_values: 20_000_000 }, image: ImageLimits::default(), max_concurrent_jobs: 2 }
+        Limits {
+            dataset: DatasetLimits {
+                max_values: 20_000_000,
+            },
+            image: ImageLimits::default(),
+            max_concurrent_jobs: 2,
+        }
     }
 }
 
@@ -88,8 +94,15 @@ fn elapsed_ms(since: Instant) -> f64 {
 impl Ursa {
     /// A core over `store` (records) and `blobs` (image bytes).
     pub fn new(store: Arc<dyn Store>, blobs: Arc<dyn BlobStore>, limits: Limits) -> Ursa {
-        let compute = Arc::new(tokio::sync::Semaphore::new(limits.max_concurrent_jobs.max(1)));
-        Ursa { store, blobs, limits, compute }
+        let compute = Arc::new(tokio::sync::Semaphore::new(
+            limits.max_concurrent_jobs.max(1),
+        ));
+        Ursa {
+            store,
+            blobs,
+            limits,
+            compute,
+        }
     }
 
     pub async fn ready(&self) -> Result<(), UrsaError> {
@@ -203,9 +216,10 @@ impl Ursa {
         metadata: Option<Vec<ImageMetadata>>,
     ) -> Result<Vec<ImageRecord>, UrsaError> {
         let (id, limits) = (set_id.to_string(), self.limits.image);
-        let checked = tokio::task::spawn_blocking(move || images::check_images(&id, files, metadata, limits))
-            .await
-            .map_err(|e| UrsaError::Internal(format!("image check failed: {e}")))??;
+        let checked =
+            tokio::task::spawn_blocking(move || images::check_images(&id, files, metadata, limits))
+                .await
+                .map_err(|e| UrsaError::Internal(format!("image check failed: {e}")))??;
         for im in &checked {
             self.blobs
                 .put(&im.record.sha256, &im.bytes)
@@ -227,7 +241,12 @@ impl Ursa {
         }
         let id = new_id();
         let records = self.checked_images(&id, files, metadata).await?;
-        let meta = ImageSetMeta { id, name, n_images: records.len(), created_at: now_rfc3339() };
+        let meta = ImageSetMeta {
+            id,
+            name,
+            n_images: records.len(),
+            created_at: now_rfc3339(),
+        };
         self.store.insert_image_set(&meta, &records).await?;
         tracing::info!(id = %meta.id, n_images = meta.n_images, "image set created");
         Ok(meta)
@@ -241,12 +260,18 @@ impl Ursa {
     ) -> Result<ImageSetMeta, UrsaError> {
         self.get_image_set_meta(set_id).await?;
         let records = self.checked_images(set_id, files, metadata).await?;
-        self.store.append_images(set_id, &records).await?.ok_or_else(|| UrsaError::not_found("image set", set_id))?;
+        self.store
+            .append_images(set_id, &records)
+            .await?
+            .ok_or_else(|| UrsaError::not_found("image set", set_id))?;
         self.get_image_set_meta(set_id).await
     }
 
     pub async fn get_image_set_meta(&self, id: &str) -> Result<ImageSetMeta, UrsaError> {
-        self.store.get_image_set(id).await?.ok_or_else(|| UrsaError::not_found("image set", id))
+        self.store
+            .get_image_set(id)
+            .await?
+            .ok_or_else(|| UrsaError::not_found("image set", id))
     }
 
     pub async fn get_image_set(&self, id: &str) -> Result<ImageSet, UrsaError> {
@@ -255,16 +280,27 @@ impl Ursa {
         Ok(ImageSet { meta, images })
     }
 
-    pub async fn list_image_sets(&self, page: PageRequest) -> Result<Page<ImageSetMeta>, UrsaError> {
+    pub async fn list_image_sets(
+        &self,
+        page: PageRequest,
+    ) -> Result<Page<ImageSetMeta>, UrsaError> {
         Ok(self.store.list_image_sets(&page).await?)
     }
 
     pub async fn delete_image_set(&self, id: &str) -> Result<(), UrsaError> {
-        if self.store.delete_image_set(id).await? { Ok(()) } else { Err(UrsaError::not_found("image set", id)) }
+        if self.store.delete_image_set(id).await? {
+            Ok(())
+        } else {
+            Err(UrsaError::not_found("image set", id))
+        }
     }
 
     /// The stored bytes of an image of a set.
-    pub async fn image_bytes(&self, set_id: &str, image_id: &str) -> Result<(ImageRecord, Vec<u8>), UrsaError> {
+    pub async fn image_bytes(
+        &self,
+        set_id: &str,
+        image_id: &str,
+    ) -> Result<(ImageRecord, Vec<u8>), UrsaError> {
         let record = self
             .store
             .list_images(set_id)

@@ -44,7 +44,10 @@ fn is_sha256(s: &str) -> bool {
 impl BlobStore for DiskBlobStore {
     async fn put(&self, sha256: &str, bytes: &[u8]) -> std::io::Result<()> {
         if !is_sha256(sha256) {
-            return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a sha256 key"));
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                "not a sha256 key",
+            ));
         }
         let path = self.path(sha256);
         if tokio::fs::try_exists(&path).await? {
@@ -81,7 +84,10 @@ mod tests {
         let sha = sha256_hex(b"hello");
         store.put(&sha, b"hello").await.unwrap();
         store.put(&sha, b"hello").await.unwrap();
-        assert_eq!(store.get(&sha).await.unwrap().as_deref(), Some(&b"hello"[..]));
+        assert_eq!(
+            store.get(&sha).await.unwrap().as_deref(),
+            Some(&b"hello"[..])
+        );
         assert_eq!(store.get(&sha256_hex(b"other")).await.unwrap(), None);
         assert!(store.put("../../etc", b"x").await.is_err());
     }

@@ -12,7 +12,9 @@ pub mod sqlite;
 
 use async_trait::async_trait;
 
-use crate::model::{ClusteringRun, Dataset, DatasetMeta, ImageRecord, ImageSetMeta, Page, PageRequest};
+use crate::model::{
+    ClusteringRun, Dataset, DatasetMeta, ImageRecord, ImageSetMeta, Page, PageRequest,
+};
 
 /// Failure of the storage layer. Not the client's fault: it maps to 500/UNAVAILABLE.
 #[derive(Debug, thiserror::Error)]
@@ -40,10 +42,18 @@ pub trait Store: Send + Sync + 'static {
     async fn insert_run(&self, run: &ClusteringRun) -> Result<(), StoreError>;
     async fn get_run(&self, id: &str) -> Result<Option<ClusteringRun>, StoreError>;
     /// Inserts a new set with its first images, in one transaction.
-    async fn insert_image_set(&self, set: &ImageSetMeta, images: &[ImageRecord]) -> Result<(), StoreError>;
+    async fn insert_image_set(
+        &self,
+        set: &ImageSetMeta,
+        images: &[ImageRecord],
+    ) -> Result<(), StoreError>;
     /// Appends images and updates the count, in one transaction; the images' positions are
     /// set to continue the set's. Returns the new count, or None if the set does not exist.
-    async fn append_images(&self, set_id: &str, images: &[ImageRecord]) -> Result<Option<usize>, StoreError>;
+    async fn append_images(
+        &self,
+        set_id: &str,
+        images: &[ImageRecord],
+    ) -> Result<Option<usize>, StoreError>;
     async fn get_image_set(&self, id: &str) -> Result<Option<ImageSetMeta>, StoreError>;
     async fn list_image_sets(&self, page: &PageRequest) -> Result<Page<ImageSetMeta>, StoreError>;
     /// The images of a set in position order.

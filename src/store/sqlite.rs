@@ -16,7 +16,10 @@ use sqlx::sqlite::{
 };
 
 use super::{Store, StoreError};
-use crate::model::{ClusteringRun, Dataset, DatasetMeta, ImageMetadata, ImageRecord, ImageSetMeta, Page, PageRequest};
+use crate::model::{
+    ClusteringRun, Dataset, DatasetMeta, ImageMetadata, ImageRecord, ImageSetMeta, Page,
+    PageRequest,
+};
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 
@@ -141,9 +144,16 @@ fn image_from_row(row: &SqliteRow) -> Result<ImageRecord, StoreError> {
 }
 
 /// Inserts image records inside an open transaction.
-async fn insert_images(tx: &mut sqlx::SqliteConnection, images: &[ImageRecord]) -> Result<(), StoreError> {
+async fn insert_images(
+    tx: &mut sqlx::SqliteConnection,
+    images: &[ImageRecord],
+) -> Result<(), StoreError> {
     for im in images {
-        let view = im.metadata.view.as_ref().map(|v| serde_json::to_string(v).expect("view serialises"));
+        let view = im
+            .metadata
+            .view
+            .as_ref()
+            .map(|v| serde_json::to_string(v).expect("view serialises"));
         sqlx::query(
             "INSERT INTO images (id, image_set_id, position, file_name, sha256, format, width, height, bytes,
                                  object_id, view, scene, condition, label)
@@ -293,7 +303,11 @@ impl Store for SqliteStore {
         text.map(|t| json(&t, "run")).transpose()
     }
 
-    async fn insert_image_set(&self, set: &ImageSetMeta, images: &[ImageRecord]) -> Result<(), StoreError> {
+    async fn insert_image_set(
+        &self,
+        set: &ImageSetMeta,
+        images: &[ImageRecord],
+    ) -> Result<(), StoreError> {
         let mut tx = self.writer.begin().await?;
         sqlx::query("INSERT INTO image_sets (id, name, n_images, created_at) VALUES (?, ?, ?, ?)")
             .bind(&set.id)
@@ -307,21 +321,32 @@ impl Store for SqliteStore {
         Ok(())
     }
 
-    async fn append_images(&self, set_id: &str, images: &[ImageRecord]) -> Result<Option<usize>, StoreError> {
+    async fn append_images(
+        &self,
+        set_id: &str,
+        images: &[ImageRecord],
+    ) -> Result<Option<usize>, StoreError> {
         let mut tx = self.writer.begin().await?;
-        let updated: Option<i64> = sqlx::query_scalar("UPDATE image_sets SET n_images = n_images + ? WHERE id = ? RETURNING n_images")
-            .bind(images.len() as i64)
-            .bind(set_id)
-            .fetch_optional(&mut *tx)
-            .await?;
-        let Some(count) = updated else { return Ok(None) };
+        let updated: Option<i64> = sqlx::query_scalar(
+            "UPDATE image_sets SET n_images = n_images + ? WHERE id = ? RETURNING n_images",
+        )
+        .bind(images.len() as i64)
+        .bind(set_id)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let Some(count) = updated else {
+            return Ok(None);
+        };
         // Positions continue the set's, read inside the transaction (one writer connection,
         // so concurrent appends cannot interleave).
         let base = count as usize - images.len();
         let placed: Vec<ImageRecord> = images
             .iter()
             .enumerate()
-            .map(|(i, im)| ImageRecord { position: base + i, ..im.clone() })
+            .map(|(i, im)| ImageRecord {
+                position: base + i,
+                ..im.clone()
+            })
             .collect();
         insert_images(&mut tx, &placed).await?;
         tx.commit().await?;
@@ -358,7 +383,10 @@ impl Store for SqliteStore {
     }
 
     async fn delete_image_set(&self, id: &str) -> Result<bool, StoreError> {
-        let done = sqlx::query("DELETE FROM image_sets WHERE id = ?").bind(id).execute(&self.writer).await?;
+        let done = sqlx::query("DELETE FROM image_sets WHERE id = ?")
+            .bind(id)
+            .execute(&self.writer)
+            .await?;
         Ok(done.rows_affected() > 0)
     }
 

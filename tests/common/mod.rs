@@ -25,8 +25,13 @@ pub async fn core() -> TestCore {
     );
     let blobs = Arc::new(DiskBlobStore::new(dir.path().join("blobs")));
     let limits = Limits {
-        dataset: DatasetLimits { max_values: 1_000_000 },
-        image: ImageLimits { max_bytes: 1 << 20, max_pixels: 4_000_000 },
+        dataset: DatasetLimits {
+            max_values: 1_000_000,
+        },
+        image: ImageLimits {
+            max_bytes: 1 << 20,
+            max_pixels: 4_000_000,
+        },
         max_concurrent_jobs: 2,
     };
     let ursa = Ursa::new(store.clone(), blobs, limits);
