@@ -51,6 +51,26 @@ impl SqliteStore {
         Ok(SqliteStore { writer, reader })
     }
 
+    /// One page of a listing. `sql` selects `seq` plus what `row` reads, and takes two
+    /// parameters: the `seq` to stay below and the row limit.
+    async fn page_of<T>(
+        &self,
+        sql: &'static str,
+        page: &PageRequest,
+        row: fn(&SqliteRow) -> Result<T, StoreError>,
+    ) -> Result<Page<T>, StoreError> {
+        let rows = sqlx::query(sql)
+            .bind(page.after.unwrap_or(i64::MAX))
+            .bind(page.limit as i64 + 1)
+            .fetch_all(&self.reader)
+            .await?;
+        let rows = rows
+            .iter()
+            .map(|r| Ok((r.try_get::<i64, _>("seq")?, row(r)?)))
+            .collect::<Result<Vec<_>, StoreError>>()?;
+        Ok(into_page(rows, page.limit))
+    }
+
     /// Closes both pools, waiting for connections in use (graceful shutdown).
     pub async fn close(&self) {
         self.writer.close().await;
@@ -179,8 +199,6 @@ async fn insert_images(
     Ok(())
 }
 
-const META_COLUMNS: &str = "seq, id, name, n_items, n_features, feature_names, labels, created_at";
-
 #[async_trait]
 impl Store for SqliteStore {
     async fn ready(&self) -> Result<(), StoreError> {
@@ -242,8 +260,9 @@ impl Store for SqliteStore {
     }
 
     async fn get_dataset_meta(&self, id: &str) -> Result<Option<DatasetMeta>, StoreError> {
-        let sql = format!("SELECT {META_COLUMNS} FROM datasets WHERE id = ?");
-        let row = sqlx::query(sqlx::AssertSqlSafe(sql))
+        let row = sqlx::query(
+            "SELECT seq, id, name, n_items, n_features, feature_names, labels, created_at FROM datasets WHERE id = ?",
+        )
             .bind(id)
             .fetch_optional(&self.reader)
             .await?;
@@ -251,18 +270,13 @@ impl Store for SqliteStore {
     }
 
     async fn list_datasets(&self, page: &PageRequest) -> Result<Page<DatasetMeta>, StoreError> {
-        let sql =
-            format!("SELECT {META_COLUMNS} FROM datasets WHERE seq < ? ORDER BY seq DESC LIMIT ?");
-        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
-            .bind(page.after.unwrap_or(i64::MAX))
-            .bind(page.limit as i64 + 1)
-            .fetch_all(&self.reader)
-            .await?;
-        let rows = rows
-            .iter()
-            .map(|r| Ok((r.try_get::<i64, _>("seq")?, meta_from_row(r)?)))
-            .collect::<Result<Vec<_>, StoreError>>()?;
-        Ok(into_page(rows, page.limit))
+        self.page_of(
+            "SELECT seq, id, name, n_items, n_features, feature_names, labels, created_at
+             FROM datasets WHERE seq < ? ORDER BY seq DESC LIMIT ?",
+            page,
+            meta_from_row,
+        )
+        .await
     }
 
     async fn delete_dataset(&self, id: &str) -> Result<bool, StoreError> {
@@ -362,16 +376,12 @@ impl Store for SqliteStore {
     }
 
     async fn list_image_sets(&self, page: &PageRequest) -> Result<Page<ImageSetMeta>, StoreError> {
-        let rows = sqlx::query("SELECT seq, id, name, n_images, created_at FROM image_sets WHERE seq < ? ORDER BY seq DESC LIMIT ?")
-            .bind(page.after.unwrap_or(i64::MAX))
-            .bind(page.limit as i64 + 1)
-            .fetch_all(&self.reader)
-            .await?;
-        let rows = rows
-            .iter()
-            .map(|r| Ok((r.try_get::<i64, _>("seq")?, image_set_from_row(r)?)))
-            .collect::<Result<Vec<_>, StoreError>>()?;
-        Ok(into_page(rows, page.limit))
+        self.page_of(
+            "SELECT seq, id, name, n_images, created_at FROM image_sets WHERE seq < ? ORDER BY seq DESC LIMIT ?",
+            page,
+            image_set_from_row,
+        )
+        .await
     }
 
     async fn list_images(&self, set_id: &str) -> Result<Vec<ImageRecord>, StoreError> {
