@@ -187,26 +187,6 @@ async fn upload_list_get_append_and_delete() {
     assert_eq!(s, StatusCode::NOT_FOUND);
 }
 
-/// A PNG whose header claims 50,000 x 50,000 pixels (with a valid checksum) and no data.
-fn huge_png_header() -> Vec<u8> {
-    let mut bytes = png(1);
-    bytes[16..20].copy_from_slice(&50_000u32.to_be_bytes());
-    bytes[20..24].copy_from_slice(&50_000u32.to_be_bytes());
-    let mut crc = 0xFFFF_FFFFu32;
-    for &b in &bytes[12..29] {
-        crc ^= u32::from(b);
-        for _ in 0..8 {
-            crc = if crc & 1 == 1 {
-                (crc >> 1) ^ 0xEDB8_8320
-            } else {
-                crc >> 1
-            };
-        }
-    }
-    bytes[29..33].copy_from_slice(&(!crc).to_be_bytes());
-    bytes
-}
-
 #[tokio::test]
 async fn bad_uploads_are_rejected_and_nothing_is_stored() {
     let core = common::core().await;
@@ -231,7 +211,11 @@ async fn bad_uploads_are_rejected_and_nothing_is_stored() {
             "zero.png: the file is empty",
         ),
         (
-            vec![Part::File("image", "huge.png", huge_png_header())],
+            vec![Part::File(
+                "image",
+                "huge.png",
+                ursa::datagen::png_declaring_size(50_000, 50_000),
+            )],
             "image[0]",
             "50000 x 50000 pixels exceed",
         ),

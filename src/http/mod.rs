@@ -137,18 +137,9 @@ fn body_bytes(state: &HttpState, body: Result<Bytes, BytesRejection>) -> ApiResu
     })
 }
 
-/// Parses JSON with the path of the offending field in the error (`features[2][0]`, `k`).
+/// Parses a JSON body; errors name the field (`features[2][0]`, `k`) or `body`.
 fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
-    let de = &mut serde_json::Deserializer::from_slice(bytes);
-    serde_path_to_error::deserialize(de).map_err(|e| {
-        let path = e.path().to_string();
-        let field = if path == "." || path == "?" {
-            "body".to_string()
-        } else {
-            path
-        };
-        ApiError(UrsaError::invalid(field, e.into_inner().to_string()))
-    })
+    Ok(crate::service::parse_json(bytes, "body", "")?)
 }
 
 /// Query-string errors as JSON 400s like every other rule (axum's own answer is plain text).

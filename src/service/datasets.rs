@@ -28,8 +28,6 @@ pub struct DatasetLimits {
     pub max_values: usize,
 }
 
-const MAX_NAME_CHARS: usize = 200;
-
 impl NewDataset {
     /// Checks every rule and builds the dataset to store. Errors name the offending field.
     pub fn validate(self, limits: DatasetLimits) -> Result<Dataset, UrsaError> {
@@ -40,13 +38,7 @@ impl NewDataset {
             feature_names,
             object_ids,
         } = self;
-        let name = name.unwrap_or_else(|| "dataset".to_string());
-        if name.trim().is_empty() || name.chars().count() > MAX_NAME_CHARS {
-            return Err(UrsaError::invalid(
-                "name",
-                format!("must be 1 to {MAX_NAME_CHARS} characters"),
-            ));
-        }
+        let name = super::resource_name(name, "dataset")?;
         let n = features.len();
         let d = features.first().map_or(0, Vec::len);
         if n == 0 {

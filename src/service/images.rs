@@ -42,16 +42,7 @@ pub struct CheckedImage {
 
 /// Parses the `metadata` part: a JSON array aligned with the images.
 pub fn parse_metadata(text: &str) -> Result<Vec<ImageMetadata>, UrsaError> {
-    let de = &mut serde_json::Deserializer::from_str(text);
-    serde_path_to_error::deserialize(de).map_err(|e| {
-        let path = e.path().to_string();
-        let field = if path == "." || path == "?" {
-            "metadata".to_string()
-        } else {
-            format!("metadata{path}")
-        };
-        UrsaError::invalid(field, e.into_inner().to_string())
-    })
+    super::parse_json(text.as_bytes(), "metadata", "metadata")
 }
 
 fn check_one(
@@ -243,30 +234,9 @@ mod tests {
         }
     }
 
-    /// CRC-32 as PNG chunks use it (ISO 3309), to forge a valid header in a test.
-    fn crc32(data: &[u8]) -> u32 {
-        let mut crc = 0xFFFF_FFFFu32;
-        for &b in data {
-            crc ^= u32::from(b);
-            for _ in 0..8 {
-                crc = if crc & 1 == 1 {
-                    (crc >> 1) ^ 0xEDB8_8320
-                } else {
-                    crc >> 1
-                };
-            }
-        }
-        !crc
-    }
-
     #[test]
     fn huge_declared_size_is_refused_from_the_header() {
-        // A PNG header claiming 50,000 x 50,000 pixels with no pixel data.
-        let mut bytes = png(1, 1);
-        bytes[16..20].copy_from_slice(&50_000u32.to_be_bytes());
-        bytes[20..24].copy_from_slice(&50_000u32.to_be_bytes());
-        let crc = crc32(&bytes[12..29]);
-        bytes[29..33].copy_from_slice(&crc.to_be_bytes());
+        let bytes = crate::datagen::png_declaring_size(50_000, 50_000);
         let msg = message(check_images(
             "s",
             vec![upload("big.png", bytes)],

@@ -45,6 +45,42 @@ pub struct Ursa {
     compute: Arc<tokio::sync::Semaphore>,
 }
 
+/// Longest accepted resource name, in characters.
+pub const MAX_NAME_CHARS: usize = 200;
+
+/// The name of a new resource, `default` when none is given; 1 to [`MAX_NAME_CHARS`]
+/// characters, not blank.
+pub fn resource_name(name: Option<String>, default: &str) -> Result<String, UrsaError> {
+    let name = name.unwrap_or_else(|| default.to_string());
+    if name.trim().is_empty() || name.chars().count() > MAX_NAME_CHARS {
+        return Err(UrsaError::invalid(
+            "name",
+            format!("must be 1 to {MAX_NAME_CHARS} characters"),
+        ));
+    }
+    Ok(name)
+}
+
+/// Parses JSON, naming the offending field in the error: `root` for the document itself (or
+/// a syntax error), otherwise `prefix` followed by the path inside it (`features[2][0]`,
+/// `metadata[0].view`).
+pub fn parse_json<T: serde::de::DeserializeOwned>(
+    bytes: &[u8],
+    root: &str,
+    prefix: &str,
+) -> Result<T, UrsaError> {
+    let de = &mut serde_json::Deserializer::from_slice(bytes);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let field = if path == "." || path == "?" {
+            root.to_string()
+        } else {
+            format!("{prefix}{path}")
+        };
+        UrsaError::invalid(field, e.into_inner().to_string())
+    })
+}
+
 /// The core's limits.
 #[derive(Debug, Clone, Copy)]
 pub struct Limits {
@@ -235,10 +271,7 @@ impl Ursa {
         files: Vec<UploadedImage>,
         metadata: Option<Vec<ImageMetadata>>,
     ) -> Result<ImageSetMeta, UrsaError> {
-        let name = name.unwrap_or_else(|| "images".to_string());
-        if name.trim().is_empty() || name.chars().count() > 200 {
-            return Err(UrsaError::invalid("name", "must be 1 to 200 characters"));
-        }
+        let name = resource_name(name, "images")?;
         let id = new_id();
         let records = self.checked_images(&id, files, metadata).await?;
         let meta = ImageSetMeta {
