@@ -10,6 +10,7 @@ pub mod cli;
 pub mod cluster;
 pub mod datagen;
 pub mod eval;
+pub mod features;
 pub mod grpc;
 pub mod http;
 pub mod metrics;
