@@ -8,6 +8,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "proto/ursa/v1/datasets.proto",
         "proto/ursa/v1/clustering.proto",
         "proto/ursa/v1/images.proto",
+        "proto/ursa/v1/models.proto",
     ];
     println!("cargo:rerun-if-changed=proto");
     let fds = protox::compile(protos, ["proto"])?;

@@ -73,7 +73,14 @@ impl RunStatus {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ClusteringRun {
     pub id: String,
-    pub dataset_id: String,
+    /// What was clustered: a numeric dataset, or an image set through a model's features.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub dataset_id: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub image_set_id: Option<String>,
+    /// How the features of an image set were obtained.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub features: Option<FeatureSummary>,
     pub algorithm: String,
     pub k: usize,
     pub status: RunStatus,
@@ -94,6 +101,21 @@ pub struct ClusteringRun {
     /// Wall time of each phase in milliseconds (`load`, `cluster`, `metrics`, `total`).
     pub timings_ms: BTreeMap<String, f64>,
     pub created_at: String,
+}
+
+/// The features behind a clustering of an image set.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FeatureSummary {
+    pub model: String,
+    /// Model name and start of the ONNX file's SHA-256: exactly which network.
+    pub model_key: String,
+    pub dim: usize,
+    /// Pictures whose features came from the cache, and those run through the network now.
+    pub n_cached: usize,
+    pub n_extracted: usize,
+    /// Throughput of this extraction, decode to features (absent when all were cached).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub images_per_s: Option<f64>,
 }
 
 /// A page of a listing, newest first, with the token of the next page.

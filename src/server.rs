@@ -14,9 +14,12 @@ use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio_stream::wrappers::TcpListenerStream;
 
+use crate::features::ModelRegistry;
+use crate::features::onnx::{OnnxRuntime, find_library};
 use crate::grpc::pb::clustering_service_server::ClusteringServiceServer;
 use crate::grpc::pb::dataset_service_server::DatasetServiceServer;
 use crate::grpc::pb::image_set_service_server::ImageSetServiceServer;
+use crate::grpc::pb::model_service_server::ModelServiceServer;
 use crate::grpc::{self, GrpcApi};
 use crate::service::{DatasetLimits, ImageLimits, Limits, Ursa};
 use crate::store::blobs::DiskBlobStore;
@@ -49,6 +52,65 @@ pub struct ServeConfig {
     /// Largest accepted image, in pixels (width x height, read from the header).
     #[arg(long, env = "URSA_MAX_IMAGE_PIXELS", default_value_t = 40_000_000)]
     pub max_image_pixels: u64,
+    /// The model registry: one folder per model (config.json + model.onnx).
+    /// Default: DATA_DIR/models.
+    #[arg(long, env = "URSA_MODELS_DIR")]
+    pub models_dir: Option<PathBuf>,
+    /// The ONNX Runtime shared library (`libonnxruntime.so.1.x` from the `onnxruntime`
+    /// wheel). Default: `ORT_DYLIB_PATH`, else the newest `libonnxruntime.so*` in
+    /// DATA_DIR/onnxruntime. Without it the server runs, minus feature extraction.
+    #[arg(long, env = "URSA_ONNXRUNTIME_LIB")]
+    pub onnxruntime_lib: Option<PathBuf>,
+    /// Threads of one inference call (default: every core).
+    #[arg(long, env = "URSA_INFERENCE_THREADS")]
+    pub inference_threads: Option<usize>,
+}
+
+impl ServeConfig {
+    /// The ONNX Runtime library to load, by the precedence documented on the flag.
+    pub fn onnxruntime_library(&self) -> Option<PathBuf> {
+        self.onnxruntime_lib
+            .clone()
+            .or_else(|| std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from))
+            .or_else(|| find_library(&self.data_dir.join("onnxruntime")))
+    }
+
+    /// Loads ONNX Runtime and reads the model registry. A missing runtime is logged loudly
+    /// and leaves the registry listing its models as unavailable; everything else works.
+    pub fn model_registry(&self) -> ModelRegistry {
+        let runtime = match self.onnxruntime_library() {
+            None => Err(format!(
+                "no ONNX Runtime library: pass --onnxruntime-lib (or URSA_ONNXRUNTIME_LIB), or run \
+                 `make models` to put the onnxruntime wheel's library in {}",
+                self.data_dir.join("onnxruntime").display()
+            )),
+            Some(path) => OnnxRuntime::load(&path),
+        };
+        match &runtime {
+            Ok(rt) => tracing::info!(library = %rt.library.display(), "ONNX Runtime loaded"),
+            Err(e) => {
+                tracing::warn!("feature extraction disabled: {e}; numeric clustering is unaffected")
+            }
+        }
+        let dir = self
+            .models_dir
+            .clone()
+            .unwrap_or_else(|| self.data_dir.join("models"));
+        let threads = self
+            .inference_threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        let registry = ModelRegistry::open(&dir, runtime, threads);
+        for m in registry.list() {
+            match &m.error {
+                None => tracing::info!(model = %m.name, status = %m.status, "model registered"),
+                Some(e) => tracing::warn!(model = %m.name, error = %e, "model folder is invalid"),
+            }
+        }
+        if registry.list().is_empty() {
+            tracing::warn!(dir = %dir.display(), "model registry is empty (run `make models`)");
+        }
+        registry
+    }
 }
 
 /// Bound listeners and the opened core, ready to serve.
@@ -82,7 +144,8 @@ impl Server {
             },
             max_concurrent_jobs: config.max_concurrent_jobs,
         };
-        let ursa = Ursa::new(store.clone(), blobs, limits);
+        let models = Arc::new(config.model_registry());
+        let ursa = Ursa::new(store.clone(), blobs, limits).with_models(models);
         let http = TcpListener::bind(config.http_addr)
             .await
             .with_context(|| format!("cannot bind HTTP {}", config.http_addr))?;
@@ -123,6 +186,9 @@ impl Server {
         health_reporter
             .set_serving::<ImageSetServiceServer<GrpcApi>>()
             .await;
+        health_reporter
+            .set_serving::<ModelServiceServer<GrpcApi>>()
+            .await;
         let reflection = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(grpc::pb::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -131,6 +197,7 @@ impl Server {
             datasets,
             clusterings,
             image_sets,
+            models,
         } = grpc::services(self.ursa.clone(), self.max_body_bytes);
         let grpc = tonic::transport::Server::builder()
             .add_service(health)
@@ -138,6 +205,7 @@ impl Server {
             .add_service(datasets)
             .add_service(clusterings)
             .add_service(image_sets)
+            .add_service(models)
             .serve_with_incoming_shutdown(TcpListenerStream::new(self.grpc), stopped(stop_rx));
 
         tokio::spawn(async move {

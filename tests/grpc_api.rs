@@ -17,6 +17,7 @@ async fn start() -> (
     tempfile::TempDir,
 ) {
     let dir = tempfile::tempdir().unwrap();
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
     let config = ServeConfig {
         http_addr: "127.0.0.1:0".parse().unwrap(),
         grpc_addr: "127.0.0.1:0".parse().unwrap(),
@@ -26,6 +27,10 @@ async fn start() -> (
         max_concurrent_jobs: 2,
         max_image_bytes: 1 << 20,
         max_image_pixels: 1 << 22,
+        // The models provisioned by `make models`, when they are there.
+        models_dir: Some(root.join("var/models")),
+        onnxruntime_lib: ursa::features::onnx::find_library(&root.join("var/onnxruntime")),
+        inference_threads: Some(2),
     };
     let server = Server::bind(&config).await.unwrap();
     let grpc = format!("http://{}", server.grpc.local_addr().unwrap());
@@ -67,6 +72,7 @@ async fn grpc_round_trip_health_and_errors() {
                 exponent: Some(2.0),
                 ..Default::default()
             }),
+            ..Default::default()
         })
         .await
         .unwrap()
@@ -114,6 +120,7 @@ async fn grpc_round_trip_health_and_errors() {
             algorithm: "kmeans".into(),
             k: 9,
             params: None,
+            ..Default::default()
         })
         .await
         .unwrap_err();
@@ -217,6 +224,7 @@ async fn grpc_streaming_image_upload() {
                 }),
                 ..Default::default()
             }),
+            ..Default::default()
         })),
     };
     let set = client
@@ -272,6 +280,40 @@ async fn grpc_streaming_image_upload() {
         .into_inner();
     assert_eq!(full.images.len(), 3, "the failed upload stored nothing");
 
+    stop.send(()).unwrap();
+    handle.await.unwrap().unwrap();
+}
+
+#[tokio::test]
+async fn grpc_lists_the_model_registry() {
+    let (grpc, _http, stop, handle, _dir) = start().await;
+    let mut models = ursa::grpc::pb::model_service_client::ModelServiceClient::connect(grpc)
+        .await
+        .unwrap();
+    let listed = models
+        .list_models(ursa::grpc::pb::ListModelsRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .models;
+    if listed.is_empty() {
+        eprintln!("skipping the model checks: var/models is not provisioned (make models)");
+    } else {
+        let lite0 = listed
+            .iter()
+            .find(|m| m.name == "efficientnet-lite0")
+            .expect("lite0 provisioned with the others");
+        let config: serde_json::Value = serde_json::from_str(&lite0.config_json).unwrap();
+        assert_eq!(config["input"]["width"], 224);
+        assert_eq!(lite0.sha256.len(), 64);
+    }
+    let missing = models
+        .get_model(ursa::grpc::pb::GetModelRequest {
+            name: "nope".into(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(missing.code(), Code::NotFound);
     stop.send(()).unwrap();
     handle.await.unwrap().unwrap();
 }

@@ -68,7 +68,12 @@ async fn count_rows(core: &common::TestCore) -> (usize, usize) {
     };
     (
         core.store.list_datasets(&page).await.unwrap().items.len(),
-        core.store.list_runs(None, &page).await.unwrap().items.len(),
+        core.store
+            .list_runs(&Default::default(), &page)
+            .await
+            .unwrap()
+            .items
+            .len(),
     )
 }
 

@@ -35,7 +35,9 @@ fn top5(logits: &[f32]) -> Vec<usize> {
 
 #[test]
 fn each_default_model_puts_an_expected_class_in_its_top5() {
-    let Some(registry) = provisioned() else { return };
+    let Some(registry) = provisioned() else {
+        return;
+    };
     let samples = root().join("../shared/datasets/imagenet-samples");
     if !samples.is_dir() {
         eprintln!("skipped: {} is absent", samples.display());
@@ -56,7 +58,11 @@ fn each_default_model_puts_an_expected_class_in_its_top5() {
         .zip(&files)
         .map(|((name, _), bytes)| Picture { name, bytes })
         .collect();
-    for name in ["efficientnet-lite0", "efficientnet-lite1", "efficientnet-lite2"] {
+    for name in [
+        "efficientnet-lite0",
+        "efficientnet-lite1",
+        "efficientnet-lite2",
+    ] {
         let model = registry.load(name).unwrap();
         let out = model.extract(&pictures, 2, &mut |_| true).unwrap();
         assert_eq!(out.dim, 1280);

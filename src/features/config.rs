@@ -142,7 +142,9 @@ impl ModelConfig {
         if !(crop > 0.0 && crop <= 1.0) {
             return Err("input.resize.crop_fraction must be in (0, 1]".into());
         }
-        if i.std.iter().any(|s| !(s.is_finite() && *s != 0.0)) || i.mean.iter().any(|m| !m.is_finite()) {
+        if i.std.iter().any(|s| !(s.is_finite() && *s != 0.0))
+            || i.mean.iter().any(|m| !m.is_finite())
+        {
             return Err("input.mean must be finite and input.std finite and non-zero".into());
         }
         if self.file.contains('/') || self.file.contains("..") {

@@ -154,17 +154,27 @@ impl LoadedModel {
             })?;
         check_input_shape(name, &config, input.dtype().tensor_shape().map(|s| &s[..]))?;
         let feature_dim = OnceLock::new();
-        let output_names: Vec<String> =
-            session.outputs().iter().map(|o| o.name().to_string()).collect();
-        for wanted in std::iter::once(&config.outputs.features).chain(config.outputs.logits.iter()) {
+        let output_names: Vec<String> = session
+            .outputs()
+            .iter()
+            .map(|o| o.name().to_string())
+            .collect();
+        for wanted in std::iter::once(&config.outputs.features).chain(config.outputs.logits.iter())
+        {
             if !output_names.contains(wanted) {
                 return Err(model_error(
                     name,
-                    format!("has no output named '{wanted}' (outputs: {})", output_names.join(", ")),
+                    format!(
+                        "has no output named '{wanted}' (outputs: {})",
+                        output_names.join(", ")
+                    ),
                 ));
             }
         }
-        if let Some(out) = session.outputs().iter().find(|o| o.name() == config.outputs.features)
+        if let Some(out) = session
+            .outputs()
+            .iter()
+            .find(|o| o.name() == config.outputs.features)
             && let Some(shape) = out.dtype().tensor_shape()
             && let Some(&last) = shape.last()
             && last > 0
@@ -237,7 +247,7 @@ impl LoadedModel {
             let (shape, data) = value
                 .try_extract_tensor::<f32>()
                 .map_err(|e| FeatureError::Inference(format!("output '{name}': {e}")))?;
-            let dim = if n == 0 { 0 } else { data.len() / n };
+            let dim = data.len().checked_div(n).unwrap_or(0);
             if shape.first().copied() != Some(n as i64) || dim * n != data.len() {
                 return Err(FeatureError::Inference(format!(
                     "output '{name}' has shape {:?} for a batch of {n}",
@@ -259,7 +269,9 @@ impl LoadedModel {
         if let Some(name) = &self.config.outputs.logits {
             let (classes, logits) = rows(name)?;
             out.n_classes = classes;
-            out.logits.get_or_insert_with(Vec::new).extend_from_slice(&logits);
+            out.logits
+                .get_or_insert_with(Vec::new)
+                .extend_from_slice(&logits);
         }
         Ok(())
     }

@@ -115,14 +115,24 @@ mod tests {
     fn solid_colour_is_normalised_in_each_layout_and_order() {
         let bytes = png(10, 6, |_, _| [255, 127, 63]);
         let mut out = vec![0.0; 48];
-        preprocess_into(&bytes, &spec(Layout::Nchw, ChannelOrder::Rgb, 1.0), &mut out).unwrap();
+        preprocess_into(
+            &bytes,
+            &spec(Layout::Nchw, ChannelOrder::Rgb, 1.0),
+            &mut out,
+        )
+        .unwrap();
         let expect = [1.0, 0.0, -0.5];
         for c in 0..3 {
             for v in &out[c * 16..(c + 1) * 16] {
                 assert!((v - expect[c]).abs() < 1e-6, "{c}: {v}");
             }
         }
-        preprocess_into(&bytes, &spec(Layout::Nhwc, ChannelOrder::Bgr, 0.5), &mut out).unwrap();
+        preprocess_into(
+            &bytes,
+            &spec(Layout::Nhwc, ChannelOrder::Bgr, 0.5),
+            &mut out,
+        )
+        .unwrap();
         for px in out.chunks(3) {
             assert!((px[0] + 0.5).abs() < 1e-6 && px[1].abs() < 1e-6 && (px[2] - 1.0).abs() < 1e-6);
         }
@@ -134,7 +144,12 @@ mod tests {
         // its left output columns are dark and its right ones bright.
         let bytes = png(8, 4, |x, _| if x < 4 { [0; 3] } else { [255; 3] });
         let mut out = vec![0.0; 48];
-        preprocess_into(&bytes, &spec(Layout::Nchw, ChannelOrder::Rgb, 1.0), &mut out).unwrap();
+        preprocess_into(
+            &bytes,
+            &spec(Layout::Nchw, ChannelOrder::Rgb, 1.0),
+            &mut out,
+        )
+        .unwrap();
         assert!(out[0] < -0.9 && out[3] > 0.9, "{:?}", &out[..4]);
     }
 

@@ -125,7 +125,10 @@ impl ModelRegistry {
         if let Ok(listing) = std::fs::read_dir(dir) {
             for item in listing.flatten() {
                 let path = item.path();
-                let Some(name) = path.file_name().and_then(|n| n.to_str()).map(str::to_string)
+                let Some(name) = path
+                    .file_name()
+                    .and_then(|n| n.to_str())
+                    .map(str::to_string)
                 else {
                     continue;
                 };
@@ -178,10 +181,14 @@ impl ModelRegistry {
             .entries
             .get(name)
             .ok_or_else(|| FeatureError::UnknownModel(name.to_string()))?;
-        let config = entry.info.config.clone().ok_or_else(|| FeatureError::Model {
-            model: name.to_string(),
-            message: entry.info.error.clone().unwrap_or_default(),
-        })?;
+        let config = entry
+            .info
+            .config
+            .clone()
+            .ok_or_else(|| FeatureError::Model {
+                model: name.to_string(),
+                message: entry.info.error.clone().unwrap_or_default(),
+            })?;
         let runtime = self
             .runtime
             .as_ref()
@@ -231,7 +238,13 @@ mod tests {
         assert_eq!(list[1].file_bytes, 15);
         assert!(list[1].cache_key().starts_with("good@"));
         assert_eq!(list[1].cache_key().len(), "good@".len() + 16);
-        assert!(matches!(reg.load("good"), Err(FeatureError::RuntimeUnavailable(_))));
-        assert!(matches!(reg.load("nope"), Err(FeatureError::UnknownModel(_))));
+        assert!(matches!(
+            reg.load("good"),
+            Err(FeatureError::RuntimeUnavailable(_))
+        ));
+        assert!(matches!(
+            reg.load("nope"),
+            Err(FeatureError::UnknownModel(_))
+        ));
     }
 }

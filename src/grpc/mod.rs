@@ -13,17 +13,21 @@ pub mod pb {
 }
 
 mod images;
+mod models;
 
 use tonic::{Request, Response, Status};
 
 use crate::metrics::Scores;
-use crate::model::{ClusteringRun, DatasetMeta};
+use crate::model::{ClusteringRun, DatasetMeta, FeatureSummary};
 use crate::service::{
-    ClusterParams, ClusterRequest, NewDataset, Ursa, UrsaError, page_request, parse_csv,
+    ClusterParams, ClusterRequest, FeatureRequest, NewDataset, Ursa, UrsaError, page_request,
+    parse_csv,
 };
+use crate::store::RunFilter;
 use pb::clustering_service_server::{ClusteringService, ClusteringServiceServer};
 use pb::dataset_service_server::{DatasetService, DatasetServiceServer};
 use pb::image_set_service_server::ImageSetServiceServer;
+use pb::model_service_server::ModelServiceServer;
 
 /// Maps a core error to a gRPC status, exhaustively.
 pub fn status(e: UrsaError) -> Status {
@@ -44,6 +48,7 @@ pub struct Services {
     pub datasets: DatasetServiceServer<GrpcApi>,
     pub clusterings: ClusteringServiceServer<GrpcApi>,
     pub image_sets: ImageSetServiceServer<GrpcApi>,
+    pub models: ModelServiceServer<GrpcApi>,
 }
 
 pub fn services(ursa: Ursa, max_message_bytes: usize) -> Services {
@@ -53,7 +58,9 @@ pub fn services(ursa: Ursa, max_message_bytes: usize) -> Services {
             .max_decoding_message_size(max_message_bytes),
         clusterings: ClusteringServiceServer::new(api.clone())
             .max_decoding_message_size(max_message_bytes),
-        image_sets: ImageSetServiceServer::new(api).max_decoding_message_size(max_message_bytes),
+        image_sets: ImageSetServiceServer::new(api.clone())
+            .max_decoding_message_size(max_message_bytes),
+        models: ModelServiceServer::new(api),
     }
 }
 
@@ -83,10 +90,36 @@ fn dataset_to_pb(m: DatasetMeta) -> pb::Dataset {
     }
 }
 
+fn feature_summary_to_pb(f: FeatureSummary) -> pb::FeatureSummary {
+    let FeatureSummary {
+        model,
+        model_key,
+        dim,
+        n_cached,
+        n_extracted,
+        images_per_s,
+    } = f;
+    pb::FeatureSummary {
+        model,
+        model_key,
+        dim: dim as u32,
+        n_cached: n_cached as u32,
+        n_extracted: n_extracted as u32,
+        images_per_s,
+    }
+}
+
+/// Proto3 fields are never absent: an empty string or list means "not given".
+fn non_empty<T: Default + PartialEq>(v: T) -> Option<T> {
+    (v != T::default()).then_some(v)
+}
+
 fn run_to_pb(r: ClusteringRun) -> pb::Clustering {
     let ClusteringRun {
         id,
         dataset_id,
+        image_set_id,
+        features,
         algorithm,
         k,
         status: _,
@@ -102,7 +135,9 @@ fn run_to_pb(r: ClusteringRun) -> pb::Clustering {
     } = r;
     pb::Clustering {
         id,
-        dataset_id,
+        dataset_id: dataset_id.unwrap_or_default(),
+        image_set_id: image_set_id.unwrap_or_default(),
+        features: features.map(feature_summary_to_pb),
         algorithm,
         k: k as u32,
         assignments: assignments.into_iter().map(|a| a as u32).collect(),
@@ -131,10 +166,6 @@ fn run_to_pb(r: ClusteringRun) -> pb::Clustering {
         params_json: params.to_string(),
         created_at,
     }
-}
-
-fn non_empty(v: Vec<String>) -> Option<Vec<String>> {
-    if v.is_empty() { None } else { Some(v) }
 }
 
 #[tonic::async_trait]
@@ -231,6 +262,8 @@ impl ClusteringService for GrpcApi {
             algorithm,
             k,
             params,
+            image_set_id,
+            features,
         } = request.into_inner();
         let params = params
             .map(|p| {
@@ -257,7 +290,9 @@ impl ClusteringService for GrpcApi {
             })
             .unwrap_or_default();
         let request = ClusterRequest {
-            dataset_id,
+            dataset_id: non_empty(dataset_id),
+            image_set_id: non_empty(image_set_id),
+            features: features.map(|pb::FeatureRequest { model }| FeatureRequest { model }),
             algorithm,
             k: i64::from(k),
             params,
@@ -281,14 +316,14 @@ impl ClusteringService for GrpcApi {
     ) -> Result<Response<pb::ListClusteringsResponse>, Status> {
         let pb::ListClusteringsRequest {
             dataset_id,
+            image_set_id,
             page_size,
             page_token,
         } = request.into_inner();
         let page = page_request(Some(page_size as usize), Some(&page_token)).map_err(status)?;
-        let filter = if dataset_id.is_empty() {
-            None
-        } else {
-            Some(dataset_id.as_str())
+        let filter = RunFilter {
+            dataset_id: non_empty(dataset_id),
+            image_set_id: non_empty(image_set_id),
         };
         let page = self
             .ursa

@@ -21,6 +21,7 @@ use crate::service::{
     ClusterRequest, NewDataset, UploadedImage, Ursa, UrsaError, page_request, parse_csv,
     parse_metadata,
 };
+use crate::store::RunFilter;
 
 /// Shared state of the handlers.
 #[derive(Clone)]
@@ -61,6 +62,8 @@ pub fn router(ursa: Ursa, max_body_bytes: usize) -> Router {
             "/v1/image-sets/{id}/images/{image_id}",
             get(get_image_bytes),
         )
+        .route("/v1/models", get(list_models))
+        .route("/v1/models/{name}", get(get_model))
         .fallback(|| async { ApiError(UrsaError::not_found("route", "")).into_response() })
         .layer(DefaultBodyLimit::max(max_body_bytes))
         .layer(tower_http::trace::TraceLayer::new_for_http())
@@ -203,6 +206,7 @@ struct ListQuery {
     limit: Option<usize>,
     page_token: Option<String>,
     dataset_id: Option<String>,
+    image_set_id: Option<String>,
 }
 
 async fn list_datasets(
@@ -282,7 +286,13 @@ async fn list_clusterings(
     let page = page_request(q.limit, q.page_token.as_deref())?;
     let page = s
         .ursa
-        .list_clusterings(q.dataset_id.as_deref(), page)
+        .list_clusterings(
+            RunFilter {
+                dataset_id: q.dataset_id,
+                image_set_id: q.image_set_id,
+            },
+            page,
+        )
         .await?;
     Ok(Json(
         json!({"clusterings": page.items, "next_page_token": page.next_page_token}),
@@ -417,4 +427,20 @@ async fn get_image_bytes(
         "image/jpeg"
     };
     Ok(([(header::CONTENT_TYPE, ctype)], bytes).into_response())
+}
+
+async fn list_models(State(s): State<Arc<HttpState>>) -> Json<serde_json::Value> {
+    Json(json!({
+        "models": s.ursa.list_models(),
+        "runtime_error": s.ursa.models_runtime_error(),
+    }))
+}
+
+async fn get_model(
+    State(s): State<Arc<HttpState>>,
+    Path(name): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    Ok(Json(
+        serde_json::to_value(s.ursa.get_model(&name)?).expect("model info serialises"),
+    ))
 }

@@ -14,11 +14,33 @@ use crate::cluster::weights::WeightKind;
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ClusterRequest {
-    pub dataset_id: String,
+    /// A numeric dataset to cluster ...
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dataset_id: Option<String>,
+    /// ... or an image set, through the features of `features.model`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_set_id: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub features: Option<FeatureRequest>,
     pub algorithm: String,
     pub k: i64,
     #[serde(default)]
     pub params: ClusterParams,
+}
+
+/// Which network's features represent the pictures of an image set.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FeatureRequest {
+    /// A model of the registry (`GET /v1/models`).
+    pub model: String,
+}
+
+/// What a clustering request clusters, once checked.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Source<'a> {
+    Dataset(&'a str),
+    ImageSet { id: &'a str, model: &'a str },
 }
 
 /// Optional parameters; which ones apply depends on the algorithm (see README).
@@ -85,9 +107,7 @@ fn reject_unused(
 impl ClusterRequest {
     /// Checks everything that does not need the dataset.
     pub fn check_shape(&self) -> Result<(), UrsaError> {
-        if self.dataset_id.trim().is_empty() {
-            return Err(UrsaError::invalid("dataset_id", "is required"));
-        }
+        self.source()?;
         if !ALGORITHMS.contains(&self.algorithm.as_str()) {
             return Err(UrsaError::invalid(
                 "algorithm",
@@ -105,6 +125,38 @@ impl ClusterRequest {
             ));
         }
         Ok(())
+    }
+
+    /// What to cluster: exactly one of `dataset_id` and `image_set_id`, the latter with
+    /// `features.model`.
+    pub fn source(&self) -> Result<Source<'_>, UrsaError> {
+        fn given(v: &Option<String>) -> Option<&str> {
+            v.as_deref().filter(|s| !s.trim().is_empty())
+        }
+        match (given(&self.dataset_id), given(&self.image_set_id)) {
+            (Some(_), Some(_)) => Err(UrsaError::invalid(
+                "image_set_id",
+                "give either dataset_id or image_set_id, not both",
+            )),
+            (None, None) => Err(UrsaError::invalid(
+                "dataset_id",
+                "dataset_id or image_set_id is required",
+            )),
+            (Some(id), None) => match self.features {
+                Some(_) => Err(UrsaError::invalid(
+                    "features",
+                    "applies to image sets only; a dataset already holds features",
+                )),
+                None => Ok(Source::Dataset(id)),
+            },
+            (None, Some(id)) => match self.features.as_ref().map(|f| f.model.trim()) {
+                Some(model) if !model.is_empty() => Ok(Source::ImageSet { id, model }),
+                _ => Err(UrsaError::invalid(
+                    "features.model",
+                    "is required to cluster an image set (see GET /v1/models)",
+                )),
+            },
+        }
     }
 
     /// The algorithm to run on a dataset of `n_items`, and the resolved parameters to persist
@@ -240,7 +292,9 @@ mod tests {
 
     fn request(algorithm: &str, k: i64, params: ClusterParams) -> ClusterRequest {
         ClusterRequest {
-            dataset_id: "d".into(),
+            dataset_id: Some("d".into()),
+            image_set_id: None,
+            features: None,
             algorithm: algorithm.into(),
             k,
             params,
@@ -308,5 +362,27 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(field(request("kmeans", 2, p).resolve(10)), "params.tol");
+    }
+
+    #[test]
+    fn exactly_one_source_and_a_model_for_image_sets() {
+        let mut r = request("kmeans", 2, Default::default());
+        assert_eq!(r.source().unwrap(), Source::Dataset("d"));
+        r.image_set_id = Some("s".into());
+        assert_eq!(field(r.resolve(10)), "image_set_id");
+        r.dataset_id = None;
+        assert_eq!(field(r.resolve(10)), "features.model");
+        r.features = Some(FeatureRequest { model: "m".into() });
+        assert_eq!(
+            r.source().unwrap(),
+            Source::ImageSet {
+                id: "s",
+                model: "m"
+            }
+        );
+        r.image_set_id = None;
+        assert_eq!(field(r.resolve(10)), "dataset_id");
+        r.dataset_id = Some("d".into());
+        assert_eq!(field(r.resolve(10)), "features");
     }
 }

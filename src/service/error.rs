@@ -1,6 +1,7 @@
 //! The core's error type: what went wrong, in terms both transports can map exhaustively.
 
 use crate::cluster::ClusterError;
+use crate::features::FeatureError;
 use crate::store::StoreError;
 
 #[derive(Debug, thiserror::Error)]
@@ -63,6 +64,26 @@ impl From<ClusterError> for UrsaError {
         UrsaError::InvalidArgument {
             field,
             message: e.to_string(),
+        }
+    }
+}
+
+/// Feature extraction failures: an unknown model is the client's (it names `features.model`),
+/// a missing runtime or an unusable model is the deployment's.
+impl From<FeatureError> for UrsaError {
+    fn from(e: FeatureError) -> Self {
+        match e {
+            FeatureError::UnknownModel(_) => UrsaError::invalid(
+                "features.model",
+                format!("{e}; GET /v1/models lists the models"),
+            ),
+            FeatureError::RuntimeUnavailable(_) | FeatureError::Model { .. } => {
+                UrsaError::Unavailable(e.to_string())
+            }
+            FeatureError::Cancelled => UrsaError::Unavailable("cancelled".into()),
+            FeatureError::Image { .. } | FeatureError::Inference(_) => {
+                UrsaError::Internal(e.to_string())
+            }
         }
     }
 }

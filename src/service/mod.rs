@@ -8,6 +8,7 @@
 pub mod clusterings;
 pub mod datasets;
 pub mod error;
+pub mod features;
 pub mod images;
 
 use std::collections::BTreeMap;
@@ -16,19 +17,20 @@ use std::time::Instant;
 
 use ndarray::ArrayView2;
 
-pub use clusterings::{ClusterParams, ClusterRequest};
+pub use clusterings::{ClusterParams, ClusterRequest, FeatureRequest, Source};
 pub use datasets::{DatasetLimits, NewDataset, parse_csv};
 pub use error::UrsaError;
 pub use images::{ImageLimits, UploadedImage, parse_metadata};
 
 use crate::cluster::spec::cluster;
+use crate::features::ModelRegistry;
 use crate::metrics::{self, Scores};
 use crate::model::{
-    ClusteringRun, Dataset, DatasetMeta, ImageMetadata, ImageRecord, ImageSet, ImageSetMeta, Page,
-    PageRequest, RunStatus, new_id, now_rfc3339,
+    ClusteringRun, Dataset, DatasetMeta, FeatureSummary, ImageMetadata, ImageRecord, ImageSet,
+    ImageSetMeta, Page, PageRequest, RunStatus, new_id, now_rfc3339,
 };
-use crate::store::Store;
 use crate::store::blobs::BlobStore;
+use crate::store::{RunFilter, Store};
 
 /// Default and largest page sizes of listings.
 pub const DEFAULT_PAGE_SIZE: usize = 50;
@@ -39,6 +41,7 @@ pub const MAX_PAGE_SIZE: usize = 500;
 pub struct Ursa {
     store: Arc<dyn Store>,
     blobs: Arc<dyn BlobStore>,
+    models: Arc<ModelRegistry>,
     limits: Limits,
     /// Clusterings running at once. Each one already uses every core (rayon), so more would
     /// only add memory (a copy of the data and a distance matrix each), not throughput.
@@ -123,6 +126,16 @@ pub fn page_request(limit: Option<usize>, token: Option<&str>) -> Result<PageReq
     Ok(PageRequest { limit, after })
 }
 
+/// What a clustering runs on.
+struct ClusteringInput {
+    data: Vec<f64>,
+    n: usize,
+    dim: usize,
+    labels: Option<Vec<String>>,
+    features: Option<FeatureSummary>,
+    extract_ms: Option<f64>,
+}
+
 fn elapsed_ms(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1e3
 }
@@ -136,9 +149,24 @@ impl Ursa {
         Ursa {
             store,
             blobs,
+            models: Arc::new(ModelRegistry::empty()),
             limits,
             compute,
         }
+    }
+
+    /// The same core with the networks of `models` for image features.
+    pub fn with_models(mut self, models: Arc<ModelRegistry>) -> Ursa {
+        self.models = models;
+        self
+    }
+
+    /// Waits for a turn on the compute slots (clustering, feature extraction).
+    async fn compute_permit(&self) -> Result<tokio::sync::SemaphorePermit<'_>, UrsaError> {
+        self.compute
+            .acquire()
+            .await
+            .map_err(|_| UrsaError::Unavailable("shutting down".into()))
     }
 
     pub async fn ready(&self) -> Result<(), UrsaError> {
@@ -181,32 +209,76 @@ impl Ursa {
         }
     }
 
-    /// Clusters a stored dataset, persists the run and returns it.
+    /// The data a clustering request names, as a row-major matrix with its labels.
+    async fn clustering_input(&self, source: &Source<'_>) -> Result<ClusteringInput, UrsaError> {
+        match *source {
+            Source::Dataset(id) => {
+                let d = self.get_dataset(id).await?;
+                Ok(ClusteringInput {
+                    n: d.meta.n_items,
+                    dim: d.meta.n_features,
+                    data: d.features,
+                    labels: d.labels,
+                    features: None,
+                    extract_ms: None,
+                })
+            }
+            Source::ImageSet { id, model } => {
+                let images = self.get_image_set(id).await?.images;
+                if images.is_empty() {
+                    return Err(UrsaError::invalid(
+                        "image_set_id",
+                        "the image set has no images",
+                    ));
+                }
+                let f = self.features_of(&images, model).await?;
+                Ok(ClusteringInput {
+                    n: f.n,
+                    dim: f.dim,
+                    data: f.data,
+                    labels: features::image_labels(&images),
+                    features: Some(f.summary),
+                    extract_ms: Some(f.extract_ms),
+                })
+            }
+        }
+    }
+
+    /// Clusters a stored dataset, or an image set through a model's features, persists the
+    /// run and returns it.
     pub async fn create_clustering(
         &self,
         request: ClusterRequest,
     ) -> Result<ClusteringRun, UrsaError> {
         let started = Instant::now();
         request.check_shape()?;
-        let dataset = self.get_dataset(&request.dataset_id).await?;
-        let (algorithm, params) = request.resolve(dataset.meta.n_items)?;
-        let load_ms = elapsed_ms(started);
-        let _permit = self
-            .compute
-            .acquire()
-            .await
-            .map_err(|_| UrsaError::Unavailable("shutting down".into()))?;
+        let source = request.source()?;
+        // Parameters are checked before any feature extraction, so a typo costs nothing.
+        let (n_known, is_image_set) = match source {
+            Source::Dataset(id) => (self.get_dataset_meta(id).await?.n_items, false),
+            Source::ImageSet { id, model } => {
+                self.models.info(model)?;
+                (self.get_image_set_meta(id).await?.n_images, true)
+            }
+        };
+        let (algorithm, params) = request.resolve(n_known)?;
+        let mut input = self.clustering_input(&source).await?;
+        if input.n != n_known {
+            // Images were added meanwhile: check k against what is clustered.
+            request.resolve(input.n)?;
+        }
+        let load_ms = elapsed_ms(started) - input.extract_ms.unwrap_or(0.0);
+        let _permit = self.compute_permit().await?;
 
+        let labels = input.labels.take();
         let (outcome, cluster_ms, scores, metrics_ms) = tokio::task::spawn_blocking(move || {
             let t = Instant::now();
-            let (n, d) = (dataset.meta.n_items, dataset.meta.n_features);
-            let data =
-                ArrayView2::from_shape((n, d), &dataset.features).expect("store checked the shape");
+            let data = ArrayView2::from_shape((input.n, input.dim), &input.data)
+                .map_err(|e| UrsaError::Internal(format!("feature matrix: {e}")))?;
             let outcome = cluster(&algorithm, data)?;
             let cluster_ms = elapsed_ms(t);
             let t = Instant::now();
-            let scores = dataset
-                .labels
+            let scores = labels
                 .as_ref()
                 .map(|l| Scores::compute(&metrics::encode(l), &outcome.labels));
             Ok::<_, UrsaError>((outcome, cluster_ms, scores, elapsed_ms(t)))
@@ -214,16 +286,25 @@ impl Ursa {
         .await
         .map_err(|e| UrsaError::Internal(format!("clustering task failed: {e}")))??;
 
-        let timings_ms = BTreeMap::from([
+        let mut timings_ms = BTreeMap::from([
             ("load".to_string(), load_ms),
             ("cluster".to_string(), cluster_ms),
             ("metrics".to_string(), metrics_ms),
             ("total".to_string(), elapsed_ms(started)),
         ]);
+        if let Some(ms) = input.extract_ms {
+            timings_ms.insert("features".to_string(), ms);
+        }
+        let (dataset_id, image_set_id) = match (source, is_image_set) {
+            (Source::Dataset(id), _) => (Some(id.to_string()), None),
+            (Source::ImageSet { id, .. }, _) => (None, Some(id.to_string())),
+        };
         let run = ClusteringRun {
             id: new_id(),
-            dataset_id: request.dataset_id,
-            algorithm: request.algorithm,
+            dataset_id,
+            image_set_id,
+            features: input.features,
+            algorithm: request.algorithm.clone(),
             k: request.k as usize,
             status: RunStatus::Finished,
             params,
@@ -242,7 +323,6 @@ impl Ursa {
         tracing::info!(id = %run.id, algorithm = %run.algorithm, k = run.k, ms = run.timings_ms["total"], "clustering finished");
         Ok(run)
     }
-
     /// Checks every picture, stores the bytes (content-addressed, so a retry after a failure
     /// stores nothing twice), then the records in one transaction.
     async fn checked_images(
@@ -359,9 +439,9 @@ impl Ursa {
 
     pub async fn list_clusterings(
         &self,
-        dataset_id: Option<&str>,
+        filter: RunFilter,
         page: PageRequest,
     ) -> Result<Page<ClusteringRun>, UrsaError> {
-        Ok(self.store.list_runs(dataset_id, &page).await?)
+        Ok(self.store.list_runs(&filter, &page).await?)
     }
 }

@@ -10,11 +10,20 @@
 pub mod blobs;
 pub mod sqlite;
 
+use std::collections::HashMap;
+
 use async_trait::async_trait;
 
 use crate::model::{
     ClusteringRun, Dataset, DatasetMeta, ImageRecord, ImageSetMeta, Page, PageRequest,
 };
+
+/// Which runs a listing shows: all, or those of one dataset or image set.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RunFilter {
+    pub dataset_id: Option<String>,
+    pub image_set_id: Option<String>,
+}
 
 /// Failure of the storage layer. Not the client's fault: it maps to 500/UNAVAILABLE.
 #[derive(Debug, thiserror::Error)]
@@ -63,7 +72,20 @@ pub trait Store: Send + Sync + 'static {
 
     async fn list_runs(
         &self,
-        dataset_id: Option<&str>,
+        filter: &RunFilter,
         page: &PageRequest,
     ) -> Result<Page<ClusteringRun>, StoreError>;
+
+    /// Cached feature vectors of `model_key` for those of `hashes` that have one.
+    async fn cached_features(
+        &self,
+        model_key: &str,
+        hashes: &[String],
+    ) -> Result<HashMap<String, Vec<f32>>, StoreError>;
+    /// Stores feature vectors (`(sha256, vector)`), replacing any under the same key.
+    async fn cache_features(
+        &self,
+        model_key: &str,
+        features: &[(String, Vec<f32>)],
+    ) -> Result<(), StoreError>;
 }

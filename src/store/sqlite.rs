@@ -15,7 +15,9 @@ use sqlx::sqlite::{
     SqliteSynchronous,
 };
 
-use super::{Store, StoreError};
+use std::collections::HashMap;
+
+use super::{RunFilter, Store, StoreError};
 use crate::model::{
     ClusteringRun, Dataset, DatasetMeta, ImageMetadata, ImageRecord, ImageSetMeta, Page,
     PageRequest,
@@ -293,11 +295,12 @@ impl Store for SqliteStore {
         let result = serde_json::to_string(run)
             .map_err(|e| StoreError::Corrupt(format!("run {}: {e}", run.id)))?;
         sqlx::query(
-            "INSERT INTO runs (id, dataset_id, algorithm, k, status, params, result, created_at)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            "INSERT INTO runs (id, dataset_id, image_set_id, algorithm, k, status, params, result, created_at)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(&run.id)
         .bind(&run.dataset_id)
+        .bind(&run.image_set_id)
         .bind(&run.algorithm)
         .bind(run.k as i64)
         .bind(run.status.as_str())
@@ -402,16 +405,19 @@ impl Store for SqliteStore {
 
     async fn list_runs(
         &self,
-        dataset_id: Option<&str>,
+        filter: &RunFilter,
         page: &PageRequest,
     ) -> Result<Page<ClusteringRun>, StoreError> {
         let rows: Vec<(i64, String)> = sqlx::query_as(
-            "SELECT seq, result FROM runs WHERE seq < ? AND (? IS NULL OR dataset_id = ?)
+            "SELECT seq, result FROM runs WHERE seq < ?
+               AND (? IS NULL OR dataset_id = ?) AND (? IS NULL OR image_set_id = ?)
              ORDER BY seq DESC LIMIT ?",
         )
         .bind(page.after.unwrap_or(i64::MAX))
-        .bind(dataset_id)
-        .bind(dataset_id)
+        .bind(&filter.dataset_id)
+        .bind(&filter.dataset_id)
+        .bind(&filter.image_set_id)
+        .bind(&filter.image_set_id)
         .bind(page.limit as i64 + 1)
         .fetch_all(&self.reader)
         .await?;
@@ -420,5 +426,60 @@ impl Store for SqliteStore {
             .map(|(seq, t)| Ok((seq, json(&t, "run")?)))
             .collect::<Result<Vec<_>, StoreError>>()?;
         Ok(into_page(rows, page.limit))
+    }
+
+    async fn cached_features(
+        &self,
+        model_key: &str,
+        hashes: &[String],
+    ) -> Result<HashMap<String, Vec<f32>>, StoreError> {
+        let mut found = HashMap::new();
+        // One query per picture on the reader pool: an indexed point lookup costs microseconds,
+        // and literal SQL stays simple (no dynamically sized IN lists).
+        for hash in hashes {
+            let row: Option<(i64, Vec<u8>)> = sqlx::query_as(
+                "SELECT dim, data FROM feature_cache WHERE model_key = ? AND sha256 = ?",
+            )
+            .bind(model_key)
+            .bind(hash)
+            .fetch_optional(&self.reader)
+            .await?;
+            if let Some((dim, data)) = row {
+                if data.len() != dim as usize * 4 {
+                    return Err(StoreError::Corrupt(format!("cached features of {hash}")));
+                }
+                let vector = data
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .collect();
+                found.insert(hash.clone(), vector);
+            }
+        }
+        Ok(found)
+    }
+
+    async fn cache_features(
+        &self,
+        model_key: &str,
+        features: &[(String, Vec<f32>)],
+    ) -> Result<(), StoreError> {
+        let mut tx = self.writer.begin().await?;
+        let now = crate::model::now_rfc3339();
+        for (hash, vector) in features {
+            let data: Vec<u8> = vector.iter().flat_map(|v| v.to_le_bytes()).collect();
+            sqlx::query(
+                "INSERT OR REPLACE INTO feature_cache (sha256, model_key, dim, data, created_at)
+                 VALUES (?, ?, ?, ?, ?)",
+            )
+            .bind(hash)
+            .bind(model_key)
+            .bind(vector.len() as i64)
+            .bind(data)
+            .bind(&now)
+            .execute(&mut *tx)
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(())
     }
 }

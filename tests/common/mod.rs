@@ -4,6 +4,8 @@
 
 use std::sync::Arc;
 
+use ursa::features::ModelRegistry;
+use ursa::features::onnx::{OnnxRuntime, find_library};
 use ursa::service::{DatasetLimits, ImageLimits, Limits, Ursa};
 use ursa::store::blobs::DiskBlobStore;
 use ursa::store::sqlite::SqliteStore;
@@ -14,6 +16,23 @@ pub struct TestCore {
     pub _dir: tempfile::TempDir,
     /// Where the blob store keeps image bytes.
     pub blob_dir: std::path::PathBuf,
+}
+
+/// The models provisioned by `make models` in the repository's `var/`, or None (and a
+/// message) when they are not there.
+pub fn provisioned_models() -> Option<Arc<ModelRegistry>> {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let Some(lib) = find_library(&root.join("var/onnxruntime")) else {
+        eprintln!("skipping: ONNX Runtime is not provisioned in var/onnxruntime (make models)");
+        return None;
+    };
+    let runtime = OnnxRuntime::load(&lib).expect("the provisioned ONNX Runtime loads");
+    let registry = ModelRegistry::open(&root.join("var/models"), Ok(runtime), 2);
+    if registry.info("efficientnet-lite0").is_err() {
+        eprintln!("skipping: models are not provisioned in var/models (make models)");
+        return None;
+    }
+    Some(Arc::new(registry))
 }
 
 pub async fn core() -> TestCore {

@@ -1,0 +1,146 @@
+//! Features of image sets: the model registry's networks run over the stored pictures, with a
+//! cache per (picture content, model) so that clustering a set again runs no inference.
+
+use std::time::Instant;
+
+use super::{Ursa, UrsaError};
+use crate::features::ModelInfo;
+use crate::features::onnx::Picture;
+use crate::model::{FeatureSummary, ImageRecord};
+
+/// Pictures per inference call: large enough to amortise the call, small enough that the
+/// input tensor of the largest default model (260 x 260) stays around 13 MB.
+pub const EXTRACTION_BATCH: usize = 16;
+
+/// Features of the pictures of a set, row-major in set order, as f64 for the clustering core.
+pub struct SetFeatures {
+    pub data: Vec<f64>,
+    pub n: usize,
+    pub dim: usize,
+    pub summary: FeatureSummary,
+    pub extract_ms: f64,
+}
+
+impl Ursa {
+    pub fn list_models(&self) -> Vec<ModelInfo> {
+        self.models.list()
+    }
+
+    /// Why feature extraction is unavailable (ONNX Runtime not loaded), if it is.
+    pub fn models_runtime_error(&self) -> Option<String> {
+        self.models.runtime_error().map(str::to_string)
+    }
+
+    pub fn get_model(&self, name: &str) -> Result<ModelInfo, UrsaError> {
+        self.models
+            .info(name)
+            .cloned()
+            .map_err(|_| UrsaError::not_found("model", name))
+    }
+
+    /// Features of every picture of `images` under `model`: cached ones read back, the others
+    /// extracted (on the blocking pool, holding a compute permit) and cached.
+    pub async fn features_of(
+        &self,
+        images: &[ImageRecord],
+        model: &str,
+    ) -> Result<SetFeatures, UrsaError> {
+        let started = Instant::now();
+        let info = self.models.info(model)?.clone();
+        let key = info.cache_key();
+        let mut unique: Vec<String> = images.iter().map(|im| im.sha256.clone()).collect();
+        unique.sort();
+        unique.dedup();
+        let mut known = self.store.cached_features(&key, &unique).await?;
+        let n_cached = images
+            .iter()
+            .filter(|im| known.contains_key(&im.sha256))
+            .count();
+        let missing: Vec<&ImageRecord> = {
+            let mut seen = std::collections::HashSet::new();
+            images
+                .iter()
+                .filter(|im| !known.contains_key(&im.sha256) && seen.insert(im.sha256.clone()))
+                .collect()
+        };
+        let mut images_per_s = None;
+        if !missing.is_empty() {
+            let fresh = self.extract(&info, &missing).await?;
+            images_per_s = Some(missing.len() as f64 / fresh.1.max(1e-9));
+            self.store.cache_features(&key, &fresh.0).await?;
+            known.extend(fresh.0);
+        }
+        let dim = known.values().next().map_or(0, Vec::len);
+        let mut data = Vec::with_capacity(images.len() * dim);
+        for im in images {
+            let v = &known[&im.sha256];
+            if v.len() != dim {
+                return Err(UrsaError::Internal(format!(
+                    "cached features of {} have {} values, expected {dim}",
+                    im.sha256,
+                    v.len()
+                )));
+            }
+            data.extend(v.iter().map(|&x| x as f64));
+        }
+        Ok(SetFeatures {
+            data,
+            n: images.len(),
+            dim,
+            summary: FeatureSummary {
+                model: info.name.clone(),
+                model_key: key,
+                dim,
+                n_cached,
+                n_extracted: images.len() - n_cached,
+                images_per_s,
+            },
+            extract_ms: started.elapsed().as_secs_f64() * 1e3,
+        })
+    }
+
+    /// Runs the network over `images` (distinct contents); returns `(sha256, vector)` pairs
+    /// and the seconds spent from decoding to features.
+    async fn extract(
+        &self,
+        info: &ModelInfo,
+        images: &[&ImageRecord],
+    ) -> Result<(Vec<(String, Vec<f32>)>, f64), UrsaError> {
+        let model = self.models.load(&info.name)?;
+        let mut blobs = Vec::with_capacity(images.len());
+        for im in images {
+            let bytes = self
+                .blobs
+                .get(&im.sha256)
+                .await
+                .map_err(|e| UrsaError::Internal(format!("blob store: {e}")))?
+                .ok_or_else(|| UrsaError::Internal(format!("blob {} is missing", im.sha256)))?;
+            blobs.push((im.file_name.clone(), im.sha256.clone(), bytes));
+        }
+        let _permit = self.compute_permit().await?;
+        tokio::task::spawn_blocking(move || {
+            let t = Instant::now();
+            let pictures: Vec<Picture> = blobs
+                .iter()
+                .map(|(name, _, bytes)| Picture { name, bytes })
+                .collect();
+            let out = model.extract(&pictures, EXTRACTION_BATCH, &mut |_| true)?;
+            let seconds = t.elapsed().as_secs_f64();
+            tracing::info!(model = %model.name, n = pictures.len(), seconds, "features extracted");
+            let vectors = out
+                .features
+                .chunks_exact(out.dim.max(1))
+                .zip(&blobs)
+                .map(|(v, (_, hash, _))| (hash.clone(), v.to_vec()))
+                .collect::<Vec<_>>();
+            Ok::<_, UrsaError>((vectors, seconds))
+        })
+        .await
+        .map_err(|e| UrsaError::Internal(format!("extraction task failed: {e}")))?
+    }
+}
+
+/// Labels of a set's pictures for the metrics: present only when every picture has one.
+pub fn image_labels(images: &[ImageRecord]) -> Option<Vec<String>> {
+    images.iter().map(|im| im.metadata.label.clone()).collect()
+}

@@ -1,0 +1,179 @@
+//! Clustering image sets through CNN features: the request rules, the feature cache, and a
+//! real network separating generated pictures. The network tests run when `make models` has
+//! provisioned var/ (they skip with a message otherwise).
+
+mod common;
+
+use std::f32::consts::PI;
+
+use rand::{Rng, SeedableRng};
+use ursa::service::{ClusterRequest, FeatureRequest, UploadedImage, UrsaError};
+
+fn png(img: image::RgbImage) -> Vec<u8> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+    out.into_inner()
+}
+
+/// Three kinds of object on a grey table, each drawn at a random place, size and rotation:
+/// red discs, green bars, blue rings. Returns the pictures and their labels.
+fn objects(per_kind: usize, seed: u64) -> (Vec<UploadedImage>, Vec<String>) {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut files = Vec::new();
+    let mut labels = Vec::new();
+    for kind in ["disc", "bar", "ring"] {
+        for i in 0..per_kind {
+            let (cx, cy) = (
+                rng.random_range(40.0..88.0f32),
+                rng.random_range(40.0..88.0f32),
+            );
+            let r = rng.random_range(18.0..30.0f32);
+            let angle = rng.random_range(0.0..PI);
+            let img = image::RgbImage::from_fn(128, 128, |x, y| {
+                let (dx, dy) = (x as f32 - cx, y as f32 - cy);
+                let d = (dx * dx + dy * dy).sqrt();
+                let along = dx * angle.cos() + dy * angle.sin();
+                let across = -dx * angle.sin() + dy * angle.cos();
+                let inside = match kind {
+                    "disc" => d < r,
+                    "bar" => along.abs() < r * 1.5 && across.abs() < r * 0.35,
+                    _ => d < r && d > r * 0.6,
+                };
+                match (inside, kind) {
+                    (true, "disc") => image::Rgb([210, 30, 30]),
+                    (true, "bar") => image::Rgb([30, 170, 40]),
+                    (true, _) => image::Rgb([40, 60, 200]),
+                    (false, _) => image::Rgb([120, 120, 120]),
+                }
+            });
+            files.push(UploadedImage {
+                file_name: format!("{kind}-{i}.png"),
+                bytes: png(img),
+            });
+            labels.push(kind.to_string());
+        }
+    }
+    (files, labels)
+}
+
+fn metadata(labels: &[String]) -> Vec<ursa::model::ImageMetadata> {
+    labels
+        .iter()
+        .map(|l| ursa::model::ImageMetadata {
+            label: Some(l.clone()),
+            ..Default::default()
+        })
+        .collect()
+}
+
+fn request(set: &str, model: &str, algorithm: &str, k: i64) -> ClusterRequest {
+    ClusterRequest {
+        dataset_id: None,
+        image_set_id: Some(set.into()),
+        features: Some(FeatureRequest {
+            model: model.into(),
+        }),
+        algorithm: algorithm.into(),
+        k,
+        params: Default::default(),
+    }
+}
+
+fn field_of(e: UrsaError) -> String {
+    match e {
+        UrsaError::InvalidArgument { field, .. } => field,
+        other => panic!("expected a user error, got {other}"),
+    }
+}
+
+#[tokio::test]
+async fn without_models_requests_are_refused_with_the_field_and_nothing_is_stored() {
+    let t = common::core().await;
+    let (files, labels) = objects(2, 1);
+    let set = t
+        .ursa
+        .create_image_set(Some("s".into()), files, Some(metadata(&labels)))
+        .await
+        .unwrap();
+    let e = t
+        .ursa
+        .create_clustering(request(&set.id, "no-such-model", "kmeans", 2))
+        .await
+        .unwrap_err();
+    assert_eq!(field_of(e), "features.model");
+    let mut r = request(&set.id, "x", "kmeans", 2);
+    r.features = None;
+    assert_eq!(
+        field_of(t.ursa.create_clustering(r).await.unwrap_err()),
+        "features.model"
+    );
+    let e = t
+        .ursa
+        .create_clustering(request("missing-set", "x", "kmeans", 2))
+        .await
+        .unwrap_err();
+    assert!(matches!(
+        e,
+        UrsaError::InvalidArgument { .. } | UrsaError::NotFound { .. }
+    ));
+    let runs = t
+        .ursa
+        .list_clusterings(
+            Default::default(),
+            ursa::service::page_request(None, None).unwrap(),
+        )
+        .await
+        .unwrap();
+    assert!(runs.items.is_empty());
+}
+
+#[tokio::test]
+async fn a_real_network_separates_the_objects_and_the_cache_skips_inference() {
+    let Some(models) = common::provisioned_models() else {
+        return;
+    };
+    let t = common::core().await;
+    let ursa = t.ursa.clone().with_models(models);
+    let (files, labels) = objects(6, 7);
+    let set = ursa
+        .create_image_set(Some("shapes".into()), files, Some(metadata(&labels)))
+        .await
+        .unwrap();
+
+    let first = ursa
+        .create_clustering(request(&set.id, "efficientnet-lite0", "agglomerative", 3))
+        .await
+        .unwrap();
+    let f = first.features.as_ref().unwrap();
+    assert_eq!((f.dim, f.n_cached, f.n_extracted), (1280, 0, 18));
+    assert!(f.images_per_s.unwrap() > 0.0);
+    let nmi = first.metrics.as_ref().unwrap().nmi;
+    assert!(nmi > 0.9, "NMI {nmi} on three clearly different objects");
+    assert_eq!(first.image_set_id.as_deref(), Some(set.id.as_str()));
+
+    // Same set again, other algorithm: every vector comes from the cache.
+    let second = ursa
+        .create_clustering(request(&set.id, "efficientnet-lite0", "kmeans", 3))
+        .await
+        .unwrap();
+    let f = second.features.as_ref().unwrap();
+    assert_eq!((f.n_cached, f.n_extracted), (18, 0));
+    assert!(f.images_per_s.is_none());
+    assert_eq!(second.assignments.len(), 18);
+
+    // The run is persisted with its source and features.
+    let stored = ursa.get_clustering(&second.id).await.unwrap();
+    assert_eq!(stored.assignments, second.assignments);
+    assert_eq!(stored.features, second.features);
+    assert_eq!(stored.image_set_id, second.image_set_id);
+    assert_eq!(stored.metrics, second.metrics);
+    let filter = ursa::store::RunFilter {
+        image_set_id: Some(set.id.clone()),
+        dataset_id: None,
+    };
+    let listed = ursa
+        .list_clusterings(filter, ursa::service::page_request(None, None).unwrap())
+        .await
+        .unwrap();
+    assert_eq!(listed.items.len(), 2);
+}
