@@ -224,7 +224,6 @@ async fn grpc_streaming_image_upload() {
                 }),
                 ..Default::default()
             }),
-            ..Default::default()
         })),
     };
     let set = client
