@@ -116,3 +116,86 @@ pub fn table_2_2_reference(dataset: &str) -> Vec<Reference> {
         _ => Vec::new(),
     }
 }
+
+/// Thesis Table 5.2 protocol: a sorting problem takes one random picture of every object;
+/// `problems` such problems are clustered into `k` groups and the mean NMI and purity
+/// returned. `objects[i]` is the physical object of picture `i` and `labels[i]` its class.
+/// Problem `p` draws its pictures from seed `seed + p`, so runs are reproducible; problems
+/// run in parallel.
+pub fn sampled_problems(
+    features: ArrayView2<f64>,
+    labels: &[usize],
+    objects: &[usize],
+    problems: u64,
+    seed: u64,
+    algorithm: impl Fn(u64) -> Algorithm + Sync,
+) -> Result<MeanScores, ClusterError> {
+    use rand::{Rng, SeedableRng};
+    let mut by_object: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
+    for (i, &o) in objects.iter().enumerate() {
+        by_object.entry(o).or_default().push(i);
+    }
+    let groups: Vec<Vec<usize>> = by_object.into_values().collect();
+    let scores: Vec<(f64, f64)> = (0..problems)
+        .into_par_iter()
+        .map(|p| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed.wrapping_add(p));
+            let picked: Vec<usize> = groups
+                .iter()
+                .map(|g| g[rng.random_range(0..g.len())])
+                .collect();
+            let x = features.select(ndarray::Axis(0), &picked);
+            let truth: Vec<usize> = picked.iter().map(|&i| labels[i]).collect();
+            let out = cluster(&algorithm(seed.wrapping_add(p)), x.view())?;
+            Ok((
+                metrics::nmi(&truth, &out.labels),
+                metrics::purity(&truth, &out.labels),
+            ))
+        })
+        .collect::<Result<_, ClusterError>>()?;
+    let n = problems.max(1) as f64;
+    Ok(MeanScores {
+        nmi: scores.iter().map(|s| s.0).sum::<f64>() / n,
+        purity: scores.iter().map(|s| s.1).sum::<f64>() / n,
+        problems,
+    })
+}
+
+/// Mean scores over sampled problems.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct MeanScores {
+    pub nmi: f64,
+    pub purity: f64,
+    pub problems: u64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cluster::agglomerative::Linkage;
+
+    #[test]
+    fn sampled_problems_take_one_picture_per_object() {
+        // Two classes, two objects each, two pictures per object; the pictures of class 1 are
+        // far from class 0, so every sampled problem is solved exactly.
+        let x = ndarray::array![
+            [0.0, 0.0],
+            [0.1, 0.0],
+            [0.0, 0.2],
+            [0.2, 0.1],
+            [9.0, 9.0],
+            [9.1, 9.0],
+            [9.0, 9.2],
+            [9.2, 9.1]
+        ];
+        let labels = [0, 0, 0, 0, 1, 1, 1, 1];
+        let objects = [0, 0, 1, 1, 2, 2, 3, 3];
+        let ward = |_| Algorithm::Agglomerative {
+            k: 2,
+            linkage: Linkage::Ward,
+            standardize: false,
+        };
+        let s = sampled_problems(x.view(), &labels, &objects, 20, 5, ward).unwrap();
+        assert_eq!((s.nmi, s.purity, s.problems), (1.0, 1.0, 20));
+    }
+}

@@ -200,3 +200,49 @@ pub struct ImageSet {
     pub meta: ImageSetMeta,
     pub images: Vec<ImageRecord>,
 }
+
+/// A background job: long work with progress, cancellation and a lease (see `jobs`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Job {
+    pub id: String,
+    /// What it does: `features`, `clustering` (see `service::jobs`).
+    pub kind: String,
+    pub status: RunStatus,
+    /// The request, write-once.
+    pub params: serde_json::Value,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub result: Option<serde_json::Value>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub error: Option<String>,
+    /// Fraction done, 0 to 1, and what is happening.
+    pub progress: f64,
+    pub message: String,
+    pub cancel_requested: bool,
+    /// Times a worker claimed it (more than 1: it was resumed after a lost lease).
+    pub attempts: u32,
+    pub created_at: String,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub started_at: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub finished_at: Option<String>,
+}
+
+/// One entry of a job's append-only event log; `seq` is the resume point of watchers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobEvent {
+    pub seq: u64,
+    pub at: String,
+    /// `status`, `progress` or `log`.
+    pub kind: String,
+    pub data: serde_json::Value,
+}
+
+impl RunStatus {
+    /// Finished, failed or cancelled: nothing more will happen.
+    pub fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            RunStatus::Finished | RunStatus::Failed | RunStatus::Cancelled
+        )
+    }
+}

@@ -75,42 +75,57 @@ impl ServeConfig {
             .or_else(|| find_library(&self.data_dir.join("onnxruntime")))
     }
 
-    /// Loads ONNX Runtime and reads the model registry. A missing runtime is logged loudly
-    /// and leaves the registry listing its models as unavailable; everything else works.
+    /// Loads ONNX Runtime and reads the model registry (see [`open_model_registry`]).
     pub fn model_registry(&self) -> ModelRegistry {
-        let runtime = match self.onnxruntime_library() {
-            None => Err(format!(
-                "no ONNX Runtime library: pass --onnxruntime-lib (or URSA_ONNXRUNTIME_LIB), or run \
-                 `make models` to put the onnxruntime wheel's library in {}",
-                self.data_dir.join("onnxruntime").display()
-            )),
-            Some(path) => OnnxRuntime::load(&path),
-        };
-        match &runtime {
-            Ok(rt) => tracing::info!(library = %rt.library.display(), "ONNX Runtime loaded"),
-            Err(e) => {
-                tracing::warn!("feature extraction disabled: {e}; numeric clustering is unaffected")
-            }
-        }
         let dir = self
             .models_dir
             .clone()
             .unwrap_or_else(|| self.data_dir.join("models"));
-        let threads = self
-            .inference_threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-        let registry = ModelRegistry::open(&dir, runtime, threads);
-        for m in registry.list() {
-            match &m.error {
-                None => tracing::info!(model = %m.name, status = %m.status, "model registered"),
-                Some(e) => tracing::warn!(model = %m.name, error = %e, "model folder is invalid"),
-            }
-        }
-        if registry.list().is_empty() {
-            tracing::warn!(dir = %dir.display(), "model registry is empty (run `make models`)");
-        }
-        registry
+        open_model_registry(
+            &dir,
+            self.onnxruntime_library(),
+            &self.data_dir.join("onnxruntime"),
+            self.inference_threads,
+        )
     }
+}
+
+/// Loads ONNX Runtime from `library` and reads the models of `dir`. A missing runtime is
+/// logged loudly (naming `default_lib_dir`, where `make models` puts it) and leaves the
+/// registry listing its models as unavailable; everything else keeps working.
+pub fn open_model_registry(
+    dir: &std::path::Path,
+    library: Option<PathBuf>,
+    default_lib_dir: &std::path::Path,
+    threads: Option<usize>,
+) -> ModelRegistry {
+    let runtime = match library {
+        None => Err(format!(
+            "no ONNX Runtime library: pass --onnxruntime-lib (or URSA_ONNXRUNTIME_LIB), or run \
+             `make models` to put the onnxruntime wheel's library in {}",
+            default_lib_dir.display()
+        )),
+        Some(path) => OnnxRuntime::load(&path),
+    };
+    match &runtime {
+        Ok(rt) => tracing::info!(library = %rt.library.display(), "ONNX Runtime loaded"),
+        Err(e) => {
+            tracing::warn!("feature extraction disabled: {e}; numeric clustering is unaffected")
+        }
+    }
+    let threads =
+        threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let registry = ModelRegistry::open(dir, runtime, threads);
+    for m in registry.list() {
+        match &m.error {
+            None => tracing::info!(model = %m.name, status = %m.status, "model registered"),
+            Some(e) => tracing::warn!(model = %m.name, error = %e, "model folder is invalid"),
+        }
+    }
+    if registry.list().is_empty() {
+        tracing::warn!(dir = %dir.display(), "model registry is empty (run `make models`)");
+    }
+    registry
 }
 
 /// Bound listeners and the opened core, ready to serve.

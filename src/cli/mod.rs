@@ -2,6 +2,7 @@
 //! (evaluation protocols and benchmarks) that need no server.
 
 mod client;
+mod image_eval;
 mod local;
 
 use clap::{Parser, Subcommand};
@@ -118,12 +119,16 @@ pub enum EvalCommand {
         #[arg(long, default_value_t = 200)]
         seeds: u64,
     },
+    /// Image clustering on COIL-100, UMist and the tool dataset (thesis App. B, Table 5.2).
+    Images(image_eval::ImageEvalArgs),
 }
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
     /// K-means and ward: ursa vs scikit-learn / SciPy on the same Gaussian blobs.
     Clustering(crate::bench::ClusteringBench),
+    /// Feature extraction: ursa vs the onnxruntime Python package, same model and threads.
+    Extraction(crate::bench::extraction::ExtractionBench),
 }
 
 /// Runs the parsed command line.
@@ -143,6 +148,11 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Runs(cmd) => client::runs(&server, json, cmd).await,
         Command::Eval(EvalCommand::Table22 { data_dir, seeds }) => {
             tokio::task::spawn_blocking(move || local::table_2_2(&data_dir, seeds, json)).await?
+        }
+        Command::Eval(EvalCommand::Images(args)) => image_eval::images(args, json).await,
+        Command::Bench(BenchCommand::Extraction(b)) => {
+            tokio::task::spawn_blocking(move || crate::bench::extraction::run_extraction(&b))
+                .await?
         }
         Command::Bench(BenchCommand::Clustering(b)) => {
             tokio::task::spawn_blocking(move || crate::bench::run_clustering(&b)).await?

@@ -9,13 +9,15 @@
 
 pub mod blobs;
 pub mod sqlite;
+mod sqlite_jobs;
 
 use std::collections::HashMap;
 
 use async_trait::async_trait;
 
 use crate::model::{
-    ClusteringRun, Dataset, DatasetMeta, ImageRecord, ImageSetMeta, Page, PageRequest,
+    ClusteringRun, Dataset, DatasetMeta, ImageRecord, ImageSetMeta, Job, JobEvent, Page,
+    PageRequest, RunStatus,
 };
 
 /// Which runs a listing shows: all, or those of one dataset or image set.
@@ -36,8 +38,78 @@ pub enum StoreError {
     Corrupt(String),
 }
 
+/// What a worker learns when it renews its lease.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LeaseState {
+    /// The worker still holds the job (false: the lease ran out and another worker took it).
+    pub held: bool,
+    pub cancel_requested: bool,
+}
+
+/// Which jobs a listing shows.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct JobFilter {
+    pub status: Option<RunStatus>,
+    pub kind: Option<String>,
+}
+
+/// Persistence of background jobs and their event logs. Every write that changes a job's
+/// state also appends its event, in the same transaction.
 #[async_trait]
-pub trait Store: Send + Sync + 'static {
+pub trait JobStore: Send + Sync + 'static {
+    /// Inserts a queued job and its first event.
+    async fn insert_job(&self, job: &Job) -> Result<(), StoreError>;
+    async fn get_job(&self, id: &str) -> Result<Option<Job>, StoreError>;
+    async fn list_jobs(
+        &self,
+        filter: &JobFilter,
+        page: &PageRequest,
+    ) -> Result<Page<Job>, StoreError>;
+    /// Claims the oldest job that is queued, or running under a lease that ran out before
+    /// `now_ms` (its worker died), for `owner` until `expires_ms`. Jobs whose cancellation
+    /// was requested while their worker was gone are marked cancelled instead.
+    async fn claim_job(
+        &self,
+        owner: &str,
+        now_ms: i64,
+        expires_ms: i64,
+    ) -> Result<Option<Job>, StoreError>;
+    async fn renew_lease(
+        &self,
+        id: &str,
+        owner: &str,
+        expires_ms: i64,
+    ) -> Result<LeaseState, StoreError>;
+    /// Records progress (and a `progress` event) if `owner` still holds the job.
+    async fn job_progress(
+        &self,
+        id: &str,
+        owner: &str,
+        progress: f64,
+        message: &str,
+    ) -> Result<bool, StoreError>;
+    /// Ends a job held by `owner`: finished with a result, failed with an error, or cancelled.
+    async fn finish_job(
+        &self,
+        id: &str,
+        owner: &str,
+        status: RunStatus,
+        result: Option<&serde_json::Value>,
+        error: Option<&str>,
+    ) -> Result<bool, StoreError>;
+    /// Cancels a queued job at once, or flags a running one for its worker. None: no such job.
+    async fn request_cancel(&self, id: &str) -> Result<Option<Job>, StoreError>;
+    /// Events after `after_seq`, oldest first, at most `limit`.
+    async fn job_events(
+        &self,
+        id: &str,
+        after_seq: u64,
+        limit: usize,
+    ) -> Result<Vec<JobEvent>, StoreError>;
+}
+
+#[async_trait]
+pub trait Store: JobStore + Send + Sync + 'static {
     /// Succeeds when the database answers and its schema is current.
     async fn ready(&self) -> Result<(), StoreError>;
 

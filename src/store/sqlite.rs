@@ -26,8 +26,8 @@ use crate::model::{
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 
 pub struct SqliteStore {
-    writer: SqlitePool,
-    reader: SqlitePool,
+    pub(super) writer: SqlitePool,
+    pub(super) reader: SqlitePool,
 }
 
 impl SqliteStore {
@@ -97,7 +97,10 @@ fn blob_to_features(blob: &[u8]) -> Result<Vec<f64>, StoreError> {
         .collect())
 }
 
-fn json<T: serde::de::DeserializeOwned>(text: &str, what: &str) -> Result<T, StoreError> {
+pub(super) fn json<T: serde::de::DeserializeOwned>(
+    text: &str,
+    what: &str,
+) -> Result<T, StoreError> {
     serde_json::from_str(text).map_err(|e| StoreError::Corrupt(format!("{what}: {e}")))
 }
 
@@ -121,7 +124,7 @@ fn meta_from_row(row: &SqliteRow) -> Result<DatasetMeta, StoreError> {
 }
 
 /// Turns `limit + 1` fetched rows into a page: the extra row only says there is more.
-fn into_page<T>(mut rows: Vec<(i64, T)>, limit: usize) -> Page<T> {
+pub(super) fn into_page<T>(mut rows: Vec<(i64, T)>, limit: usize) -> Page<T> {
     let more = rows.len() > limit;
     rows.truncate(limit);
     let next_page_token = if more {

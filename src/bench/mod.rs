@@ -2,6 +2,8 @@
 //! print the ratio. The reference is `benches/reference.py` (scikit-learn `KMeans`, SciPy
 //! `ward`), fed the exact same matrix through a temporary file.
 
+pub mod extraction;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;

@@ -1,0 +1,382 @@
+//! `ursa eval images`: the thesis' image clustering experiments on the real datasets, run
+//! through the same core as the service (uploads, feature cache, clustering runs) over a data
+//! dir of its own (`var/eval` by default), so a second run reuses the extracted features.
+//!
+//! - COIL-100 and UMist (thesis Appendix B): each model x {K-means, ward}, last-layer features,
+//!   k = number of classes; NMI and purity of one run each (K-means with `n_init = 10`).
+//! - Tools, conditions 1 to 3 (thesis Table 5.2): one random picture per object, `problems`
+//!   sampled problems per condition, mean NMI and purity, k = 7.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use comfy_table::Table;
+use ndarray::ArrayView2;
+
+use crate::cluster::agglomerative::Linkage;
+use crate::cluster::kmeans::KMeansParams;
+use crate::cluster::spec::Algorithm;
+use crate::eval;
+use crate::metrics;
+use crate::model::{ImageMetadata, PageRequest};
+use crate::service::{ClusterRequest, FeatureRequest, Limits, UploadedImage, Ursa};
+use crate::store::blobs::DiskBlobStore;
+use crate::store::sqlite::SqliteStore;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct ImageEvalArgs {
+    /// Datasets to run: coil-100, umist, tools.
+    #[arg(long, value_delimiter = ',', default_value = "umist,tools,coil-100")]
+    pub datasets: Vec<String>,
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "efficientnet-lite0,efficientnet-lite1,efficientnet-lite2"
+    )]
+    pub models: Vec<String>,
+    /// Folder of the shared datasets.
+    #[arg(long, default_value = "../shared/datasets")]
+    pub shared: PathBuf,
+    /// Data dir of the evaluation's own store (uploads and feature cache).
+    #[arg(long, default_value = "var/eval")]
+    pub data_dir: PathBuf,
+    #[arg(long, default_value = "var/models")]
+    pub models_dir: PathBuf,
+    #[arg(long, default_value = "var/onnxruntime")]
+    pub onnxruntime_dir: PathBuf,
+    /// Sampled problems per tool condition (thesis: 1000).
+    #[arg(long, default_value_t = 1000)]
+    pub problems: u64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// One picture of a dataset: file, class, physical object.
+struct Item {
+    path: PathBuf,
+    label: String,
+    object: String,
+}
+
+fn read_labels(path: &Path) -> anyhow::Result<Vec<String>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("read {}", path.display()))?;
+    Ok(text
+        .lines()
+        .map(|l| l.trim().to_string())
+        .filter(|l| !l.is_empty())
+        .collect())
+}
+
+/// `folder/i.png` for every line i of `true_labels.txt`; each picture is its own object's
+/// view (COIL: turntable angles, UMist: head poses).
+fn numbered(root: &Path, folder: &str) -> anyhow::Result<Vec<Item>> {
+    let labels = read_labels(&root.join("true_labels.txt"))?;
+    Ok(labels
+        .into_iter()
+        .enumerate()
+        .map(|(i, label)| Item {
+            path: root.join(folder).join(format!("{i}.png")),
+            object: label.clone(),
+            label,
+        })
+        .collect())
+}
+
+/// `conditionsC/CLASS/IJ.jpg`: object I of CLASS, picture J.
+fn tool_condition(root: &Path, condition: u32) -> anyhow::Result<Vec<Item>> {
+    let dir = root.join(format!("conditions{condition}"));
+    let mut items = Vec::new();
+    let mut classes: Vec<_> = std::fs::read_dir(&dir)
+        .with_context(|| format!("read {}", dir.display()))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.is_dir())
+        .collect();
+    classes.sort();
+    for class_dir in classes {
+        let class = class_dir.file_name().unwrap().to_string_lossy().to_string();
+        let mut files: Vec<_> = std::fs::read_dir(&class_dir)?
+            .flatten()
+            .map(|e| e.path())
+            .collect();
+        files.sort();
+        for path in files {
+            let stem = path.file_stem().unwrap().to_string_lossy().to_string();
+            let object = format!("{class}-{}", &stem[..stem.len().saturating_sub(1)]);
+            items.push(Item {
+                path,
+                label: class.clone(),
+                object,
+            });
+        }
+    }
+    Ok(items)
+}
+
+/// The image set named `name` holding `items`, uploaded unless a set of that name and size
+/// is already in the evaluation store.
+async fn ensure_set(ursa: &Ursa, name: &str, items: &[Item]) -> anyhow::Result<String> {
+    let mut page = PageRequest {
+        limit: 500,
+        after: None,
+    };
+    loop {
+        let listed = ursa.list_image_sets(page.clone()).await?;
+        if let Some(s) = listed
+            .items
+            .iter()
+            .find(|s| s.name == name && s.n_images == items.len())
+        {
+            return Ok(s.id.clone());
+        }
+        match listed.next_page_token {
+            Some(t) => page.after = Some(t.parse()?),
+            None => break,
+        }
+    }
+    let started = Instant::now();
+    let mut id: Option<String> = None;
+    for chunk in items.chunks(500) {
+        let files = chunk
+            .iter()
+            .map(|it| {
+                Ok(UploadedImage {
+                    file_name: it.path.file_name().unwrap().to_string_lossy().to_string(),
+                    bytes: std::fs::read(&it.path)
+                        .with_context(|| format!("read {}", it.path.display()))?,
+                })
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let metadata = chunk
+            .iter()
+            .map(|it| ImageMetadata {
+                object_id: Some(it.object.clone()),
+                label: Some(it.label.clone()),
+                ..Default::default()
+            })
+            .collect();
+        id = Some(match &id {
+            None => {
+                ursa.create_image_set(Some(name.into()), files, Some(metadata))
+                    .await?
+                    .id
+            }
+            Some(id) => ursa.add_images(id, files, Some(metadata)).await?.id,
+        });
+    }
+    tracing::info!(
+        set = name,
+        n = items.len(),
+        seconds = started.elapsed().as_secs_f64(),
+        "uploaded"
+    );
+    id.context("empty dataset")
+}
+
+/// Published figures to print beside ours (`shared/datasets/README.md`, thesis App. B and
+/// Table 5.2): best CNN of the thesis per dataset and algorithm, (NMI, purity).
+fn thesis_reference(dataset: &str, algorithm: &str) -> &'static str {
+    match (dataset, algorithm) {
+        ("coil-100", "agglomerative") => "0.967 / 0.940 (ResNet50)",
+        ("coil-100", "kmeans") => "0.957 / 0.926 (ResNet50)",
+        ("umist", "agglomerative") => "0.760 / 0.647 (InceptionV3)",
+        ("umist", "kmeans") => "~0.66-0.70 NMI",
+        ("tools-1", "agglomerative") => "0.86 / 0.85 (Xception)",
+        ("tools-2", "agglomerative") => "0.90 / 0.90 (Xception)",
+        ("tools-3", "agglomerative") => "0.84 / 0.85 (Xception)",
+        ("tools-1", "kmeans") => "0.84 / 0.83 (Xception)",
+        ("tools-2", "kmeans") => "0.87 / 0.86 (Xception)",
+        ("tools-3", "kmeans") => "0.82 / 0.82 (Xception)",
+        _ => "",
+    }
+}
+
+#[derive(serde::Serialize)]
+struct Row {
+    dataset: String,
+    model: String,
+    algorithm: &'static str,
+    nmi: f64,
+    purity: f64,
+    /// Sampled problems averaged (tools), 1 for a single run.
+    runs: u64,
+    /// Throughput of the feature extraction, when it ran now (not from the cache).
+    images_per_s: Option<f64>,
+}
+
+fn request(set: &str, model: &str, algorithm: &str, k: usize, seed: u64) -> ClusterRequest {
+    let mut r = ClusterRequest {
+        dataset_id: None,
+        image_set_id: Some(set.into()),
+        features: Some(FeatureRequest {
+            model: model.into(),
+        }),
+        algorithm: algorithm.into(),
+        k: k as i64,
+        params: Default::default(),
+    };
+    if algorithm == "kmeans" {
+        r.params.seed = Some(seed);
+    }
+    r
+}
+
+async fn whole_set(
+    ursa: &Ursa,
+    dataset: &str,
+    set: &str,
+    items: &[Item],
+    a: &ImageEvalArgs,
+) -> anyhow::Result<Vec<Row>> {
+    let k = {
+        let mut l: Vec<&str> = items.iter().map(|i| i.label.as_str()).collect();
+        l.sort();
+        l.dedup();
+        l.len()
+    };
+    let mut rows = Vec::new();
+    for model in &a.models {
+        for algorithm in ["kmeans", "agglomerative"] {
+            let run = ursa
+                .create_clustering(request(set, model, algorithm, k, a.seed))
+                .await?;
+            let m = run.metrics.context("labels are present")?;
+            rows.push(Row {
+                dataset: dataset.into(),
+                model: model.clone(),
+                algorithm,
+                nmi: m.nmi,
+                purity: m.purity,
+                runs: 1,
+                images_per_s: run.features.and_then(|f| f.images_per_s),
+            });
+        }
+    }
+    Ok(rows)
+}
+
+async fn sampled(
+    ursa: &Ursa,
+    dataset: &str,
+    set: &str,
+    a: &ImageEvalArgs,
+) -> anyhow::Result<Vec<Row>> {
+    let images = ursa.get_image_set(set).await?.images;
+    let labels: Vec<String> = images
+        .iter()
+        .map(|im| im.metadata.label.clone().unwrap_or_default())
+        .collect();
+    let objects: Vec<String> = images
+        .iter()
+        .map(|im| im.metadata.object_id.clone().unwrap_or_default())
+        .collect();
+    let (labels, objects) = (metrics::encode(&labels), metrics::encode(&objects));
+    let k = labels.iter().max().map_or(0, |m| m + 1);
+    let mut rows = Vec::new();
+    for model in &a.models {
+        let f = ursa.features_of(&images, model).await?;
+        let x = ArrayView2::from_shape((f.n, f.dim), &f.data)?;
+        for algorithm in ["kmeans", "agglomerative"] {
+            let algo = |seed: u64| match algorithm {
+                "kmeans" => Algorithm::KMeans {
+                    params: KMeansParams {
+                        seed,
+                        ..KMeansParams::new(k)
+                    },
+                    standardize: false,
+                },
+                _ => Algorithm::Agglomerative {
+                    k,
+                    linkage: Linkage::Ward,
+                    standardize: false,
+                },
+            };
+            let s = eval::sampled_problems(x, &labels, &objects, a.problems, a.seed, algo)?;
+            rows.push(Row {
+                dataset: dataset.into(),
+                model: model.clone(),
+                algorithm,
+                nmi: s.nmi,
+                purity: s.purity,
+                runs: s.problems,
+                images_per_s: f.summary.images_per_s,
+            });
+        }
+    }
+    Ok(rows)
+}
+
+pub async fn images(a: ImageEvalArgs, json: bool) -> anyhow::Result<()> {
+    std::fs::create_dir_all(&a.data_dir)?;
+    let store = Arc::new(SqliteStore::open(&a.data_dir.join("ursa.db")).await?);
+    let blobs = Arc::new(DiskBlobStore::new(a.data_dir.join("blobs")));
+    let library = crate::features::onnx::find_library(&a.onnxruntime_dir);
+    let registry =
+        crate::server::open_model_registry(&a.models_dir, library, &a.onnxruntime_dir, None);
+    if let Some(e) = registry.runtime_error() {
+        bail!("{e}");
+    }
+    let ursa = Ursa::new(store, blobs, Limits::default()).with_models(Arc::new(registry));
+    let mut rows = Vec::new();
+    for dataset in &a.datasets {
+        let started = Instant::now();
+        match dataset.as_str() {
+            "coil-100" | "umist" => {
+                let root = a.shared.join(dataset);
+                let items = numbered(&root, if dataset == "umist" { "raw" } else { "Images" })?;
+                let set = ensure_set(&ursa, &format!("eval:{dataset}"), &items).await?;
+                rows.extend(whole_set(&ursa, dataset, &set, &items, &a).await?);
+            }
+            "tools" => {
+                for condition in 1..=3 {
+                    let items = tool_condition(&a.shared.join("tools"), condition)?;
+                    let name = format!("tools-{condition}");
+                    let set = ensure_set(&ursa, &format!("eval:{name}"), &items).await?;
+                    rows.extend(sampled(&ursa, &name, &set, &a).await?);
+                }
+            }
+            other => bail!("unknown dataset {other}: expected coil-100, umist or tools"),
+        }
+        tracing::info!(
+            dataset,
+            seconds = started.elapsed().as_secs_f64(),
+            "evaluated"
+        );
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    let mut table = Table::new();
+    table.load_preset(comfy_table::presets::UTF8_BORDERS_ONLY);
+    table.set_header(vec![
+        "dataset",
+        "model",
+        "algorithm",
+        "NMI",
+        "PUR",
+        "runs",
+        "extraction img/s",
+        "thesis NMI / PUR",
+    ]);
+    for r in &rows {
+        table.add_row(vec![
+            r.dataset.clone(),
+            r.model.clone(),
+            r.algorithm.to_string(),
+            format!("{:.3}", r.nmi),
+            format!("{:.3}", r.purity),
+            r.runs.to_string(),
+            r.images_per_s
+                .map_or("cached".into(), |v| format!("{v:.1}")),
+            thesis_reference(&r.dataset, r.algorithm).to_string(),
+        ]);
+    }
+    println!(
+        "Image clustering, last-layer (global-pooled) features; tools: mean over sampled problems, one random picture per object"
+    );
+    println!("{table}");
+    Ok(())
+}

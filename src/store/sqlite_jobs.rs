@@ -1,0 +1,347 @@
+//! SQLite implementation of [`JobStore`]: jobs, leases and the event log.
+//!
+//! Claims are one `UPDATE ... WHERE id = (SELECT ...) RETURNING` on the single writer
+//! connection, so two workers (in this process or another sharing the file) never get the
+//! same job. Every state change appends its event in the same transaction.
+
+use async_trait::async_trait;
+use serde_json::json;
+use sqlx::sqlite::SqliteRow;
+use sqlx::{Row, Sqlite, Transaction};
+
+use super::sqlite::{SqliteStore, into_page, json};
+use super::{JobFilter, JobStore, LeaseState, StoreError};
+use crate::model::{Job, JobEvent, Page, PageRequest, RunStatus, now_rfc3339};
+
+fn job_from_row(row: &SqliteRow) -> Result<Job, StoreError> {
+    let status: String = row.try_get("status")?;
+    let params: String = row.try_get("params")?;
+    let result: Option<String> = row.try_get("result")?;
+    Ok(Job {
+        id: row.try_get("id")?,
+        kind: row.try_get("kind")?,
+        status: RunStatus::parse(&status)
+            .ok_or_else(|| StoreError::Corrupt(format!("job status {status}")))?,
+        params: json(&params, "job params")?,
+        result: result.map(|r| json(&r, "job result")).transpose()?,
+        error: row.try_get("error")?,
+        progress: row.try_get("progress")?,
+        message: row.try_get("message")?,
+        cancel_requested: row.try_get::<i64, _>("cancel_requested")? != 0,
+        attempts: row.try_get::<i64, _>("attempts")? as u32,
+        created_at: row.try_get("created_at")?,
+        started_at: row.try_get("started_at")?,
+        finished_at: row.try_get("finished_at")?,
+    })
+}
+
+/// Appends an event to a job's log; its sequence number follows the job's last one (safe:
+/// writes go through one connection, inside the caller's transaction).
+async fn append_event(
+    tx: &mut Transaction<'_, Sqlite>,
+    job_id: &str,
+    kind: &str,
+    data: serde_json::Value,
+) -> Result<(), StoreError> {
+    sqlx::query(
+        "INSERT INTO job_events (job_id, seq, at, kind, data)
+         VALUES (?, (SELECT COALESCE(MAX(seq), 0) + 1 FROM job_events WHERE job_id = ?), ?, ?, ?)",
+    )
+    .bind(job_id)
+    .bind(job_id)
+    .bind(now_rfc3339())
+    .bind(kind)
+    .bind(data.to_string())
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
+
+fn status_event(status: RunStatus, extra: serde_json::Value) -> serde_json::Value {
+    let mut data = json!({"status": status.as_str()});
+    if let (Some(d), serde_json::Value::Object(e)) = (data.as_object_mut(), extra) {
+        d.extend(e);
+    }
+    data
+}
+
+#[async_trait]
+impl JobStore for SqliteStore {
+    async fn insert_job(&self, job: &Job) -> Result<(), StoreError> {
+        let mut tx = self.writer.begin().await?;
+        sqlx::query(
+            "INSERT INTO jobs (id, kind, status, params, progress, message, created_at)
+             VALUES (?, ?, ?, ?, 0, '', ?)",
+        )
+        .bind(&job.id)
+        .bind(&job.kind)
+        .bind(job.status.as_str())
+        .bind(job.params.to_string())
+        .bind(&job.created_at)
+        .execute(&mut *tx)
+        .await?;
+        append_event(
+            &mut tx,
+            &job.id,
+            "status",
+            status_event(job.status, json!({})),
+        )
+        .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    async fn get_job(&self, id: &str) -> Result<Option<Job>, StoreError> {
+        let row = sqlx::query("SELECT * FROM jobs WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.reader)
+            .await?;
+        row.as_ref().map(job_from_row).transpose()
+    }
+
+    async fn list_jobs(
+        &self,
+        filter: &JobFilter,
+        page: &PageRequest,
+    ) -> Result<Page<Job>, StoreError> {
+        let status = filter.status.map(RunStatus::as_str);
+        let rows = sqlx::query(
+            "SELECT * FROM jobs WHERE seq < ? AND (? IS NULL OR status = ?) AND (? IS NULL OR kind = ?)
+             ORDER BY seq DESC LIMIT ?",
+        )
+        .bind(page.after.unwrap_or(i64::MAX))
+        .bind(status)
+        .bind(status)
+        .bind(&filter.kind)
+        .bind(&filter.kind)
+        .bind(page.limit as i64 + 1)
+        .fetch_all(&self.reader)
+        .await?;
+        let rows = rows
+            .iter()
+            .map(|r| Ok((r.try_get::<i64, _>("seq")?, job_from_row(r)?)))
+            .collect::<Result<Vec<_>, StoreError>>()?;
+        Ok(into_page(rows, page.limit))
+    }
+
+    async fn claim_job(
+        &self,
+        owner: &str,
+        now_ms: i64,
+        expires_ms: i64,
+    ) -> Result<Option<Job>, StoreError> {
+        let mut tx = self.writer.begin().await?;
+        // Orphans whose cancellation was asked for while nobody held them: cancel, not rerun.
+        let orphans: Vec<String> = sqlx::query_scalar(
+            "UPDATE jobs SET status = 'cancelled', finished_at = ?, lease_owner = NULL
+             WHERE status = 'running' AND cancel_requested = 1 AND lease_expires_ms < ?
+             RETURNING id",
+        )
+        .bind(now_rfc3339())
+        .bind(now_ms)
+        .fetch_all(&mut *tx)
+        .await?;
+        for id in &orphans {
+            append_event(
+                &mut tx,
+                id,
+                "status",
+                status_event(RunStatus::Cancelled, json!({})),
+            )
+            .await?;
+        }
+        let row = sqlx::query(
+            "UPDATE jobs SET status = 'running', lease_owner = ?, lease_expires_ms = ?,
+                    attempts = attempts + 1, started_at = COALESCE(started_at, ?)
+             WHERE id = (SELECT id FROM jobs
+                         WHERE status = 'queued' OR (status = 'running' AND lease_expires_ms < ?)
+                         ORDER BY seq LIMIT 1)
+             RETURNING *",
+        )
+        .bind(owner)
+        .bind(expires_ms)
+        .bind(now_rfc3339())
+        .bind(now_ms)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let job = row.as_ref().map(job_from_row).transpose()?;
+        if let Some(j) = &job {
+            let extra = json!({"attempt": j.attempts, "worker": owner});
+            append_event(
+                &mut tx,
+                &j.id,
+                "status",
+                status_event(RunStatus::Running, extra),
+            )
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(job)
+    }
+
+    async fn renew_lease(
+        &self,
+        id: &str,
+        owner: &str,
+        expires_ms: i64,
+    ) -> Result<LeaseState, StoreError> {
+        let row: Option<i64> = sqlx::query_scalar(
+            "UPDATE jobs SET lease_expires_ms = ?
+             WHERE id = ? AND lease_owner = ? AND status = 'running'
+             RETURNING cancel_requested",
+        )
+        .bind(expires_ms)
+        .bind(id)
+        .bind(owner)
+        .fetch_optional(&self.writer)
+        .await?;
+        Ok(LeaseState {
+            held: row.is_some(),
+            cancel_requested: row.is_some_and(|c| c != 0),
+        })
+    }
+
+    async fn job_progress(
+        &self,
+        id: &str,
+        owner: &str,
+        progress: f64,
+        message: &str,
+    ) -> Result<bool, StoreError> {
+        let mut tx = self.writer.begin().await?;
+        let done = sqlx::query(
+            "UPDATE jobs SET progress = ?, message = ?
+             WHERE id = ? AND lease_owner = ? AND status = 'running'",
+        )
+        .bind(progress)
+        .bind(message)
+        .bind(id)
+        .bind(owner)
+        .execute(&mut *tx)
+        .await?;
+        let held = done.rows_affected() > 0;
+        if held {
+            append_event(
+                &mut tx,
+                id,
+                "progress",
+                json!({"progress": progress, "message": message}),
+            )
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(held)
+    }
+
+    async fn finish_job(
+        &self,
+        id: &str,
+        owner: &str,
+        status: RunStatus,
+        result: Option<&serde_json::Value>,
+        error: Option<&str>,
+    ) -> Result<bool, StoreError> {
+        let mut tx = self.writer.begin().await?;
+        let progress = if status == RunStatus::Finished {
+            1.0
+        } else {
+            -1.0
+        };
+        let done = sqlx::query(
+            "UPDATE jobs SET status = ?, result = ?, error = ?, finished_at = ?, lease_owner = NULL,
+                    progress = CASE WHEN ? >= 0 THEN ? ELSE progress END
+             WHERE id = ? AND lease_owner = ? AND status = 'running'",
+        )
+        .bind(status.as_str())
+        .bind(result.map(|r| r.to_string()))
+        .bind(error)
+        .bind(now_rfc3339())
+        .bind(progress)
+        .bind(progress)
+        .bind(id)
+        .bind(owner)
+        .execute(&mut *tx)
+        .await?;
+        let held = done.rows_affected() > 0;
+        if held {
+            let extra = match (result, error) {
+                (_, Some(e)) => json!({"error": e}),
+                (Some(r), None) => json!({"result": r}),
+                _ => json!({}),
+            };
+            append_event(&mut tx, id, "status", status_event(status, extra)).await?;
+        }
+        tx.commit().await?;
+        Ok(held)
+    }
+
+    async fn request_cancel(&self, id: &str) -> Result<Option<Job>, StoreError> {
+        let mut tx = self.writer.begin().await?;
+        let queued = sqlx::query(
+            "UPDATE jobs SET status = 'cancelled', cancel_requested = 1, finished_at = ?
+             WHERE id = ? AND status = 'queued'",
+        )
+        .bind(now_rfc3339())
+        .bind(id)
+        .execute(&mut *tx)
+        .await?;
+        if queued.rows_affected() > 0 {
+            append_event(
+                &mut tx,
+                id,
+                "status",
+                status_event(RunStatus::Cancelled, json!({})),
+            )
+            .await?;
+        } else {
+            let running = sqlx::query(
+                "UPDATE jobs SET cancel_requested = 1 WHERE id = ? AND status = 'running' AND cancel_requested = 0",
+            )
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+            if running.rows_affected() > 0 {
+                append_event(
+                    &mut tx,
+                    id,
+                    "log",
+                    json!({"message": "cancellation requested"}),
+                )
+                .await?;
+            }
+        }
+        let row = sqlx::query("SELECT * FROM jobs WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&mut *tx)
+            .await?;
+        let job = row.as_ref().map(job_from_row).transpose()?;
+        tx.commit().await?;
+        Ok(job)
+    }
+
+    async fn job_events(
+        &self,
+        id: &str,
+        after_seq: u64,
+        limit: usize,
+    ) -> Result<Vec<JobEvent>, StoreError> {
+        let rows: Vec<(i64, String, String, String)> = sqlx::query_as(
+            "SELECT seq, at, kind, data FROM job_events WHERE job_id = ? AND seq > ? ORDER BY seq LIMIT ?",
+        )
+        .bind(id)
+        .bind(after_seq as i64)
+        .bind(limit as i64)
+        .fetch_all(&self.reader)
+        .await?;
+        rows.into_iter()
+            .map(|(seq, at, kind, data)| {
+                Ok(JobEvent {
+                    seq: seq as u64,
+                    at,
+                    kind,
+                    data: json(&data, "job event")?,
+                })
+            })
+            .collect()
+    }
+}
