@@ -13,6 +13,7 @@ pub mod eval;
 pub mod features;
 pub mod grpc;
 pub mod http;
+pub mod jobs;
 pub mod metrics;
 pub mod model;
 pub mod server;

@@ -19,6 +19,7 @@ use crate::features::onnx::{OnnxRuntime, find_library};
 use crate::grpc::pb::clustering_service_server::ClusteringServiceServer;
 use crate::grpc::pb::dataset_service_server::DatasetServiceServer;
 use crate::grpc::pb::image_set_service_server::ImageSetServiceServer;
+use crate::grpc::pb::job_service_server::JobServiceServer;
 use crate::grpc::pb::model_service_server::ModelServiceServer;
 use crate::grpc::{self, GrpcApi};
 use crate::service::{DatasetLimits, ImageLimits, Limits, Ursa};
@@ -61,6 +62,12 @@ pub struct ServeConfig {
     /// DATA_DIR/onnxruntime. Without it the server runs, minus feature extraction.
     #[arg(long, env = "URSA_ONNXRUNTIME_LIB")]
     pub onnxruntime_lib: Option<PathBuf>,
+    /// Background jobs run at once by this process (each may use every core).
+    #[arg(long, env = "URSA_JOB_WORKERS", default_value_t = 1)]
+    pub job_workers: usize,
+    /// Lease of a claimed job, in seconds: how long after a crash another process resumes it.
+    #[arg(long, env = "URSA_JOB_LEASE_SECS", default_value_t = 30)]
+    pub job_lease_secs: u64,
     /// Threads of one inference call (default: every core).
     #[arg(long, env = "URSA_INFERENCE_THREADS")]
     pub inference_threads: Option<usize>,
@@ -135,6 +142,7 @@ pub struct Server {
     pub ursa: Ursa,
     pub store: Arc<SqliteStore>,
     pub max_body_bytes: usize,
+    pub workers: crate::jobs::WorkerConfig,
 }
 
 impl Server {
@@ -174,6 +182,11 @@ impl Server {
             ursa,
             store,
             max_body_bytes: config.max_body_bytes,
+            workers: crate::jobs::WorkerConfig {
+                workers: config.job_workers,
+                lease: std::time::Duration::from_secs(config.job_lease_secs.max(1)),
+                ..Default::default()
+            },
         })
     }
 
@@ -204,6 +217,9 @@ impl Server {
         health_reporter
             .set_serving::<ModelServiceServer<GrpcApi>>()
             .await;
+        health_reporter
+            .set_serving::<JobServiceServer<GrpcApi>>()
+            .await;
         let reflection = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(grpc::pb::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -213,6 +229,7 @@ impl Server {
             clusterings,
             image_sets,
             models,
+            jobs,
         } = grpc::services(self.ursa.clone(), self.max_body_bytes);
         let grpc = tonic::transport::Server::builder()
             .add_service(health)
@@ -221,14 +238,23 @@ impl Server {
             .add_service(clusterings)
             .add_service(image_sets)
             .add_service(models)
-            .serve_with_incoming_shutdown(TcpListenerStream::new(self.grpc), stopped(stop_rx));
+            .add_service(jobs)
+            .serve_with_incoming_shutdown(
+                TcpListenerStream::new(self.grpc),
+                stopped(stop_rx.clone()),
+            );
 
+        let workers = crate::jobs::spawn_workers(self.ursa.clone(), self.workers, stop_rx.clone());
         tokio::spawn(async move {
             shutdown.await;
             tracing::info!("shutting down: finishing in-flight requests");
             let _ = stop_tx.send(true);
         });
         let (h, g) = tokio::join!(http, grpc);
+        // Workers hand their running jobs back to the queue before the store closes.
+        for w in workers {
+            let _ = w.await;
+        }
         h.context("HTTP server failed")?;
         g.context("gRPC server failed")?;
         self.store.close().await;

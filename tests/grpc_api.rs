@@ -31,6 +31,8 @@ async fn start() -> (
         models_dir: Some(root.join("var/models")),
         onnxruntime_lib: ursa::features::onnx::find_library(&root.join("var/onnxruntime")),
         inference_threads: Some(2),
+        job_workers: 1,
+        job_lease_secs: 30,
     };
     let server = Server::bind(&config).await.unwrap();
     let grpc = format!("http://{}", server.grpc.local_addr().unwrap());

@@ -13,6 +13,7 @@ pub mod pb {
 }
 
 mod images;
+mod jobs;
 mod models;
 
 use tonic::{Request, Response, Status};
@@ -27,6 +28,7 @@ use crate::store::RunFilter;
 use pb::clustering_service_server::{ClusteringService, ClusteringServiceServer};
 use pb::dataset_service_server::{DatasetService, DatasetServiceServer};
 use pb::image_set_service_server::ImageSetServiceServer;
+use pb::job_service_server::JobServiceServer;
 use pb::model_service_server::ModelServiceServer;
 
 /// Maps a core error to a gRPC status, exhaustively.
@@ -36,6 +38,7 @@ pub fn status(e: UrsaError) -> Status {
         UrsaError::NotFound { .. } => Status::not_found(e.to_string()),
         UrsaError::TooLarge { .. } => Status::resource_exhausted(e.to_string()),
         UrsaError::Unavailable(_) => Status::unavailable(e.to_string()),
+        UrsaError::Cancelled => Status::cancelled(e.to_string()),
         UrsaError::Internal(detail) => {
             tracing::error!(%detail, "internal error");
             Status::internal("internal error, see the server log")
@@ -49,6 +52,7 @@ pub struct Services {
     pub clusterings: ClusteringServiceServer<GrpcApi>,
     pub image_sets: ImageSetServiceServer<GrpcApi>,
     pub models: ModelServiceServer<GrpcApi>,
+    pub jobs: JobServiceServer<GrpcApi>,
 }
 
 pub fn services(ursa: Ursa, max_message_bytes: usize) -> Services {
@@ -60,7 +64,8 @@ pub fn services(ursa: Ursa, max_message_bytes: usize) -> Services {
             .max_decoding_message_size(max_message_bytes),
         image_sets: ImageSetServiceServer::new(api.clone())
             .max_decoding_message_size(max_message_bytes),
-        models: ModelServiceServer::new(api),
+        models: ModelServiceServer::new(api.clone()),
+        jobs: JobServiceServer::new(api).max_decoding_message_size(max_message_bytes),
     }
 }
 

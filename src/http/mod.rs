@@ -2,6 +2,8 @@
 //! one method of [`Ursa`], and converts the answer; errors map to status codes in one place,
 //! [`ApiError`].
 
+mod jobs;
+
 use std::sync::Arc;
 
 use axum::body::Bytes;
@@ -62,6 +64,7 @@ pub fn router(ursa: Ursa, max_body_bytes: usize) -> Router {
             "/v1/image-sets/{id}/images/{image_id}",
             get(get_image_bytes),
         )
+        .merge(jobs::routes())
         .route("/v1/models", get(list_models))
         .route("/v1/models/{name}", get(get_model))
         .fallback(|| async { ApiError(UrsaError::not_found("route", "")).into_response() })
@@ -105,6 +108,7 @@ impl IntoResponse for ApiError {
                 None,
                 self.0.to_string(),
             ),
+            UrsaError::Cancelled => (StatusCode::CONFLICT, "cancelled", None, self.0.to_string()),
             UrsaError::Unavailable(_) => (
                 StatusCode::SERVICE_UNAVAILABLE,
                 "unavailable",

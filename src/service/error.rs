@@ -15,6 +15,9 @@ pub enum UrsaError {
     /// The request body is over the configured limit.
     #[error("request body is larger than the limit of {limit} bytes")]
     TooLarge { limit: usize },
+    /// The work was cancelled before it finished.
+    #[error("cancelled")]
+    Cancelled,
     /// A dependency (the database) is not usable right now.
     #[error("unavailable: {0}")]
     Unavailable(String),
@@ -80,7 +83,7 @@ impl From<FeatureError> for UrsaError {
             FeatureError::RuntimeUnavailable(_) | FeatureError::Model { .. } => {
                 UrsaError::Unavailable(e.to_string())
             }
-            FeatureError::Cancelled => UrsaError::Unavailable("cancelled".into()),
+            FeatureError::Cancelled => UrsaError::Cancelled,
             FeatureError::Image { .. } | FeatureError::Inference(_) => {
                 UrsaError::Internal(e.to_string())
             }

@@ -3,7 +3,7 @@
 
 use std::time::Instant;
 
-use super::{Ursa, UrsaError};
+use super::{JobContext, Ursa, UrsaError};
 use crate::features::ModelInfo;
 use crate::features::onnx::Picture;
 use crate::model::{FeatureSummary, ImageRecord};
@@ -11,6 +11,10 @@ use crate::model::{FeatureSummary, ImageRecord};
 /// Pictures per inference call: large enough to amortise the call, small enough that the
 /// input tensor of the largest default model (260 x 260) stays around 13 MB.
 pub const EXTRACTION_BATCH: usize = 16;
+
+/// Pictures extracted between two cache writes (and progress reports): a job interrupted
+/// by a restart loses at most this much work.
+pub const EXTRACTION_CHUNK: usize = 4 * EXTRACTION_BATCH;
 
 /// Features of the pictures of a set, row-major in set order, as f64 for the clustering core.
 pub struct SetFeatures {
@@ -45,6 +49,18 @@ impl Ursa {
         images: &[ImageRecord],
         model: &str,
     ) -> Result<SetFeatures, UrsaError> {
+        self.features_with_progress(images, model, &JobContext::detached())
+            .await
+    }
+
+    /// [`Ursa::features_of`], extracting chunk by chunk: each chunk is cached at once, its
+    /// progress reported to `ctx`, and the work stops between chunks when `ctx` asks.
+    pub async fn features_with_progress(
+        &self,
+        images: &[ImageRecord],
+        model: &str,
+        ctx: &JobContext,
+    ) -> Result<SetFeatures, UrsaError> {
         let started = Instant::now();
         let info = self.models.info(model)?.clone();
         let key = info.cache_key();
@@ -64,11 +80,25 @@ impl Ursa {
                 .collect()
         };
         let mut images_per_s = None;
-        if !missing.is_empty() {
-            let fresh = self.extract(&info, &missing).await?;
-            images_per_s = Some(missing.len() as f64 / fresh.1.max(1e-9));
+        let mut seconds = 0.0;
+        for (i, chunk) in missing.chunks(EXTRACTION_CHUNK).enumerate() {
+            if ctx.should_stop() {
+                return Err(UrsaError::Cancelled);
+            }
+            let fresh = self.extract(&info, chunk).await?;
+            seconds += fresh.1;
             self.store.cache_features(&key, &fresh.0).await?;
             known.extend(fresh.0);
+            let done = (i * EXTRACTION_CHUNK + chunk.len()).min(missing.len());
+            let rate = done as f64 / seconds.max(1e-9);
+            images_per_s = Some(rate);
+            ctx.report(
+                done as f64 / missing.len() as f64,
+                format!(
+                    "{done}/{} pictures through {model} ({rate:.1} images/s)",
+                    missing.len()
+                ),
+            );
         }
         let dim = known.values().next().map_or(0, Vec::len);
         let mut data = Vec::with_capacity(images.len() * dim);

@@ -10,6 +10,7 @@ pub mod datasets;
 pub mod error;
 pub mod features;
 pub mod images;
+pub mod jobs;
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -21,6 +22,7 @@ pub use clusterings::{ClusterParams, ClusterRequest, FeatureRequest, Source};
 pub use datasets::{DatasetLimits, NewDataset, parse_csv};
 pub use error::UrsaError;
 pub use images::{ImageLimits, UploadedImage, parse_metadata};
+pub use jobs::{JobContext, JobSpec};
 
 use crate::cluster::spec::cluster;
 use crate::features::ModelRegistry;
@@ -43,6 +45,8 @@ pub struct Ursa {
     blobs: Arc<dyn BlobStore>,
     models: Arc<ModelRegistry>,
     limits: Limits,
+    /// Wakes idle job workers of this process when a job is queued.
+    job_wake: Arc<tokio::sync::Notify>,
     /// Clusterings running at once. Each one already uses every core (rayon), so more would
     /// only add memory (a copy of the data and a distance matrix each), not throughput.
     compute: Arc<tokio::sync::Semaphore>,
@@ -151,6 +155,7 @@ impl Ursa {
             blobs,
             models: Arc::new(ModelRegistry::empty()),
             limits,
+            job_wake: Arc::new(tokio::sync::Notify::new()),
             compute,
         }
     }
@@ -159,6 +164,16 @@ impl Ursa {
     pub fn with_models(mut self, models: Arc<ModelRegistry>) -> Ursa {
         self.models = models;
         self
+    }
+
+    /// The store, for the job workers ([`crate::jobs`]).
+    pub(crate) fn store(&self) -> &Arc<dyn Store> {
+        &self.store
+    }
+
+    /// Notified when a job is queued.
+    pub(crate) fn job_wake(&self) -> &Arc<tokio::sync::Notify> {
+        &self.job_wake
     }
 
     /// Waits for a turn on the compute slots (clustering, feature extraction).
@@ -210,7 +225,11 @@ impl Ursa {
     }
 
     /// The data a clustering request names, as a row-major matrix with its labels.
-    async fn clustering_input(&self, source: &Source<'_>) -> Result<ClusteringInput, UrsaError> {
+    async fn clustering_input(
+        &self,
+        source: &Source<'_>,
+        ctx: &JobContext,
+    ) -> Result<ClusteringInput, UrsaError> {
         match *source {
             Source::Dataset(id) => {
                 let d = self.get_dataset(id).await?;
@@ -231,7 +250,7 @@ impl Ursa {
                         "the image set has no images",
                     ));
                 }
-                let f = self.features_of(&images, model).await?;
+                let f = self.features_with_progress(&images, model, ctx).await?;
                 Ok(ClusteringInput {
                     n: f.n,
                     dim: f.dim,
@@ -250,6 +269,17 @@ impl Ursa {
         &self,
         request: ClusterRequest,
     ) -> Result<ClusteringRun, UrsaError> {
+        self.create_clustering_with(request, &JobContext::detached())
+            .await
+    }
+
+    /// [`Ursa::create_clustering`] reporting the feature extraction's progress to `ctx` and
+    /// stopping when it asks.
+    pub async fn create_clustering_with(
+        &self,
+        request: ClusterRequest,
+        ctx: &JobContext,
+    ) -> Result<ClusteringRun, UrsaError> {
         let started = Instant::now();
         request.check_shape()?;
         let source = request.source()?;
@@ -262,7 +292,7 @@ impl Ursa {
             }
         };
         let (algorithm, params) = request.resolve(n_known)?;
-        let mut input = self.clustering_input(&source).await?;
+        let mut input = self.clustering_input(&source, ctx).await?;
         if input.n != n_known {
             // Images were added meanwhile: check k against what is clustered.
             request.resolve(input.n)?;

@@ -97,6 +97,9 @@ pub trait JobStore: Send + Sync + 'static {
         result: Option<&serde_json::Value>,
         error: Option<&str>,
     ) -> Result<bool, StoreError>;
+    /// Gives a job held by `owner` back to the queue (its worker is shutting down), so that
+    /// the next worker to start resumes it without waiting for the lease to run out.
+    async fn release_job(&self, id: &str, owner: &str) -> Result<bool, StoreError>;
     /// Cancels a queued job at once, or flags a running one for its worker. None: no such job.
     async fn request_cancel(&self, id: &str) -> Result<Option<Job>, StoreError>;
     /// Events after `after_seq`, oldest first, at most `limit`.

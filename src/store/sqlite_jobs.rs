@@ -275,6 +275,31 @@ impl JobStore for SqliteStore {
         Ok(held)
     }
 
+    async fn release_job(&self, id: &str, owner: &str) -> Result<bool, StoreError> {
+        let mut tx = self.writer.begin().await?;
+        let done = sqlx::query(
+            "UPDATE jobs SET status = 'queued', lease_owner = NULL, lease_expires_ms = NULL
+             WHERE id = ? AND lease_owner = ? AND status = 'running'",
+        )
+        .bind(id)
+        .bind(owner)
+        .execute(&mut *tx)
+        .await?;
+        let held = done.rows_affected() > 0;
+        if held {
+            let extra = json!({"reason": "worker shut down; the job will resume"});
+            append_event(
+                &mut tx,
+                id,
+                "status",
+                status_event(RunStatus::Queued, extra),
+            )
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(held)
+    }
+
     async fn request_cancel(&self, id: &str) -> Result<Option<Job>, StoreError> {
         let mut tx = self.writer.begin().await?;
         let queued = sqlx::query(

@@ -1,0 +1,217 @@
+//! Job workers: claim queued jobs from the store, run them through the core, keep their lease
+//! alive, write their progress, and record how they ended.
+//!
+//! Each process runs a few worker loops. A worker holds a job under a lease (`owner`, expiry)
+//! that a heartbeat renews every second; the heartbeat also brings back
+//! cancellation requests and writes the latest progress. If the process dies, the lease runs
+//! out and any worker sharing the database claims the job again; on a clean shutdown the
+//! worker gives the job back to the queue at once. Jobs are therefore resumed, never lost,
+//! and their work is written to be idempotent (see `service::jobs`).
+//!
+//! This is deliberately not a cluster: several ursa replicas over one database share the
+//! queue through the leases and nothing else.
+
+use std::sync::Arc;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+
+use crate::model::{Job, RunStatus};
+use crate::service::{JobContext, Ursa, UrsaError};
+
+/// How the workers of a process behave.
+#[derive(Debug, Clone)]
+pub struct WorkerConfig {
+    /// Worker loops in this process (jobs running at once).
+    pub workers: usize,
+    pub lease: Duration,
+    /// Wait between looks at an empty queue (new jobs of this process wake workers at once).
+    pub poll: Duration,
+    /// Identifies this process in leases.
+    pub owner: String,
+}
+
+impl Default for WorkerConfig {
+    fn default() -> Self {
+        WorkerConfig {
+            workers: 1,
+            lease: Duration::from_secs(30),
+            poll: Duration::from_secs(1),
+            owner: format!("ursa-{}-{}", std::process::id(), crate::model::new_id()),
+        }
+    }
+}
+
+fn now_ms() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+}
+
+/// Starts the worker loops; they stop (giving running jobs back) when `shutdown` turns true.
+pub fn spawn_workers(
+    ursa: Ursa,
+    config: WorkerConfig,
+    shutdown: watch::Receiver<bool>,
+) -> Vec<JoinHandle<()>> {
+    (0..config.workers.max(1))
+        .map(|i| {
+            let worker = Worker {
+                ursa: ursa.clone(),
+                owner: format!("{}/{i}", config.owner),
+                config: config.clone(),
+            };
+            tokio::spawn(worker.run(shutdown.clone()))
+        })
+        .collect()
+}
+
+struct Worker {
+    ursa: Ursa,
+    owner: String,
+    config: WorkerConfig,
+}
+
+/// How a job's execution ended, from the worker's point of view.
+enum Outcome {
+    Done(Result<serde_json::Value, UrsaError>),
+    /// The process is stopping: give the job back.
+    ShutDown,
+}
+
+impl Worker {
+    async fn run(self, mut shutdown: watch::Receiver<bool>) {
+        let wake = self.ursa.job_wake().clone();
+        while !*shutdown.borrow() {
+            let lease_ms = self.config.lease.as_millis() as i64;
+            let claimed = self
+                .ursa
+                .store()
+                .claim_job(&self.owner, now_ms(), now_ms() + lease_ms)
+                .await;
+            match claimed {
+                Ok(Some(job)) => self.run_job(job, &mut shutdown).await,
+                Ok(None) => {
+                    tokio::select! {
+                        _ = tokio::time::sleep(self.config.poll) => {}
+                        _ = wake.notified() => {}
+                        _ = shutdown.changed() => {}
+                    }
+                }
+                Err(e) => {
+                    tracing::warn!(error = %e, "cannot claim jobs; retrying");
+                    tokio::time::sleep(self.config.poll).await;
+                }
+            }
+        }
+    }
+
+    async fn run_job(&self, job: Job, shutdown: &mut watch::Receiver<bool>) {
+        tracing::info!(id = %job.id, kind = %job.kind, attempt = job.attempts, "job started");
+        let (ctx, progress) = JobContext::new(&job.id);
+        let heartbeat = tokio::spawn(heartbeat(
+            self.ursa.clone(),
+            job.id.clone(),
+            self.owner.clone(),
+            self.config.lease,
+            ctx.clone(),
+            progress,
+        ));
+        let outcome = {
+            let work = self.ursa.execute_job(&job, &ctx);
+            tokio::pin!(work);
+            tokio::select! {
+                r = &mut work => Outcome::Done(r),
+                _ = async { let _ = shutdown.wait_for(|&s| s).await; } => {
+                    // Let the work stop at its next check, then hand the job back.
+                    ctx.stop();
+                    let _ = work.await;
+                    Outcome::ShutDown
+                }
+            }
+        };
+        heartbeat.abort();
+        let store = self.ursa.store();
+        let recorded = match outcome {
+            Outcome::ShutDown => store.release_job(&job.id, &self.owner).await,
+            Outcome::Done(Ok(result)) => {
+                store
+                    .finish_job(
+                        &job.id,
+                        &self.owner,
+                        RunStatus::Finished,
+                        Some(&result),
+                        None,
+                    )
+                    .await
+            }
+            Outcome::Done(Err(UrsaError::Cancelled)) => {
+                store
+                    .finish_job(&job.id, &self.owner, RunStatus::Cancelled, None, None)
+                    .await
+            }
+            Outcome::Done(Err(e)) => {
+                let message = match &e {
+                    UrsaError::Internal(detail) => {
+                        tracing::error!(id = %job.id, %detail, "job failed");
+                        "internal error, see the server log".to_string()
+                    }
+                    other => other.to_string(),
+                };
+                store
+                    .finish_job(
+                        &job.id,
+                        &self.owner,
+                        RunStatus::Failed,
+                        None,
+                        Some(&message),
+                    )
+                    .await
+            }
+        };
+        match recorded {
+            Ok(true) => tracing::info!(id = %job.id, "job ended"),
+            Ok(false) => tracing::warn!(id = %job.id, "job was taken over by another worker"),
+            Err(e) => tracing::error!(id = %job.id, error = %e, "cannot record the end of a job"),
+        }
+    }
+}
+
+/// Renews the lease (every second, at most a third of its length), writes the latest progress, and stops the
+/// work when cancellation is requested or the lease is lost.
+async fn heartbeat(
+    ursa: Ursa,
+    id: String,
+    owner: String,
+    lease: Duration,
+    ctx: JobContext,
+    mut progress: watch::Receiver<(f64, String)>,
+) {
+    let store: Arc<dyn crate::store::Store> = ursa.store().clone();
+    // Renewal also brings cancellation requests back, so it runs often (a cheap UPDATE).
+    let mut renew = tokio::time::interval((lease / 3).min(Duration::from_secs(1)));
+    renew.tick().await;
+    loop {
+        tokio::select! {
+            _ = renew.tick() => {
+                match store.renew_lease(&id, &owner, now_ms() + lease.as_millis() as i64).await {
+                    Ok(state) if !state.held || state.cancel_requested => ctx.stop(),
+                    Ok(_) => {}
+                    Err(e) => tracing::warn!(%id, error = %e, "lease renewal failed"),
+                }
+            }
+            changed = progress.changed() => {
+                if changed.is_err() {
+                    return;
+                }
+                let (fraction, message) = progress.borrow_and_update().clone();
+                if let Err(e) = store.job_progress(&id, &owner, fraction, &message).await {
+                    tracing::warn!(%id, error = %e, "cannot record progress");
+                }
+                // At most a few progress writes per second, whatever the work reports.
+                tokio::time::sleep(Duration::from_millis(250)).await;
+            }
+        }
+    }
+}

@@ -1,0 +1,307 @@
+//! Background jobs in the core: what kinds exist and how their parameters are checked, the
+//! operations of the API (create, get, list, cancel, watch), and how a claimed job is
+//! executed. The worker loop that claims jobs is in [`crate::jobs`].
+//!
+//! Kinds:
+//! - `features`: `{"image_set_id", "model"}`: extract (and cache) the features of a set.
+//!   Resumable: each chunk of pictures is cached as soon as it is computed, so a job resumed
+//!   after a restart only extracts what is still missing.
+//! - `clustering`: the body of `POST /v1/clusterings`; the result names the run.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use futures::Stream;
+use serde::Deserialize;
+use serde_json::json;
+
+use super::{ClusterRequest, Ursa, UrsaError, parse_json};
+use crate::model::{Job, JobEvent, Page, PageRequest, RunStatus, new_id, now_rfc3339};
+use crate::store::JobFilter;
+
+/// The job kinds accepted by `POST /v1/jobs`.
+pub const JOB_KINDS: [&str; 2] = ["features", "clustering"];
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FeaturesJob {
+    pub image_set_id: String,
+    pub model: String,
+}
+
+/// A job's parameters, checked.
+#[derive(Debug, Clone)]
+pub enum JobSpec {
+    Features(FeaturesJob),
+    Clustering(ClusterRequest),
+}
+
+impl JobSpec {
+    /// Parses `params` for `kind`; errors name the field (`kind`, `params.model`, ...).
+    pub fn parse(kind: &str, params: &serde_json::Value) -> Result<JobSpec, UrsaError> {
+        let bytes = params.to_string();
+        match kind {
+            "features" => Ok(JobSpec::Features(parse_json(
+                bytes.as_bytes(),
+                "params",
+                "params.",
+            )?)),
+            "clustering" => {
+                let r: ClusterRequest = parse_json(bytes.as_bytes(), "params", "params.")?;
+                r.check_shape().map_err(|e| match e {
+                    UrsaError::InvalidArgument { field, message } => {
+                        UrsaError::invalid(format!("params.{field}"), message)
+                    }
+                    other => other,
+                })?;
+                Ok(JobSpec::Clustering(r))
+            }
+            other => Err(UrsaError::invalid(
+                "kind",
+                format!(
+                    "unknown job kind '{other}', expected one of {}",
+                    JOB_KINDS.join(", ")
+                ),
+            )),
+        }
+    }
+}
+
+/// What running work sees of its job: where to report progress and whether to stop.
+/// Cheap to clone; safe to use from blocking code.
+#[derive(Clone)]
+pub struct JobContext {
+    pub job_id: String,
+    stop: Arc<AtomicBool>,
+    progress: Arc<tokio::sync::watch::Sender<(f64, String)>>,
+}
+
+impl JobContext {
+    pub fn new(job_id: &str) -> (JobContext, tokio::sync::watch::Receiver<(f64, String)>) {
+        let (tx, rx) = tokio::sync::watch::channel((0.0, String::new()));
+        (
+            JobContext {
+                job_id: job_id.to_string(),
+                stop: Arc::new(AtomicBool::new(false)),
+                progress: Arc::new(tx),
+            },
+            rx,
+        )
+    }
+
+    /// A context that nobody watches (synchronous requests).
+    pub fn detached() -> JobContext {
+        JobContext::new("").0
+    }
+
+    /// Records progress; the worker writes the latest value to the store periodically.
+    pub fn report(&self, fraction: f64, message: impl Into<String>) {
+        let _ = self
+            .progress
+            .send((fraction.clamp(0.0, 1.0), message.into()));
+    }
+
+    /// True once cancellation was requested (or the worker lost its lease or is stopping).
+    pub fn should_stop(&self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
+
+    pub fn stop(&self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
+}
+
+/// Wait between polls of a watched job's event log.
+const WATCH_POLL: Duration = Duration::from_millis(200);
+
+impl Ursa {
+    pub async fn create_job(
+        &self,
+        kind: &str,
+        params: serde_json::Value,
+    ) -> Result<Job, UrsaError> {
+        match JobSpec::parse(kind, &params)? {
+            JobSpec::Features(f) => {
+                self.get_image_set_meta(&f.image_set_id).await?;
+                self.models
+                    .info(&f.model)
+                    .map_err(|e| match UrsaError::from(e) {
+                        UrsaError::InvalidArgument { message, .. } => {
+                            UrsaError::invalid("params.model", message)
+                        }
+                        other => other,
+                    })?;
+            }
+            JobSpec::Clustering(_) => {}
+        }
+        let job = Job {
+            id: new_id(),
+            kind: kind.to_string(),
+            status: RunStatus::Queued,
+            params,
+            result: None,
+            error: None,
+            progress: 0.0,
+            message: String::new(),
+            cancel_requested: false,
+            attempts: 0,
+            created_at: now_rfc3339(),
+            started_at: None,
+            finished_at: None,
+        };
+        self.store.insert_job(&job).await?;
+        self.job_wake.notify_one();
+        tracing::info!(id = %job.id, kind, "job queued");
+        Ok(job)
+    }
+
+    pub async fn get_job(&self, id: &str) -> Result<Job, UrsaError> {
+        self.store
+            .get_job(id)
+            .await?
+            .ok_or_else(|| UrsaError::not_found("job", id))
+    }
+
+    pub async fn list_jobs(
+        &self,
+        filter: JobFilter,
+        page: PageRequest,
+    ) -> Result<Page<Job>, UrsaError> {
+        Ok(self.store.list_jobs(&filter, &page).await?)
+    }
+
+    /// Cancels a queued job, or asks the worker of a running one to stop. Idempotent; a job
+    /// that already ended is returned unchanged.
+    pub async fn cancel_job(&self, id: &str) -> Result<Job, UrsaError> {
+        self.store
+            .request_cancel(id)
+            .await?
+            .ok_or_else(|| UrsaError::not_found("job", id))
+    }
+
+    /// Events of a job after `after_seq`, then new ones as they happen; the stream ends after
+    /// the job's final status event. Both SSE and gRPC watchers use it.
+    pub async fn watch_job(
+        &self,
+        id: &str,
+        after_seq: u64,
+    ) -> Result<impl Stream<Item = Result<JobEvent, UrsaError>> + Send + use<>, UrsaError> {
+        self.get_job(id).await?;
+        struct State {
+            ursa: Ursa,
+            id: String,
+            after: u64,
+            buffer: VecDeque<JobEvent>,
+            done: bool,
+        }
+        let state = State {
+            ursa: self.clone(),
+            id: id.to_string(),
+            after: after_seq,
+            buffer: VecDeque::new(),
+            done: false,
+        };
+        Ok(futures::stream::unfold(state, |mut s| async move {
+            loop {
+                if let Some(event) = s.buffer.pop_front() {
+                    s.after = event.seq;
+                    return Some((Ok(event), s));
+                }
+                if s.done {
+                    return None;
+                }
+                // Read the status before the events: if it is final now, the events read
+                // next include its final event, and the stream can end after them.
+                let terminal = match s.ursa.store.get_job(&s.id).await {
+                    Ok(Some(job)) => job.status.is_terminal(),
+                    Ok(None) => true,
+                    Err(e) => {
+                        s.done = true;
+                        return Some((Err(e.into()), s));
+                    }
+                };
+                match s.ursa.store.job_events(&s.id, s.after, 256).await {
+                    Ok(events) => s.buffer.extend(events),
+                    Err(e) => {
+                        s.done = true;
+                        return Some((Err(e.into()), s));
+                    }
+                }
+                if terminal {
+                    s.done = true;
+                } else if s.buffer.is_empty() {
+                    tokio::time::sleep(WATCH_POLL).await;
+                }
+            }
+        }))
+    }
+
+    /// Runs a claimed job to its result. Errors are the job's failure message.
+    pub async fn execute_job(
+        &self,
+        job: &Job,
+        ctx: &JobContext,
+    ) -> Result<serde_json::Value, UrsaError> {
+        match JobSpec::parse(&job.kind, &job.params)? {
+            JobSpec::Features(f) => {
+                let images = self.get_image_set(&f.image_set_id).await?.images;
+                let out = self.features_with_progress(&images, &f.model, ctx).await?;
+                Ok(json!({
+                    "image_set_id": f.image_set_id,
+                    "model": f.model,
+                    "features": out.summary,
+                }))
+            }
+            JobSpec::Clustering(request) => {
+                ctx.report(0.0, "clustering");
+                let run = self.create_clustering_with(request, ctx).await?;
+                Ok(
+                    json!({"clustering_id": run.id, "metrics": run.metrics, "features": run.features}),
+                )
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parameters_are_checked_per_kind_and_errors_name_the_field() {
+        let field = |kind: &str, params: serde_json::Value| match JobSpec::parse(kind, &params) {
+            Err(UrsaError::InvalidArgument { field, .. }) => field,
+            Err(e) => panic!("{e}"),
+            Ok(_) => "ok".into(),
+        };
+        assert_eq!(field("nope", json!({})), "kind");
+        assert_eq!(field("features", json!({"image_set_id": "s"})), "params");
+        assert_eq!(
+            field("features", json!({"image_set_id": "s", "model": 3})),
+            "params.model"
+        );
+        assert_eq!(
+            field("features", json!({"image_set_id": "s", "model": "m"})),
+            "ok"
+        );
+        assert_eq!(
+            field(
+                "clustering",
+                json!({"dataset_id": "d", "algorithm": "kmeans", "k": 0})
+            ),
+            "params.k"
+        );
+    }
+
+    #[test]
+    fn a_context_carries_progress_and_the_stop_flag() {
+        let (ctx, rx) = JobContext::new("j");
+        ctx.report(1.5, "almost");
+        assert_eq!(*rx.borrow(), (1.0, "almost".to_string()));
+        assert!(!ctx.should_stop());
+        ctx.clone().stop();
+        assert!(ctx.should_stop());
+    }
+}

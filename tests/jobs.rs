@@ -1,0 +1,363 @@
+//! Background jobs end to end on a running server: queue, claim, progress, SSE, cancellation,
+//! and resumption of a job whose worker died (its lease ran out).
+
+mod common;
+
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use serde_json::{Value, json};
+use ursa::model::RunStatus;
+use ursa::server::{ServeConfig, Server};
+use ursa::store::JobStore;
+use ursa::store::sqlite::SqliteStore;
+
+struct Running {
+    http: String,
+    stop: tokio::sync::oneshot::Sender<()>,
+    handle: tokio::task::JoinHandle<anyhow::Result<()>>,
+}
+
+fn config(dir: &std::path::Path) -> ServeConfig {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    ServeConfig {
+        http_addr: "127.0.0.1:0".parse().unwrap(),
+        grpc_addr: "127.0.0.1:0".parse().unwrap(),
+        data_dir: dir.to_path_buf(),
+        max_body_bytes: 1 << 24,
+        max_dataset_values: 1_000_000,
+        max_concurrent_jobs: 2,
+        max_image_bytes: 1 << 22,
+        max_image_pixels: 1 << 22,
+        models_dir: Some(root.join("var/models")),
+        onnxruntime_lib: ursa::features::onnx::find_library(&root.join("var/onnxruntime")),
+        inference_threads: Some(2),
+        job_workers: 1,
+        job_lease_secs: 2,
+    }
+}
+
+async fn start(dir: &std::path::Path) -> Running {
+    let server = Server::bind(&config(dir)).await.unwrap();
+    let http = format!("http://{}", server.http.local_addr().unwrap());
+    let (stop, rx) = tokio::sync::oneshot::channel::<()>();
+    let handle = tokio::spawn(server.run(async move {
+        let _ = rx.await;
+    }));
+    Running { http, stop, handle }
+}
+
+impl Running {
+    async fn shutdown(self) {
+        self.stop.send(()).unwrap();
+        self.handle.await.unwrap().unwrap();
+    }
+}
+
+async fn post(url: &str, body: Value) -> (u16, Value) {
+    let r = reqwest::Client::new()
+        .post(url)
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    (r.status().as_u16(), r.json().await.unwrap())
+}
+
+async fn get(url: &str) -> Value {
+    reqwest::get(url).await.unwrap().json().await.unwrap()
+}
+
+/// The SSE stream of a job, read to its end, as (id, event, data) triples.
+async fn sse(url: &str, last_event_id: Option<u64>) -> Vec<(u64, String, Value)> {
+    let mut req = reqwest::Client::new().get(url);
+    if let Some(id) = last_event_id {
+        req = req.header("Last-Event-ID", id.to_string());
+    }
+    let text = tokio::time::timeout(Duration::from_secs(60), async {
+        req.send().await.unwrap().text().await.unwrap()
+    })
+    .await
+    .expect("the event stream ends when the job ends");
+    text.split("\n\n")
+        .filter(|block| block.contains("data:"))
+        .map(|block| {
+            let field = |name: &str| {
+                block
+                    .lines()
+                    .find_map(|l| l.strip_prefix(name).map(|v| v.trim().to_string()))
+                    .unwrap_or_default()
+            };
+            (
+                field("id:").parse().unwrap(),
+                field("event:"),
+                serde_json::from_str(&field("data:")).unwrap(),
+            )
+        })
+        .collect()
+}
+
+async fn dataset(http: &str) -> String {
+    let (code, ds) = post(
+        &format!("{http}/v1/datasets"),
+        json!({"name": "pts", "features": [[0, 0], [0, 1], [9, 9], [9, 8]], "labels": ["a", "a", "b", "b"]}),
+    )
+    .await;
+    assert_eq!(code, 201);
+    ds["id"].as_str().unwrap().to_string()
+}
+
+#[tokio::test]
+async fn a_clustering_job_runs_in_the_background_and_streams_its_events() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = start(dir.path()).await;
+    let id = dataset(&s.http).await;
+    let (code, job) = post(
+        &format!("{}/v1/jobs", s.http),
+        json!({"kind": "clustering", "params": {"dataset_id": id, "algorithm": "kmeans", "k": 2, "params": {"seed": 1}}}),
+    )
+    .await;
+    assert_eq!(code, 202, "{job}");
+    assert_eq!(job["status"], "queued");
+    let job_id = job["id"].as_str().unwrap();
+    let events = sse(&format!("{}/v1/jobs/{job_id}/events", s.http), None).await;
+    let statuses: Vec<&str> = events
+        .iter()
+        .filter(|e| e.1 == "status")
+        .map(|e| e.2["data"]["status"].as_str().unwrap())
+        .collect();
+    assert_eq!(statuses, ["queued", "running", "finished"]);
+    let ids: Vec<u64> = events.iter().map(|e| e.0).collect();
+    assert!(ids.windows(2).all(|w| w[1] == w[0] + 1), "{ids:?}");
+    // Resuming after the second event replays exactly the rest.
+    let rest = sse(&format!("{}/v1/jobs/{job_id}/events", s.http), Some(2)).await;
+    assert_eq!(rest.len(), events.len() - 2);
+    let done = get(&format!("{}/v1/jobs/{job_id}", s.http)).await;
+    assert_eq!(done["status"], "finished");
+    assert_eq!(done["progress"], 1.0);
+    let run = get(&format!(
+        "{}/v1/clusterings/{}",
+        s.http,
+        done["result"]["clustering_id"].as_str().unwrap()
+    ))
+    .await;
+    assert_eq!(run["metrics"]["nmi"], 1.0);
+    s.shutdown().await;
+}
+
+#[tokio::test]
+async fn bad_jobs_are_refused_naming_the_field_and_a_failed_job_says_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = start(dir.path()).await;
+    let url = format!("{}/v1/jobs", s.http);
+    let (code, e) = post(&url, json!({"kind": "teleport", "params": {}})).await;
+    assert_eq!((code, e["error"]["field"].as_str()), (400, Some("kind")));
+    let (code, e) = post(
+        &url,
+        json!({"kind": "clustering", "params": {"dataset_id": "x", "algorithm": "kmeans", "k": 0}}),
+    )
+    .await;
+    assert_eq!(
+        (code, e["error"]["field"].as_str()),
+        (400, Some("params.k"))
+    );
+    let (code, e) = post(
+        &url,
+        json!({"kind": "features", "params": {"image_set_id": "nope", "model": "m"}}),
+    )
+    .await;
+    assert_eq!(code, 404, "{e}");
+    // A clustering of a dataset that does not exist is accepted (checked when it runs) and fails.
+    let (code, job) = post(&url, json!({"kind": "clustering", "params": {"dataset_id": "gone", "algorithm": "kmeans", "k": 2}})).await;
+    assert_eq!(code, 202);
+    let events = sse(
+        &format!("{url}/{}/events", job["id"].as_str().unwrap()),
+        None,
+    )
+    .await;
+    let last = &events.last().unwrap().2["data"];
+    assert_eq!(last["status"], "failed");
+    assert!(
+        last["error"].as_str().unwrap().contains("not found"),
+        "{last}"
+    );
+    s.shutdown().await;
+}
+
+fn now_ms() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap()
+        .as_millis() as i64
+}
+
+#[tokio::test]
+async fn a_job_whose_worker_died_is_resumed_and_a_queued_job_cancels_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    // A first "process" queues two jobs; a worker claims one and dies (its lease expires).
+    let s = start(dir.path()).await;
+    let id = dataset(&s.http).await;
+    s.shutdown().await;
+    let store = SqliteStore::open(&dir.path().join("ursa.db"))
+        .await
+        .unwrap();
+    let params = json!({"dataset_id": id, "algorithm": "agglomerative", "k": 2});
+    let job = |id: &str| ursa::model::Job {
+        id: id.into(),
+        kind: "clustering".into(),
+        status: RunStatus::Queued,
+        params: params.clone(),
+        result: None,
+        error: None,
+        progress: 0.0,
+        message: String::new(),
+        cancel_requested: false,
+        attempts: 0,
+        created_at: ursa::model::now_rfc3339(),
+        started_at: None,
+        finished_at: None,
+    };
+    store.insert_job(&job("crashed")).await.unwrap();
+    store.insert_job(&job("unwanted")).await.unwrap();
+    let claimed = store
+        .claim_job("dead-worker", now_ms(), now_ms() - 1)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(
+        (claimed.id.as_str(), claimed.status),
+        ("crashed", RunStatus::Running)
+    );
+    let cancelled = store.request_cancel("unwanted").await.unwrap().unwrap();
+    assert_eq!(cancelled.status, RunStatus::Cancelled);
+    store.close().await;
+
+    // The next process resumes the crashed job and never runs the cancelled one.
+    let s = start(dir.path()).await;
+    let events = sse(&format!("{}/v1/jobs/crashed/events", s.http), None).await;
+    let last = &events.last().unwrap().2["data"];
+    assert_eq!(last["status"], "finished", "{events:?}");
+    let done = get(&format!("{}/v1/jobs/crashed", s.http)).await;
+    assert_eq!(done["attempts"], 2);
+    let unwanted = get(&format!("{}/v1/jobs/unwanted", s.http)).await;
+    assert_eq!(unwanted["status"], "cancelled");
+    assert!(unwanted.get("result").is_none());
+    s.shutdown().await;
+}
+
+/// Uploads `n` distinct generated pictures as a new set; returns its id.
+async fn picture_set(http: &str, n: u32) -> String {
+    let form = (0..n).fold(reqwest::multipart::Form::new(), |form, i| {
+        let img = image::RgbImage::from_fn(32, 32, |x, y| {
+            image::Rgb([(x * 8) as u8, (y * 8) as u8, (i % 256) as u8])
+        });
+        let mut bytes = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut bytes, image::ImageFormat::Png).unwrap();
+        form.part(
+            "image",
+            reqwest::multipart::Part::bytes(bytes.into_inner()).file_name(format!("{i}.png")),
+        )
+    });
+    let set: Value = reqwest::Client::new()
+        .post(format!("{http}/v1/image-sets"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    set["id"].as_str().unwrap().to_string()
+}
+
+#[tokio::test]
+async fn cancelling_a_running_features_job_stops_it_and_keeps_what_was_cached() {
+    if common::provisioned_models().is_none() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let s = start(dir.path()).await;
+    let set_id = picture_set(&s.http, 256).await;
+    let params = json!({"image_set_id": set_id, "model": "efficientnet-lite2"});
+    let (_, job) = post(
+        &format!("{}/v1/jobs", s.http),
+        json!({"kind": "features", "params": params}),
+    )
+    .await;
+    let url = format!("{}/v1/jobs/{}", s.http, job["id"].as_str().unwrap());
+    // Wait for the first chunk, then cancel.
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    while get(&url).await["progress"].as_f64().unwrap() == 0.0 {
+        assert!(std::time::Instant::now() < deadline, "no progress");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let (code, asked) = post(&format!("{url}/cancel"), json!({})).await;
+    assert_eq!(code, 200);
+    assert_eq!(asked["cancel_requested"], true);
+    let events = sse(&format!("{url}/events"), None).await;
+    assert_eq!(
+        events.last().unwrap().2["data"]["status"],
+        "cancelled",
+        "{events:?}"
+    );
+    // The chunks done before the cancellation stay cached: a new job extracts only the rest.
+    let (_, again) = post(
+        &format!("{}/v1/jobs", s.http),
+        json!({"kind": "features", "params": params}),
+    )
+    .await;
+    let events = sse(
+        &format!(
+            "{}/v1/jobs/{}/events",
+            s.http,
+            again["id"].as_str().unwrap()
+        ),
+        None,
+    )
+    .await;
+    let summary = &events.last().unwrap().2["data"]["result"]["features"];
+    let (cached, extracted) = (
+        summary["n_cached"].as_u64().unwrap(),
+        summary["n_extracted"].as_u64().unwrap(),
+    );
+    assert!(
+        (64..256).contains(&cached) && cached + extracted == 256,
+        "{summary}"
+    );
+    s.shutdown().await;
+}
+
+#[tokio::test]
+async fn a_features_job_reports_progress_and_fills_the_cache() {
+    if common::provisioned_models().is_none() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let s = start(dir.path()).await;
+    // 70 distinct pictures: more than one extraction chunk, so progress is reported twice.
+    let set_id = picture_set(&s.http, 70).await;
+    let set_id = set_id.as_str();
+    let (code, job) = post(
+        &format!("{}/v1/jobs", s.http),
+        json!({"kind": "features", "params": {"image_set_id": set_id, "model": "efficientnet-lite0"}}),
+    )
+    .await;
+    assert_eq!(code, 202, "{job}");
+    let events = sse(
+        &format!("{}/v1/jobs/{}/events", s.http, job["id"].as_str().unwrap()),
+        None,
+    )
+    .await;
+    assert!(events.iter().any(|e| e.1 == "progress"), "{events:?}");
+    let last = &events.last().unwrap().2["data"];
+    assert_eq!(last["status"], "finished", "{last}");
+    assert_eq!(last["result"]["features"]["n_extracted"], 70);
+    // Clustering the set now runs no inference.
+    let (code, run) = post(
+        &format!("{}/v1/clusterings", s.http),
+        json!({"image_set_id": set_id, "features": {"model": "efficientnet-lite0"}, "algorithm": "kmeans", "k": 3}),
+    )
+    .await;
+    assert_eq!(code, 201, "{run}");
+    assert_eq!(run["features"]["n_cached"], 70);
+    s.shutdown().await;
+}
