@@ -105,6 +105,7 @@ pub fn run_extraction(b: &ExtractionBench) -> anyhow::Result<()> {
         "onnxruntime (Python) img/s",
         "ratio",
         "max |Δ feature|",
+        "max relative L2 Δ",
     ]);
     let mut version = String::new();
     for name in &b.models {
@@ -177,6 +178,19 @@ pub fn run_extraction(b: &ExtractionBench) -> anyhow::Result<()> {
             .zip(&theirs)
             .map(|(a, b)| (a - b).abs())
             .fold(0f32, f32::max);
+        // Per picture, |ours - theirs| / |theirs| (L2): resizers and JPEG decoders differ in
+        // rounding, so features agree closely but not bit for bit.
+        let dim = ours.dim.max(1);
+        let max_relative = ours
+            .features
+            .chunks(dim)
+            .zip(theirs.chunks(dim))
+            .map(|(a, b)| {
+                let diff: f32 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum();
+                let norm: f32 = b.iter().map(|y| y * y).sum();
+                (diff / norm.max(1e-12)).sqrt()
+            })
+            .fold(0f32, f32::max);
         let (ours_rate, theirs_rate) = (files.len() as f64 / ursa_s, r.n as f64 / r.seconds);
         table.add_row(vec![
             name.clone(),
@@ -185,6 +199,7 @@ pub fn run_extraction(b: &ExtractionBench) -> anyhow::Result<()> {
             format!("{theirs_rate:.1}"),
             format!("{:.2}x", ours_rate / theirs_rate),
             format!("{max_delta:.3}"),
+            format!("{:.2}%", 100.0 * max_relative),
         ]);
         tracing::info!(model = %name, preprocess_ms = ours.preprocess_ms, inference_ms = ours.inference_ms, "ursa side");
     }
