@@ -246,3 +246,46 @@ impl RunStatus {
         )
     }
 }
+
+/// A sorting decision for the objects of an image set: which bin each object goes to.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SortingSession {
+    pub id: String,
+    pub image_set_id: String,
+    /// single-view, mvec-pictures, mvec-models or mvec-all.
+    pub method: String,
+    pub n_bins: usize,
+    /// The resolved parameters (models, draws, seed), exactly what ran.
+    pub params: serde_json::Value,
+    pub objects: Vec<ObjectDecision>,
+    pub bins: Vec<BinSummary>,
+    /// Against the objects' labels, when every object has one.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub metrics: Option<Scores>,
+    pub features: Vec<FeatureSummary>,
+    /// Partitions behind the consensus (1 for single-view).
+    pub partitions: u32,
+    pub timings_ms: BTreeMap<String, f64>,
+    pub created_at: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ObjectDecision {
+    pub object_id: String,
+    pub bin: usize,
+    /// Mean co-association with its bin mates minus that with the next-best bin (MVEC), or
+    /// the silhouette (single view); in [-1, 1].
+    pub confidence: f64,
+    pub ambiguous: bool,
+    pub n_pictures: usize,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub label: Option<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BinSummary {
+    pub bin: usize,
+    /// The bin's representative picture (its medoid in the first model's features).
+    pub medoid_image_id: String,
+    pub object_ids: Vec<String>,
+}

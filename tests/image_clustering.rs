@@ -4,57 +4,7 @@
 
 mod common;
 
-use std::f32::consts::PI;
-
-use rand::{Rng, SeedableRng};
-use ursa::service::{ClusterRequest, FeatureRequest, UploadedImage, UrsaError};
-
-fn png(img: image::RgbImage) -> Vec<u8> {
-    let mut out = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut out, image::ImageFormat::Png).unwrap();
-    out.into_inner()
-}
-
-/// Three kinds of object on a grey table, each drawn at a random place, size and rotation:
-/// red discs, green bars, blue rings. Returns the pictures and their labels.
-fn objects(per_kind: usize, seed: u64) -> (Vec<UploadedImage>, Vec<String>) {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let mut files = Vec::new();
-    let mut labels = Vec::new();
-    for kind in ["disc", "bar", "ring"] {
-        for i in 0..per_kind {
-            let (cx, cy) = (
-                rng.random_range(40.0..88.0f32),
-                rng.random_range(40.0..88.0f32),
-            );
-            let r = rng.random_range(18.0..30.0f32);
-            let angle = rng.random_range(0.0..PI);
-            let img = image::RgbImage::from_fn(128, 128, |x, y| {
-                let (dx, dy) = (x as f32 - cx, y as f32 - cy);
-                let d = (dx * dx + dy * dy).sqrt();
-                let along = dx * angle.cos() + dy * angle.sin();
-                let across = -dx * angle.sin() + dy * angle.cos();
-                let inside = match kind {
-                    "disc" => d < r,
-                    "bar" => along.abs() < r * 1.5 && across.abs() < r * 0.35,
-                    _ => d < r && d > r * 0.6,
-                };
-                match (inside, kind) {
-                    (true, "disc") => image::Rgb([210, 30, 30]),
-                    (true, "bar") => image::Rgb([30, 170, 40]),
-                    (true, _) => image::Rgb([40, 60, 200]),
-                    (false, _) => image::Rgb([120, 120, 120]),
-                }
-            });
-            files.push(UploadedImage {
-                file_name: format!("{kind}-{i}.png"),
-                bytes: png(img),
-            });
-            labels.push(kind.to_string());
-        }
-    }
-    (files, labels)
-}
+use ursa::service::{ClusterRequest, FeatureRequest, UrsaError};
 
 fn metadata(labels: &[String]) -> Vec<ursa::model::ImageMetadata> {
     labels
@@ -70,9 +20,7 @@ fn request(set: &str, model: &str, algorithm: &str, k: i64) -> ClusterRequest {
     ClusterRequest {
         dataset_id: None,
         image_set_id: Some(set.into()),
-        features: Some(FeatureRequest {
-            model: model.into(),
-        }),
+        features: Some(FeatureRequest::single(model)),
         algorithm: algorithm.into(),
         k,
         params: Default::default(),
@@ -89,7 +37,7 @@ fn field_of(e: UrsaError) -> String {
 #[tokio::test]
 async fn without_models_requests_are_refused_with_the_field_and_nothing_is_stored() {
     let t = common::core().await;
-    let (files, labels) = objects(2, 1);
+    let (files, labels) = common::objects(2, 1);
     let set = t
         .ursa
         .create_image_set(Some("s".into()), files, Some(metadata(&labels)))
@@ -134,7 +82,7 @@ async fn a_real_network_separates_the_objects_and_the_cache_skips_inference() {
     };
     let t = common::core().await;
     let ursa = t.ursa.clone().with_models(models);
-    let (files, labels) = objects(6, 7);
+    let (files, labels) = common::objects(6, 7);
     let set = ursa
         .create_image_set(Some("shapes".into()), files, Some(metadata(&labels)))
         .await

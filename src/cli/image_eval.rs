@@ -4,8 +4,9 @@
 //!
 //! - COIL-100 and UMist (thesis Appendix B): each model x {K-means, ward}, last-layer features,
 //!   k = number of classes; NMI and purity of one run each (K-means with `n_init = 10`).
-//! - Tools, conditions 1 to 3 (thesis Table 5.2): one random picture per object, `problems`
-//!   sampled problems per condition, mean NMI and purity, k = 7.
+//! - Tools, conditions 1 to 3: the `evaluation` job (thesis Table 5.2, one random picture
+//!   per object, `problems` sampled problems per condition; Table 5.4, MVEC over the pictures
+//!   of each object), k = 7.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -13,14 +14,9 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use comfy_table::Table;
-use ndarray::ArrayView2;
 
-use crate::cluster::agglomerative::Linkage;
-use crate::cluster::kmeans::KMeansParams;
-use crate::cluster::spec::Algorithm;
-use crate::eval;
-use crate::metrics;
 use crate::model::{ImageMetadata, PageRequest};
+use crate::service::evaluation::EvaluationReport;
 use crate::service::{ClusterRequest, FeatureRequest, Limits, UploadedImage, Ursa};
 use crate::store::blobs::DiskBlobStore;
 use crate::store::sqlite::SqliteStore;
@@ -49,6 +45,12 @@ pub struct ImageEvalArgs {
     /// Sampled problems per tool condition (thesis: 1000).
     #[arg(long, default_value_t = 1000)]
     pub problems: u64,
+    /// MVEC draws of one picture per object (thesis: 1000).
+    #[arg(long, default_value_t = 1000)]
+    pub draws: u64,
+    /// MVEC runs (seeds) averaged per condition and model.
+    #[arg(long, default_value_t = 5)]
+    pub repeats: u64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
@@ -58,6 +60,7 @@ struct Item {
     path: PathBuf,
     label: String,
     object: String,
+    condition: Option<String>,
 }
 
 fn read_labels(path: &Path) -> anyhow::Result<Vec<String>> {
@@ -80,6 +83,7 @@ fn numbered(root: &Path, folder: &str) -> anyhow::Result<Vec<Item>> {
             path: root.join(folder).join(format!("{i}.png")),
             object: label.clone(),
             label,
+            condition: None,
         })
         .collect())
 }
@@ -109,6 +113,7 @@ fn tool_condition(root: &Path, condition: u32) -> anyhow::Result<Vec<Item>> {
                 path,
                 label: class.clone(),
                 object,
+                condition: Some(format!("conditions{condition}")),
             });
         }
     }
@@ -154,6 +159,7 @@ async fn ensure_set(ursa: &Ursa, name: &str, items: &[Item]) -> anyhow::Result<S
             .map(|it| ImageMetadata {
                 object_id: Some(it.object.clone()),
                 label: Some(it.label.clone()),
+                condition: it.condition.clone(),
                 ..Default::default()
             })
             .collect();
@@ -189,6 +195,9 @@ fn thesis_reference(dataset: &str, algorithm: &str) -> &'static str {
         ("tools-1", "kmeans") => "0.84 / 0.83 (Xception)",
         ("tools-2", "kmeans") => "0.87 / 0.86 (Xception)",
         ("tools-3", "kmeans") => "0.82 / 0.82 (Xception)",
+        ("tools-1", "mvec-pictures (agg)") => "0.95 / 0.96 (Table 5.4, Xception)",
+        ("tools-2", "mvec-pictures (agg)") => "1.00 / 1.00 (Table 5.4, Xception)",
+        ("tools-3", "mvec-pictures (agg)") => "0.95 / 0.96 (Table 5.4, Xception)",
         _ => "",
     }
 }
@@ -197,22 +206,22 @@ fn thesis_reference(dataset: &str, algorithm: &str) -> &'static str {
 struct Row {
     dataset: String,
     model: String,
-    algorithm: &'static str,
+    algorithm: String,
     nmi: f64,
     purity: f64,
     /// Sampled problems averaged (tools), 1 for a single run.
     runs: u64,
     /// Throughput of the feature extraction, when it ran now (not from the cache).
     images_per_s: Option<f64>,
+    /// Wall time of one run with cached features (tools protocols).
+    ms_per_run: Option<f64>,
 }
 
 fn request(set: &str, model: &str, algorithm: &str, k: usize, seed: u64) -> ClusterRequest {
     let mut r = ClusterRequest {
         dataset_id: None,
         image_set_id: Some(set.into()),
-        features: Some(FeatureRequest {
-            model: model.into(),
-        }),
+        features: Some(FeatureRequest::single(model)),
         algorithm: algorithm.into(),
         k: k as i64,
         params: Default::default(),
@@ -246,66 +255,89 @@ async fn whole_set(
             rows.push(Row {
                 dataset: dataset.into(),
                 model: model.clone(),
-                algorithm,
+                algorithm: algorithm.to_string(),
                 nmi: m.nmi,
                 purity: m.purity,
                 runs: 1,
                 images_per_s: run.features.and_then(|f| f.images_per_s),
+                ms_per_run: None,
             });
         }
+    }
+    // MVEC over the models (thesis Figure 4.5): ward per model, average-linkage consensus.
+    if a.models.len() > 1 {
+        let mut r = request(set, &a.models[0], "mvec", k, a.seed);
+        r.features = Some(FeatureRequest {
+            model: None,
+            models: a.models.clone(),
+        });
+        let t = Instant::now();
+        let run = ursa.create_clustering(r).await?;
+        let m = run.metrics.context("labels are present")?;
+        rows.push(Row {
+            dataset: dataset.into(),
+            model: "mvec over all models".into(),
+            algorithm: "mvec-models (agg)".into(),
+            nmi: m.nmi,
+            purity: m.purity,
+            runs: 1,
+            images_per_s: None,
+            ms_per_run: Some(t.elapsed().as_secs_f64() * 1e3),
+        });
     }
     Ok(rows)
 }
 
-async fn sampled(
-    ursa: &Ursa,
-    dataset: &str,
-    set: &str,
-    a: &ImageEvalArgs,
-) -> anyhow::Result<Vec<Row>> {
-    let images = ursa.get_image_set(set).await?.images;
-    let labels: Vec<String> = images
-        .iter()
-        .map(|im| im.metadata.label.clone().unwrap_or_default())
-        .collect();
-    let objects: Vec<String> = images
-        .iter()
-        .map(|im| im.metadata.object_id.clone().unwrap_or_default())
-        .collect();
-    let (labels, objects) = (metrics::encode(&labels), metrics::encode(&objects));
-    let k = labels.iter().max().map_or(0, |m| m + 1);
-    let mut rows = Vec::new();
-    for model in &a.models {
-        let f = ursa.features_of(&images, model).await?;
-        let x = ArrayView2::from_shape((f.n, f.dim), &f.data)?;
-        for algorithm in ["kmeans", "agglomerative"] {
-            let algo = |seed: u64| match algorithm {
-                "kmeans" => Algorithm::KMeans {
-                    params: KMeansParams {
-                        seed,
-                        ..KMeansParams::new(k)
-                    },
-                    standardize: false,
-                },
-                _ => Algorithm::Agglomerative {
-                    k,
-                    linkage: Linkage::Ward,
-                    standardize: false,
-                },
-            };
-            let s = eval::sampled_problems(x, &labels, &objects, a.problems, a.seed, algo)?;
-            rows.push(Row {
-                dataset: dataset.into(),
-                model: model.clone(),
-                algorithm,
-                nmi: s.nmi,
-                purity: s.purity,
-                runs: s.problems,
-                images_per_s: f.summary.images_per_s,
-            });
-        }
+/// The chapter 5 protocols on the tool dataset, as an `evaluation` job run by a worker of
+/// this process (so the report is stored like any job's).
+async fn tools(ursa: &Ursa, set: &str, a: &ImageEvalArgs) -> anyhow::Result<Vec<Row>> {
+    let params = serde_json::json!({
+        "image_set_id": set,
+        "models": a.models,
+        "problems": a.problems,
+        "draws": a.draws,
+        "repeats": a.repeats,
+        "seed": a.seed,
+    });
+    let job = ursa.create_job("evaluation", params).await?;
+    let (stop, shutdown) = tokio::sync::watch::channel(false);
+    let workers = crate::jobs::spawn_workers(ursa.clone(), Default::default(), shutdown);
+    let mut events = Box::pin(ursa.watch_job(&job.id, 0).await?);
+    while let Some(e) = futures::StreamExt::next(&mut events).await {
+        let e = e?;
+        tracing::info!(kind = %e.kind, data = %e.data, "evaluation job");
     }
-    Ok(rows)
+    let _ = stop.send(true);
+    for w in workers {
+        let _ = w.await;
+    }
+    let job = ursa.get_job(&job.id).await?;
+    let report: EvaluationReport = serde_json::from_value(job.result.with_context(|| {
+        format!(
+            "evaluation job {}: {}",
+            job.status.as_str(),
+            job.error.unwrap_or_default()
+        )
+    })?)?;
+    tracing::info!(job = %job.id, objects = ?report.n_objects, features_ms = report.features_ms, "evaluation stored");
+    Ok(report
+        .rows
+        .into_iter()
+        .map(|r| Row {
+            dataset: format!("tools-{}", r.condition.trim_start_matches("conditions")),
+            model: r.model,
+            algorithm: if r.protocol == "mvec-pictures" {
+                "mvec-pictures (agg)".to_string()
+            } else {
+                r.algorithm
+            },
+            nmi: r.nmi,
+            purity: r.purity,
+            runs: r.runs,
+            images_per_s: None,
+            ms_per_run: Some(r.ms_per_run),
+        })
+        .collect())
 }
 
 pub async fn images(a: ImageEvalArgs, json: bool) -> anyhow::Result<()> {
@@ -330,12 +362,12 @@ pub async fn images(a: ImageEvalArgs, json: bool) -> anyhow::Result<()> {
                 rows.extend(whole_set(&ursa, dataset, &set, &items, &a).await?);
             }
             "tools" => {
+                let mut items = Vec::new();
                 for condition in 1..=3 {
-                    let items = tool_condition(&a.shared.join("tools"), condition)?;
-                    let name = format!("tools-{condition}");
-                    let set = ensure_set(&ursa, &format!("eval:{name}"), &items).await?;
-                    rows.extend(sampled(&ursa, &name, &set, &a).await?);
+                    items.extend(tool_condition(&a.shared.join("tools"), condition)?);
                 }
+                let set = ensure_set(&ursa, "eval:tools", &items).await?;
+                rows.extend(tools(&ursa, &set, &a).await?);
             }
             other => bail!("unknown dataset {other}: expected coil-100, umist or tools"),
         }
@@ -359,6 +391,7 @@ pub async fn images(a: ImageEvalArgs, json: bool) -> anyhow::Result<()> {
         "PUR",
         "runs",
         "extraction img/s",
+        "ms per run",
         "thesis NMI / PUR",
     ]);
     for r in &rows {
@@ -371,7 +404,8 @@ pub async fn images(a: ImageEvalArgs, json: bool) -> anyhow::Result<()> {
             r.runs.to_string(),
             r.images_per_s
                 .map_or("cached".into(), |v| format!("{v:.1}")),
-            thesis_reference(&r.dataset, r.algorithm).to_string(),
+            r.ms_per_run.map_or(String::new(), |v| format!("{v:.0}")),
+            thesis_reference(&r.dataset, &r.algorithm).to_string(),
         ]);
     }
     println!(

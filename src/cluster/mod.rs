@@ -14,6 +14,7 @@
 
 pub mod agglomerative;
 pub mod dense;
+pub mod ensemble;
 pub mod kmeans;
 pub mod spec;
 pub mod weights;

@@ -15,6 +15,7 @@ pub mod pb {
 mod images;
 mod jobs;
 mod models;
+mod sorting;
 
 use tonic::{Request, Response, Status};
 
@@ -30,6 +31,7 @@ use pb::dataset_service_server::{DatasetService, DatasetServiceServer};
 use pb::image_set_service_server::ImageSetServiceServer;
 use pb::job_service_server::JobServiceServer;
 use pb::model_service_server::ModelServiceServer;
+use pb::sorting_service_server::SortingServiceServer;
 
 /// Maps a core error to a gRPC status, exhaustively.
 pub fn status(e: UrsaError) -> Status {
@@ -53,6 +55,7 @@ pub struct Services {
     pub image_sets: ImageSetServiceServer<GrpcApi>,
     pub models: ModelServiceServer<GrpcApi>,
     pub jobs: JobServiceServer<GrpcApi>,
+    pub sorting: SortingServiceServer<GrpcApi>,
 }
 
 pub fn services(ursa: Ursa, max_message_bytes: usize) -> Services {
@@ -65,7 +68,8 @@ pub fn services(ursa: Ursa, max_message_bytes: usize) -> Services {
         image_sets: ImageSetServiceServer::new(api.clone())
             .max_decoding_message_size(max_message_bytes),
         models: ModelServiceServer::new(api.clone()),
-        jobs: JobServiceServer::new(api).max_decoding_message_size(max_message_bytes),
+        jobs: JobServiceServer::new(api.clone()).max_decoding_message_size(max_message_bytes),
+        sorting: SortingServiceServer::new(api).max_decoding_message_size(max_message_bytes),
     }
 }
 
@@ -95,7 +99,7 @@ fn dataset_to_pb(m: DatasetMeta) -> pb::Dataset {
     }
 }
 
-fn feature_summary_to_pb(f: FeatureSummary) -> pb::FeatureSummary {
+pub(crate) fn feature_summary_to_pb(f: FeatureSummary) -> pb::FeatureSummary {
     let FeatureSummary {
         model,
         model_key,
@@ -115,8 +119,23 @@ fn feature_summary_to_pb(f: FeatureSummary) -> pb::FeatureSummary {
 }
 
 /// Proto3 fields are never absent: an empty string or list means "not given".
-fn non_empty<T: Default + PartialEq>(v: T) -> Option<T> {
+pub(crate) fn non_empty<T: Default + PartialEq>(v: T) -> Option<T> {
     (v != T::default()).then_some(v)
+}
+
+pub(crate) fn metrics_to_pb(s: Scores) -> pb::Metrics {
+    let Scores {
+        nmi,
+        purity,
+        fmi,
+        ari,
+    } = s;
+    pb::Metrics {
+        nmi,
+        purity,
+        fmi,
+        ari,
+    }
 }
 
 fn run_to_pb(r: ClusteringRun) -> pb::Clustering {
@@ -146,19 +165,7 @@ fn run_to_pb(r: ClusteringRun) -> pb::Clustering {
         algorithm,
         k: k as u32,
         assignments: assignments.into_iter().map(|a| a as u32).collect(),
-        metrics: metrics.map(
-            |Scores {
-                 nmi,
-                 purity,
-                 fmi,
-                 ari,
-             }| pb::Metrics {
-                nmi,
-                purity,
-                fmi,
-                ari,
-            },
-        ),
+        metrics: metrics.map(metrics_to_pb),
         weights: weights.unwrap_or_default(),
         centroids: centroids
             .unwrap_or_default()
@@ -281,6 +288,8 @@ impl ClusteringService for GrpcApi {
                     linkage,
                     standardize,
                     precision,
+                    views,
+                    draws,
                 } = p;
                 ClusterParams {
                     n_init: n_init.map(u64::from),
@@ -291,13 +300,18 @@ impl ClusteringService for GrpcApi {
                     linkage,
                     standardize,
                     precision,
+                    views,
+                    draws,
                 }
             })
             .unwrap_or_default();
         let request = ClusterRequest {
             dataset_id: non_empty(dataset_id),
             image_set_id: non_empty(image_set_id),
-            features: features.map(|pb::FeatureRequest { model }| FeatureRequest { model }),
+            features: features.map(|pb::FeatureRequest { model, models }| FeatureRequest {
+                model: non_empty(model),
+                models,
+            }),
             algorithm,
             k: i64::from(k),
             params,

@@ -3,6 +3,7 @@
 //! [`ApiError`].
 
 mod jobs;
+mod sorting;
 
 use std::sync::Arc;
 
@@ -65,6 +66,7 @@ pub fn router(ursa: Ursa, max_body_bytes: usize) -> Router {
             get(get_image_bytes),
         )
         .merge(jobs::routes())
+        .merge(sorting::routes())
         .route("/v1/models", get(list_models))
         .route("/v1/models/{name}", get(get_model))
         .fallback(|| async { ApiError(UrsaError::not_found("route", "")).into_response() })

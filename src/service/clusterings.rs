@@ -32,15 +32,38 @@ pub struct ClusterRequest {
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct FeatureRequest {
-    /// A model of the registry (`GET /v1/models`).
-    pub model: String,
+    /// A model of the registry (`GET /v1/models`) ...
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<String>,
+    /// ... or several, for `mvec` (one view per model).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub models: Vec<String>,
+}
+
+impl FeatureRequest {
+    pub fn single(model: &str) -> FeatureRequest {
+        FeatureRequest {
+            model: Some(model.to_string()),
+            models: Vec::new(),
+        }
+    }
+
+    /// The models named, `model` first.
+    pub fn names(&self) -> Vec<&str> {
+        self.model
+            .iter()
+            .chain(&self.models)
+            .map(|m| m.trim())
+            .filter(|m| !m.is_empty())
+            .collect()
+    }
 }
 
 /// What a clustering request clusters, once checked.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Source<'a> {
     Dataset(&'a str),
-    ImageSet { id: &'a str, model: &'a str },
+    ImageSet { id: &'a str, models: Vec<&'a str> },
 }
 
 /// Optional parameters; which ones apply depends on the algorithm (see README).
@@ -56,10 +79,14 @@ pub struct ClusterParams {
     pub standardize: Option<bool>,
     /// "single" (default) or "double": precision of the K-means distance computations.
     pub precision: Option<String>,
+    /// mvec: what the views are: "models" (default), "pictures" (of each object_id), "all".
+    pub views: Option<String>,
+    /// mvec over pictures: random draws of one picture per object (default 1000).
+    pub draws: Option<u64>,
 }
 
 /// The algorithm names accepted in requests.
-pub const ALGORITHMS: [&str; 4] = ["kmeans", "gr-kmeans", "cv-kmeans", "agglomerative"];
+pub const ALGORITHMS: [&str; 5] = ["kmeans", "gr-kmeans", "cv-kmeans", "agglomerative", "mvec"];
 
 /// Seeds drawn for requests without one stay below 2^32 so that JSON clients that read numbers
 /// as doubles get them back exactly.
@@ -91,6 +118,8 @@ fn reject_unused(
         ("linkage", params.linkage.is_some()),
         ("standardize", params.standardize.is_some()),
         ("precision", params.precision.is_some()),
+        ("views", params.views.is_some()),
+        ("draws", params.draws.is_some()),
     ];
     match given
         .iter()
@@ -149,8 +178,11 @@ impl ClusterRequest {
                 )),
                 None => Ok(Source::Dataset(id)),
             },
-            (None, Some(id)) => match self.features.as_ref().map(|f| f.model.trim()) {
-                Some(model) if !model.is_empty() => Ok(Source::ImageSet { id, model }),
+            (None, Some(id)) => match self.features.as_ref().map(FeatureRequest::names) {
+                Some(models) if models.len() > 1 && self.algorithm != "mvec" => Err(
+                    UrsaError::invalid("features.models", "only mvec combines several models"),
+                ),
+                Some(models) if !models.is_empty() => Ok(Source::ImageSet { id, models }),
                 _ => Err(UrsaError::invalid(
                     "features.model",
                     "is required to cluster an image set (see GET /v1/models)",
@@ -281,6 +313,10 @@ impl ClusterRequest {
                     resolved,
                 ))
             }
+            "mvec" => Err(UrsaError::invalid(
+                "algorithm",
+                "mvec clusters image sets: give image_set_id and features.models",
+            )),
             _ => unreachable!("check_shape accepted only known algorithms"),
         }
     }
@@ -372,12 +408,12 @@ mod tests {
         assert_eq!(field(r.resolve(10)), "image_set_id");
         r.dataset_id = None;
         assert_eq!(field(r.resolve(10)), "features.model");
-        r.features = Some(FeatureRequest { model: "m".into() });
+        r.features = Some(FeatureRequest::single("m"));
         assert_eq!(
             r.source().unwrap(),
             Source::ImageSet {
                 id: "s",
-                model: "m"
+                models: vec!["m"]
             }
         );
         r.image_set_id = None;

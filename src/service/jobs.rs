@@ -7,6 +7,9 @@
 //!   Resumable: each chunk of pictures is cached as soon as it is computed, so a job resumed
 //!   after a restart only extracts what is still missing.
 //! - `clustering`: the body of `POST /v1/clusterings`; the result names the run.
+//! - `sorting`: the body of `POST /v1/sorting-sessions`; the result names the session.
+//! - `evaluation`: the chapter 5 protocols on an image set ([`super::evaluation`]); the
+//!   result is the report.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -17,12 +20,13 @@ use futures::Stream;
 use serde::Deserialize;
 use serde_json::json;
 
-use super::{ClusterRequest, Ursa, UrsaError, parse_json};
+use super::evaluation::EvaluationRequest;
+use super::{ClusterRequest, SortRequest, Ursa, UrsaError, parse_json};
 use crate::model::{Job, JobEvent, Page, PageRequest, RunStatus, new_id, now_rfc3339};
 use crate::store::JobFilter;
 
 /// The job kinds accepted by `POST /v1/jobs`.
-pub const JOB_KINDS: [&str; 2] = ["features", "clustering"];
+pub const JOB_KINDS: [&str; 4] = ["features", "clustering", "sorting", "evaluation"];
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -36,6 +40,8 @@ pub struct FeaturesJob {
 pub enum JobSpec {
     Features(FeaturesJob),
     Clustering(ClusterRequest),
+    Sorting(SortRequest),
+    Evaluation(EvaluationRequest),
 }
 
 impl JobSpec {
@@ -58,6 +64,16 @@ impl JobSpec {
                 })?;
                 Ok(JobSpec::Clustering(r))
             }
+            "sorting" => Ok(JobSpec::Sorting(parse_json(
+                bytes.as_bytes(),
+                "params",
+                "params.",
+            )?)),
+            "evaluation" => Ok(JobSpec::Evaluation(parse_json(
+                bytes.as_bytes(),
+                "params",
+                "params.",
+            )?)),
             other => Err(UrsaError::invalid(
                 "kind",
                 format!(
@@ -133,6 +149,12 @@ impl Ursa {
                         }
                         other => other,
                     })?;
+            }
+            JobSpec::Sorting(r) => {
+                self.get_image_set_meta(&r.image_set_id).await?;
+            }
+            JobSpec::Evaluation(r) => {
+                self.get_image_set_meta(&r.image_set_id).await?;
             }
             JobSpec::Clustering(_) => {}
         }
@@ -261,6 +283,11 @@ impl Ursa {
                     json!({"clustering_id": run.id, "metrics": run.metrics, "features": run.features}),
                 )
             }
+            JobSpec::Sorting(request) => {
+                let session = self.create_sorting_session_with(request, ctx).await?;
+                Ok(json!({"sorting_session_id": session.id, "metrics": session.metrics}))
+            }
+            JobSpec::Evaluation(request) => Ok(json!(self.evaluate_sorting(&request, ctx).await?)),
         }
     }
 }

@@ -8,9 +8,11 @@
 pub mod clusterings;
 pub mod datasets;
 pub mod error;
+pub mod evaluation;
 pub mod features;
 pub mod images;
 pub mod jobs;
+pub mod sorting;
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -23,6 +25,7 @@ pub use datasets::{DatasetLimits, NewDataset, parse_csv};
 pub use error::UrsaError;
 pub use images::{ImageLimits, UploadedImage, parse_metadata};
 pub use jobs::{JobContext, JobSpec};
+pub use sorting::SortRequest;
 
 use crate::cluster::spec::cluster;
 use crate::features::ModelRegistry;
@@ -140,7 +143,7 @@ struct ClusteringInput {
     extract_ms: Option<f64>,
 }
 
-fn elapsed_ms(since: Instant) -> f64 {
+pub(crate) fn elapsed_ms(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1e3
 }
 
@@ -242,7 +245,8 @@ impl Ursa {
                     extract_ms: None,
                 })
             }
-            Source::ImageSet { id, model } => {
+            Source::ImageSet { id, ref models } => {
+                let model = models[0];
                 let images = self.get_image_set(id).await?.images;
                 if images.is_empty() {
                     return Err(UrsaError::invalid(
@@ -282,12 +286,15 @@ impl Ursa {
     ) -> Result<ClusteringRun, UrsaError> {
         let started = Instant::now();
         request.check_shape()?;
+        if request.algorithm == "mvec" && request.image_set_id.is_some() {
+            return self.mvec_clustering(request, ctx).await;
+        }
         let source = request.source()?;
         // Parameters are checked before any feature extraction, so a typo costs nothing.
         let (n_known, is_image_set) = match source {
             Source::Dataset(id) => (self.get_dataset_meta(id).await?.n_items, false),
-            Source::ImageSet { id, model } => {
-                self.models.info(model)?;
+            Source::ImageSet { id, ref models } => {
+                self.models.info(models[0])?;
                 (self.get_image_set_meta(id).await?.n_images, true)
             }
         };

@@ -17,7 +17,7 @@ use async_trait::async_trait;
 
 use crate::model::{
     ClusteringRun, Dataset, DatasetMeta, ImageRecord, ImageSetMeta, Job, JobEvent, Page,
-    PageRequest, RunStatus,
+    PageRequest, RunStatus, SortingSession,
 };
 
 /// Which runs a listing shows: all, or those of one dataset or image set.
@@ -150,6 +150,14 @@ pub trait Store: JobStore + Send + Sync + 'static {
         filter: &RunFilter,
         page: &PageRequest,
     ) -> Result<Page<ClusteringRun>, StoreError>;
+
+    async fn insert_sorting_session(&self, s: &SortingSession) -> Result<(), StoreError>;
+    async fn get_sorting_session(&self, id: &str) -> Result<Option<SortingSession>, StoreError>;
+    async fn list_sorting_sessions(
+        &self,
+        image_set_id: Option<&str>,
+        page: &PageRequest,
+    ) -> Result<Page<SortingSession>, StoreError>;
 
     /// Cached feature vectors of `model_key` for those of `hashes` that have one.
     async fn cached_features(

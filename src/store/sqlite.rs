@@ -20,7 +20,7 @@ use std::collections::HashMap;
 use super::{RunFilter, Store, StoreError};
 use crate::model::{
     ClusteringRun, Dataset, DatasetMeta, ImageMetadata, ImageRecord, ImageSetMeta, Page,
-    PageRequest,
+    PageRequest, SortingSession,
 };
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
@@ -484,5 +484,54 @@ impl Store for SqliteStore {
         }
         tx.commit().await?;
         Ok(())
+    }
+
+    async fn insert_sorting_session(&self, s: &SortingSession) -> Result<(), StoreError> {
+        let result = serde_json::to_string(s)
+            .map_err(|e| StoreError::Corrupt(format!("sorting session {}: {e}", s.id)))?;
+        sqlx::query(
+            "INSERT INTO sorting_sessions (id, image_set_id, method, params, result, created_at)
+             VALUES (?, ?, ?, ?, ?, ?)",
+        )
+        .bind(&s.id)
+        .bind(&s.image_set_id)
+        .bind(&s.method)
+        .bind(s.params.to_string())
+        .bind(result)
+        .bind(&s.created_at)
+        .execute(&self.writer)
+        .await?;
+        Ok(())
+    }
+
+    async fn get_sorting_session(&self, id: &str) -> Result<Option<SortingSession>, StoreError> {
+        let text: Option<String> =
+            sqlx::query_scalar("SELECT result FROM sorting_sessions WHERE id = ?")
+                .bind(id)
+                .fetch_optional(&self.reader)
+                .await?;
+        text.map(|t| json(&t, "sorting session")).transpose()
+    }
+
+    async fn list_sorting_sessions(
+        &self,
+        image_set_id: Option<&str>,
+        page: &PageRequest,
+    ) -> Result<Page<SortingSession>, StoreError> {
+        let rows: Vec<(i64, String)> = sqlx::query_as(
+            "SELECT seq, result FROM sorting_sessions WHERE seq < ? AND (? IS NULL OR image_set_id = ?)
+             ORDER BY seq DESC LIMIT ?",
+        )
+        .bind(page.after.unwrap_or(i64::MAX))
+        .bind(image_set_id)
+        .bind(image_set_id)
+        .bind(page.limit as i64 + 1)
+        .fetch_all(&self.reader)
+        .await?;
+        let rows = rows
+            .into_iter()
+            .map(|(seq, t)| Ok((seq, json(&t, "sorting session")?)))
+            .collect::<Result<Vec<_>, StoreError>>()?;
+        Ok(into_page(rows, page.limit))
     }
 }

@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use ursa::features::ModelRegistry;
 use ursa::features::onnx::{OnnxRuntime, find_library};
-use ursa::service::{DatasetLimits, ImageLimits, Limits, Ursa};
+use ursa::service::{DatasetLimits, ImageLimits, Limits, UploadedImage, Ursa};
 use ursa::store::blobs::DiskBlobStore;
 use ursa::store::sqlite::SqliteStore;
 
@@ -76,4 +76,53 @@ pub fn shared_dataset(rel: &str) -> Option<std::path::PathBuf> {
         );
         None
     }
+}
+
+pub fn png(img: image::RgbImage) -> Vec<u8> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+    out.into_inner()
+}
+
+/// Three kinds of object on a grey table, each drawn at a random place, size and rotation:
+/// red discs, green bars, blue rings. Returns the pictures and their labels.
+pub fn objects(per_kind: usize, seed: u64) -> (Vec<UploadedImage>, Vec<String>) {
+    use rand::{Rng, SeedableRng};
+    use std::f32::consts::PI;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut files = Vec::new();
+    let mut labels = Vec::new();
+    for kind in ["disc", "bar", "ring"] {
+        for i in 0..per_kind {
+            let (cx, cy) = (
+                rng.random_range(40.0..88.0f32),
+                rng.random_range(40.0..88.0f32),
+            );
+            let r = rng.random_range(18.0..30.0f32);
+            let angle = rng.random_range(0.0..PI);
+            let img = image::RgbImage::from_fn(128, 128, |x, y| {
+                let (dx, dy) = (x as f32 - cx, y as f32 - cy);
+                let d = (dx * dx + dy * dy).sqrt();
+                let along = dx * angle.cos() + dy * angle.sin();
+                let across = -dx * angle.sin() + dy * angle.cos();
+                let inside = match kind {
+                    "disc" => d < r,
+                    "bar" => along.abs() < r * 1.5 && across.abs() < r * 0.35,
+                    _ => d < r && d > r * 0.6,
+                };
+                match (inside, kind) {
+                    (true, "disc") => image::Rgb([210, 30, 30]),
+                    (true, "bar") => image::Rgb([30, 170, 40]),
+                    (true, _) => image::Rgb([40, 60, 200]),
+                    (false, _) => image::Rgb([120, 120, 120]),
+                }
+            });
+            files.push(UploadedImage {
+                file_name: format!("{kind}-{i}.png"),
+                bytes: png(img),
+            });
+            labels.push(kind.to_string());
+        }
+    }
+    (files, labels)
 }

@@ -1,0 +1,62 @@
+//! Sorting sessions over HTTP: which bin each object goes to.
+
+use std::sync::Arc;
+
+use axum::body::Bytes;
+use axum::extract::rejection::{BytesRejection, QueryRejection};
+use axum::extract::{Path, Query, State};
+use axum::http::StatusCode;
+use axum::routing::get;
+use axum::{Json, Router};
+use serde::Deserialize;
+use serde_json::json;
+
+use super::{ApiResult, HttpState, body_bytes, parse_json, query};
+use crate::service::{SortRequest, page_request};
+
+pub(super) fn routes() -> Router<Arc<HttpState>> {
+    Router::new()
+        .route(
+            "/v1/sorting-sessions",
+            get(list_sessions).post(create_session),
+        )
+        .route("/v1/sorting-sessions/{id}", get(get_session))
+}
+
+async fn create_session(
+    State(s): State<Arc<HttpState>>,
+    body: Result<Bytes, BytesRejection>,
+) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
+    let request: SortRequest = parse_json(&body_bytes(&s, body)?)?;
+    let session = s.ursa.create_sorting_session(request).await?;
+    Ok((StatusCode::CREATED, Json(json!(session))))
+}
+
+#[derive(Debug, Deserialize)]
+struct SessionQuery {
+    limit: Option<usize>,
+    page_token: Option<String>,
+    image_set_id: Option<String>,
+}
+
+async fn list_sessions(
+    State(s): State<Arc<HttpState>>,
+    q: Result<Query<SessionQuery>, QueryRejection>,
+) -> ApiResult<Json<serde_json::Value>> {
+    let q = query(q)?;
+    let page = page_request(q.limit, q.page_token.as_deref())?;
+    let page = s
+        .ursa
+        .list_sorting_sessions(q.image_set_id.as_deref(), page)
+        .await?;
+    Ok(Json(
+        json!({"sorting_sessions": page.items, "next_page_token": page.next_page_token}),
+    ))
+}
+
+async fn get_session(
+    State(s): State<Arc<HttpState>>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    Ok(Json(json!(s.ursa.get_sorting_session(&id).await?)))
+}

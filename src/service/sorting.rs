@@ -1,0 +1,458 @@
+//! Sorting sessions and MVEC clusterings of image sets: the request rules, gathering the
+//! objects and their features, running [`crate::sorting::sort_objects`] on the blocking
+//! pool, and turning its indices into object ids, bins and medoid pictures.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use ndarray::ArrayView2;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use super::{ClusterRequest, JobContext, Ursa, UrsaError, elapsed_ms};
+use crate::cluster::agglomerative::Linkage;
+use crate::metrics::{self, Scores};
+use crate::model::{
+    BinSummary, ClusteringRun, FeatureSummary, ImageRecord, ObjectDecision, Page, PageRequest,
+    RunStatus, SortingSession, new_id, now_rfc3339,
+};
+use crate::sorting::{AMBIGUOUS_BELOW, SortMethod, SortOutcome, SortProblem, sort_objects};
+
+/// MVEC draws when not given: the thesis' N = 1000.
+pub const DEFAULT_DRAWS: u64 = 1000;
+pub const MAX_DRAWS: u64 = 100_000;
+
+/// The body of `POST /v1/sorting-sessions`.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SortRequest {
+    pub image_set_id: String,
+    pub bins: i64,
+    /// single-view, mvec-pictures (default), mvec-models or mvec-all.
+    #[serde(default)]
+    pub method: Option<String>,
+    /// Feature extractors; default: the first model of the registry for single-view and
+    /// mvec-pictures, every ready model for mvec-models and mvec-all.
+    #[serde(default)]
+    pub models: Option<Vec<String>>,
+    #[serde(default)]
+    pub draws: Option<u64>,
+    #[serde(default)]
+    pub seed: Option<u64>,
+}
+
+/// The objects of a set: their ids and the positions of their pictures in the set.
+struct Objects {
+    ids: Vec<String>,
+    pictures: Vec<Vec<usize>>,
+}
+
+/// Groups pictures by `object_id` (in order of first appearance); every picture needs one.
+fn group_by_object(images: &[ImageRecord]) -> Result<Objects, UrsaError> {
+    let mut ids: Vec<String> = Vec::new();
+    let mut index: BTreeMap<&str, usize> = BTreeMap::new();
+    let mut pictures: Vec<Vec<usize>> = Vec::new();
+    for (i, im) in images.iter().enumerate() {
+        let Some(object) = im.metadata.object_id.as_deref() else {
+            return Err(UrsaError::invalid(
+                "image_set_id",
+                format!(
+                    "image {i} ({}) has no object_id; sorting needs the object of every picture",
+                    im.file_name
+                ),
+            ));
+        };
+        let o = *index.entry(object).or_insert_with(|| {
+            ids.push(object.to_string());
+            pictures.push(Vec::new());
+            ids.len() - 1
+        });
+        pictures[o].push(i);
+    }
+    Ok(Objects { ids, pictures })
+}
+
+/// Every picture its own object (MVEC over models of a set without object ids).
+fn each_picture(images: &[ImageRecord]) -> Objects {
+    Objects {
+        ids: images.iter().map(|im| im.id.clone()).collect(),
+        pictures: (0..images.len()).map(|i| vec![i]).collect(),
+    }
+}
+
+/// Everything a sort needs, checked.
+struct Plan {
+    method: SortMethod,
+    models: Vec<String>,
+    bins: usize,
+    draws: u64,
+    seed: u64,
+}
+
+/// The result of a sort with what it ran on.
+struct Sorted {
+    images: Vec<ImageRecord>,
+    objects: Objects,
+    outcome: SortOutcome,
+    features: Vec<FeatureSummary>,
+    timings_ms: BTreeMap<String, f64>,
+}
+
+impl Ursa {
+    pub(super) fn default_models(&self, method: SortMethod) -> Vec<String> {
+        let ready: Vec<String> = self
+            .models
+            .list()
+            .into_iter()
+            .filter(|m| m.status == "ready")
+            .map(|m| m.name)
+            .collect();
+        match method {
+            SortMethod::SingleView | SortMethod::MvecPictures => {
+                ready.into_iter().take(1).collect()
+            }
+            SortMethod::MvecModels | SortMethod::MvecAll => ready,
+        }
+    }
+
+    pub(super) fn check_models(&self, models: &[String], field: &str) -> Result<(), UrsaError> {
+        if models.is_empty() {
+            return Err(UrsaError::invalid(
+                field,
+                "no model given and none is ready (GET /v1/models)",
+            ));
+        }
+        for (i, m) in models.iter().enumerate() {
+            self.models.info(m).map_err(|e| {
+                UrsaError::invalid(
+                    format!("{field}[{i}]"),
+                    format!("{e}; GET /v1/models lists the models"),
+                )
+            })?;
+        }
+        Ok(())
+    }
+
+    fn plan(&self, r: &SortRequest) -> Result<Plan, UrsaError> {
+        let name = r.method.as_deref().unwrap_or("mvec-pictures");
+        let method = SortMethod::parse(name).ok_or_else(|| {
+            UrsaError::invalid(
+                "method",
+                format!(
+                    "unknown method '{name}', expected one of {}",
+                    SortMethod::NAMES.join(", ")
+                ),
+            )
+        })?;
+        if r.bins < 1 {
+            return Err(UrsaError::invalid(
+                "bins",
+                format!("must be at least 1, got {}", r.bins),
+            ));
+        }
+        let draws = r.draws.unwrap_or(DEFAULT_DRAWS);
+        if draws == 0 || draws > MAX_DRAWS {
+            return Err(UrsaError::invalid(
+                "draws",
+                format!("must be 1 to {MAX_DRAWS}"),
+            ));
+        }
+        let models = r
+            .models
+            .clone()
+            .unwrap_or_else(|| self.default_models(method));
+        self.check_models(&models, "models")?;
+        Ok(Plan {
+            method,
+            models,
+            bins: r.bins as usize,
+            draws,
+            seed: r.seed.unwrap_or_else(|| rand::random::<u32>() as u64),
+        })
+    }
+
+    /// Features of every model, then the sort on the blocking pool.
+    async fn sort_set(
+        &self,
+        images: Vec<ImageRecord>,
+        objects: Objects,
+        plan: &Plan,
+        ctx: &JobContext,
+    ) -> Result<Sorted, UrsaError> {
+        if plan.bins > objects.ids.len() {
+            return Err(UrsaError::invalid(
+                "bins",
+                format!(
+                    "must be at most the number of objects ({}), got {}",
+                    objects.ids.len(),
+                    plan.bins
+                ),
+            ));
+        }
+        let started = Instant::now();
+        let mut views = Vec::new();
+        let mut features = Vec::new();
+        for model in &plan.models {
+            let f = self.features_with_progress(&images, model, ctx).await?;
+            features.push(f.summary);
+            views.push((f.n, f.dim, f.data));
+        }
+        let features_ms = elapsed_ms(started);
+        let _permit = self.compute_permit().await?;
+        let t = Instant::now();
+        let (method, bins, draws, seed) = (plan.method, plan.bins, plan.draws, plan.seed);
+        let (outcome, objects) = tokio::task::spawn_blocking(move || {
+            let matrices = views
+                .iter()
+                .map(|(n, d, data)| ArrayView2::from_shape((*n, *d), data))
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|e| UrsaError::Internal(format!("feature matrix: {e}")))?;
+            let problem = SortProblem {
+                views: matrices,
+                objects: objects.pictures.clone(),
+                bins,
+                method,
+                draws,
+                seed,
+                linkage: Linkage::Ward,
+            };
+            Ok::<_, UrsaError>((sort_objects(&problem)?, objects))
+        })
+        .await
+        .map_err(|e| UrsaError::Internal(format!("sorting task failed: {e}")))??;
+        let timings_ms = BTreeMap::from([
+            ("features".to_string(), features_ms),
+            ("sort".to_string(), elapsed_ms(t)),
+        ]);
+        Ok(Sorted {
+            images,
+            objects,
+            outcome,
+            features,
+            timings_ms,
+        })
+    }
+
+    pub async fn create_sorting_session(
+        &self,
+        r: SortRequest,
+    ) -> Result<SortingSession, UrsaError> {
+        self.create_sorting_session_with(r, &JobContext::detached())
+            .await
+    }
+
+    pub async fn create_sorting_session_with(
+        &self,
+        r: SortRequest,
+        ctx: &JobContext,
+    ) -> Result<SortingSession, UrsaError> {
+        let started = Instant::now();
+        let plan = self.plan(&r)?;
+        let images = self.get_image_set(&r.image_set_id).await?.images;
+        if images.is_empty() {
+            return Err(UrsaError::invalid(
+                "image_set_id",
+                "the image set has no images",
+            ));
+        }
+        let objects = group_by_object(&images)?;
+        let sorted = self.sort_set(images, objects, &plan, ctx).await?;
+        let session = session_from(r.image_set_id, &plan, sorted, started);
+        self.store.insert_sorting_session(&session).await?;
+        tracing::info!(id = %session.id, method = %session.method, objects = session.objects.len(), "sorting session finished");
+        Ok(session)
+    }
+
+    pub async fn get_sorting_session(&self, id: &str) -> Result<SortingSession, UrsaError> {
+        self.store
+            .get_sorting_session(id)
+            .await?
+            .ok_or_else(|| UrsaError::not_found("sorting session", id))
+    }
+
+    pub async fn list_sorting_sessions(
+        &self,
+        image_set_id: Option<&str>,
+        page: PageRequest,
+    ) -> Result<Page<SortingSession>, UrsaError> {
+        Ok(self
+            .store
+            .list_sorting_sessions(image_set_id, &page)
+            .await?)
+    }
+
+    /// `"algorithm": "mvec"` in `POST /v1/clusterings`: MVEC over `features.models`
+    /// (`params.views` = models, the default), over the pictures of each `object_id`
+    /// (pictures) or both (all); one assignment per picture, the bin of its object.
+    pub(super) async fn mvec_clustering(
+        &self,
+        request: ClusterRequest,
+        ctx: &JobContext,
+    ) -> Result<ClusteringRun, UrsaError> {
+        let started = Instant::now();
+        let p = &request.params;
+        let unused = [
+            ("n_init", p.n_init.is_some()),
+            ("max_iter", p.max_iter.is_some()),
+            ("tol", p.tol.is_some()),
+            ("exponent", p.exponent.is_some()),
+            ("linkage", p.linkage.is_some()),
+            ("standardize", p.standardize.is_some()),
+            ("precision", p.precision.is_some()),
+        ];
+        if let Some((name, _)) = unused.iter().find(|(_, set)| *set) {
+            return Err(UrsaError::invalid(
+                format!("params.{name}"),
+                "is not a parameter of mvec",
+            ));
+        }
+        let Some(set_id) = request.image_set_id.clone() else {
+            return Err(UrsaError::invalid(
+                "algorithm",
+                "mvec clusters image sets (image_set_id)",
+            ));
+        };
+        let method = match p.views.as_deref().unwrap_or("models") {
+            "models" => SortMethod::MvecModels,
+            "pictures" => SortMethod::MvecPictures,
+            "all" => SortMethod::MvecAll,
+            other => {
+                return Err(UrsaError::invalid(
+                    "params.views",
+                    format!("unknown views '{other}', expected models, pictures or all"),
+                ));
+            }
+        };
+        let models: Vec<String> = match request.features.as_ref().map(|f| f.names()) {
+            Some(names) if !names.is_empty() => names.into_iter().map(str::to_string).collect(),
+            _ => self.default_models(method),
+        };
+        self.check_models(&models, "features.models")?;
+        let draws = p.draws.unwrap_or(DEFAULT_DRAWS);
+        if draws == 0 || draws > MAX_DRAWS {
+            return Err(UrsaError::invalid(
+                "params.draws",
+                format!("must be 1 to {MAX_DRAWS}"),
+            ));
+        }
+        if request.k < 1 {
+            return Err(UrsaError::invalid("k", "must be at least 1"));
+        }
+        let plan = Plan {
+            method,
+            models,
+            bins: request.k as usize,
+            draws,
+            seed: p.seed.unwrap_or_else(|| rand::random::<u32>() as u64),
+        };
+        let images = self.get_image_set(&set_id).await?.images;
+        if images.is_empty() {
+            return Err(UrsaError::invalid(
+                "image_set_id",
+                "the image set has no images",
+            ));
+        }
+        let objects = match method {
+            SortMethod::MvecModels => each_picture(&images),
+            _ => group_by_object(&images)?,
+        };
+        let sorted = self.sort_set(images, objects, &plan, ctx).await?;
+        let mut assignments = vec![0; sorted.images.len()];
+        for (o, pics) in sorted.objects.pictures.iter().enumerate() {
+            for &i in pics {
+                assignments[i] = sorted.outcome.bins[o];
+            }
+        }
+        let labels = super::features::image_labels(&sorted.images);
+        let metrics = labels.map(|l| Scores::compute(&metrics::encode(&l), &assignments));
+        let mut timings_ms = sorted.timings_ms;
+        timings_ms.insert("total".into(), elapsed_ms(started));
+        let run = ClusteringRun {
+            id: new_id(),
+            dataset_id: None,
+            image_set_id: Some(set_id),
+            features: sorted.features.first().cloned(),
+            algorithm: "mvec".into(),
+            k: plan.bins,
+            status: RunStatus::Finished,
+            params: json!({
+                "views": p.views.as_deref().unwrap_or("models"),
+                "models": plan.models,
+                "draws": if method == SortMethod::MvecModels { 1 } else { plan.draws },
+                "seed": plan.seed,
+                "consensus": "average linkage on 1 - co-association",
+                "partitions": sorted.outcome.partitions,
+            }),
+            assignments,
+            metrics,
+            weights: None,
+            centroids: None,
+            inertia: None,
+            n_iter: None,
+            timings_ms,
+            created_at: now_rfc3339(),
+        };
+        self.store.insert_run(&run).await?;
+        Ok(run)
+    }
+}
+
+/// The stored session: indices turned into ids, labels and metrics added.
+fn session_from(image_set_id: String, plan: &Plan, s: Sorted, started: Instant) -> SortingSession {
+    let Sorted {
+        images,
+        objects,
+        outcome,
+        features,
+        mut timings_ms,
+    } = s;
+    let labels: Vec<Option<String>> = objects
+        .pictures
+        .iter()
+        .map(|pics| pics.iter().find_map(|&i| images[i].metadata.label.clone()))
+        .collect();
+    let decisions: Vec<ObjectDecision> = objects
+        .ids
+        .iter()
+        .enumerate()
+        .map(|(o, id)| ObjectDecision {
+            object_id: id.clone(),
+            bin: outcome.bins[o],
+            confidence: outcome.confidence[o],
+            ambiguous: outcome.confidence[o] < AMBIGUOUS_BELOW,
+            n_pictures: objects.pictures[o].len(),
+            label: labels[o].clone(),
+        })
+        .collect();
+    let bins = (0..plan.bins)
+        .map(|b| BinSummary {
+            bin: b,
+            medoid_image_id: images[outcome.medoids[b]].id.clone(),
+            object_ids: decisions
+                .iter()
+                .filter(|d| d.bin == b)
+                .map(|d| d.object_id.clone())
+                .collect(),
+        })
+        .collect();
+    let metrics = labels
+        .iter()
+        .cloned()
+        .collect::<Option<Vec<String>>>()
+        .map(|l| Scores::compute(&metrics::encode(&l), &outcome.bins));
+    timings_ms.insert("total".into(), elapsed_ms(started));
+    SortingSession {
+        id: new_id(),
+        image_set_id,
+        method: plan.method.name().into(),
+        n_bins: plan.bins,
+        params: json!({"models": plan.models, "draws": plan.draws, "seed": plan.seed}),
+        objects: decisions,
+        bins,
+        metrics,
+        features,
+        partitions: outcome.partitions,
+        timings_ms,
+        created_at: now_rfc3339(),
+    }
+}

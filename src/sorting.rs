@@ -1,0 +1,302 @@
+//! Which bin each object goes to (thesis chapter 5): the objects on the table, each seen in
+//! one or more pictures, each picture described by one or more feature extractors ("views"),
+//! are grouped into `bins` with a single-view clustering or one of the MVEC variants of
+//! [`crate::cluster::ensemble`], and each decision gets a confidence and each bin a
+//! representative picture. Pure: feature matrices in, decisions out.
+
+use ndarray::{ArrayView2, Axis};
+use rand::{Rng, SeedableRng};
+
+use crate::cluster::ClusterError;
+use crate::cluster::agglomerative::{AgglomerativeParams, Linkage};
+use crate::cluster::dense::pairwise_sq_distances;
+use crate::cluster::ensemble::{confidences, picture_draws};
+
+/// How the partitions behind a decision are generated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SortMethod {
+    /// One picture per object (drawn with the seed), the first model, one clustering.
+    SingleView,
+    /// MVEC over pictures (section 5.4.2): `draws` draws of one picture per object.
+    MvecPictures,
+    /// MVEC over feature extractors (section 4.2.4): one picture per object, each model.
+    MvecModels,
+    /// Both: every draw clustered with every model.
+    MvecAll,
+}
+
+impl SortMethod {
+    pub const NAMES: [&'static str; 4] =
+        ["single-view", "mvec-pictures", "mvec-models", "mvec-all"];
+
+    pub fn parse(name: &str) -> Option<SortMethod> {
+        Some(match name {
+            "single-view" => SortMethod::SingleView,
+            "mvec-pictures" => SortMethod::MvecPictures,
+            "mvec-models" => SortMethod::MvecModels,
+            "mvec-all" => SortMethod::MvecAll,
+            _ => return None,
+        })
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            SortMethod::SingleView => "single-view",
+            SortMethod::MvecPictures => "mvec-pictures",
+            SortMethod::MvecModels => "mvec-models",
+            SortMethod::MvecAll => "mvec-all",
+        }
+    }
+
+    fn draws(self, draws: u64) -> u64 {
+        match self {
+            SortMethod::SingleView | SortMethod::MvecModels => 1,
+            SortMethod::MvecPictures | SortMethod::MvecAll => draws.max(1),
+        }
+    }
+}
+
+/// A sorting problem: `views[m]` holds model m's features of every picture (same rows in
+/// every view), `objects[o]` the pictures of object o.
+pub struct SortProblem<'a> {
+    pub views: Vec<ArrayView2<'a, f64>>,
+    pub objects: Vec<Vec<usize>>,
+    pub bins: usize,
+    pub method: SortMethod,
+    pub draws: u64,
+    pub seed: u64,
+    /// Linkage of the per-view clusterings (ward, scikit-learn's default, in the thesis).
+    pub linkage: Linkage,
+}
+
+/// The decisions: per object its bin and confidence, per bin its medoid picture.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SortOutcome {
+    pub bins: Vec<usize>,
+    pub confidence: Vec<f64>,
+    pub medoids: Vec<usize>,
+    /// Partitions behind the consensus (1 for single-view).
+    pub partitions: u32,
+}
+
+/// Below this confidence a decision is flagged ambiguous: the object was grouped with the
+/// next-best bin's members at least half as often as with its own bin's.
+pub const AMBIGUOUS_BELOW: f64 = 0.5;
+
+fn cluster_pictures(
+    view: ArrayView2<f64>,
+    picked: &[usize],
+    bins: usize,
+    linkage: Linkage,
+) -> Result<Vec<usize>, ClusterError> {
+    let x = view.select(Axis(0), picked);
+    AgglomerativeParams { k: bins, linkage }.fit(x.view())
+}
+
+/// Runs the problem. Errors: no views or objects, more bins than objects, bad features.
+pub fn sort_objects(p: &SortProblem) -> Result<SortOutcome, ClusterError> {
+    let n = p.objects.len();
+    if p.views.is_empty() || n == 0 {
+        return Err(ClusterError::EmptyData);
+    }
+    if p.bins < 1 || p.bins > n {
+        return Err(ClusterError::InvalidK {
+            k: p.bins,
+            n_items: n,
+        });
+    }
+    let views: &[ArrayView2<f64>] = match p.method {
+        SortMethod::SingleView | SortMethod::MvecPictures => &p.views[..1],
+        SortMethod::MvecModels | SortMethod::MvecAll => &p.views,
+    };
+    // Each draw of one picture per object is clustered in every view used.
+    let co = picture_draws(&p.objects, p.method.draws(p.draws), p.seed, |picked, _| {
+        views
+            .iter()
+            .map(|v| cluster_pictures(*v, picked, p.bins, p.linkage))
+            .collect()
+    })?;
+    let bins = if co.partitions() == 1 {
+        // A single partition: its consensus is itself.
+        single_partition(p, views[0])?
+    } else {
+        co.consensus(p.bins)?
+    };
+    let confidence = if co.partitions() == 1 {
+        silhouettes(views[0], &first_pictures(p), &bins)
+    } else {
+        confidences(&co, &bins)
+    };
+    let medoids = medoid_pictures(views[0], &p.objects, &bins, p.bins);
+    Ok(SortOutcome {
+        bins,
+        confidence,
+        medoids,
+        partitions: co.partitions(),
+    })
+}
+
+/// The pictures a single-view decision uses: one per object, drawn with the problem's seed
+/// (the same pictures as draw 0 of [`picture_draws`]).
+fn first_pictures(p: &SortProblem) -> Vec<usize> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(p.seed);
+    p.objects
+        .iter()
+        .map(|pics| pics[rng.random_range(0..pics.len())])
+        .collect()
+}
+
+fn single_partition(p: &SortProblem, view: ArrayView2<f64>) -> Result<Vec<usize>, ClusterError> {
+    cluster_pictures(view, &first_pictures(p), p.bins, p.linkage)
+}
+
+/// Silhouette of each object (Euclidean, on the chosen pictures), in [-1, 1]: the confidence
+/// of a single-view decision, where there is no ensemble to count agreements in.
+fn silhouettes(view: ArrayView2<f64>, picked: &[usize], labels: &[usize]) -> Vec<f64> {
+    let x = view.select(Axis(0), picked);
+    let d = pairwise_sq_distances(x.view()).mapv(|v| v.max(0.0).sqrt());
+    let k = labels.iter().copied().max().map_or(0, |m| m + 1);
+    (0..labels.len())
+        .map(|i| {
+            let mut sum = vec![0.0; k];
+            let mut count = vec![0usize; k];
+            for j in (0..labels.len()).filter(|&j| j != i) {
+                sum[labels[j]] += d[[i, j]];
+                count[labels[j]] += 1;
+            }
+            if count[labels[i]] == 0 {
+                return 0.0; // scikit-learn's convention for singletons
+            }
+            let a = sum[labels[i]] / count[labels[i]] as f64;
+            let b = (0..k)
+                .filter(|&c| c != labels[i] && count[c] > 0)
+                .map(|c| sum[c] / count[c] as f64)
+                .fold(f64::INFINITY, f64::min);
+            if !b.is_finite() || a.max(b) == 0.0 {
+                0.0
+            } else {
+                (b - a) / a.max(b)
+            }
+        })
+        .collect()
+}
+
+/// For each bin, the picture (among all pictures of its objects) with the smallest summed
+/// distance to the bin's other pictures, in the first view.
+fn medoid_pictures(
+    view: ArrayView2<f64>,
+    objects: &[Vec<usize>],
+    bins: &[usize],
+    k: usize,
+) -> Vec<usize> {
+    (0..k)
+        .map(|b| {
+            let members: Vec<usize> = objects
+                .iter()
+                .zip(bins)
+                .filter(|&(_, &bin)| bin == b)
+                .flat_map(|(pics, _)| pics.iter().copied())
+                .collect();
+            let x = view.select(Axis(0), &members);
+            let d = pairwise_sq_distances(x.view());
+            let best = (0..members.len())
+                .min_by(|&i, &j| {
+                    let si: f64 = d.row(i).iter().map(|v| v.max(0.0).sqrt()).sum();
+                    let sj: f64 = d.row(j).iter().map(|v| v.max(0.0).sqrt()).sum();
+                    si.total_cmp(&sj)
+                })
+                .unwrap_or(0);
+            members.get(best).copied().unwrap_or(0)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::Array2;
+
+    /// Three classes of two objects, each object seen in three pictures; one picture of each
+    /// object of class 0 is an outlier that looks like class 2.
+    fn problem() -> (Array2<f64>, Vec<Vec<usize>>, Vec<usize>) {
+        let centres = [[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]];
+        let mut rows = Vec::new();
+        let mut objects = Vec::new();
+        let mut classes = Vec::new();
+        for (c, centre) in centres.iter().enumerate() {
+            for o in 0..2 {
+                let mut pics = Vec::new();
+                for j in 0..3 {
+                    let jitter = 0.3 * (o as f64 + j as f64);
+                    let outlier = c == 0 && j == 2;
+                    let base = if outlier { centres[2] } else { *centre };
+                    pics.push(rows.len());
+                    rows.push([base[0] + jitter, base[1] - jitter]);
+                }
+                objects.push(pics);
+                classes.push(c);
+            }
+        }
+        let x = Array2::from_shape_vec((rows.len(), 2), rows.concat()).unwrap();
+        (x, objects, classes)
+    }
+
+    #[test]
+    fn mvec_over_pictures_outvotes_a_bad_picture() {
+        let (x, objects, classes) = problem();
+        let p = SortProblem {
+            views: vec![x.view()],
+            objects,
+            bins: 3,
+            method: SortMethod::MvecPictures,
+            draws: 200,
+            seed: 3,
+            linkage: Linkage::Ward,
+        };
+        let out = sort_objects(&p).unwrap();
+        assert_eq!(out.partitions, 200);
+        assert_eq!(crate::metrics::nmi(&classes, &out.bins), 1.0);
+        // Class 0 objects were sometimes drawn through their outlier picture: less sure.
+        assert!(
+            out.confidence[0] < out.confidence[2],
+            "{:?}",
+            out.confidence
+        );
+        assert!(out.confidence[2] > 0.9);
+        // The medoid of each bin is a picture of one of its objects.
+        for (b, &m) in out.medoids.iter().enumerate() {
+            let owner = p.objects.iter().position(|pics| pics.contains(&m)).unwrap();
+            assert_eq!(out.bins[owner], b);
+        }
+        assert_eq!(sort_objects(&p).unwrap(), out, "same seed, same decision");
+    }
+
+    #[test]
+    fn single_view_and_model_ensembles_and_bad_problems() {
+        let (x, objects, _) = problem();
+        let shifted = x.mapv(|v| v * 2.0 + 1.0);
+        let mut p = SortProblem {
+            views: vec![x.view(), shifted.view()],
+            objects,
+            bins: 3,
+            method: SortMethod::SingleView,
+            draws: 10,
+            seed: 1,
+            linkage: Linkage::Ward,
+        };
+        let single = sort_objects(&p).unwrap();
+        assert_eq!(single.partitions, 1);
+        assert!(single.confidence.iter().all(|c| (-1.0..=1.0).contains(c)));
+        p.method = SortMethod::MvecModels;
+        assert_eq!(sort_objects(&p).unwrap().partitions, 2);
+        p.method = SortMethod::MvecAll;
+        assert_eq!(sort_objects(&p).unwrap().partitions, 20);
+        p.bins = 7;
+        assert!(matches!(
+            sort_objects(&p),
+            Err(ClusterError::InvalidK { .. })
+        ));
+        p.bins = 0;
+        assert!(sort_objects(&p).is_err());
+    }
+}

@@ -1,0 +1,187 @@
+//! Sorting sessions and MVEC clusterings: the request rules (always), and real decisions on
+//! generated objects seen in several pictures (when `make models` provisioned var/).
+
+mod common;
+
+use ursa::model::ImageMetadata;
+use ursa::service::{ClusterRequest, FeatureRequest, SortRequest, UrsaError};
+
+/// Object ids for `common::objects` pictures: per kind, pictures 3j..3j+3 show object j.
+fn metadata(labels: &[String]) -> Vec<ImageMetadata> {
+    labels
+        .iter()
+        .enumerate()
+        .map(|(i, l)| ImageMetadata {
+            object_id: Some(format!("{l}-{}", (i % 9) / 3)),
+            label: Some(l.clone()),
+            ..Default::default()
+        })
+        .collect()
+}
+
+fn request(set: &str, bins: i64, method: &str) -> SortRequest {
+    SortRequest {
+        image_set_id: set.into(),
+        bins,
+        method: Some(method.into()),
+        models: Some(vec!["efficientnet-lite0".into()]),
+        draws: Some(200),
+        seed: Some(4),
+    }
+}
+
+fn field_of(e: UrsaError) -> String {
+    match e {
+        UrsaError::InvalidArgument { field, .. } => field,
+        other => panic!("expected a user error, got {other}"),
+    }
+}
+
+#[tokio::test]
+async fn invalid_sessions_are_rejected_naming_the_field() {
+    let t = common::core().await;
+    let (files, labels) = common::objects(3, 2);
+    let mut meta = metadata(&labels);
+    let set = t
+        .ursa
+        .create_image_set(None, files.clone(), Some(meta.clone()))
+        .await
+        .unwrap();
+    // No model is registered in this core.
+    assert_eq!(
+        field_of(
+            t.ursa
+                .create_sorting_session(request(&set.id, 3, "mvec-pictures"))
+                .await
+                .unwrap_err()
+        ),
+        "models[0]"
+    );
+    let mut r = request(&set.id, 0, "mvec-pictures");
+    assert_eq!(
+        field_of(t.ursa.create_sorting_session(r.clone()).await.unwrap_err()),
+        "bins"
+    );
+    r.bins = 3;
+    r.method = Some("vote".into());
+    assert_eq!(
+        field_of(t.ursa.create_sorting_session(r.clone()).await.unwrap_err()),
+        "method"
+    );
+    r.method = None;
+    r.draws = Some(0);
+    assert_eq!(
+        field_of(t.ursa.create_sorting_session(r).await.unwrap_err()),
+        "draws"
+    );
+    // Pictures without an object.
+    meta[4].object_id = None;
+    let unnamed = t
+        .ursa
+        .create_image_set(None, files, Some(meta))
+        .await
+        .unwrap();
+    if let Some(models) = common::provisioned_models() {
+        let ursa = t.ursa.clone().with_models(models);
+        let e = ursa
+            .create_sorting_session(request(&unnamed.id, 3, "mvec-pictures"))
+            .await
+            .unwrap_err();
+        assert!(format!("{e}").contains("object_id"), "{e}");
+        assert_eq!(field_of(e), "image_set_id");
+        let e = ursa
+            .create_sorting_session(request(&set.id, 4, "mvec-pictures"))
+            .await
+            .unwrap_err();
+        assert!(format!("{e}").contains("number of objects (3)"), "{e}");
+    }
+    let sessions = t
+        .ursa
+        .list_sorting_sessions(None, ursa::service::page_request(None, None).unwrap())
+        .await
+        .unwrap();
+    assert!(sessions.items.is_empty(), "nothing stored");
+}
+
+#[tokio::test]
+async fn objects_go_to_bins_with_confidence_medoids_and_metrics() {
+    let Some(models) = common::provisioned_models() else {
+        return;
+    };
+    let t = common::core().await;
+    let ursa = t.ursa.clone().with_models(models);
+    let (files, labels) = common::objects(9, 5);
+    let set = ursa
+        .create_image_set(Some("table".into()), files, Some(metadata(&labels)))
+        .await
+        .unwrap();
+    let images = ursa.get_image_set(&set.id).await.unwrap().images;
+    for method in ["single-view", "mvec-pictures", "mvec-models", "mvec-all"] {
+        let mut r = request(&set.id, 3, method);
+        if method.starts_with("mvec-models") || method == "mvec-all" {
+            r.models = Some(vec![
+                "efficientnet-lite0".into(),
+                "efficientnet-lite1".into(),
+            ]);
+        }
+        let s = ursa.create_sorting_session(r).await.unwrap();
+        assert_eq!(s.objects.len(), 9, "{method}");
+        assert_eq!(s.bins.len(), 3);
+        assert!(
+            s.objects
+                .iter()
+                .all(|o| o.n_pictures == 3 && (-1.0..=1.0).contains(&o.confidence))
+        );
+        let m = s.metrics.as_ref().expect("every object is labelled");
+        assert!(m.nmi > 0.9, "{method}: NMI {}", m.nmi);
+        for b in &s.bins {
+            // The medoid is a picture of one of the bin's objects.
+            let medoid = images.iter().find(|im| im.id == b.medoid_image_id).unwrap();
+            assert!(
+                b.object_ids
+                    .contains(medoid.metadata.object_id.as_ref().unwrap())
+            );
+        }
+        let expected_partitions = match method {
+            "single-view" => 1,
+            "mvec-pictures" => 200,
+            "mvec-models" => 2,
+            _ => 400,
+        };
+        assert_eq!(s.partitions, expected_partitions, "{method}");
+        let stored = ursa.get_sorting_session(&s.id).await.unwrap();
+        let bins =
+            |s: &ursa::model::SortingSession| s.objects.iter().map(|o| o.bin).collect::<Vec<_>>();
+        assert_eq!(bins(&stored), bins(&s));
+        assert_eq!(stored.bins, s.bins);
+    }
+    // The same seed gives the same decision.
+    let a = ursa
+        .create_sorting_session(request(&set.id, 3, "mvec-pictures"))
+        .await
+        .unwrap();
+    let b = ursa
+        .create_sorting_session(request(&set.id, 3, "mvec-pictures"))
+        .await
+        .unwrap();
+    assert_eq!(a.objects, b.objects);
+
+    // MVEC as a clustering algorithm: one assignment per picture.
+    let run = ursa
+        .create_clustering(ClusterRequest {
+            dataset_id: None,
+            image_set_id: Some(set.id.clone()),
+            features: Some(FeatureRequest {
+                model: None,
+                models: vec!["efficientnet-lite0".into(), "efficientnet-lite1".into()],
+            }),
+            algorithm: "mvec".into(),
+            k: 3,
+            params: Default::default(),
+        })
+        .await
+        .unwrap();
+    assert_eq!(run.assignments.len(), 27);
+    assert_eq!(run.params["partitions"], 2);
+    assert!(run.metrics.unwrap().nmi > 0.9);
+}
