@@ -109,14 +109,16 @@ impl Worker {
 
     async fn run_job(&self, job: Job, shutdown: &mut watch::Receiver<bool>) {
         tracing::info!(id = %job.id, kind = %job.kind, attempt = job.attempts, "job started");
-        let (ctx, progress) = JobContext::new(&job.id);
+        let (ctx, channels) = JobContext::new(&job.id);
+        let (done, done_rx) = tokio::sync::oneshot::channel::<()>();
         let heartbeat = tokio::spawn(heartbeat(
+            done_rx,
             self.ursa.clone(),
             job.id.clone(),
             self.owner.clone(),
             self.config.lease,
             ctx.clone(),
-            progress,
+            channels,
         ));
         let outcome = {
             let work = self.ursa.execute_job(&job, &ctx);
@@ -131,7 +133,10 @@ impl Worker {
                 }
             }
         };
-        heartbeat.abort();
+        // The heartbeat writes what the work logged last, then stops: the final status event
+        // comes after every logged event.
+        let _ = done.send(());
+        let _ = heartbeat.await;
         let store = self.ursa.store();
         let recorded = match outcome {
             Outcome::ShutDown => store.release_job(&job.id, &self.owner).await,
@@ -181,13 +186,18 @@ impl Worker {
 /// Renews the lease (every second, at most a third of its length), writes the latest progress, and stops the
 /// work when cancellation is requested or the lease is lost.
 async fn heartbeat(
+    mut done: tokio::sync::oneshot::Receiver<()>,
     ursa: Ursa,
     id: String,
     owner: String,
     lease: Duration,
     ctx: JobContext,
-    mut progress: watch::Receiver<(f64, String)>,
+    channels: crate::service::jobs::JobChannels,
 ) {
+    let crate::service::jobs::JobChannels {
+        mut progress,
+        mut log,
+    } = channels;
     let store: Arc<dyn crate::store::Store> = ursa.store().clone();
     // Renewal also brings cancellation requests back, so it runs often (a cheap UPDATE).
     let mut renew = tokio::time::interval((lease / 3).min(Duration::from_secs(1)));
@@ -199,6 +209,19 @@ async fn heartbeat(
                     Ok(state) if !state.held || state.cancel_requested => ctx.stop(),
                     Ok(_) => {}
                     Err(e) => tracing::warn!(%id, error = %e, "lease renewal failed"),
+                }
+            }
+            _ = &mut done => {
+                while let Ok(data) = log.try_recv() {
+                    if let Err(e) = store.job_log(&id, &owner, &data).await {
+                        tracing::warn!(%id, error = %e, "cannot record a job event");
+                    }
+                }
+                return;
+            }
+            Some(data) = log.recv() => {
+                if let Err(e) = store.job_log(&id, &owner, &data).await {
+                    tracing::warn!(%id, error = %e, "cannot record a job event");
                 }
             }
             changed = progress.changed() => {

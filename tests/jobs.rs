@@ -361,3 +361,74 @@ async fn a_features_job_reports_progress_and_fills_the_cache() {
     assert_eq!(run["features"]["n_cached"], 70);
     s.shutdown().await;
 }
+
+#[tokio::test]
+async fn a_trajectory_job_learns_a_positioning_and_logs_every_iteration() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = start(dir.path()).await;
+    let url = format!("{}/v1/trajectory-jobs", s.http);
+    let body = json!({
+        "robot": "iiwa14",
+        "task": {"kind": "positioning", "target_mm": [500, 500, 500]},
+        "update": "second-order",
+        "samples": 40,
+        "max_iterations": 16,
+        "seed": 2,
+        "params": {"sigma_ini": 1.0, "v": 0.1, "alpha": 1e-7, "horizon": 1, "tolerance_mm": 0.1}
+    });
+    let (code, job) = post(&url, body).await;
+    assert_eq!(code, 202, "{job}");
+    let id = job["id"].as_str().unwrap();
+    let events = sse(&format!("{url}/{id}/events"), None).await;
+    let logged: Vec<&Value> = events
+        .iter()
+        .filter(|e| e.1 == "log")
+        .map(|e| &e.2["data"]["iteration"])
+        .collect();
+    let view = get(&format!("{url}/{id}")).await;
+    assert_eq!(view["state"], "finished", "{view}");
+    assert_eq!(view["converged"], true, "{view}");
+    let iterations = view["iterations"].as_array().unwrap();
+    assert_eq!(iterations.len(), logged.len(), "one event per iteration");
+    assert!(view["final_distance_mm"].as_f64().unwrap() <= 0.1);
+    assert_eq!(view["final_command_deg"].as_array().unwrap().len(), 7);
+    assert!(
+        iterations
+            .iter()
+            .all(|it| it["distance_mm"].is_number() && it["eta"].is_number())
+    );
+    // The generic listing shows it too.
+    let all = get(&format!("{}/v1/jobs?kind=trajectory", s.http)).await;
+    assert_eq!(all["jobs"].as_array().unwrap().len(), 1);
+
+    // Bad requests name their field.
+    for (patch, field) in [
+        (json!({"robot": "r2d2"}), "robot"),
+        (
+            json!({"task": {"kind": "positioning", "target_mm": [5000, 0, 0]}}),
+            "task.target_mm",
+        ),
+        (json!({"samples": 1}), "samples"),
+        (json!({"params": {"horizon": 0}}), "params.horizon"),
+        (json!({"params": {"sigma_ini": 1e9}}), "params.sigma_ini"),
+        (json!({"update": "third-order"}), "update"),
+    ] {
+        let mut body = json!({"robot": "ur10", "task": {"kind": "positioning", "target_mm": [-800, -300, 300]}});
+        for (k, v) in patch.as_object().unwrap() {
+            body[k] = v.clone();
+        }
+        let (code, e) = post(&url, body).await;
+        assert_eq!(
+            (code, e["error"]["field"].as_str()),
+            (400, Some(field)),
+            "{e}"
+        );
+    }
+    let (code, e) = post(
+        &url,
+        json!({"robot": "ur10", "task": {"kind": "positioning", "target_mm": [1, "x", 3]}}),
+    )
+    .await;
+    assert_eq!(code, 400, "{e}");
+    s.shutdown().await;
+}

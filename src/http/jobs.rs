@@ -96,11 +96,11 @@ async fn cancel_job(
 }
 
 #[derive(Debug, Deserialize)]
-struct EventsQuery {
+pub(super) struct EventsQuery {
     after: Option<u64>,
 }
 
-async fn job_events(
+pub(super) async fn job_events(
     State(s): State<Arc<HttpState>>,
     Path(id): Path<String>,
     headers: HeaderMap,

@@ -4,6 +4,7 @@
 
 mod jobs;
 mod sorting;
+mod trajectories;
 
 use std::sync::Arc;
 
@@ -67,6 +68,7 @@ pub fn router(ursa: Ursa, max_body_bytes: usize) -> Router {
         )
         .merge(jobs::routes())
         .merge(sorting::routes())
+        .merge(trajectories::routes())
         .route("/v1/models", get(list_models))
         .route("/v1/models/{name}", get(get_model))
         .fallback(|| async { ApiError(UrsaError::not_found("route", "")).into_response() })

@@ -8,6 +8,8 @@
 //!   after a restart only extracts what is still missing.
 //! - `clustering`: the body of `POST /v1/clusterings`; the result names the run.
 //! - `sorting`: the body of `POST /v1/sorting-sessions`; the result names the session.
+//! - `trajectory`: the body of `POST /v1/trajectory-jobs`; one `log` event per learning
+//!   iteration, the result holds them all with the final command.
 //! - `evaluation`: the chapter 5 protocols on an image set ([`super::evaluation`]); the
 //!   result is the report.
 
@@ -21,12 +23,18 @@ use serde::Deserialize;
 use serde_json::json;
 
 use super::evaluation::EvaluationRequest;
-use super::{ClusterRequest, SortRequest, Ursa, UrsaError, parse_json};
+use super::{ClusterRequest, SortRequest, TrajectoryRequest, Ursa, UrsaError, parse_json};
 use crate::model::{Job, JobEvent, Page, PageRequest, RunStatus, new_id, now_rfc3339};
 use crate::store::JobFilter;
 
 /// The job kinds accepted by `POST /v1/jobs`.
-pub const JOB_KINDS: [&str; 4] = ["features", "clustering", "sorting", "evaluation"];
+pub const JOB_KINDS: [&str; 5] = [
+    "features",
+    "clustering",
+    "sorting",
+    "evaluation",
+    "trajectory",
+];
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -42,6 +50,7 @@ pub enum JobSpec {
     Clustering(ClusterRequest),
     Sorting(SortRequest),
     Evaluation(EvaluationRequest),
+    Trajectory(TrajectoryRequest),
 }
 
 impl JobSpec {
@@ -74,6 +83,12 @@ impl JobSpec {
                 "params",
                 "params.",
             )?)),
+            "trajectory" => {
+                // Trajectory requests are posted whole to /v1/trajectory-jobs: no prefix.
+                let r: TrajectoryRequest = parse_json(bytes.as_bytes(), "body", "")?;
+                r.plan()?;
+                Ok(JobSpec::Trajectory(r))
+            }
             other => Err(UrsaError::invalid(
                 "kind",
                 format!(
@@ -92,19 +107,37 @@ pub struct JobContext {
     pub job_id: String,
     stop: Arc<AtomicBool>,
     progress: Arc<tokio::sync::watch::Sender<(f64, String)>>,
+    /// Structured events that must all be kept (one per learning iteration), unthrottled.
+    log: tokio::sync::mpsc::UnboundedSender<serde_json::Value>,
+}
+
+/// The worker's ends of a [`JobContext`]'s channels.
+pub struct JobChannels {
+    pub progress: tokio::sync::watch::Receiver<(f64, String)>,
+    pub log: tokio::sync::mpsc::UnboundedReceiver<serde_json::Value>,
 }
 
 impl JobContext {
-    pub fn new(job_id: &str) -> (JobContext, tokio::sync::watch::Receiver<(f64, String)>) {
+    pub fn new(job_id: &str) -> (JobContext, JobChannels) {
         let (tx, rx) = tokio::sync::watch::channel((0.0, String::new()));
+        let (log_tx, log_rx) = tokio::sync::mpsc::unbounded_channel();
         (
             JobContext {
                 job_id: job_id.to_string(),
                 stop: Arc::new(AtomicBool::new(false)),
                 progress: Arc::new(tx),
+                log: log_tx,
             },
-            rx,
+            JobChannels {
+                progress: rx,
+                log: log_rx,
+            },
         )
+    }
+
+    /// Records a structured event in the job's log (every one is kept).
+    pub fn log(&self, data: serde_json::Value) {
+        let _ = self.log.send(data);
     }
 
     /// A context that nobody watches (synchronous requests).
@@ -156,7 +189,7 @@ impl Ursa {
             JobSpec::Evaluation(r) => {
                 self.get_image_set_meta(&r.image_set_id).await?;
             }
-            JobSpec::Clustering(_) => {}
+            JobSpec::Clustering(_) | JobSpec::Trajectory(_) => {}
         }
         let job = Job {
             id: new_id(),
@@ -288,6 +321,15 @@ impl Ursa {
                 Ok(json!({"sorting_session_id": session.id, "metrics": session.metrics}))
             }
             JobSpec::Evaluation(request) => Ok(json!(self.evaluate_sorting(&request, ctx).await?)),
+            JobSpec::Trajectory(request) => {
+                let ctx = ctx.clone();
+                let _permit = self.compute_permit().await?;
+                tokio::task::spawn_blocking(move || {
+                    super::trajectories::run_trajectory(&request, &ctx)
+                })
+                .await
+                .map_err(|e| UrsaError::Internal(format!("trajectory task failed: {e}")))?
+            }
         }
     }
 }
@@ -326,7 +368,7 @@ mod tests {
     fn a_context_carries_progress_and_the_stop_flag() {
         let (ctx, rx) = JobContext::new("j");
         ctx.report(1.5, "almost");
-        assert_eq!(*rx.borrow(), (1.0, "almost".to_string()));
+        assert_eq!(*rx.progress.borrow(), (1.0, "almost".to_string()));
         assert!(!ctx.should_stop());
         ctx.clone().stop();
         assert!(ctx.should_stop());

@@ -13,6 +13,7 @@ pub mod features;
 pub mod images;
 pub mod jobs;
 pub mod sorting;
+pub mod trajectories;
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -26,6 +27,7 @@ pub use error::UrsaError;
 pub use images::{ImageLimits, UploadedImage, parse_metadata};
 pub use jobs::{JobContext, JobSpec};
 pub use sorting::SortRequest;
+pub use trajectories::TrajectoryRequest;
 
 use crate::cluster::spec::cluster;
 use crate::features::ModelRegistry;

@@ -88,6 +88,14 @@ pub trait JobStore: Send + Sync + 'static {
         progress: f64,
         message: &str,
     ) -> Result<bool, StoreError>;
+    /// Appends a `log` event (structured data, e.g. one learning iteration) to a job held by
+    /// `owner`.
+    async fn job_log(
+        &self,
+        id: &str,
+        owner: &str,
+        data: &serde_json::Value,
+    ) -> Result<bool, StoreError>;
     /// Ends a job held by `owner`: finished with a result, failed with an error, or cancelled.
     async fn finish_job(
         &self,

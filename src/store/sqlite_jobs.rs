@@ -233,6 +233,27 @@ impl JobStore for SqliteStore {
         Ok(held)
     }
 
+    async fn job_log(
+        &self,
+        id: &str,
+        owner: &str,
+        data: &serde_json::Value,
+    ) -> Result<bool, StoreError> {
+        let mut tx = self.writer.begin().await?;
+        let held: Option<i64> = sqlx::query_scalar(
+            "SELECT 1 FROM jobs WHERE id = ? AND lease_owner = ? AND status = 'running'",
+        )
+        .bind(id)
+        .bind(owner)
+        .fetch_optional(&mut *tx)
+        .await?;
+        if held.is_some() {
+            append_event(&mut tx, id, "log", data.clone()).await?;
+        }
+        tx.commit().await?;
+        Ok(held.is_some())
+    }
+
     async fn finish_job(
         &self,
         id: &str,

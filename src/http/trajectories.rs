@@ -1,0 +1,58 @@
+//! Trajectory-learning jobs over HTTP: a typed front door to the `trajectory` job kind.
+
+use std::sync::Arc;
+
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::routing::get;
+use axum::{Json, Router};
+use serde_json::json;
+
+use super::{ApiResult, HttpState, body_bytes, parse_json};
+use crate::service::TrajectoryRequest;
+
+pub(super) fn routes() -> Router<Arc<HttpState>> {
+    Router::new()
+        .route(
+            "/v1/trajectory-jobs",
+            axum::routing::post(create_trajectory_job),
+        )
+        .route(
+            "/v1/trajectory-jobs/{id}",
+            get(get_trajectory_job).delete(cancel_trajectory_job),
+        )
+        .route(
+            "/v1/trajectory-jobs/{id}/events",
+            get(super::jobs::job_events),
+        )
+}
+
+async fn create_trajectory_job(
+    State(s): State<Arc<HttpState>>,
+    body: Result<Bytes, BytesRejection>,
+) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
+    let request: TrajectoryRequest = parse_json(&body_bytes(&s, body)?)?;
+    let job = s.ursa.create_job("trajectory", json!(request)).await?;
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(json!({"id": job.id, "state": job.status})),
+    ))
+}
+
+async fn get_trajectory_job(
+    State(s): State<Arc<HttpState>>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    Ok(Json(s.ursa.get_trajectory_job(&id).await?))
+}
+
+async fn cancel_trajectory_job(
+    State(s): State<Arc<HttpState>>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    s.ursa.get_trajectory_job(&id).await?;
+    s.ursa.cancel_job(&id).await?;
+    Ok(Json(s.ursa.get_trajectory_job(&id).await?))
+}
