@@ -3,6 +3,7 @@
 //! `ward`), fed the exact same matrix through a temporary file.
 
 pub mod extraction;
+pub mod trajectory;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -129,6 +129,8 @@ pub enum BenchCommand {
     Clustering(crate::bench::ClusteringBench),
     /// Feature extraction: ursa vs the onnxruntime Python package, same model and threads.
     Extraction(crate::bench::extraction::ExtractionBench),
+    /// Trajectory learning: wall time per iteration on the simulated iiwa.
+    Trajectory(crate::bench::trajectory::TrajectoryBench),
 }
 
 /// Runs the parsed command line.
@@ -152,6 +154,10 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(EvalCommand::Images(args)) => image_eval::images(args, json).await,
         Command::Bench(BenchCommand::Extraction(b)) => {
             tokio::task::spawn_blocking(move || crate::bench::extraction::run_extraction(&b))
+                .await?
+        }
+        Command::Bench(BenchCommand::Trajectory(b)) => {
+            tokio::task::spawn_blocking(move || crate::bench::trajectory::run_trajectory(&b))
                 .await?
         }
         Command::Bench(BenchCommand::Clustering(b)) => {
