@@ -35,6 +35,10 @@ pub struct ImageEvalArgs {
     /// Folder of the shared datasets.
     #[arg(long, default_value = "../shared/datasets")]
     pub shared: PathBuf,
+    /// A sorting dataset laid out as `conditionC/CLASS/IJ.jpg` (object I of CLASS, picture
+    /// J) to evaluate as "tools"; default: SHARED/tools.
+    #[arg(long)]
+    pub tools: Option<PathBuf>,
     /// Data dir of the evaluation's own store (uploads and feature cache).
     #[arg(long, default_value = "var/eval")]
     pub data_dir: PathBuf,
@@ -88,11 +92,15 @@ fn numbered(root: &Path, folder: &str) -> anyhow::Result<Vec<Item>> {
         .collect())
 }
 
-/// `conditionsC/CLASS/IJ.jpg`: object I of CLASS, picture J.
-fn tool_condition(root: &Path, condition: u32) -> anyhow::Result<Vec<Item>> {
-    let dir = root.join(format!("conditions{condition}"));
+/// `DIR/CLASS/IJ.jpg` of one condition folder: object I of CLASS, picture J.
+fn tool_condition(dir: &Path) -> anyhow::Result<Vec<Item>> {
+    let condition = dir
+        .file_name()
+        .unwrap_or_default()
+        .to_string_lossy()
+        .to_string();
     let mut items = Vec::new();
-    let mut classes: Vec<_> = std::fs::read_dir(&dir)
+    let mut classes: Vec<_> = std::fs::read_dir(dir)
         .with_context(|| format!("read {}", dir.display()))?
         .flatten()
         .map(|e| e.path())
@@ -113,7 +121,7 @@ fn tool_condition(root: &Path, condition: u32) -> anyhow::Result<Vec<Item>> {
                 path,
                 label: class.clone(),
                 object,
-                condition: Some(format!("conditions{condition}")),
+                condition: Some(condition.clone()),
             });
         }
     }
@@ -324,7 +332,12 @@ async fn tools(ursa: &Ursa, set: &str, a: &ImageEvalArgs) -> anyhow::Result<Vec<
         .rows
         .into_iter()
         .map(|r| Row {
-            dataset: format!("tools-{}", r.condition.trim_start_matches("conditions")),
+            dataset: format!(
+                "tools-{}",
+                r.condition
+                    .trim_start_matches("conditions")
+                    .trim_start_matches("condition")
+            ),
             model: r.model,
             algorithm: if r.protocol == "mvec-pictures" {
                 "mvec-pictures (agg)".to_string()
@@ -362,11 +375,24 @@ pub async fn images(a: ImageEvalArgs, json: bool) -> anyhow::Result<()> {
                 rows.extend(whole_set(&ursa, dataset, &set, &items, &a).await?);
             }
             "tools" => {
+                // Every `condition*` folder of the dataset (the shared copy has 1 to 3).
+                let root = a.tools.clone().unwrap_or_else(|| a.shared.join("tools"));
+                let mut dirs: Vec<PathBuf> = std::fs::read_dir(&root)
+                    .with_context(|| format!("read {}", root.display()))?
+                    .flatten()
+                    .map(|e| e.path())
+                    .filter(|p| {
+                        p.is_dir()
+                            && p.file_name()
+                                .is_some_and(|n| n.to_string_lossy().starts_with("condition"))
+                    })
+                    .collect();
+                dirs.sort();
                 let mut items = Vec::new();
-                for condition in 1..=3 {
-                    items.extend(tool_condition(&a.shared.join("tools"), condition)?);
+                for dir in &dirs {
+                    items.extend(tool_condition(dir)?);
                 }
-                let set = ensure_set(&ursa, "eval:tools", &items).await?;
+                let set = ensure_set(&ursa, &format!("eval:{}", root.display()), &items).await?;
                 rows.extend(tools(&ursa, &set, &a).await?);
             }
             other => bail!("unknown dataset {other}: expected coil-100, umist or tools"),
