@@ -22,6 +22,7 @@ use crate::grpc::pb::image_set_service_server::ImageSetServiceServer;
 use crate::grpc::pb::job_service_server::JobServiceServer;
 use crate::grpc::pb::model_service_server::ModelServiceServer;
 use crate::grpc::pb::sorting_service_server::SortingServiceServer;
+use crate::grpc::pb::trajectory_service_server::TrajectoryServiceServer;
 use crate::grpc::{self, GrpcApi};
 use crate::service::{DatasetLimits, ImageLimits, Limits, Ursa};
 use crate::store::blobs::DiskBlobStore;
@@ -224,6 +225,9 @@ impl Server {
         health_reporter
             .set_serving::<SortingServiceServer<GrpcApi>>()
             .await;
+        health_reporter
+            .set_serving::<TrajectoryServiceServer<GrpcApi>>()
+            .await;
         let reflection = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(grpc::pb::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -235,6 +239,7 @@ impl Server {
             models,
             jobs,
             sorting,
+            trajectories,
         } = grpc::services(self.ursa.clone(), self.max_body_bytes);
         let grpc = tonic::transport::Server::builder()
             .add_service(health)
@@ -245,6 +250,7 @@ impl Server {
             .add_service(models)
             .add_service(jobs)
             .add_service(sorting)
+            .add_service(trajectories)
             .serve_with_incoming_shutdown(
                 TcpListenerStream::new(self.grpc),
                 stopped(stop_rx.clone()),

@@ -318,3 +318,52 @@ async fn grpc_lists_the_model_registry() {
     stop.send(()).unwrap();
     handle.await.unwrap().unwrap();
 }
+
+#[tokio::test]
+async fn grpc_trajectory_learning_streams_its_iterations() {
+    use ursa::grpc::pb::trajectory_service_client::TrajectoryServiceClient;
+    use ursa::grpc::pb::{GetJobRequest, StartTrajectoryRequest, WatchJobRequest};
+    let (grpc, _http, stop, handle, _dir) = start().await;
+    let mut client = TrajectoryServiceClient::connect(grpc).await.unwrap();
+    let body = serde_json::json!({"robot": "irb140", "task": {"kind": "positioning", "target_mm": [400, 100, 300]}, "seed": 1});
+    let job = client
+        .start_trajectory(StartTrajectoryRequest {
+            request_json: body.to_string(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut events = client
+        .watch_trajectory(WatchJobRequest {
+            id: job.id.clone(),
+            after_seq: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut logged = 0;
+    while let Some(e) = events.message().await.unwrap() {
+        logged += (e.kind == "log") as usize;
+    }
+    let done = client
+        .get_trajectory(GetJobRequest { id: job.id })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(done.state, "finished");
+    let view: serde_json::Value = serde_json::from_str(&done.view_json).unwrap();
+    assert_eq!(view["converged"], true, "{view}");
+    assert_eq!(view["iterations"].as_array().unwrap().len(), logged);
+    let bad = client
+        .start_trajectory(StartTrajectoryRequest {
+            request_json:
+                r#"{"robot": "wall-e", "task": {"kind": "positioning", "target_mm": [1, 2, 3]}}"#
+                    .into(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(bad.code(), Code::InvalidArgument);
+    assert!(bad.message().starts_with("robot"), "{}", bad.message());
+    stop.send(()).unwrap();
+    handle.await.unwrap().unwrap();
+}

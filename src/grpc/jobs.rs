@@ -137,3 +137,68 @@ impl JobService for GrpcApi {
         Ok(Response::new(Box::pin(stream)))
     }
 }
+
+fn trajectory_to_pb(view: serde_json::Value) -> pb::TrajectoryJob {
+    pb::TrajectoryJob {
+        id: view["id"].as_str().unwrap_or_default().to_string(),
+        state: view["state"].as_str().unwrap_or_default().to_string(),
+        view_json: view.to_string(),
+    }
+}
+
+#[tonic::async_trait]
+impl pb::trajectory_service_server::TrajectoryService for GrpcApi {
+    async fn start_trajectory(
+        &self,
+        request: Request<pb::StartTrajectoryRequest>,
+    ) -> Result<Response<pb::TrajectoryJob>, Status> {
+        let pb::StartTrajectoryRequest { request_json } = request.into_inner();
+        let body: serde_json::Value = serde_json::from_str(&request_json)
+            .map_err(|e| status(UrsaError::invalid("request_json", e.to_string())))?;
+        let job = self
+            .ursa
+            .create_job("trajectory", body)
+            .await
+            .map_err(status)?;
+        let view = self
+            .ursa
+            .get_trajectory_job(&job.id)
+            .await
+            .map_err(status)?;
+        Ok(Response::new(trajectory_to_pb(view)))
+    }
+
+    async fn get_trajectory(
+        &self,
+        request: Request<pb::GetJobRequest>,
+    ) -> Result<Response<pb::TrajectoryJob>, Status> {
+        let pb::GetJobRequest { id } = request.into_inner();
+        let view = self.ursa.get_trajectory_job(&id).await.map_err(status)?;
+        Ok(Response::new(trajectory_to_pb(view)))
+    }
+
+    async fn cancel_trajectory(
+        &self,
+        request: Request<pb::CancelJobRequest>,
+    ) -> Result<Response<pb::TrajectoryJob>, Status> {
+        let pb::CancelJobRequest { id } = request.into_inner();
+        self.ursa.get_trajectory_job(&id).await.map_err(status)?;
+        self.ursa.cancel_job(&id).await.map_err(status)?;
+        let view = self.ursa.get_trajectory_job(&id).await.map_err(status)?;
+        Ok(Response::new(trajectory_to_pb(view)))
+    }
+
+    type WatchTrajectoryStream = EventStream;
+
+    async fn watch_trajectory(
+        &self,
+        request: Request<pb::WatchJobRequest>,
+    ) -> Result<Response<Self::WatchTrajectoryStream>, Status> {
+        let pb::WatchJobRequest { id, after_seq } = request.into_inner();
+        self.ursa.get_trajectory_job(&id).await.map_err(status)?;
+        let events = self.ursa.watch_job(&id, after_seq).await.map_err(status)?;
+        Ok(Response::new(Box::pin(
+            events.map(|e| e.map(event_to_pb).map_err(status)),
+        )))
+    }
+}

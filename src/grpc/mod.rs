@@ -32,6 +32,7 @@ use pb::image_set_service_server::ImageSetServiceServer;
 use pb::job_service_server::JobServiceServer;
 use pb::model_service_server::ModelServiceServer;
 use pb::sorting_service_server::SortingServiceServer;
+use pb::trajectory_service_server::TrajectoryServiceServer;
 
 /// Maps a core error to a gRPC status, exhaustively.
 pub fn status(e: UrsaError) -> Status {
@@ -56,6 +57,7 @@ pub struct Services {
     pub models: ModelServiceServer<GrpcApi>,
     pub jobs: JobServiceServer<GrpcApi>,
     pub sorting: SortingServiceServer<GrpcApi>,
+    pub trajectories: TrajectoryServiceServer<GrpcApi>,
 }
 
 pub fn services(ursa: Ursa, max_message_bytes: usize) -> Services {
@@ -69,7 +71,9 @@ pub fn services(ursa: Ursa, max_message_bytes: usize) -> Services {
             .max_decoding_message_size(max_message_bytes),
         models: ModelServiceServer::new(api.clone()),
         jobs: JobServiceServer::new(api.clone()).max_decoding_message_size(max_message_bytes),
-        sorting: SortingServiceServer::new(api).max_decoding_message_size(max_message_bytes),
+        sorting: SortingServiceServer::new(api.clone())
+            .max_decoding_message_size(max_message_bytes),
+        trajectories: TrajectoryServiceServer::new(api),
     }
 }
 
