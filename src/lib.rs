@@ -22,3 +22,4 @@ pub mod service;
 pub mod sorting;
 pub mod store;
 pub mod trajopt;
+pub mod views;

@@ -335,3 +335,27 @@ async fn bad_input_is_rejected_and_nothing_is_stored() {
     );
     assert_eq!(count_rows(&core).await, (1, 0), "no run was stored");
 }
+
+#[tokio::test]
+async fn camera_poses_around_an_object() {
+    let core = common::core().await;
+    let app = ursa::http::router(core.ursa.clone(), 1 << 20);
+    let body = json!({
+        "center_m": [0.5, 0.0, 0.1],
+        "size_m": [0.3, 0.4, 0.0],
+        "intrinsics": {"fx": 600, "fy": 600, "cx": 320, "cy": 240, "width": 640, "height": 480},
+        "candidates": [{"theta_deg": 0, "phi_deg": 45}, {"theta_deg": 90, "phi_deg": 90}]
+    });
+    let (status, out) = post_json(&app, "/v1/camera-poses", body.clone()).await;
+    assert_eq!(status, StatusCode::OK, "{out}");
+    let r = out["radius_m"].as_f64().unwrap();
+    assert!((0.5 * 600.0 / r - 0.7 * 480.0).abs() < 1e-9);
+    let top = &out["poses"][1];
+    assert!((top["position_m"][2].as_f64().unwrap() - (0.1 + r)).abs() < 1e-9);
+    assert_eq!(top["matrix"].as_array().unwrap().len(), 4);
+    let mut bad = body;
+    bad["candidates"][1]["phi_deg"] = json!(120);
+    let (status, e) = post_json(&app, "/v1/camera-poses", bad).await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+    assert_eq!(e["error"]["field"], "candidates[1].phi_deg");
+}

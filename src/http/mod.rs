@@ -69,6 +69,7 @@ pub fn router(ursa: Ursa, max_body_bytes: usize) -> Router {
         .merge(jobs::routes())
         .merge(sorting::routes())
         .merge(trajectories::routes())
+        .route("/v1/camera-poses", axum::routing::post(camera_poses))
         .route("/v1/models", get(list_models))
         .route("/v1/models/{name}", get(get_model))
         .fallback(|| async { ApiError(UrsaError::not_found("route", "")).into_response() })
@@ -451,4 +452,12 @@ async fn get_model(
     Ok(Json(
         serde_json::to_value(s.ursa.get_model(&name)?).expect("model info serialises"),
     ))
+}
+
+async fn camera_poses(
+    State(s): State<Arc<HttpState>>,
+    body: Result<Bytes, BytesRejection>,
+) -> ApiResult<Json<serde_json::Value>> {
+    let request: crate::service::views::CameraPosesRequest = parse_json(&body_bytes(&s, body)?)?;
+    Ok(Json(json!(request.compute()?)))
 }

@@ -14,6 +14,7 @@ pub mod images;
 pub mod jobs;
 pub mod sorting;
 pub mod trajectories;
+pub mod views;
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
