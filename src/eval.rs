@@ -8,6 +8,7 @@ use ndarray::ArrayView2;
 use rayon::prelude::*;
 
 use crate::cluster::ClusterError;
+use crate::cluster::ensemble::one_picture_per_object;
 use crate::cluster::kmeans::KMeansParams;
 use crate::cluster::spec::{Algorithm, cluster};
 use crate::cluster::weights::WeightKind;
@@ -130,7 +131,6 @@ pub fn sampled_problems(
     seed: u64,
     algorithm: impl Fn(u64) -> Algorithm + Sync,
 ) -> Result<MeanScores, ClusterError> {
-    use rand::{Rng, SeedableRng};
     let mut by_object: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
     for (i, &o) in objects.iter().enumerate() {
         by_object.entry(o).or_default().push(i);
@@ -139,11 +139,7 @@ pub fn sampled_problems(
     let scores: Vec<(f64, f64)> = (0..problems)
         .into_par_iter()
         .map(|p| {
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed.wrapping_add(p));
-            let picked: Vec<usize> = groups
-                .iter()
-                .map(|g| g[rng.random_range(0..g.len())])
-                .collect();
+            let picked = one_picture_per_object(&groups, seed.wrapping_add(p));
             let x = features.select(ndarray::Axis(0), &picked);
             let truth: Vec<usize> = picked.iter().map(|&i| labels[i]).collect();
             let out = cluster(&algorithm(seed.wrapping_add(p)), x.view())?;

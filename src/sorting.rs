@@ -5,12 +5,11 @@
 //! representative picture. Pure: feature matrices in, decisions out.
 
 use ndarray::{ArrayView2, Axis};
-use rand::{Rng, SeedableRng};
 
 use crate::cluster::ClusterError;
 use crate::cluster::agglomerative::{AgglomerativeParams, Linkage};
 use crate::cluster::dense::pairwise_sq_distances;
-use crate::cluster::ensemble::{confidences, picture_draws};
+use crate::cluster::ensemble::{confidences, one_picture_per_object, picture_draws};
 
 /// How the partitions behind a decision are generated.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -139,11 +138,7 @@ pub fn sort_objects(p: &SortProblem) -> Result<SortOutcome, ClusterError> {
 /// The pictures a single-view decision uses: one per object, drawn with the problem's seed
 /// (the same pictures as draw 0 of [`picture_draws`]).
 fn first_pictures(p: &SortProblem) -> Vec<usize> {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(p.seed);
-    p.objects
-        .iter()
-        .map(|pics| pics[rng.random_range(0..pics.len())])
-        .collect()
+    one_picture_per_object(&p.objects, p.seed)
 }
 
 fn single_partition(p: &SortProblem, view: ArrayView2<f64>) -> Result<Vec<usize>, ClusterError> {

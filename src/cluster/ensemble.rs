@@ -126,6 +126,17 @@ pub fn confidences(a: &CoAssociation, labels: &[usize]) -> Vec<f64> {
         .collect()
 }
 
+/// One picture of every object, uniformly at random, from `seed`: `pictures[o]` lists the
+/// pictures of object o. Draw t of [`picture_draws`] is `one_picture_per_object(_, seed + t)`,
+/// and the sampled problems of the Table 5.2 protocol are drawn the same way.
+pub fn one_picture_per_object(pictures: &[Vec<usize>], seed: u64) -> Vec<usize> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    pictures
+        .iter()
+        .map(|p| p[rng.random_range(0..p.len())])
+        .collect()
+}
+
 /// The co-association of the partitions of `draws` draws, draw `t` taking one picture of
 /// every object uniformly at random (seeded by `seed + t`) and handing the chosen picture
 /// indices to `partitions` (which also gets the draw's seed), which clusters them once per
@@ -149,11 +160,7 @@ where
             || CoAssociation::new(n),
             |mut acc, t| {
                 let draw_seed = seed.wrapping_add(t);
-                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(draw_seed);
-                let picked: Vec<usize> = pictures
-                    .iter()
-                    .map(|p| p[rng.random_range(0..p.len())])
-                    .collect();
+                let picked = one_picture_per_object(pictures, draw_seed);
                 for labels in partitions(&picked, draw_seed)? {
                     acc.add(&labels);
                 }

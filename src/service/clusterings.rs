@@ -104,7 +104,7 @@ fn positive(value: Option<u64>, default: usize, field: &str) -> Result<usize, Ur
 }
 
 /// Rejects parameters that the algorithm would silently ignore.
-fn reject_unused(
+pub(super) fn reject_unused(
     params: &ClusterParams,
     algorithm: &str,
     allowed: &[&str],

@@ -22,6 +22,18 @@ use crate::sorting::{AMBIGUOUS_BELOW, SortMethod, SortOutcome, SortProblem, sort
 pub const DEFAULT_DRAWS: u64 = 1000;
 pub const MAX_DRAWS: u64 = 100_000;
 
+/// MVEC draws, the default filled in, 1 to [`MAX_DRAWS`].
+fn checked_draws(draws: Option<u64>, field: &str) -> Result<u64, UrsaError> {
+    let draws = draws.unwrap_or(DEFAULT_DRAWS);
+    if draws == 0 || draws > MAX_DRAWS {
+        return Err(UrsaError::invalid(
+            field,
+            format!("must be 1 to {MAX_DRAWS}"),
+        ));
+    }
+    Ok(draws)
+}
+
 /// The body of `POST /v1/sorting-sessions`.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -150,13 +162,7 @@ impl Ursa {
                 format!("must be at least 1, got {}", r.bins),
             ));
         }
-        let draws = r.draws.unwrap_or(DEFAULT_DRAWS);
-        if draws == 0 || draws > MAX_DRAWS {
-            return Err(UrsaError::invalid(
-                "draws",
-                format!("must be 1 to {MAX_DRAWS}"),
-            ));
-        }
+        let draws = checked_draws(r.draws, "draws")?;
         let models = r
             .models
             .clone()
@@ -291,21 +297,7 @@ impl Ursa {
     ) -> Result<ClusteringRun, UrsaError> {
         let started = Instant::now();
         let p = &request.params;
-        let unused = [
-            ("n_init", p.n_init.is_some()),
-            ("max_iter", p.max_iter.is_some()),
-            ("tol", p.tol.is_some()),
-            ("exponent", p.exponent.is_some()),
-            ("linkage", p.linkage.is_some()),
-            ("standardize", p.standardize.is_some()),
-            ("precision", p.precision.is_some()),
-        ];
-        if let Some((name, _)) = unused.iter().find(|(_, set)| *set) {
-            return Err(UrsaError::invalid(
-                format!("params.{name}"),
-                "is not a parameter of mvec",
-            ));
-        }
+        super::clusterings::reject_unused(p, "mvec", &["seed", "views", "draws"])?;
         let Some(set_id) = request.image_set_id.clone() else {
             return Err(UrsaError::invalid(
                 "algorithm",
@@ -328,13 +320,7 @@ impl Ursa {
             _ => self.default_models(method),
         };
         self.check_models(&models, "features.models")?;
-        let draws = p.draws.unwrap_or(DEFAULT_DRAWS);
-        if draws == 0 || draws > MAX_DRAWS {
-            return Err(UrsaError::invalid(
-                "params.draws",
-                format!("must be 1 to {MAX_DRAWS}"),
-            ));
-        }
+        let draws = checked_draws(p.draws, "params.draws")?;
         if request.k < 1 {
             return Err(UrsaError::invalid("k", "must be at least 1"));
         }
