@@ -6,8 +6,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::{JobContext, UrsaError};
-use crate::robot::{Arm, PositioningSim, SimSettings};
-use crate::trajopt::{LearnParams, learn_positioning};
+use crate::robot::{Arm, Backend, LaserPointerSim, LaserSetup, PositioningSim, SimSettings};
+use crate::trajopt::{CostModel, LearnParams, Update, learn};
 
 /// The body of `POST /v1/trajectory-jobs`.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -16,10 +16,10 @@ pub struct TrajectoryRequest {
     /// iiwa14, ur10 or irb140.
     pub robot: String,
     pub task: Task,
-    /// quadratic-regression (the only one built yet).
+    /// quadratic-regression (default) or state-augmented (the baseline of section 7.3.4).
     #[serde(default)]
     pub cost_model: Option<String>,
-    /// second-order (the only one built yet).
+    /// second-order (default) or first-order.
     #[serde(default)]
     pub update: Option<String>,
     #[serde(default)]
@@ -44,7 +44,19 @@ pub enum Task {
         #[serde(default)]
         start_deg: Option<Vec<f64>>,
     },
-    LaserPointer {},
+    /// Section 7.5.2: the unknown set-up is drawn from `setup_seed`; the target is
+    /// `target_offset_mm` (horizontal, vertical) on the wall from the start dot; the camera
+    /// resolves `pixel_mm` per pixel.
+    LaserPointer {
+        #[serde(default)]
+        setup_seed: Option<u64>,
+        #[serde(default)]
+        target_offset_mm: Option<[f64; 2]>,
+        #[serde(default)]
+        pixel_mm: Option<f64>,
+        #[serde(default)]
+        start_deg: Option<Vec<f64>>,
+    },
 }
 
 #[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq)]
@@ -56,6 +68,8 @@ pub struct TrajectoryParams {
     pub epsilon_ini: Option<f64>,
     pub horizon: Option<u64>,
     pub tolerance_mm: Option<f64>,
+    /// Earlier batches reused by the regressions (default 0).
+    pub reuse_batches: Option<u64>,
 }
 
 #[derive(Debug, Clone, Copy, Default, Deserialize, Serialize, PartialEq)]
@@ -70,10 +84,71 @@ pub struct Noise {
 /// A checked request.
 pub struct TrajectoryPlan {
     pub arm: Arm,
-    pub target_mm: [f64; 3],
+    pub goal: Goal,
     pub start_deg: Vec<f64>,
     pub learn: LearnParams,
     pub sim: SimSettings,
+}
+
+/// What the simulated sensor measures.
+pub enum Goal {
+    Positioning { target_mm: [f64; 3] },
+    LaserPointer(LaserSetup),
+}
+
+impl TrajectoryPlan {
+    /// The simulated backend of the plan.
+    pub fn backend(&self) -> Box<dyn Backend> {
+        let (arm, start) = (self.arm.clone(), self.start_deg.clone());
+        match &self.goal {
+            Goal::Positioning { target_mm } => {
+                Box::new(PositioningSim::new(arm, *target_mm, start, self.sim))
+            }
+            Goal::LaserPointer(setup) => {
+                Box::new(LaserPointerSim::new(arm, setup.clone(), start, self.sim))
+            }
+        }
+    }
+}
+
+fn check_start(arm: &Arm, start_deg: Option<Vec<f64>>) -> Result<Vec<f64>, UrsaError> {
+    let start_deg = start_deg.unwrap_or_else(|| vec![0.0; arm.joints()]);
+    if start_deg.len() != arm.joints() || start_deg.iter().any(|v| !v.is_finite()) {
+        return Err(UrsaError::invalid(
+            "task.start_deg",
+            format!("must be {} finite joint angles in degrees", arm.joints()),
+        ));
+    }
+    for (j, (q, (lo, hi))) in start_deg.iter().zip(&arm.limits_deg).enumerate() {
+        if q < lo || q > hi {
+            return Err(UrsaError::invalid(
+                format!("task.start_deg[{j}]"),
+                format!("{q} is outside the joint's limits [{lo}, {hi}]"),
+            ));
+        }
+    }
+    Ok(start_deg)
+}
+
+fn check_target(arm: &Arm, target_mm: [f64; 3]) -> Result<[f64; 3], UrsaError> {
+    if target_mm.iter().any(|v| !v.is_finite()) {
+        return Err(UrsaError::invalid(
+            "task.target_mm",
+            "must be three finite numbers (mm)",
+        ));
+    }
+    let reach = arm.reach_mm();
+    let norm = target_mm.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if norm > reach {
+        return Err(UrsaError::invalid(
+            "task.target_mm",
+            format!(
+                "unreachable: {norm:.0} mm from the base, the {} reaches at most {reach:.0} mm",
+                arm.name
+            ),
+        ));
+    }
+    Ok(target_mm)
 }
 
 fn within(value: f64, lo: f64, hi: f64, field: &str) -> Result<f64, UrsaError> {
@@ -99,88 +174,71 @@ impl TrajectoryRequest {
                 ),
             )
         })?;
-        match self.cost_model.as_deref() {
-            None | Some("quadratic-regression") => {}
-            Some("state-augmented") => {
-                return Err(UrsaError::invalid(
-                    "cost_model",
-                    "the state-augmented baseline is not built yet",
-                ));
-            }
+        let cost_model = match self.cost_model.as_deref() {
+            None | Some("quadratic-regression") => CostModel::QuadraticRegression,
+            Some("state-augmented") => CostModel::StateAugmented,
             Some(other) => {
                 return Err(UrsaError::invalid(
                     "cost_model",
-                    format!("unknown cost model '{other}'"),
-                ));
-            }
-        }
-        match self.update.as_deref() {
-            None | Some("second-order") => {}
-            Some("first-order") => {
-                return Err(UrsaError::invalid(
-                    "update",
-                    "the first-order update is not built yet",
-                ));
-            }
-            Some(other) => {
-                return Err(UrsaError::invalid(
-                    "update",
-                    format!("unknown update '{other}'"),
-                ));
-            }
-        }
-        let (target_mm, start_deg) = match &self.task {
-            Task::Positioning {
-                target_mm,
-                start_deg,
-            } => (*target_mm, start_deg.clone()),
-            Task::LaserPointer {} => {
-                return Err(UrsaError::invalid(
-                    "task.kind",
-                    "the laser-pointer task is not built yet",
+                    format!(
+                        "unknown cost model '{other}', expected quadratic-regression or state-augmented"
+                    ),
                 ));
             }
         };
-        if target_mm.iter().any(|v| !v.is_finite()) {
-            return Err(UrsaError::invalid(
-                "task.target_mm",
-                "must be three finite numbers (mm)",
-            ));
-        }
-        let reach = arm.reach_mm();
-        let norm = target_mm.iter().map(|v| v * v).sum::<f64>().sqrt();
-        if norm > reach {
-            return Err(UrsaError::invalid(
-                "task.target_mm",
-                format!(
-                    "unreachable: {norm:.0} mm from the base, the {} reaches at most {reach:.0} mm",
-                    arm.name
-                ),
-            ));
-        }
-        let start_deg = start_deg.unwrap_or_else(|| vec![0.0; arm.joints()]);
-        if start_deg.len() != arm.joints() || start_deg.iter().any(|v| !v.is_finite()) {
-            return Err(UrsaError::invalid(
-                "task.start_deg",
-                format!("must be {} finite joint angles in degrees", arm.joints()),
-            ));
-        }
-        for (j, (q, (lo, hi))) in start_deg.iter().zip(&arm.limits_deg).enumerate() {
-            if q < lo || q > hi {
+        let update = match self.update.as_deref() {
+            None | Some("second-order") => Update::SecondOrder,
+            Some("first-order") => Update::FirstOrder,
+            Some(other) => {
                 return Err(UrsaError::invalid(
-                    format!("task.start_deg[{j}]"),
-                    format!("{q} is outside the joint's limits [{lo}, {hi}]"),
+                    "update",
+                    format!("unknown update '{other}', expected first-order or second-order"),
                 ));
             }
-        }
+        };
+        let seed = self.seed.unwrap_or_else(|| rand::random::<u32>() as u64);
+        let (goal, start_deg, default_tolerance) = match &self.task {
+            Task::Positioning {
+                target_mm,
+                start_deg,
+            } => (
+                Goal::Positioning {
+                    target_mm: check_target(&arm, *target_mm)?,
+                },
+                check_start(&arm, start_deg.clone())?,
+                LearnParams::default().tolerance_mm,
+            ),
+            Task::LaserPointer {
+                setup_seed,
+                target_offset_mm,
+                pixel_mm,
+                start_deg,
+            } => {
+                let start = check_start(&arm, start_deg.clone())?;
+                let pixel = within(pixel_mm.unwrap_or(2.0), 0.0, 100.0, "task.pixel_mm")?;
+                let offset = target_offset_mm.unwrap_or([300.0, -200.0]);
+                if offset.iter().any(|v| !v.is_finite() || v.abs() > 2000.0) {
+                    return Err(UrsaError::invalid(
+                        "task.target_offset_mm",
+                        "must be two finite offsets of at most 2000 mm on the wall",
+                    ));
+                }
+                let setup =
+                    LaserSetup::draw(&arm, &start, setup_seed.unwrap_or(seed), offset, pixel)
+                        .map_err(|e| UrsaError::invalid("task", e))?;
+                // Converged within the camera's resolution: one pixel.
+                (Goal::LaserPointer(setup), start, pixel)
+            }
+        };
         let horizon = self.params.horizon.unwrap_or(1);
-        if horizon < 1 {
-            return Err(UrsaError::invalid("params.horizon", "must be at least 1"));
+        if !(1..=50).contains(&horizon) {
+            return Err(UrsaError::invalid("params.horizon", "must be 1 to 50"));
         }
-        if horizon > 1 {
+        let reuse_batches = self.params.reuse_batches.unwrap_or(0);
+        if reuse_batches > 20 {
             return Err(UrsaError::invalid(
-                "params.horizon",
-                "only horizon 1 is built yet",
+                "params.reuse_batches",
+                "must be 0 to 20",
             ));
         }
         let samples = self.samples.unwrap_or(40);
@@ -211,13 +269,17 @@ impl TrajectoryRequest {
                 "params.epsilon_ini",
             )?,
             tolerance_mm: within(
-                p.tolerance_mm.unwrap_or(d.tolerance_mm),
+                p.tolerance_mm.unwrap_or(default_tolerance),
                 0.0,
                 1e4,
                 "params.tolerance_mm",
             )?,
             ridge: d.ridge,
-            seed: self.seed.unwrap_or_else(|| rand::random::<u32>() as u64),
+            horizon: horizon as usize,
+            cost_model,
+            update,
+            reuse_batches: reuse_batches as usize,
+            seed,
         };
         let noise = self.noise.unwrap_or_default();
         for (v, field) in [
@@ -236,7 +298,7 @@ impl TrajectoryRequest {
         };
         Ok(TrajectoryPlan {
             arm,
-            target_mm,
+            goal,
             start_deg,
             learn,
             sim,
@@ -251,14 +313,9 @@ pub fn run_trajectory(
     ctx: &JobContext,
 ) -> Result<serde_json::Value, UrsaError> {
     let plan = request.plan()?;
-    let mut sim = PositioningSim::new(
-        plan.arm.clone(),
-        plan.target_mm,
-        plan.start_deg.clone(),
-        plan.sim,
-    );
+    let mut sim = plan.backend();
     let max = plan.learn.max_iterations as f64;
-    let out = learn_positioning(&mut sim, &plan.learn, &mut |it| {
+    let out = learn(sim.as_mut(), &plan.learn, &mut |it| {
         ctx.log(json!({"iteration": it}));
         ctx.report(
             (it.iteration + 1) as f64 / max,
@@ -275,6 +332,7 @@ pub fn run_trajectory(
         "seed": plan.learn.seed,
         "params": plan.learn,
         "iterations": out.iterations,
+        "commands_deg": out.commands_deg,
         "final_command_deg": out.final_command_deg,
         "final_distance_mm": out.final_distance_mm,
         "converged": out.converged,

@@ -16,6 +16,9 @@ use nalgebra::{Matrix4, Vector3};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 
+mod laser;
+pub use laser::{LaserPointerSim, LaserSetup};
+
 /// One row of a standard DH table (metres, radians).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DhRow {
@@ -140,13 +143,15 @@ impl Arm {
     }
 }
 
-/// What the learner can do with a robot: nothing else is visible to it.
+/// What the learner can do with a robot: nothing else is visible to it. A simulator
+/// implements it here; a real cell implements it over gRPC (`TrajectoryService.Drive`).
+/// Errors are the backend's (a cell that went away): they end the learning.
 pub trait Backend: Send {
     /// Puts the robot at its start state and returns it (joint angles, degrees).
-    fn reset(&mut self) -> Vec<f64>;
+    fn reset(&mut self) -> Result<Vec<f64>, String>;
     /// Sends a command (target joint angles, degrees); returns the next state and the sensor
-    /// reading (distance to the target, mm).
-    fn step(&mut self, u: &[f64]) -> (Vec<f64>, f64);
+    /// reading (a distance to the target, mm).
+    fn step(&mut self, u: &[f64]) -> Result<(Vec<f64>, f64), String>;
 }
 
 /// Noise and motion settings of the simulator.
@@ -174,23 +179,21 @@ impl Default for SimSettings {
     }
 }
 
-/// Cartesian positioning on a simulated arm: the sensor is a laser tracker giving the
-/// distance from the flange to the target.
-pub struct PositioningSim {
-    arm: Arm,
-    target_mm: Vector3<f64>,
+/// The joint-position-controlled arm shared by the simulated tasks: the point-to-point move
+/// to the commanded joints (velocity-limited, first-order lag, motion noise, joint limits).
+pub struct ArmMotion {
+    pub arm: Arm,
     start_deg: Vec<f64>,
     state: Vec<f64>,
     settings: SimSettings,
     rng: rand_chacha::ChaCha8Rng,
 }
 
-impl PositioningSim {
-    pub fn new(arm: Arm, target_mm: [f64; 3], start_deg: Vec<f64>, settings: SimSettings) -> Self {
-        PositioningSim {
+impl ArmMotion {
+    pub fn new(arm: Arm, start_deg: Vec<f64>, settings: SimSettings) -> Self {
+        ArmMotion {
             state: start_deg.clone(),
             arm,
-            target_mm: Vector3::from(target_mm),
             start_deg,
             rng: rand_chacha::ChaCha8Rng::seed_from_u64(settings.seed),
             settings,
@@ -204,15 +207,13 @@ impl PositioningSim {
             0.0
         }
     }
-}
 
-impl Backend for PositioningSim {
     fn reset(&mut self) -> Vec<f64> {
         self.state = self.start_deg.clone();
         self.state.clone()
     }
 
-    fn step(&mut self, u: &[f64]) -> (Vec<f64>, f64) {
+    fn step(&mut self, u: &[f64]) -> Vec<f64> {
         let s = self.settings;
         let mut next: Vec<f64> = self
             .state
@@ -228,9 +229,41 @@ impl Backend for PositioningSim {
         }
         self.arm.clamp(&mut next);
         self.state = next.clone();
-        let d = (self.arm.position_mm(&next) - self.target_mm).norm();
-        let reading = (d + self.noise(s.sensor_noise_mm)).max(0.0);
-        (next, reading)
+        next
+    }
+
+    fn sensor_noise(&mut self) -> f64 {
+        let std = self.settings.sensor_noise_mm;
+        self.noise(std)
+    }
+}
+
+/// Cartesian positioning on a simulated arm: the sensor is a laser tracker giving the
+/// distance from the flange to the target.
+pub struct PositioningSim {
+    motion: ArmMotion,
+    target_mm: Vector3<f64>,
+}
+
+impl PositioningSim {
+    pub fn new(arm: Arm, target_mm: [f64; 3], start_deg: Vec<f64>, settings: SimSettings) -> Self {
+        PositioningSim {
+            motion: ArmMotion::new(arm, start_deg, settings),
+            target_mm: Vector3::from(target_mm),
+        }
+    }
+}
+
+impl Backend for PositioningSim {
+    fn reset(&mut self) -> Result<Vec<f64>, String> {
+        Ok(self.motion.reset())
+    }
+
+    fn step(&mut self, u: &[f64]) -> Result<(Vec<f64>, f64), String> {
+        let next = self.motion.step(u);
+        let d = (self.motion.arm.position_mm(&next) - self.target_mm).norm();
+        let reading = (d + self.motion.sensor_noise()).max(0.0);
+        Ok((next, reading))
     }
 }
 
@@ -264,12 +297,12 @@ mod tests {
             vec![0.0; 7],
             SimSettings::default(),
         );
-        let x0 = sim.reset();
-        let (x1, d) = sim.step(&x0);
+        let x0 = sim.reset().unwrap();
+        let (x1, d) = sim.step(&x0).unwrap();
         assert_eq!(x1, x0);
         assert!((d - 1072.2).abs() < 0.1, "{d}");
         // Commands beyond the limits are clamped.
-        let (x2, _) = sim.step(&[500.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let (x2, _) = sim.step(&[500.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).unwrap();
         assert_eq!(x2[0], 170.0);
     }
 }
