@@ -412,6 +412,25 @@ async fn a_trajectory_job_learns_a_positioning_and_logs_every_iteration() {
         (json!({"params": {"horizon": 0}}), "params.horizon"),
         (json!({"params": {"sigma_ini": 1e9}}), "params.sigma_ini"),
         (json!({"update": "third-order"}), "update"),
+        (json!({"cost_model": "oracle"}), "cost_model"),
+        (json!({"params": {"horizon": 51}}), "params.horizon"),
+        (json!({"params": {"alpha": -1}}), "params.alpha"),
+        (
+            json!({"params": {"epsilon_ini": "inf"}}),
+            "params.epsilon_ini",
+        ),
+        (
+            json!({"task": {"kind": "positioning", "target_mm": [1e308, 1e308, 0]}}),
+            "task.target_mm",
+        ),
+        (
+            json!({"task": {"kind": "laser-pointer", "pixel_mm": 0}}),
+            "task.pixel_mm",
+        ),
+        (
+            json!({"task": {"kind": "laser-pointer", "target_offset_mm": [1e9, 0]}}),
+            "task.target_offset_mm",
+        ),
     ] {
         let mut body = json!({"robot": "ur10", "task": {"kind": "positioning", "target_mm": [-800, -300, 300]}});
         for (k, v) in patch.as_object().unwrap() {
@@ -430,5 +449,62 @@ async fn a_trajectory_job_learns_a_positioning_and_logs_every_iteration() {
     )
     .await;
     assert_eq!(code, 400, "{e}");
+    s.shutdown().await;
+}
+
+#[tokio::test]
+async fn a_laser_pointer_job_and_a_sweep_run_as_jobs() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = start(dir.path()).await;
+    // Laser pointer on an unknown set-up: done within the camera's resolution (2 mm).
+    let url = format!("{}/v1/trajectory-jobs", s.http);
+    let (code, job) = post(
+        &url,
+        json!({"robot": "iiwa14", "task": {"kind": "laser-pointer", "setup_seed": 1}, "seed": 1,
+               "max_iterations": 30, "cost_model": "quadratic-regression"}),
+    )
+    .await;
+    assert_eq!(code, 202, "{job}");
+    let id = job["id"].as_str().unwrap();
+    sse(&format!("{url}/{id}/events"), None).await;
+    let view = get(&format!("{url}/{id}")).await;
+    assert_eq!(view["converged"], true, "{view}");
+    assert!(view["final_distance_mm"].as_f64().unwrap() <= 2.0, "{view}");
+
+    // A small grid, two seeds per combination; the seed is pinned at creation.
+    let url = format!("{}/v1/trajectory-sweeps", s.http);
+    let body = json!({
+        "request": {"robot": "irb140", "task": {"kind": "positioning", "target_mm": [400, 100, 300]}},
+        "grid": {"sigma_ini": [1, 10], "v": [0.1], "epsilon_ini": [1000], "alpha": [1e-7], "seeds": 2}
+    });
+    let (code, job) = post(&url, body).await;
+    assert_eq!(code, 202, "{job}");
+    let id = job["id"].as_str().unwrap();
+    let events = sse(&format!("{url}/{id}/events"), None).await;
+    assert_eq!(events.iter().filter(|e| e.1 == "log").count(), 2);
+    let view = get(&format!("{url}/{id}")).await;
+    assert_eq!(view["state"], "finished", "{view}");
+    assert!(view["request"]["request"]["seed"].is_number(), "{view}");
+    let rows = view["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    assert_eq!(rows[0]["sigma_ini"], 1.0);
+    assert_eq!(rows[0]["converged"], 2, "{view}");
+    // Bad grids name their field.
+    for (grid, field) in [
+        (json!({"v": []}), "grid.v"),
+        (json!({"alpha": [0.0]}), "grid.alpha[0]"),
+        (json!({"seeds": 0}), "grid.seeds"),
+    ] {
+        let (code, e) = post(
+            &url,
+            json!({"request": {"robot": "irb140", "task": {"kind": "positioning", "target_mm": [400, 100, 300]}}, "grid": grid}),
+        )
+        .await;
+        assert_eq!(
+            (code, e["error"]["field"].as_str()),
+            (400, Some(field)),
+            "{e}"
+        );
+    }
     s.shutdown().await;
 }

@@ -154,6 +154,25 @@ pub fn run_trajectory(b: &TrajectoryBench) -> anyhow::Result<()> {
         let t = Instant::now();
         let rows = sweep(&grid, &base, &make, &|| false, &|_| {}).map_err(anyhow::Error::msg)?;
         let converged = rows.iter().filter(|r| r.converged > 0).count();
+        // Table 7.1's layout: iterations to 0.1 mm where reached, else the distance left.
+        let mut t71 = Table::new();
+        t71.load_preset(comfy_table::presets::UTF8_BORDERS_ONLY);
+        let mut header = vec!["sigma_ini".to_string(), "v".into(), "epsilon_ini".into()];
+        header.extend(grid.alpha.iter().map(|a| format!("alpha {a:e}")));
+        t71.set_header(header);
+        for chunk in rows.chunks(grid.alpha.len()) {
+            let mut line = vec![
+                chunk[0].sigma_ini.to_string(),
+                chunk[0].v.to_string(),
+                chunk[0].epsilon_ini.to_string(),
+            ];
+            line.extend(chunk.iter().map(|r| match r.median_iterations {
+                Some(i) => format!("{i} it"),
+                None => format!("{:.2} mm", r.median_final_mm),
+            }));
+            t71.add_row(line);
+        }
+        println!("{t71}");
         println!(
             "Table 7.1 sweep: {} combinations in {:.2} s on {} threads, {converged} reached 0.1 mm within 16 iterations",
             rows.len(),

@@ -12,6 +12,7 @@ use serde_json::json;
 
 use super::{ApiResult, HttpState, body_bytes, parse_json};
 use crate::service::TrajectoryRequest;
+use crate::service::trajectories::SweepRequest;
 
 pub(super) fn routes() -> Router<Arc<HttpState>> {
     Router::new()
@@ -27,6 +28,49 @@ pub(super) fn routes() -> Router<Arc<HttpState>> {
             "/v1/trajectory-jobs/{id}/events",
             get(super::jobs::job_events),
         )
+        .route(
+            "/v1/trajectory-sweeps",
+            axum::routing::post(create_sweep_job),
+        )
+        .route(
+            "/v1/trajectory-sweeps/{id}",
+            get(get_sweep_job).delete(cancel_sweep_job),
+        )
+        .route(
+            "/v1/trajectory-sweeps/{id}/events",
+            get(super::jobs::job_events),
+        )
+}
+
+async fn create_sweep_job(
+    State(s): State<Arc<HttpState>>,
+    body: Result<Bytes, BytesRejection>,
+) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
+    let request: SweepRequest = parse_json(&body_bytes(&s, body)?)?;
+    let job = s
+        .ursa
+        .create_job("trajectory-sweep", json!(request))
+        .await?;
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(json!({"id": job.id, "state": job.status})),
+    ))
+}
+
+async fn get_sweep_job(
+    State(s): State<Arc<HttpState>>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    Ok(Json(s.ursa.get_sweep_job(&id).await?))
+}
+
+async fn cancel_sweep_job(
+    State(s): State<Arc<HttpState>>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    s.ursa.get_sweep_job(&id).await?;
+    s.ursa.cancel_job(&id).await?;
+    Ok(Json(s.ursa.get_sweep_job(&id).await?))
 }
 
 async fn create_trajectory_job(

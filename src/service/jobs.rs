@@ -23,17 +23,19 @@ use serde::Deserialize;
 use serde_json::json;
 
 use super::evaluation::EvaluationRequest;
+use super::trajectories::SweepRequest;
 use super::{ClusterRequest, SortRequest, TrajectoryRequest, Ursa, UrsaError, parse_json};
 use crate::model::{Job, JobEvent, Page, PageRequest, RunStatus, new_id, now_rfc3339};
 use crate::store::JobFilter;
 
 /// The job kinds accepted by `POST /v1/jobs`.
-pub const JOB_KINDS: [&str; 5] = [
+pub const JOB_KINDS: [&str; 6] = [
     "features",
     "clustering",
     "sorting",
     "evaluation",
     "trajectory",
+    "trajectory-sweep",
 ];
 
 #[derive(Debug, Clone, Deserialize)]
@@ -51,6 +53,7 @@ pub enum JobSpec {
     Sorting(SortRequest),
     Evaluation(EvaluationRequest),
     Trajectory(TrajectoryRequest),
+    TrajectorySweep(SweepRequest),
 }
 
 impl JobSpec {
@@ -89,6 +92,11 @@ impl JobSpec {
                 r.plan()?;
                 Ok(JobSpec::Trajectory(r))
             }
+            "trajectory-sweep" => {
+                let r: SweepRequest = parse_json(bytes.as_bytes(), "body", "")?;
+                r.check()?;
+                Ok(JobSpec::TrajectorySweep(r))
+            }
             other => Err(UrsaError::invalid(
                 "kind",
                 format!(
@@ -98,6 +106,22 @@ impl JobSpec {
             )),
         }
     }
+}
+
+/// A trajectory request without a seed gets one now, stored with the job, so that a job
+/// rerun after a restart learns exactly what it would have learnt.
+fn pin_seed(kind: &str, mut params: serde_json::Value) -> serde_json::Value {
+    let request = match kind {
+        "trajectory" => Some(&mut params),
+        "trajectory-sweep" => params.get_mut("request"),
+        _ => None,
+    };
+    if let Some(serde_json::Value::Object(r)) = request {
+        if r.get("seed").is_none_or(|s| s.is_null()) {
+            r.insert("seed".into(), json!(rand::random::<u32>()));
+        }
+    }
+    params
 }
 
 /// What running work sees of its job: where to report progress and whether to stop.
@@ -189,8 +213,9 @@ impl Ursa {
             JobSpec::Evaluation(r) => {
                 self.get_image_set_meta(&r.image_set_id).await?;
             }
-            JobSpec::Clustering(_) | JobSpec::Trajectory(_) => {}
+            JobSpec::Clustering(_) | JobSpec::Trajectory(_) | JobSpec::TrajectorySweep(_) => {}
         }
+        let params = pin_seed(kind, params);
         let job = Job {
             id: new_id(),
             kind: kind.to_string(),
@@ -329,6 +354,13 @@ impl Ursa {
                 })
                 .await
                 .map_err(|e| UrsaError::Internal(format!("trajectory task failed: {e}")))?
+            }
+            JobSpec::TrajectorySweep(request) => {
+                let ctx = ctx.clone();
+                let _permit = self.compute_permit().await?;
+                tokio::task::spawn_blocking(move || super::trajectories::run_sweep(&request, &ctx))
+                    .await
+                    .map_err(|e| UrsaError::Internal(format!("sweep task failed: {e}")))?
             }
         }
     }

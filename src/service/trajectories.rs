@@ -7,6 +7,7 @@ use serde_json::json;
 
 use super::{JobContext, UrsaError};
 use crate::robot::{Arm, Backend, LaserPointerSim, LaserSetup, PositioningSim, SimSettings};
+use crate::trajopt::sweep::{Grid, SweepRow, sweep};
 use crate::trajopt::{CostModel, LearnParams, Update, learn};
 
 /// The body of `POST /v1/trajectory-jobs`.
@@ -257,7 +258,7 @@ impl TrajectoryRequest {
             sigma_ini: within(
                 p.sigma_ini.unwrap_or(d.sigma_ini),
                 0.0,
-                90.0,
+                360.0,
                 "params.sigma_ini",
             )?,
             v: within(p.v.unwrap_or(d.v), -1e-300, 1e6, "params.v")?.max(0.0),
@@ -339,23 +340,131 @@ pub fn run_trajectory(
     }))
 }
 
+/// The body of `POST /v1/trajectory-sweeps`: a trajectory request whose four
+/// hyperparameters are replaced by every combination of the grid (Table 7.1 by default).
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SweepRequest {
+    pub request: TrajectoryRequest,
+    #[serde(default)]
+    pub grid: Grid,
+}
+
+impl SweepRequest {
+    /// The request must be valid, the grid's values within the request's own ranges.
+    pub fn check(&self) -> Result<TrajectoryPlan, UrsaError> {
+        let plan = self.request.plan()?;
+        let g = &self.grid;
+        for (values, field, lo, hi) in [
+            (&g.sigma_ini, "grid.sigma_ini", 0.0, 360.0),
+            (&g.v, "grid.v", -1e-300, 1e6),
+            (&g.epsilon_ini, "grid.epsilon_ini", 0.0, 1e9),
+            (&g.alpha, "grid.alpha", 0.0, 1e6),
+        ] {
+            if values.is_empty() {
+                return Err(UrsaError::invalid(field, "needs at least one value"));
+            }
+            for (i, &v) in values.iter().enumerate() {
+                within(v, lo, hi, &format!("{field}[{i}]"))?;
+            }
+        }
+        let runs = g.sigma_ini.len() * g.v.len() * g.epsilon_ini.len() * g.alpha.len();
+        if !(1..=100).contains(&g.seeds) || runs as u64 * g.seeds > 20_000 {
+            return Err(UrsaError::invalid(
+                "grid.seeds",
+                format!("1 to 100 seeds and at most 20000 runs ({runs} combinations)"),
+            ));
+        }
+        Ok(plan)
+    }
+}
+
+/// Runs a sweep (blocking), one log event per finished combination.
+pub fn run_sweep(request: &SweepRequest, ctx: &JobContext) -> Result<serde_json::Value, UrsaError> {
+    let plan = request.check()?;
+    let total = request.grid.combinations(&plan.learn).len();
+    let finished = std::sync::atomic::AtomicUsize::new(0);
+    let started = std::time::Instant::now();
+    let rows: Vec<SweepRow> = sweep(
+        &request.grid,
+        &plan.learn,
+        &|| plan.backend(),
+        &|| ctx.should_stop(),
+        &|row| {
+            let n = finished.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            ctx.log(json!({"row": row}));
+            ctx.report(n as f64 / total as f64, format!("{n}/{total} combinations"));
+        },
+    )
+    .map_err(|e| {
+        if ctx.should_stop() {
+            UrsaError::Cancelled
+        } else {
+            UrsaError::Internal(format!("sweep: {e}"))
+        }
+    })?;
+    Ok(json!({
+        "robot": plan.arm.name,
+        "seed": plan.learn.seed,
+        "params": plan.learn,
+        "grid": request.grid,
+        "rows": rows,
+        "wall_s": started.elapsed().as_secs_f64(),
+    }))
+}
+
 impl super::Ursa {
     /// A trajectory job as `GET /v1/trajectory-jobs/{id}` shows it: its state, the
     /// iterations done so far (from the event log while it runs), and the final command.
     pub async fn get_trajectory_job(&self, id: &str) -> Result<serde_json::Value, UrsaError> {
+        self.learning_job_view(
+            id,
+            "trajectory",
+            ("iteration", "iterations"),
+            &[
+                "commands_deg",
+                "final_command_deg",
+                "final_distance_mm",
+                "converged",
+                "seed",
+            ],
+        )
+        .await
+    }
+
+    /// A sweep as `GET /v1/trajectory-sweeps/{id}` shows it: the rows finished so far.
+    pub async fn get_sweep_job(&self, id: &str) -> Result<serde_json::Value, UrsaError> {
+        self.learning_job_view(
+            id,
+            "trajectory-sweep",
+            ("row", "rows"),
+            &["grid", "seed", "wall_s"],
+        )
+        .await
+    }
+
+    /// A job of `kind` with its list (`event` entries of the log while it runs, the
+    /// result's `list` once done) and some of its result's fields.
+    async fn learning_job_view(
+        &self,
+        id: &str,
+        kind: &'static str,
+        (event, list): (&str, &str),
+        result_keys: &[&str],
+    ) -> Result<serde_json::Value, UrsaError> {
         let job = self.get_job(id).await?;
-        if job.kind != "trajectory" {
-            return Err(UrsaError::not_found("trajectory job", id));
+        if job.kind != kind {
+            return Err(UrsaError::not_found(kind, id));
         }
-        let iterations: Vec<serde_json::Value> = match &job.result {
-            Some(r) => r["iterations"].as_array().cloned().unwrap_or_default(),
+        let entries: Vec<serde_json::Value> = match &job.result {
+            Some(r) => r[list].as_array().cloned().unwrap_or_default(),
             None => self
                 .store
                 .job_events(id, 0, 100_000)
                 .await?
                 .into_iter()
                 .filter(|e| e.kind == "log")
-                .filter_map(|e| e.data.get("iteration").cloned())
+                .filter_map(|e| e.data.get(event).cloned())
                 .collect(),
         };
         let mut view = json!({
@@ -364,17 +473,12 @@ impl super::Ursa {
             "progress": job.progress,
             "attempts": job.attempts,
             "request": job.params,
-            "iterations": iterations,
+            list: entries,
             "created_at": job.created_at,
         });
         if let Some(r) = &job.result {
-            for key in [
-                "final_command_deg",
-                "final_distance_mm",
-                "converged",
-                "seed",
-            ] {
-                view[key] = r[key].clone();
+            for key in result_keys {
+                view[*key] = r[*key].clone();
             }
         }
         if let Some(e) = &job.error {
