@@ -116,10 +116,10 @@ fn pin_seed(kind: &str, mut params: serde_json::Value) -> serde_json::Value {
         "trajectory-sweep" => params.get_mut("request"),
         _ => None,
     };
-    if let Some(serde_json::Value::Object(r)) = request {
-        if r.get("seed").is_none_or(|s| s.is_null()) {
-            r.insert("seed".into(), json!(rand::random::<u32>()));
-        }
+    if let Some(serde_json::Value::Object(r)) = request
+        && r.get("seed").is_none_or(|s| s.is_null())
+    {
+        r.insert("seed".into(), json!(rand::random::<u32>()));
     }
     params
 }
