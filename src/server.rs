@@ -12,6 +12,7 @@ use std::sync::Arc;
 use anyhow::Context;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
+use tokio_stream::StreamExt;
 use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::features::ModelRegistry;
@@ -252,7 +253,14 @@ impl Server {
             .add_service(sorting)
             .add_service(trajectories)
             .serve_with_incoming_shutdown(
-                TcpListenerStream::new(self.grpc),
+                // No Nagle delay: a Drive session is a ping-pong of small messages, one
+                // round trip per robot command (40 ms each with Nagle and delayed ACKs).
+                TcpListenerStream::new(self.grpc).map(|conn| {
+                    conn.and_then(|c| {
+                        c.set_nodelay(true)?;
+                        Ok(c)
+                    })
+                }),
                 stopped(stop_rx.clone()),
             );
 

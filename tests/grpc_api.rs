@@ -367,3 +367,86 @@ async fn grpc_trajectory_learning_streams_its_iterations() {
     stop.send(()).unwrap();
     handle.await.unwrap().unwrap();
 }
+
+/// A cell drives the learner over the bidirectional `Drive` stream: here the "cell" is the
+/// library's UR10 simulator in the client, which the server never sees.
+#[tokio::test]
+async fn a_cell_drives_the_learner_over_a_bidirectional_stream() {
+    use ursa::grpc::pb::trajectory_service_client::TrajectoryServiceClient;
+    use ursa::grpc::pb::{CellMessage, CellState, cell_message, drive_message};
+    use ursa::robot::{Arm, Backend, PositioningSim, SimSettings};
+    let (grpc, _http, stop, handle, _dir) = start().await;
+    let mut client = TrajectoryServiceClient::connect(grpc).await.unwrap();
+    let (tx, rx) = tokio::sync::mpsc::channel::<CellMessage>(4);
+    tx.send(CellMessage {
+        message: Some(cell_message::Message::StartJson(
+            r#"{"seed": 3, "samples": 40}"#.into(),
+        )),
+    })
+    .await
+    .unwrap();
+    let mut replies = client
+        .drive(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut cell = PositioningSim::new(
+        Arm::ur10(),
+        [-800.0, -300.0, 300.0],
+        vec![0.0; 6],
+        SimSettings::default(),
+    );
+    let (mut commands, mut iterations) = (0, 0);
+    let mut outcome = None;
+    while let Some(m) = replies.message().await.unwrap() {
+        match m.message.unwrap() {
+            drive_message::Message::Command(c) => {
+                commands += 1;
+                let (joints_deg, reading) = if c.reset {
+                    (cell.reset().unwrap(), 0.0)
+                } else {
+                    cell.step(&c.command_deg).unwrap()
+                };
+                let state = CellState {
+                    joints_deg,
+                    reading,
+                };
+                tx.send(CellMessage {
+                    message: Some(cell_message::Message::State(state)),
+                })
+                .await
+                .unwrap();
+            }
+            drive_message::Message::IterationJson(_) => iterations += 1,
+            drive_message::Message::OutcomeJson(j) => {
+                outcome = Some(serde_json::from_str::<serde_json::Value>(&j).unwrap());
+                // The session is over: the cell closes its side.
+                break;
+            }
+        }
+    }
+    drop(tx);
+    assert!(
+        replies.message().await.unwrap().is_none(),
+        "nothing after the outcome"
+    );
+    let outcome = outcome.expect("an outcome at the end");
+    assert_eq!(outcome["converged"], true, "{outcome}");
+    assert_eq!(outcome["iterations"].as_array().unwrap().len(), iterations);
+    assert!(commands > 40 * iterations, "{commands} commands");
+    // A stream that does not start with the settings is refused.
+    let (tx, rx) = tokio::sync::mpsc::channel::<CellMessage>(1);
+    tx.send(CellMessage {
+        message: Some(cell_message::Message::StartJson(r#"{"samples": 1}"#.into())),
+    })
+    .await
+    .unwrap();
+    let bad = client
+        .drive(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap_err();
+    assert_eq!(bad.code(), Code::InvalidArgument);
+    assert!(bad.message().starts_with("samples"), "{}", bad.message());
+    stop.send(()).unwrap();
+    handle.await.unwrap().unwrap();
+}

@@ -93,3 +93,38 @@ fn kmeans_reaches_scikit_learn_inertia() {
         );
     }
 }
+
+/// ursa's DH kinematics against robotics-toolbox-python (scripts/make_robot_fixtures.py):
+/// the toolbox's DH models of the UR10 and IRB 140 (flange pose) and its URDF model of the
+/// iiwa 14 R820 (flange position), 25 joint vectors each.
+#[test]
+fn forward_kinematics_equal_robotics_toolbox() {
+    let path = format!(
+        "{}/tests/fixtures/robot_fk.json",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let all: Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    for (name, cases) in all["arms"].as_object().unwrap() {
+        let arm = ursa::robot::Arm::by_name(name).unwrap();
+        for case in cases.as_array().unwrap() {
+            let q: Vec<f64> = serde_json::from_value(case["q_deg"].clone()).unwrap();
+            let expect: Vec<f64> = serde_json::from_value(case["position_mm"].clone()).unwrap();
+            let got = arm.position_mm(&q);
+            for k in 0..3 {
+                assert!(
+                    (got[k] - expect[k]).abs() < 1e-4,
+                    "{name} {q:?}: {got} vs {expect:?}"
+                );
+            }
+            if let Some(rotation) = case.get("rotation") {
+                let r: Vec<Vec<f64>> = serde_json::from_value(rotation.clone()).unwrap();
+                let t = arm.fk(&q);
+                for (i, row) in r.iter().enumerate() {
+                    for (j, v) in row.iter().enumerate() {
+                        assert!((t[(i, j)] - v).abs() < 1e-9, "{name} {q:?} R[{i}][{j}]");
+                    }
+                }
+            }
+        }
+    }
+}

@@ -7,6 +7,8 @@ use tonic::{Request, Response, Status};
 
 use super::{GrpcApi, non_empty, pb, status};
 use crate::model::{Job, JobEvent, RunStatus};
+use crate::robot::{CellCommand, CellReport, ChannelBackend};
+use crate::service::trajectories::{LearnerSettings, learn_with_backend};
 use crate::service::{UrsaError, page_request};
 use crate::store::JobFilter;
 use pb::job_service_server::JobService;
@@ -199,6 +201,84 @@ impl pb::trajectory_service_server::TrajectoryService for GrpcApi {
         let events = self.ursa.watch_job(&id, after_seq).await.map_err(status)?;
         Ok(Response::new(Box::pin(
             events.map(|e| e.map(event_to_pb).map_err(status)),
+        )))
+    }
+
+    type DriveStream = Pin<Box<dyn Stream<Item = Result<pb::DriveMessage, Status>> + Send>>;
+
+    async fn drive(
+        &self,
+        request: Request<tonic::Streaming<pb::CellMessage>>,
+    ) -> Result<Response<Self::DriveStream>, Status> {
+        let mut incoming = request.into_inner();
+        let settings = match incoming.message().await?.and_then(|m| m.message) {
+            Some(pb::cell_message::Message::StartJson(json)) => {
+                serde_json::from_str::<LearnerSettings>(&json)
+                    .map_err(|e| status(UrsaError::invalid("start_json", e.to_string())))?
+            }
+            _ => {
+                return Err(status(UrsaError::invalid(
+                    "start_json",
+                    "the stream must begin with the learner's settings",
+                )));
+            }
+        };
+        settings.learn_params(0, 0.1).map_err(status)?;
+        let (out_tx, out_rx) = tokio::sync::mpsc::channel(16);
+        let (command_tx, mut command_rx) = tokio::sync::mpsc::channel::<CellCommand>(1);
+        let (report_tx, report_rx) = tokio::sync::mpsc::channel::<CellReport>(1);
+        // The learner's commands out to the cell.
+        let commands_out = out_tx.clone();
+        tokio::spawn(async move {
+            while let Some(c) = command_rx.recv().await {
+                let command = match c {
+                    CellCommand::Reset => pb::CellCommand {
+                        reset: true,
+                        command_deg: Vec::new(),
+                    },
+                    CellCommand::Step(u) => pb::CellCommand {
+                        reset: false,
+                        command_deg: u,
+                    },
+                };
+                let message = pb::DriveMessage {
+                    message: Some(pb::drive_message::Message::Command(command)),
+                };
+                if commands_out.send(Ok(message)).await.is_err() {
+                    break;
+                }
+            }
+        });
+        // The cell's answers in to the learner; a closed stream ends the learning.
+        tokio::spawn(async move {
+            while let Ok(Some(m)) = incoming.message().await {
+                if let Some(pb::cell_message::Message::State(s)) = m.message
+                    && report_tx.send((s.joints_deg, s.reading)).await.is_err()
+                {
+                    break;
+                }
+            }
+        });
+        tokio::task::spawn_blocking(move || {
+            let mut backend = ChannelBackend::new(command_tx, report_rx);
+            let progress = out_tx.clone();
+            let result = learn_with_backend(&settings, &mut backend, &mut |it| {
+                let message = pb::DriveMessage {
+                    message: Some(pb::drive_message::Message::IterationJson(
+                        serde_json::json!(it).to_string(),
+                    )),
+                };
+                progress.blocking_send(Ok(message)).is_ok()
+            });
+            let last = result.map_err(status).map(|out| pb::DriveMessage {
+                message: Some(pb::drive_message::Message::OutcomeJson(
+                    serde_json::json!(out).to_string(),
+                )),
+            });
+            let _ = out_tx.blocking_send(last);
+        });
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(out_rx),
         )))
     }
 }

@@ -7,16 +7,22 @@
 //! DH tables (standard convention, `T_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)`):
 //! - UR10 and ABB IRB 140: the DH models of robotics-toolbox-python (`models/DH/UR10.py`,
 //!   `models/DH/IRB140.py`), values as checked in `shared/docs/stack-notes.md`.
-//! - KUKA LBR iiwa 14 R820: derived from the toolbox's URDF (link offsets 0.36, 0.42, 0.40 and
-//!   0.126 m along the chain, axes alternating): d = (0.36, 0, 0.42, 0, 0.40, 0, 0.126),
-//!   a = 0, alpha = (-90, 90, 90, -90, -90, 90, 0) degrees; limits +-170 / +-120 alternating,
+//! - KUKA LBR iiwa 14 R820: derived from the toolbox's URDF (`models.LBR`; link offsets 0.36,
+//!   0.42, 0.40 and 0.126 m along the chain, axes alternating, two lateral offsets of
+//!   0.4362 mm): d = (0.36, 0, 0.42, 0, 0.40, 0, 0.126), a = (-0.4362, 0, 0.4362, 0, 0, 0, 0)
+//!   mm, alpha = (-90, 90, 90, -90, -90, 90, 0) degrees; limits +-170 / +-120 alternating,
 //!   +-175 on joint 7. At q = 0 the arm stands straight up, flange at 1.306 m (singular).
+//!
+//! All three are checked against robotics-toolbox-python in tests/reference_fixtures.rs
+//! (fixtures from scripts/make_robot_fixtures.py): flange positions agree to 1e-4 mm.
 
 use nalgebra::{Matrix4, Vector3};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 
+mod channel;
 mod laser;
+pub use channel::{CellCommand, CellReport, ChannelBackend};
 pub use laser::{LaserPointerSim, LaserSetup};
 
 /// One row of a standard DH table (metres, radians).
@@ -62,7 +68,9 @@ impl Arm {
         Arm {
             name: "iiwa14",
             dh: rows(
-                &[0.0; 7],
+                // The URDF's two 0.4362 mm lateral offsets (joints 1 and 3): without them the
+                // flange is up to 0.8 mm off the toolbox's model.
+                &[-0.0004362, 0.0, 0.0004362, 0.0, 0.0, 0.0, 0.0],
                 &[0.36, 0.0, 0.42, 0.0, 0.40, 0.0, 0.126],
                 &[-HALF_PI, HALF_PI, HALF_PI, -HALF_PI, -HALF_PI, HALF_PI, 0.0],
             ),

@@ -163,18 +163,32 @@ fn within(value: f64, lo: f64, hi: f64, field: &str) -> Result<f64, UrsaError> {
     }
 }
 
-impl TrajectoryRequest {
-    pub fn plan(&self) -> Result<TrajectoryPlan, UrsaError> {
-        let arm = Arm::by_name(&self.robot).ok_or_else(|| {
-            UrsaError::invalid(
-                "robot",
-                format!(
-                    "unknown robot '{}', expected one of {}",
-                    self.robot,
-                    Arm::NAMES.join(", ")
-                ),
-            )
-        })?;
+/// The learner's part of a request: everything but the robot and the task. It is the
+/// whole request of a gRPC `Drive` session, where the client's cell is the backend.
+#[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LearnerSettings {
+    #[serde(default)]
+    pub cost_model: Option<String>,
+    #[serde(default)]
+    pub update: Option<String>,
+    #[serde(default)]
+    pub samples: Option<u64>,
+    #[serde(default)]
+    pub max_iterations: Option<u64>,
+    #[serde(default)]
+    pub seed: Option<u64>,
+    #[serde(default)]
+    pub params: TrajectoryParams,
+}
+
+impl LearnerSettings {
+    /// Checked hyperparameters; errors name the request's fields.
+    pub fn learn_params(
+        &self,
+        seed: u64,
+        default_tolerance: f64,
+    ) -> Result<LearnParams, UrsaError> {
         let cost_model = match self.cost_model.as_deref() {
             None | Some("quadratic-regression") => CostModel::QuadraticRegression,
             Some("state-augmented") => CostModel::StateAugmented,
@@ -197,6 +211,83 @@ impl TrajectoryRequest {
                 ));
             }
         };
+        let horizon = self.params.horizon.unwrap_or(1);
+        if !(1..=50).contains(&horizon) {
+            return Err(UrsaError::invalid("params.horizon", "must be 1 to 50"));
+        }
+        let reuse_batches = self.params.reuse_batches.unwrap_or(0);
+        if reuse_batches > 20 {
+            return Err(UrsaError::invalid(
+                "params.reuse_batches",
+                "must be 0 to 20",
+            ));
+        }
+        let samples = self.samples.unwrap_or(40);
+        if !(2..=10_000).contains(&samples) {
+            return Err(UrsaError::invalid("samples", "must be 2 to 10000"));
+        }
+        let max_iterations = self.max_iterations.unwrap_or(16);
+        if !(1..=1_000).contains(&max_iterations) {
+            return Err(UrsaError::invalid("max_iterations", "must be 1 to 1000"));
+        }
+        let d = LearnParams::default();
+        let p = &self.params;
+        Ok(LearnParams {
+            samples: samples as usize,
+            max_iterations: max_iterations as usize,
+            sigma_ini: within(
+                p.sigma_ini.unwrap_or(d.sigma_ini),
+                0.0,
+                360.0,
+                "params.sigma_ini",
+            )?,
+            v: within(p.v.unwrap_or(d.v), -1e-300, 1e6, "params.v")?.max(0.0),
+            alpha: within(p.alpha.unwrap_or(d.alpha), 0.0, 1e6, "params.alpha")?,
+            epsilon_ini: within(
+                p.epsilon_ini.unwrap_or(d.epsilon_ini),
+                0.0,
+                1e9,
+                "params.epsilon_ini",
+            )?,
+            tolerance_mm: within(
+                p.tolerance_mm.unwrap_or(default_tolerance),
+                0.0,
+                1e4,
+                "params.tolerance_mm",
+            )?,
+            ridge: d.ridge,
+            horizon: horizon as usize,
+            cost_model,
+            update,
+            reuse_batches: reuse_batches as usize,
+            seed,
+        })
+    }
+}
+
+impl TrajectoryRequest {
+    fn learner(&self) -> LearnerSettings {
+        LearnerSettings {
+            cost_model: self.cost_model.clone(),
+            update: self.update.clone(),
+            samples: self.samples,
+            max_iterations: self.max_iterations,
+            seed: self.seed,
+            params: self.params.clone(),
+        }
+    }
+
+    pub fn plan(&self) -> Result<TrajectoryPlan, UrsaError> {
+        let arm = Arm::by_name(&self.robot).ok_or_else(|| {
+            UrsaError::invalid(
+                "robot",
+                format!(
+                    "unknown robot '{}', expected one of {}",
+                    self.robot,
+                    Arm::NAMES.join(", ")
+                ),
+            )
+        })?;
         let seed = self.seed.unwrap_or_else(|| rand::random::<u32>() as u64);
         let (goal, start_deg, default_tolerance) = match &self.task {
             Task::Positioning {
@@ -231,57 +322,7 @@ impl TrajectoryRequest {
                 (Goal::LaserPointer(setup), start, pixel)
             }
         };
-        let horizon = self.params.horizon.unwrap_or(1);
-        if !(1..=50).contains(&horizon) {
-            return Err(UrsaError::invalid("params.horizon", "must be 1 to 50"));
-        }
-        let reuse_batches = self.params.reuse_batches.unwrap_or(0);
-        if reuse_batches > 20 {
-            return Err(UrsaError::invalid(
-                "params.reuse_batches",
-                "must be 0 to 20",
-            ));
-        }
-        let samples = self.samples.unwrap_or(40);
-        if !(2..=10_000).contains(&samples) {
-            return Err(UrsaError::invalid("samples", "must be 2 to 10000"));
-        }
-        let max_iterations = self.max_iterations.unwrap_or(16);
-        if !(1..=1_000).contains(&max_iterations) {
-            return Err(UrsaError::invalid("max_iterations", "must be 1 to 1000"));
-        }
-        let d = LearnParams::default();
-        let p = &self.params;
-        let learn = LearnParams {
-            samples: samples as usize,
-            max_iterations: max_iterations as usize,
-            sigma_ini: within(
-                p.sigma_ini.unwrap_or(d.sigma_ini),
-                0.0,
-                360.0,
-                "params.sigma_ini",
-            )?,
-            v: within(p.v.unwrap_or(d.v), -1e-300, 1e6, "params.v")?.max(0.0),
-            alpha: within(p.alpha.unwrap_or(d.alpha), 0.0, 1e6, "params.alpha")?,
-            epsilon_ini: within(
-                p.epsilon_ini.unwrap_or(d.epsilon_ini),
-                0.0,
-                1e9,
-                "params.epsilon_ini",
-            )?,
-            tolerance_mm: within(
-                p.tolerance_mm.unwrap_or(default_tolerance),
-                0.0,
-                1e4,
-                "params.tolerance_mm",
-            )?,
-            ridge: d.ridge,
-            horizon: horizon as usize,
-            cost_model,
-            update,
-            reuse_batches: reuse_batches as usize,
-            seed,
-        };
+        let learn = self.learner().learn_params(seed, default_tolerance)?;
         let noise = self.noise.unwrap_or_default();
         for (v, field) in [
             (noise.motion_deg, "noise.motion_deg"),
@@ -294,7 +335,7 @@ impl TrajectoryRequest {
         let sim = SimSettings {
             motion_noise_deg: noise.motion_deg,
             sensor_noise_mm: noise.sensor_mm,
-            seed: learn.seed.wrapping_add(1),
+            seed: seed.wrapping_add(1),
             ..Default::default()
         };
         Ok(TrajectoryPlan {
@@ -305,6 +346,21 @@ impl TrajectoryRequest {
             sim,
         })
     }
+}
+
+/// Learns against a backend the caller drives (the gRPC `Drive` session), blocking; each
+/// iteration goes to `on_iteration`, which stops the learning when it answers false.
+pub fn learn_with_backend(
+    settings: &LearnerSettings,
+    backend: &mut dyn Backend,
+    on_iteration: &mut dyn FnMut(&crate::trajopt::IterationReport) -> bool,
+) -> Result<crate::trajopt::LearnOutcome, UrsaError> {
+    let seed = settings
+        .seed
+        .unwrap_or_else(|| rand::random::<u32>() as u64);
+    let params = settings.learn_params(seed, LearnParams::default().tolerance_mm)?;
+    learn(backend, &params, on_iteration)
+        .map_err(|e| UrsaError::invalid("cell", format!("learning stopped: {e}")))
 }
 
 /// Runs a planned learning job on the simulator (blocking; call from the blocking pool),
