@@ -7,7 +7,7 @@ use tonic::{Request, Response, Status};
 
 use super::{GrpcApi, non_empty, pb, status};
 use crate::model::{Job, JobEvent, RunStatus};
-use crate::robot::{CellCommand, CellReport, ChannelBackend};
+use crate::service::cell::{CellCommand, CellReport, ChannelBackend};
 use crate::service::trajectories::{LearnerSettings, learn_with_backend};
 use crate::service::{UrsaError, page_request};
 use crate::store::JobFilter;

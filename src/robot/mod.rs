@@ -20,9 +20,7 @@ use nalgebra::{Matrix4, Vector3};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 
-mod channel;
 mod laser;
-pub use channel::{CellCommand, CellReport, ChannelBackend};
 pub use laser::{LaserPointerSim, LaserSetup};
 
 /// One row of a standard DH table (metres, radians).

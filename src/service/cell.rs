@@ -1,10 +1,11 @@
 //! A backend driven by someone else: commands go out on one channel and the states and
 //! readings come back on another. The gRPC `Drive` session connects these to a real cell's
 //! stream; the learner, running on a blocking thread, cannot tell it from the simulator.
+//! (It lives in the service layer because it speaks tokio; `robot` stays free of it.)
 
 use tokio::sync::mpsc;
 
-use super::Backend;
+use crate::robot::Backend;
 
 /// What the cell is asked to do.
 #[derive(Debug, Clone, PartialEq)]
