@@ -47,6 +47,9 @@ pub struct CameraPose {
     pub quaternion_xyzw: [f64; 4],
     /// Camera-to-world, row-major 4 x 4.
     pub matrix: [[f64; 4]; 4],
+    /// With a robot: whether its flange can take this pose within the joint limits.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reachable: Option<bool>,
 }
 
 /// The pose at `(theta, phi)` on the sphere of radius `r` around `center`.
@@ -69,6 +72,7 @@ pub fn camera_pose(center: [f64; 3], r: f64, theta_deg: f64, phi_deg: f64) -> Ca
         position_m: [position.x, position.y, position.z],
         quaternion_xyzw: [q.i, q.j, q.k, q.w],
         matrix: std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)])),
+        reachable: None,
     }
 }
 

@@ -353,6 +353,23 @@ async fn camera_poses_around_an_object() {
     let top = &out["poses"][1];
     assert!((top["position_m"][2].as_f64().unwrap() - (0.1 + r)).abs() < 1e-9);
     assert_eq!(top["matrix"].as_array().unwrap().len(), 4);
+    assert!(top.get("reachable").is_none(), "no robot, no reachability");
+    // With the IRB 140 at the origin: an object 0.5 m in front is reachable from above,
+    // one 3 m away is not.
+    let mut with_robot = body.clone();
+    with_robot["robot"] = json!("irb140");
+    with_robot["size_m"] = json!([0.1, 0.1, 0.0]);
+    let (status, out) = post_json(&app, "/v1/camera-poses", with_robot.clone()).await;
+    assert_eq!(status, StatusCode::OK, "{out}");
+    assert_eq!(out["poses"][1]["reachable"], true, "{out}");
+    with_robot["center_m"] = json!([3.0, 0.0, 0.1]);
+    let (_, out) = post_json(&app, "/v1/camera-poses", with_robot.clone()).await;
+    assert_eq!(out["poses"][0]["reachable"], false, "{out}");
+    assert_eq!(out["poses"][1]["reachable"], false, "{out}");
+    with_robot["robot"] = json!("c3po");
+    let (status, e) = post_json(&app, "/v1/camera-poses", with_robot).await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+    assert_eq!(e["error"]["field"], "robot");
     let mut bad = body;
     bad["candidates"][1]["phi_deg"] = json!(120);
     let (status, e) = post_json(&app, "/v1/camera-poses", bad).await;

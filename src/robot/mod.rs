@@ -20,7 +20,9 @@ use nalgebra::{Matrix4, Vector3};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 
+mod ik;
 mod laser;
+pub use ik::inverse_kinematics;
 pub use laser::{LaserPointerSim, LaserSetup};
 
 /// One row of a standard DH table (metres, radians).

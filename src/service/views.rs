@@ -3,10 +3,16 @@
 use serde::{Deserialize, Serialize};
 
 use super::UrsaError;
+use nalgebra::Matrix4;
+use rayon::prelude::*;
+
+use crate::robot::{Arm, inverse_kinematics};
 use crate::views::{CameraPose, Intrinsics, camera_pose, radius};
 
 /// Most candidate poses in one request.
 pub const MAX_CANDIDATES: usize = 10_000;
+/// Most candidates when each needs an inverse-kinematics search.
+pub const MAX_REACHABILITY_CANDIDATES: usize = 1_000;
 
 /// The body of `POST /v1/camera-poses`.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -16,7 +22,8 @@ pub struct CameraPosesRequest {
     pub size_m: [f64; 3],
     pub intrinsics: Intrinsics,
     pub candidates: Vec<Candidate>,
-    /// Reachability by a simulated arm: not built yet (rejected when given).
+    /// A simulated arm (iiwa14, ur10, irb140) whose base frame is the world frame: poses
+    /// its flange (= the camera) cannot take within the joint limits are marked unreachable.
     #[serde(default)]
     pub robot: Option<String>,
 }
@@ -90,20 +97,37 @@ impl CameraPosesRequest {
                 ));
             }
         }
-        if self.robot.is_some() {
+        let arm = match &self.robot {
+            None => None,
+            Some(name) => Some(Arm::by_name(name).ok_or_else(|| {
+                UrsaError::invalid(
+                    "robot",
+                    format!(
+                        "unknown robot '{name}', expected one of {}",
+                        Arm::NAMES.join(", ")
+                    ),
+                )
+            })?),
+        };
+        if arm.is_some() && self.candidates.len() > MAX_REACHABILITY_CANDIDATES {
             return Err(UrsaError::invalid(
-                "robot",
-                "reachability checks are not built yet",
+                "candidates",
+                format!("at most {MAX_REACHABILITY_CANDIDATES} poses with a robot"),
             ));
         }
         let r = radius(self.size_m, k);
-        Ok(CameraPoses {
-            radius_m: r,
-            poses: self
-                .candidates
-                .iter()
-                .map(|c| camera_pose(self.center_m, r, c.theta_deg, c.phi_deg))
-                .collect(),
-        })
+        let poses = self
+            .candidates
+            .par_iter()
+            .map(|c| {
+                let mut pose = camera_pose(self.center_m, r, c.theta_deg, c.phi_deg);
+                if let Some(arm) = &arm {
+                    let m = Matrix4::from_fn(|i, j| pose.matrix[i][j]);
+                    pose.reachable = Some(inverse_kinematics(arm, &m, 8).is_some());
+                }
+                pose
+            })
+            .collect();
+        Ok(CameraPoses { radius_m: r, poses })
     }
 }
