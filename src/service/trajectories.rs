@@ -164,7 +164,9 @@ fn within(value: f64, lo: f64, hi: f64, field: &str) -> Result<f64, UrsaError> {
 }
 
 /// The learner's part of a request: everything but the robot and the task. It is the
-/// whole request of a gRPC `Drive` session, where the client's cell is the backend.
+/// whole request of a gRPC `Drive` session, where the client's cell is the backend. Its
+/// fields repeat those of [`TrajectoryRequest`] on purpose: `#[serde(flatten)]` would turn
+/// off `deny_unknown_fields`, and a misspelt hyperparameter must be refused, not ignored.
 #[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct LearnerSettings {
