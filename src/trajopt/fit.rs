@@ -39,12 +39,23 @@ impl Quadratic {
     }
 }
 
-fn mean(rows: &[DVector<f64>]) -> DVector<f64> {
-    let mut m = DVector::zeros(rows[0].len());
-    for r in rows {
-        m += r;
+/// The mean of some vectors (at least one).
+pub fn mean<'a>(rows: impl IntoIterator<Item = &'a DVector<f64>>) -> DVector<f64> {
+    let mut rows = rows.into_iter();
+    let first = rows.next().expect("at least one row").clone();
+    let (sum, n) = rows.fold((first, 1usize), |(sum, n), r| (sum + r, n + 1));
+    sum / n as f64
+}
+
+/// Mean and (biased) covariance of some vectors (at least one).
+pub fn mean_and_covariance(rows: &[DVector<f64>]) -> (DVector<f64>, DMatrix<f64>) {
+    let m = mean(rows);
+    let mut cov = DMatrix::zeros(m.len(), m.len());
+    for s in rows {
+        let r = s - &m;
+        cov += &r * r.transpose();
     }
-    m / rows.len() as f64
+    (m, cov / rows.len() as f64)
 }
 
 /// Ridge regression of `outputs` on `inputs` (one row each): per-column standardised
@@ -103,13 +114,8 @@ pub fn fit_linear(inputs: &[DVector<f64>], outputs: &[DVector<f64>], ridge: f64)
 pub fn fit_cost(points: &[DVector<f64>], costs: &[f64], ridge: f64) -> Option<Quadratic> {
     let n = points.len();
     let dim = points[0].len();
-    let m = mean(points);
-    let mut cov = DMatrix::zeros(dim, dim);
-    for s in points {
-        let r = s - &m;
-        cov += &r * r.transpose();
-    }
-    let eig = SymmetricEigen::new(cov / n as f64);
+    let (m, cov) = mean_and_covariance(points);
+    let eig = SymmetricEigen::new(cov);
     let top = eig.eigenvalues.iter().copied().fold(0.0, f64::max);
     let kept: Vec<usize> = (0..dim)
         .filter(|&j| eig.eigenvalues[j] > 1e-12 * top && eig.eigenvalues[j] > 1e-300)

@@ -80,31 +80,59 @@ fn add_cost(vxx: &mut DMatrix<f64>, vx: &mut DVector<f64>, cost: &Quadratic, sca
     *vx += cost.linear() * scale;
 }
 
+/// What the updates need of the old controller, per step: its precision, log-determinant
+/// and the quadratic `-log old(u | s) = (u - K s - k)^T P (u - K s - k) / 2 + const` in
+/// `(s, u)`. Computed once per update instead of at every step of the dual search.
+struct OldPolicy<'a> {
+    gains: &'a Controller,
+    prec: Vec<DMatrix<f64>>,
+    log_det: Vec<f64>,
+    neg_log: Vec<(DMatrix<f64>, DVector<f64>)>,
+}
+
+impl<'a> OldPolicy<'a> {
+    /// None when some covariance is not positive definite.
+    fn new(gains: &'a Controller, ns: usize) -> Option<Self> {
+        let (mut prec, mut log_dets, mut neg_log) = (Vec::new(), Vec::new(), Vec::new());
+        for g in gains {
+            let p = g.sigma.clone().cholesky()?.inverse();
+            let m = g.k.len();
+            let kp = g.big_k.transpose() * &p;
+            let mut quad = DMatrix::zeros(ns + m, ns + m);
+            quad.view_mut((0, 0), (ns, ns)).copy_from(&(&kp * &g.big_k));
+            quad.view_mut((0, ns), (ns, m)).copy_from(&(-&kp));
+            quad.view_mut((ns, 0), (m, ns))
+                .copy_from(&(-kp.transpose()));
+            quad.view_mut((ns, ns), (m, m)).copy_from(&p);
+            let mut lin = DVector::zeros(ns + m);
+            lin.rows_mut(0, ns).copy_from(&(&kp * &g.k));
+            lin.rows_mut(ns, m).copy_from(&(-&p * &g.k));
+            log_dets.push(log_det(&g.sigma)?);
+            prec.push(p);
+            neg_log.push((quad, lin));
+        }
+        Some(OldPolicy {
+            gains,
+            prec,
+            log_det: log_dets,
+            neg_log,
+        })
+    }
+}
+
 /// Second-order update for multiplier `eta` (eq. 7.29, 7.30 on the modified cost 7.32):
 /// the controller minimising `E[cost] / eta - E[log old]`; None when some `Quu` is not
 /// positive definite (eta too small).
-pub fn second_order_pass(model: &Model, old: &Controller, eta: f64) -> Option<Controller> {
+fn second_order_pass(model: &Model, old: &OldPolicy, eta: f64) -> Option<Controller> {
     let ns = model.state_dim();
     let horizon = model.horizon();
     let mut vxx = &model.costs[horizon - 1].h / eta;
     let mut vx = model.costs[horizon - 1].linear() / eta;
-    let mut new = old.clone();
+    let mut new = old.gains.clone();
     for t in (0..horizon).rev() {
         let (mut qm, mut qv) = q_from_value(&model.dynamics[t], &vxx, &vx);
-        // -log old(u | s) = (u - K s - k)^T P (u - K s - k) / 2 + const.
-        let g = &old[t];
-        let prec = g.sigma.clone().cholesky()?.inverse();
-        let m = g.k.len();
-        let kp = g.big_k.transpose() * &prec;
-        let mut pol = DMatrix::zeros(ns + m, ns + m);
-        pol.view_mut((0, 0), (ns, ns)).copy_from(&(&kp * &g.big_k));
-        pol.view_mut((0, ns), (ns, m)).copy_from(&(-&kp));
-        pol.view_mut((ns, 0), (m, ns)).copy_from(&(-kp.transpose()));
-        pol.view_mut((ns, ns), (m, m)).copy_from(&prec);
-        qm += pol;
-        let mut lin = DVector::zeros(ns + m);
-        lin.rows_mut(0, ns).copy_from(&(&kp * &g.k));
-        lin.rows_mut(ns, m).copy_from(&(-&prec * &g.k));
+        let (quad, lin) = &old.neg_log[t];
+        qm += quad;
         qv += lin;
         let b = split(&symmetrise(qm), &qv, ns);
         let chol = b.uu.clone().cholesky()?;
@@ -163,27 +191,28 @@ fn propagate(
 /// state distribution is propagated forward under `new` and the dynamics, and at each step
 /// the expected KL between the two Gaussian policies is taken in closed form.
 pub fn trajectory_kl(model: &Model, new: &Controller, old: &Controller) -> Option<f64> {
+    policy_kl(model, new, &OldPolicy::new(old, model.state_dim())?)
+}
+
+fn policy_kl(model: &Model, new: &Controller, old: &OldPolicy) -> Option<f64> {
     let mut kl = 0.0;
     let mut ok = true;
     propagate(model, new, |t, mu, cov| {
         if t == model.horizon() {
             return;
         }
-        let (n, o) = (&new[t], &old[t]);
+        let (n, o) = (&new[t], &old.gains[t]);
         let m = n.k.len() as f64;
-        let (Some(prec_old), Some(ld_old), Some(ld_new)) = (
-            o.sigma.clone().cholesky().map(|c| c.inverse()),
-            log_det(&o.sigma),
-            log_det(&n.sigma),
-        ) else {
+        let Some(ld_new) = log_det(&n.sigma) else {
             ok = false;
             return;
         };
+        let prec_old = &old.prec[t];
         let d = &n.big_k - &o.big_k;
         let e = &d * mu + (&n.k - &o.k);
-        let step = (&prec_old * &n.sigma).trace() - m + ld_old - ld_new
-            + (e.transpose() * &prec_old * &e)[(0, 0)]
-            + (d.transpose() * &prec_old * &d * cov).trace();
+        let step = (prec_old * &n.sigma).trace() - m + old.log_det[t] - ld_new
+            + (e.transpose() * prec_old * &e)[(0, 0)]
+            + (d.transpose() * prec_old * &d * cov).trace();
         kl += 0.5 * step.max(0.0);
     });
     ok.then_some(kl)
@@ -214,9 +243,10 @@ pub fn second_order_update(
     old: &Controller,
     epsilon: f64,
 ) -> Option<(Controller, f64, f64)> {
+    let old = OldPolicy::new(old, model.state_dim())?;
     let attempt = |log_eta: f64| -> Option<(Controller, f64)> {
-        let new = second_order_pass(model, old, log_eta.exp())?;
-        let kl = trajectory_kl(model, &new, old)?;
+        let new = second_order_pass(model, &old, log_eta.exp())?;
+        let kl = policy_kl(model, &new, &old)?;
         kl.is_finite().then_some((new, kl))
     };
     let (mut lo, mut hi) = (1e-12f64.ln(), 1e24f64.ln());

@@ -243,16 +243,12 @@ impl Setting<'_> {
             costs.push(self.state_cost(&next, &readings)?);
         }
         let starts: Vec<DVector<f64>> = data.iter().map(|r| r.states[0].clone()).collect();
-        let s0_mean = starts.iter().sum::<DVector<f64>>() / starts.len() as f64;
-        let mut s0_cov = DMatrix::zeros(s0_mean.len(), s0_mean.len());
-        for s in &starts {
-            s0_cov += (s - &s0_mean) * (s - &s0_mean).transpose();
-        }
+        let (s0_mean, s0_cov) = fit::mean_and_covariance(&starts);
         Some(Model {
             dynamics,
             costs,
             s0_mean,
-            s0_cov: s0_cov / starts.len() as f64,
+            s0_cov,
         })
     }
 
@@ -268,7 +264,7 @@ impl Setting<'_> {
                 // l(d) to second order around the batch's mean distance, d being the last
                 // state entry: the only cost model this baseline has.
                 let dim = states[0].len();
-                let at = states.iter().sum::<DVector<f64>>() / states.len() as f64;
+                let at = fit::mean(states);
                 let (d1, d2) = cost_derivatives(at[dim - 1], p.v, p.alpha);
                 let mut q = Quadratic::zero(dim, at);
                 q.g[dim - 1] = d1;
@@ -374,13 +370,7 @@ pub fn learn(
             }
             Update::FirstOrder => {
                 let nominal: Vec<DVector<f64>> = (0..p.horizon)
-                    .map(|t| {
-                        base_batch
-                            .iter()
-                            .map(|r| &r.states[t])
-                            .sum::<DVector<f64>>()
-                            / base_batch.len() as f64
-                    })
+                    .map(|t| fit::mean(base_batch.iter().map(|r| &r.states[t])))
                     .collect();
                 let (c, step) = first_order_update(&model, base, &nominal, &mut first_order);
                 let kl = lqr::trajectory_kl(&model, &c, base).unwrap_or(f64::NAN);
