@@ -11,6 +11,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "proto/ursa/v1/models.proto",
         "proto/ursa/v1/jobs.proto",
         "proto/ursa/v1/sorting.proto",
+        "proto/ursa/v1/views.proto",
     ];
     println!("cargo:rerun-if-changed=proto");
     let fds = protox::compile(protos, ["proto"])?;

@@ -17,6 +17,7 @@ pub mod jobs;
 pub mod metrics;
 pub mod model;
 pub mod robot;
+pub mod semantic;
 pub mod server;
 pub mod service;
 pub mod sorting;

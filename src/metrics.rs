@@ -9,7 +9,7 @@
 //!
 //! Labels are dense integer codes; [`encode`] turns arbitrary labels into codes.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::hash::Hash;
 
 /// Maps labels of any hashable type to codes `0..m` in order of first appearance.
@@ -26,7 +26,8 @@ pub fn encode<T: Hash + Eq + Clone>(labels: &[T]) -> Vec<usize> {
 
 /// Contingency table `n_ij = |class i ∩ cluster j|` with its marginals.
 struct Contingency {
-    cells: HashMap<(usize, usize), usize>,
+    /// Ordered, so that sums over the cells (and so the scores) are bit-for-bit repeatable.
+    cells: BTreeMap<(usize, usize), usize>,
     class_sizes: Vec<usize>,
     cluster_sizes: Vec<usize>,
     n: usize,
@@ -37,7 +38,7 @@ impl Contingency {
         assert_eq!(truth.len(), pred.len(), "label vectors differ in length");
         let classes = truth.iter().max().map_or(0, |m| m + 1);
         let clusters = pred.iter().max().map_or(0, |m| m + 1);
-        let mut cells = HashMap::new();
+        let mut cells = BTreeMap::new();
         let mut class_sizes = vec![0; classes];
         let mut cluster_sizes = vec![0; clusters];
         for (&t, &p) in truth.iter().zip(pred) {
@@ -145,6 +146,56 @@ pub fn fowlkes_mallows_local(truth: &[usize], pred: &[usize]) -> Vec<f64> {
         .collect()
 }
 
+/// Global (eq. 6.8) and local (eq. 6.9) Fowlkes-Mallows at once, for codes below `classes`
+/// and `clusters`, with a dense contingency table in `cells` (reused by the caller): the
+/// same values as [`fowlkes_mallows`] and [`fowlkes_mallows_local`] without their hash map
+/// and allocations, for the view scores' hot loop (millions of small problems).
+pub fn fowlkes_mallows_dense(
+    truth: &[usize],
+    pred: &[usize],
+    (classes, clusters): (usize, usize),
+    cells: &mut Vec<usize>,
+    local: &mut Vec<f64>,
+) -> f64 {
+    let width = clusters + 1;
+    cells.clear();
+    // Rows 0..classes: cells; row `classes`: cluster sizes; column `clusters`: class sizes.
+    cells.resize((classes + 1) * width, 0);
+    for (&t, &p) in truth.iter().zip(pred) {
+        cells[t * width + p] += 1;
+        cells[t * width + clusters] += 1;
+        cells[classes * width + p] += 1;
+    }
+    local.clear();
+    local.extend(truth.iter().zip(pred).map(|(&t, &p)| {
+        let tp = (cells[t * width + p] - 1) as f64;
+        let in_cluster = (cells[classes * width + p] - 1) as f64;
+        let in_class = (cells[t * width + clusters] - 1) as f64;
+        if in_cluster == 0.0 && in_class == 0.0 {
+            1.0
+        } else if tp == 0.0 {
+            0.0
+        } else {
+            tp / (in_cluster * in_class).sqrt()
+        }
+    }));
+    let (mut tp, mut pred_pairs, mut true_pairs) = (0.0, 0.0, 0.0);
+    for t in 0..classes {
+        for p in 0..clusters {
+            tp += pairs(cells[t * width + p]);
+        }
+        true_pairs += pairs(cells[t * width + clusters]);
+    }
+    for p in 0..clusters {
+        pred_pairs += pairs(cells[classes * width + p]);
+    }
+    if tp == 0.0 {
+        0.0
+    } else {
+        (tp / pred_pairs).sqrt() * (tp / true_pairs).sqrt()
+    }
+}
+
 /// Adjusted Rand index: the Rand index corrected for chance, 1 for identical partitions.
 pub fn adjusted_rand(truth: &[usize], pred: &[usize]) -> f64 {
     let c = Contingency::new(truth, pred);
@@ -227,6 +278,21 @@ mod tests {
     #[test]
     fn encode_is_first_appearance() {
         assert_eq!(encode(&["b", "a", "b", "c"]), vec![0, 1, 0, 2]);
+    }
+
+    #[test]
+    fn dense_fowlkes_mallows_equals_the_general_one() {
+        let truth = [0, 0, 1, 1, 2, 2, 2, 0, 3];
+        for pred in [
+            [0, 0, 1, 1, 2, 2, 2, 0, 3],
+            [0, 1, 0, 1, 2, 2, 0, 0, 1],
+            [0; 9],
+        ] {
+            let (mut cells, mut local) = (Vec::new(), Vec::new());
+            let g = fowlkes_mallows_dense(&truth, &pred, (4, 4), &mut cells, &mut local);
+            assert!((g - fowlkes_mallows(&truth, &pred)).abs() < 1e-12);
+            assert_eq!(local, fowlkes_mallows_local(&truth, &pred));
+        }
     }
 
     #[test]

@@ -247,6 +247,20 @@ impl RunStatus {
     }
 }
 
+/// A trained view scorer as listed (`GET /v1/view-scorers`); the scorer itself (weights or
+/// reference scenes) is stored beside it and loaded only to score.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ViewScorerInfo {
+    pub name: String,
+    /// knn or mlp.
+    pub kind: String,
+    /// The feature extractor whose features of the reference view the scorer reads.
+    pub model: String,
+    /// Training set, parameters, the cross-validated evaluation, the job that trained it.
+    pub summary: serde_json::Value,
+    pub created_at: String,
+}
+
 /// A sorting decision for the objects of an image set: which bin each object goes to.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SortingSession {

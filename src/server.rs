@@ -24,6 +24,7 @@ use crate::grpc::pb::job_service_server::JobServiceServer;
 use crate::grpc::pb::model_service_server::ModelServiceServer;
 use crate::grpc::pb::sorting_service_server::SortingServiceServer;
 use crate::grpc::pb::trajectory_service_server::TrajectoryServiceServer;
+use crate::grpc::pb::view_service_server::ViewServiceServer;
 use crate::grpc::{self, GrpcApi};
 use crate::service::{DatasetLimits, ImageLimits, Limits, Ursa};
 use crate::store::blobs::DiskBlobStore;
@@ -229,6 +230,9 @@ impl Server {
         health_reporter
             .set_serving::<TrajectoryServiceServer<GrpcApi>>()
             .await;
+        health_reporter
+            .set_serving::<ViewServiceServer<GrpcApi>>()
+            .await;
         let reflection = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(grpc::pb::FILE_DESCRIPTOR_SET)
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -241,6 +245,7 @@ impl Server {
             jobs,
             sorting,
             trajectories,
+            views,
         } = grpc::services(self.ursa.clone(), self.max_body_bytes);
         let grpc = tonic::transport::Server::builder()
             .add_service(health)
@@ -252,6 +257,7 @@ impl Server {
             .add_service(jobs)
             .add_service(sorting)
             .add_service(trajectories)
+            .add_service(views)
             .serve_with_incoming_shutdown(
                 // No Nagle delay: a Drive session is a ping-pong of small messages, one
                 // round trip per robot command (40 ms each with Nagle and delayed ACKs).

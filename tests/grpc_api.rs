@@ -450,3 +450,46 @@ async fn a_cell_drives_the_learner_over_a_bidirectional_stream() {
     stop.send(()).unwrap();
     handle.await.unwrap().unwrap();
 }
+
+#[tokio::test]
+async fn view_service_lists_scorers_and_refuses_bad_poses() {
+    use ursa::grpc::pb::view_service_client::ViewServiceClient;
+    use ursa::grpc::pb::{
+        CameraAngles, ListViewScorersRequest, ScoreViewsRequest, score_views_request,
+    };
+    let (grpc, _http, stop, handle, _dir) = start().await;
+    let mut views = ViewServiceClient::connect(grpc).await.unwrap();
+    let listed = views
+        .list_scorers(ListViewScorersRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(listed.scorers.is_empty());
+    let request = |phi_deg: f64| ScoreViewsRequest {
+        scorer: "nobody".into(),
+        reference: Some(score_views_request::Reference::ReferenceImage(vec![
+            1, 2, 3,
+        ])),
+        candidates: vec![CameraAngles {
+            theta_deg: 10.0,
+            phi_deg,
+        }],
+    };
+    let e = views.score(request(120.0)).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(
+        e.message().contains("candidates[0].phi_deg"),
+        "{}",
+        e.message()
+    );
+    let e = views.score(request(45.0)).await.unwrap_err();
+    assert_eq!(e.code(), Code::NotFound, "{}", e.message());
+    let mut no_reference = request(45.0);
+    no_reference.reference = None;
+    assert_eq!(
+        views.score(no_reference).await.unwrap_err().code(),
+        Code::InvalidArgument
+    );
+    stop.send(()).unwrap();
+    handle.await.unwrap().unwrap();
+}

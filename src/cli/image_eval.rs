@@ -15,7 +15,7 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use comfy_table::Table;
 
-use crate::model::{ImageMetadata, PageRequest};
+use crate::model::{ImageMetadata, PageRequest, View};
 use crate::service::evaluation::EvaluationReport;
 use crate::service::{ClusterRequest, FeatureRequest, Limits, UploadedImage, Ursa};
 use crate::store::blobs::DiskBlobStore;
@@ -59,15 +59,18 @@ pub struct ImageEvalArgs {
     pub seed: u64,
 }
 
-/// One picture of a dataset: file, class, physical object.
-struct Item {
-    path: PathBuf,
-    label: String,
-    object: String,
-    condition: Option<String>,
+/// One picture of a dataset: file, class, physical object (and, for view selection, the
+/// scene and the camera pose).
+pub(crate) struct Item {
+    pub path: PathBuf,
+    pub label: String,
+    pub object: String,
+    pub condition: Option<String>,
+    pub scene: Option<String>,
+    pub view: Option<View>,
 }
 
-fn read_labels(path: &Path) -> anyhow::Result<Vec<String>> {
+pub(crate) fn read_labels(path: &Path) -> anyhow::Result<Vec<String>> {
     let text = std::fs::read_to_string(path).with_context(|| format!("read {}", path.display()))?;
     Ok(text
         .lines()
@@ -88,6 +91,8 @@ fn numbered(root: &Path, folder: &str) -> anyhow::Result<Vec<Item>> {
             object: label.clone(),
             label,
             condition: None,
+            scene: None,
+            view: None,
         })
         .collect())
 }
@@ -122,6 +127,8 @@ fn tool_condition(dir: &Path) -> anyhow::Result<Vec<Item>> {
                 label: class.clone(),
                 object,
                 condition: Some(condition.clone()),
+                scene: None,
+                view: None,
             });
         }
     }
@@ -130,7 +137,7 @@ fn tool_condition(dir: &Path) -> anyhow::Result<Vec<Item>> {
 
 /// The image set named `name` holding `items`, uploaded unless a set of that name and size
 /// is already in the evaluation store.
-async fn ensure_set(ursa: &Ursa, name: &str, items: &[Item]) -> anyhow::Result<String> {
+pub(crate) async fn ensure_set(ursa: &Ursa, name: &str, items: &[Item]) -> anyhow::Result<String> {
     let mut page = PageRequest {
         limit: 500,
         after: None,
@@ -168,7 +175,8 @@ async fn ensure_set(ursa: &Ursa, name: &str, items: &[Item]) -> anyhow::Result<S
                 object_id: Some(it.object.clone()),
                 label: Some(it.label.clone()),
                 condition: it.condition.clone(),
-                ..Default::default()
+                scene: it.scene.clone(),
+                view: it.view.clone(),
             })
             .collect();
         id = Some(match &id {
@@ -307,27 +315,9 @@ async fn tools(ursa: &Ursa, set: &str, a: &ImageEvalArgs) -> anyhow::Result<Vec<
         "repeats": a.repeats,
         "seed": a.seed,
     });
-    let job = ursa.create_job("evaluation", params).await?;
-    let (stop, shutdown) = tokio::sync::watch::channel(false);
-    let workers = crate::jobs::spawn_workers(ursa.clone(), Default::default(), shutdown);
-    let mut events = Box::pin(ursa.watch_job(&job.id, 0).await?);
-    while let Some(e) = futures::StreamExt::next(&mut events).await {
-        let e = e?;
-        tracing::info!(kind = %e.kind, data = %e.data, "evaluation job");
-    }
-    let _ = stop.send(true);
-    for w in workers {
-        let _ = w.await;
-    }
-    let job = ursa.get_job(&job.id).await?;
-    let report: EvaluationReport = serde_json::from_value(job.result.with_context(|| {
-        format!(
-            "evaluation job {}: {}",
-            job.status.as_str(),
-            job.error.unwrap_or_default()
-        )
-    })?)?;
-    tracing::info!(job = %job.id, objects = ?report.n_objects, features_ms = report.features_ms, "evaluation stored");
+    let report: EvaluationReport =
+        serde_json::from_value(run_job_here(ursa, "evaluation", params).await?)?;
+    tracing::info!(objects = ?report.n_objects, features_ms = report.features_ms, "evaluation stored");
     Ok(report
         .rows
         .into_iter()
@@ -353,17 +343,54 @@ async fn tools(ursa: &Ursa, set: &str, a: &ImageEvalArgs) -> anyhow::Result<Vec<
         .collect())
 }
 
-pub async fn images(a: ImageEvalArgs, json: bool) -> anyhow::Result<()> {
-    std::fs::create_dir_all(&a.data_dir)?;
-    let store = Arc::new(SqliteStore::open(&a.data_dir.join("ursa.db")).await?);
-    let blobs = Arc::new(DiskBlobStore::new(a.data_dir.join("blobs")));
-    let library = crate::features::onnx::find_library(&a.onnxruntime_dir);
-    let registry =
-        crate::server::open_model_registry(&a.models_dir, library, &a.onnxruntime_dir, None);
+/// Runs a job of `kind` through workers of this process (so its result is stored like any
+/// job's), logging its events; answers the job's result.
+pub(crate) async fn run_job_here(
+    ursa: &Ursa,
+    kind: &str,
+    params: serde_json::Value,
+) -> anyhow::Result<serde_json::Value> {
+    let job = ursa.create_job(kind, params).await?;
+    let (stop, shutdown) = tokio::sync::watch::channel(false);
+    let workers = crate::jobs::spawn_workers(ursa.clone(), Default::default(), shutdown);
+    let mut events = Box::pin(ursa.watch_job(&job.id, 0).await?);
+    while let Some(e) = futures::StreamExt::next(&mut events).await {
+        let e = e?;
+        tracing::info!(kind = %e.kind, data = %e.data, "{kind} job");
+    }
+    let _ = stop.send(true);
+    for w in workers {
+        let _ = w.await;
+    }
+    let job = ursa.get_job(&job.id).await?;
+    job.result.with_context(|| {
+        format!(
+            "{kind} job {}: {}",
+            job.status.as_str(),
+            job.error.unwrap_or_default()
+        )
+    })
+}
+
+/// A core over the evaluation's own data dir, with the model registry.
+pub(crate) async fn open_core(
+    data_dir: &Path,
+    models_dir: &Path,
+    onnxruntime_dir: &Path,
+) -> anyhow::Result<Ursa> {
+    std::fs::create_dir_all(data_dir)?;
+    let store = Arc::new(SqliteStore::open(&data_dir.join("ursa.db")).await?);
+    let blobs = Arc::new(DiskBlobStore::new(data_dir.join("blobs")));
+    let library = crate::features::onnx::find_library(onnxruntime_dir);
+    let registry = crate::server::open_model_registry(models_dir, library, onnxruntime_dir, None);
     if let Some(e) = registry.runtime_error() {
         bail!("{e}");
     }
-    let ursa = Ursa::new(store, blobs, Limits::default()).with_models(Arc::new(registry));
+    Ok(Ursa::new(store, blobs, Limits::default()).with_models(Arc::new(registry)))
+}
+
+pub async fn images(a: ImageEvalArgs, json: bool) -> anyhow::Result<()> {
+    let ursa = open_core(&a.data_dir, &a.models_dir, &a.onnxruntime_dir).await?;
     let mut rows = Vec::new();
     for dataset in &a.datasets {
         let started = Instant::now();

@@ -4,6 +4,7 @@
 mod client;
 mod image_eval;
 mod local;
+mod view_eval;
 
 use clap::{Parser, Subcommand};
 
@@ -121,6 +122,9 @@ pub enum EvalCommand {
     },
     /// Image clustering on COIL-100, UMist and the tool dataset (thesis App. B, Table 5.2).
     Images(image_eval::ImageEvalArgs),
+    /// Semantic view selection on COIL-100 scenes (thesis Tables 6.2, 6.3).
+    #[command(name = "view-selection")]
+    ViewSelection(view_eval::ViewEvalArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -152,6 +156,9 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
             tokio::task::spawn_blocking(move || local::table_2_2(&data_dir, seeds, json)).await?
         }
         Command::Eval(EvalCommand::Images(args)) => image_eval::images(args, json).await,
+        Command::Eval(EvalCommand::ViewSelection(args)) => {
+            view_eval::view_selection(args, json).await
+        }
         Command::Bench(BenchCommand::Extraction(b)) => {
             tokio::task::spawn_blocking(move || crate::bench::extraction::run_extraction(&b))
                 .await?

@@ -58,7 +58,7 @@ impl Linkage {
 
     /// Lance-Williams update: distance from cluster `k` to the union of `i` and `j`.
     /// For ward the arguments are squared distances.
-    fn update(self, d_ki: f64, d_kj: f64, d_ij: f64, n_i: f64, n_j: f64, n_k: f64) -> f64 {
+    pub fn update(self, d_ki: f64, d_kj: f64, d_ij: f64, n_i: f64, n_j: f64, n_k: f64) -> f64 {
         match self {
             Linkage::Ward => {
                 ((n_i + n_k) * d_ki + (n_j + n_k) * d_kj - n_k * d_ij) / (n_i + n_j + n_k)

@@ -16,6 +16,7 @@ mod images;
 mod jobs;
 mod models;
 mod sorting;
+mod views;
 
 use tonic::{Request, Response, Status};
 
@@ -33,6 +34,7 @@ use pb::job_service_server::JobServiceServer;
 use pb::model_service_server::ModelServiceServer;
 use pb::sorting_service_server::SortingServiceServer;
 use pb::trajectory_service_server::TrajectoryServiceServer;
+use pb::view_service_server::ViewServiceServer;
 
 /// Maps a core error to a gRPC status, exhaustively.
 pub fn status(e: UrsaError) -> Status {
@@ -58,6 +60,7 @@ pub struct Services {
     pub jobs: JobServiceServer<GrpcApi>,
     pub sorting: SortingServiceServer<GrpcApi>,
     pub trajectories: TrajectoryServiceServer<GrpcApi>,
+    pub views: ViewServiceServer<GrpcApi>,
 }
 
 pub fn services(ursa: Ursa, max_message_bytes: usize) -> Services {
@@ -73,7 +76,8 @@ pub fn services(ursa: Ursa, max_message_bytes: usize) -> Services {
         jobs: JobServiceServer::new(api.clone()).max_decoding_message_size(max_message_bytes),
         sorting: SortingServiceServer::new(api.clone())
             .max_decoding_message_size(max_message_bytes),
-        trajectories: TrajectoryServiceServer::new(api),
+        trajectories: TrajectoryServiceServer::new(api.clone()),
+        views: ViewServiceServer::new(api).max_decoding_message_size(max_message_bytes),
     }
 }
 

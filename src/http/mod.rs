@@ -5,6 +5,7 @@
 mod jobs;
 mod sorting;
 mod trajectories;
+mod views;
 
 use std::sync::Arc;
 
@@ -69,6 +70,7 @@ pub fn router(ursa: Ursa, max_body_bytes: usize) -> Router {
         .merge(jobs::routes())
         .merge(sorting::routes())
         .merge(trajectories::routes())
+        .merge(views::routes())
         .route("/v1/camera-poses", axum::routing::post(camera_poses))
         .route("/v1/models", get(list_models))
         .route("/v1/models/{name}", get(get_model))

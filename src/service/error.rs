@@ -27,6 +27,18 @@ pub enum UrsaError {
 }
 
 impl UrsaError {
+    /// The same error with `prefix` before the field it names (`params.` for a job's
+    /// parameters); other errors unchanged.
+    pub fn prefixed(self, prefix: &str) -> Self {
+        match self {
+            UrsaError::InvalidArgument { field, message } => UrsaError::InvalidArgument {
+                field: format!("{prefix}{field}"),
+                message,
+            },
+            other => other,
+        }
+    }
+
     pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> Self {
         UrsaError::InvalidArgument {
             field: field.into(),

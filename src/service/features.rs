@@ -3,7 +3,7 @@
 
 use std::time::Instant;
 
-use super::{JobContext, Ursa, UrsaError};
+use super::{JobContext, UploadedImage, Ursa, UrsaError};
 use crate::features::ModelInfo;
 use crate::features::onnx::Picture;
 use crate::model::{FeatureSummary, ImageRecord};
@@ -127,6 +127,59 @@ impl Ursa {
             },
             extract_ms: started.elapsed().as_secs_f64() * 1e3,
         })
+    }
+
+    /// Features of one uploaded picture (checked like an upload, errors under `field`),
+    /// read from the cache when the same bytes were seen before, cached otherwise.
+    pub async fn features_of_upload(
+        &self,
+        file: UploadedImage,
+        model: &str,
+        field: &str,
+    ) -> Result<Vec<f32>, UrsaError> {
+        let limits = self.limits.image;
+        let checked = tokio::task::spawn_blocking(move || {
+            super::images::check_images("", vec![file], None, limits)
+        })
+        .await
+        .map_err(|e| UrsaError::Internal(format!("image check failed: {e}")))?
+        .map_err(|e| match e {
+            UrsaError::InvalidArgument { message, .. } => UrsaError::invalid(field, message),
+            other => other,
+        })?;
+        let picture = checked
+            .into_iter()
+            .next()
+            .ok_or_else(|| UrsaError::invalid(field, "no picture"))?;
+        let info = self.models.info(model)?.clone();
+        let key = info.cache_key();
+        let sha = picture.record.sha256.clone();
+        if let Some(v) = self
+            .store
+            .cached_features(&key, std::slice::from_ref(&sha))
+            .await?
+            .remove(&sha)
+        {
+            return Ok(v);
+        }
+        let loaded = self.models.load(model)?;
+        let _permit = self.compute_permit().await?;
+        let bytes = picture.bytes;
+        let vector = tokio::task::spawn_blocking(move || {
+            let pictures = [Picture {
+                name: "reference",
+                bytes: &bytes,
+            }];
+            loaded
+                .extract(&pictures, 1, &mut |_| true)
+                .map(|out| out.features)
+        })
+        .await
+        .map_err(|e| UrsaError::Internal(format!("extraction task failed: {e}")))??;
+        self.store
+            .cache_features(&key, &[(sha, vector.clone())])
+            .await?;
+        Ok(vector)
     }
 
     /// Runs the network over `images` (distinct contents); returns `(sha256, vector)` pairs

@@ -12,6 +12,9 @@
 //!   iteration, the result holds them all with the final command.
 //! - `evaluation`: the chapter 5 protocols on an image set ([`super::evaluation`]); the
 //!   result is the report.
+//! - `view-scores`: the semantic view scores s(I), S(I) of a set's pictures
+//!   ([`super::view_selection`]); resumable (Monte Carlo chunks are checkpointed).
+//! - `view-scorer`: cross-validated training of a view scorer, stored under its name.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -24,18 +27,21 @@ use serde_json::json;
 
 use super::evaluation::EvaluationRequest;
 use super::trajectories::SweepRequest;
+use super::view_selection::{ViewScorerRequest, ViewScoresRequest};
 use super::{ClusterRequest, SortRequest, TrajectoryRequest, Ursa, UrsaError, parse_json};
 use crate::model::{Job, JobEvent, Page, PageRequest, RunStatus, new_id, now_rfc3339};
 use crate::store::JobFilter;
 
 /// The job kinds accepted by `POST /v1/jobs`.
-pub const JOB_KINDS: [&str; 6] = [
+pub const JOB_KINDS: [&str; 8] = [
     "features",
     "clustering",
     "sorting",
     "evaluation",
     "trajectory",
     "trajectory-sweep",
+    "view-scores",
+    "view-scorer",
 ];
 
 #[derive(Debug, Clone, Deserialize)]
@@ -54,6 +60,8 @@ pub enum JobSpec {
     Evaluation(EvaluationRequest),
     Trajectory(TrajectoryRequest),
     TrajectorySweep(SweepRequest),
+    ViewScores(ViewScoresRequest),
+    ViewScorer(ViewScorerRequest),
 }
 
 impl JobSpec {
@@ -68,12 +76,7 @@ impl JobSpec {
             )?)),
             "clustering" => {
                 let r: ClusterRequest = parse_json(bytes.as_bytes(), "params", "params.")?;
-                r.check_shape().map_err(|e| match e {
-                    UrsaError::InvalidArgument { field, message } => {
-                        UrsaError::invalid(format!("params.{field}"), message)
-                    }
-                    other => other,
-                })?;
+                r.check_shape().map_err(|e| e.prefixed("params."))?;
                 Ok(JobSpec::Clustering(r))
             }
             "sorting" => Ok(JobSpec::Sorting(parse_json(
@@ -97,6 +100,16 @@ impl JobSpec {
                 r.check()?;
                 Ok(JobSpec::TrajectorySweep(r))
             }
+            "view-scores" => {
+                let r: ViewScoresRequest = parse_json(bytes.as_bytes(), "params", "params.")?;
+                r.check().map_err(|e| e.prefixed("params."))?;
+                Ok(JobSpec::ViewScores(r))
+            }
+            "view-scorer" => {
+                let r: ViewScorerRequest = parse_json(bytes.as_bytes(), "params", "params.")?;
+                r.check().map_err(|e| e.prefixed("params."))?;
+                Ok(JobSpec::ViewScorer(r))
+            }
             other => Err(UrsaError::invalid(
                 "kind",
                 format!(
@@ -108,11 +121,11 @@ impl JobSpec {
     }
 }
 
-/// A trajectory request without a seed gets one now, stored with the job, so that a job
-/// rerun after a restart learns exactly what it would have learnt.
+/// A trajectory or view-selection request without a seed gets one now, stored with the job,
+/// so that a job rerun after a restart computes exactly what it would have computed.
 fn pin_seed(kind: &str, mut params: serde_json::Value) -> serde_json::Value {
     let request = match kind {
-        "trajectory" => Some(&mut params),
+        "trajectory" | "view-scores" | "view-scorer" => Some(&mut params),
         "trajectory-sweep" => params.get_mut("request"),
         _ => None,
     };
@@ -198,20 +211,24 @@ impl Ursa {
         match JobSpec::parse(kind, &params)? {
             JobSpec::Features(f) => {
                 self.get_image_set_meta(&f.image_set_id).await?;
-                self.models
-                    .info(&f.model)
-                    .map_err(|e| match UrsaError::from(e) {
-                        UrsaError::InvalidArgument { message, .. } => {
-                            UrsaError::invalid("params.model", message)
-                        }
-                        other => other,
-                    })?;
+                self.known_model(&f.model, "params.model")?;
             }
             JobSpec::Sorting(r) => {
                 self.get_image_set_meta(&r.image_set_id).await?;
             }
             JobSpec::Evaluation(r) => {
                 self.get_image_set_meta(&r.image_set_id).await?;
+            }
+            JobSpec::ViewScores(r) => {
+                self.get_image_set_meta(&r.image_set_id).await?;
+                self.known_model(&r.pipeline.model, "params.pipeline.model")?;
+            }
+            JobSpec::ViewScorer(r) => {
+                self.get_image_set_meta(&r.image_set_id).await?;
+                self.known_model(&r.pipeline.model, "params.pipeline.model")?;
+                for (i, p) in r.evaluation_pipelines.iter().enumerate() {
+                    self.known_model(&p.model, &format!("params.evaluation_pipelines[{i}].model"))?;
+                }
             }
             JobSpec::Clustering(_) | JobSpec::Trajectory(_) | JobSpec::TrajectorySweep(_) => {}
         }
@@ -235,6 +252,17 @@ impl Ursa {
         self.job_wake.notify_one();
         tracing::info!(id = %job.id, kind, "job queued");
         Ok(job)
+    }
+
+    /// Rejects a model name the registry does not know, naming `field`.
+    fn known_model(&self, model: &str, field: &str) -> Result<(), UrsaError> {
+        self.models
+            .info(model)
+            .map(|_| ())
+            .map_err(|e| match UrsaError::from(e) {
+                UrsaError::InvalidArgument { message, .. } => UrsaError::invalid(field, message),
+                other => other,
+            })
     }
 
     pub async fn get_job(&self, id: &str) -> Result<Job, UrsaError> {
@@ -362,6 +390,8 @@ impl Ursa {
                     .await
                     .map_err(|e| UrsaError::Internal(format!("sweep task failed: {e}")))?
             }
+            JobSpec::ViewScores(request) => self.compute_view_scores(&request, ctx).await,
+            JobSpec::ViewScorer(request) => self.train_view_scorer(&request, ctx).await,
         }
     }
 }

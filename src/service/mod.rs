@@ -15,6 +15,7 @@ pub mod images;
 pub mod jobs;
 pub mod sorting;
 pub mod trajectories;
+pub mod view_selection;
 pub mod views;
 
 use std::collections::BTreeMap;

@@ -17,7 +17,7 @@ use async_trait::async_trait;
 
 use crate::model::{
     ClusteringRun, Dataset, DatasetMeta, ImageRecord, ImageSetMeta, Job, JobEvent, Page,
-    PageRequest, RunStatus, SortingSession,
+    PageRequest, RunStatus, SortingSession, ViewScorerInfo,
 };
 
 /// Which runs a listing shows: all, or those of one dataset or image set.
@@ -150,6 +150,8 @@ pub trait Store: JobStore + Send + Sync + 'static {
     async fn list_image_sets(&self, page: &PageRequest) -> Result<Page<ImageSetMeta>, StoreError>;
     /// The images of a set in position order.
     async fn list_images(&self, set_id: &str) -> Result<Vec<ImageRecord>, StoreError>;
+    /// One picture of any set, by its id.
+    async fn get_image(&self, id: &str) -> Result<Option<ImageRecord>, StoreError>;
     /// Deletes the set and its image records (blobs stay: other sets may share them).
     async fn delete_image_set(&self, id: &str) -> Result<bool, StoreError>;
 
@@ -166,6 +168,20 @@ pub trait Store: JobStore + Send + Sync + 'static {
         image_set_id: Option<&str>,
         page: &PageRequest,
     ) -> Result<Page<SortingSession>, StoreError>;
+
+    /// Stores a trained view scorer, replacing any of the same name.
+    async fn put_view_scorer(&self, info: &ViewScorerInfo, scorer: &str) -> Result<(), StoreError>;
+    /// The scorer named `name` and its serialized model.
+    async fn get_view_scorer(
+        &self,
+        name: &str,
+    ) -> Result<Option<(ViewScorerInfo, String)>, StoreError>;
+    async fn list_view_scorers(&self) -> Result<Vec<ViewScorerInfo>, StoreError>;
+
+    /// A finished piece of a job's work (JSON), kept until the job is deleted.
+    async fn save_checkpoint(&self, job_id: &str, key: &str, value: &str)
+    -> Result<(), StoreError>;
+    async fn load_checkpoint(&self, job_id: &str, key: &str) -> Result<Option<String>, StoreError>;
 
     /// Cached feature vectors of `model_key` for those of `hashes` that have one.
     async fn cached_features(

@@ -20,7 +20,7 @@ use std::collections::HashMap;
 use super::{RunFilter, Store, StoreError};
 use crate::model::{
     ClusteringRun, Dataset, DatasetMeta, ImageMetadata, ImageRecord, ImageSetMeta, Page,
-    PageRequest, SortingSession,
+    PageRequest, SortingSession, ViewScorerInfo,
 };
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
@@ -398,6 +398,14 @@ impl Store for SqliteStore {
         rows.iter().map(image_from_row).collect()
     }
 
+    async fn get_image(&self, id: &str) -> Result<Option<ImageRecord>, StoreError> {
+        let row = sqlx::query("SELECT * FROM images WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.reader)
+            .await?;
+        row.as_ref().map(image_from_row).transpose()
+    }
+
     async fn delete_image_set(&self, id: &str) -> Result<bool, StoreError> {
         let done = sqlx::query("DELETE FROM image_sets WHERE id = ?")
             .bind(id)
@@ -484,6 +492,97 @@ impl Store for SqliteStore {
         }
         tx.commit().await?;
         Ok(())
+    }
+
+    async fn put_view_scorer(&self, info: &ViewScorerInfo, scorer: &str) -> Result<(), StoreError> {
+        sqlx::query(
+            "INSERT INTO view_scorers (name, kind, model, summary, scorer, created_at)
+             VALUES (?, ?, ?, ?, ?, ?)
+             ON CONFLICT(name) DO UPDATE SET kind = excluded.kind, model = excluded.model,
+               summary = excluded.summary, scorer = excluded.scorer,
+               created_at = excluded.created_at",
+        )
+        .bind(&info.name)
+        .bind(&info.kind)
+        .bind(&info.model)
+        .bind(info.summary.to_string())
+        .bind(scorer)
+        .bind(&info.created_at)
+        .execute(&self.writer)
+        .await?;
+        Ok(())
+    }
+
+    async fn get_view_scorer(
+        &self,
+        name: &str,
+    ) -> Result<Option<(ViewScorerInfo, String)>, StoreError> {
+        let row: Option<(String, String, String, String, String, String)> = sqlx::query_as(
+            "SELECT name, kind, model, summary, created_at, scorer FROM view_scorers WHERE name = ?",
+        )
+        .bind(name)
+        .fetch_optional(&self.reader)
+        .await?;
+        row.map(|(name, kind, model, summary, created_at, scorer)| {
+            Ok((
+                ViewScorerInfo {
+                    name,
+                    kind,
+                    model,
+                    summary: json(&summary, "view scorer")?,
+                    created_at,
+                },
+                scorer,
+            ))
+        })
+        .transpose()
+    }
+
+    async fn list_view_scorers(&self) -> Result<Vec<ViewScorerInfo>, StoreError> {
+        let rows: Vec<(String, String, String, String, String)> = sqlx::query_as(
+            "SELECT name, kind, model, summary, created_at FROM view_scorers ORDER BY name",
+        )
+        .fetch_all(&self.reader)
+        .await?;
+        rows.into_iter()
+            .map(|(name, kind, model, summary, created_at)| {
+                Ok(ViewScorerInfo {
+                    name,
+                    kind,
+                    model,
+                    summary: json(&summary, "view scorer")?,
+                    created_at,
+                })
+            })
+            .collect()
+    }
+
+    async fn save_checkpoint(
+        &self,
+        job_id: &str,
+        key: &str,
+        value: &str,
+    ) -> Result<(), StoreError> {
+        sqlx::query(
+            "INSERT INTO job_checkpoints (job_id, key, value) VALUES (?, ?, ?)
+             ON CONFLICT(job_id, key) DO UPDATE SET value = excluded.value",
+        )
+        .bind(job_id)
+        .bind(key)
+        .bind(value)
+        .execute(&self.writer)
+        .await?;
+        Ok(())
+    }
+
+    async fn load_checkpoint(&self, job_id: &str, key: &str) -> Result<Option<String>, StoreError> {
+        Ok(
+            sqlx::query_scalar("SELECT value FROM job_checkpoints WHERE job_id = ? AND key = ?")
+                .bind(job_id)
+                .bind(key)
+                .fetch_optional(&self.reader)
+                .await?,
+        )
     }
 
     async fn insert_sorting_session(&self, s: &SortingSession) -> Result<(), StoreError> {

@@ -1,0 +1,643 @@
+//! Learned view scorers: predict the rescaled individual score s(I) of a candidate pose of a
+//! scene never seen, from the CNN features of the scene's reference view and the pose's
+//! angles (thesis section 6.4.3).
+//!
+//! - [`KnnScorer`]: non-parametric. The training scenes whose reference views look most like
+//!   the query's (cosine similarity of centred features) lend their scores, each read at the
+//!   candidate pose through a Gaussian kernel over the angle between poses. It transfers
+//!   "which relative rotations were good for objects that looked like this".
+//! - [`MlpScorer`]: the SV-net of figure 6.5 with a frozen backbone: features through a first
+//!   fully connected block, concatenated with an encoding of the angles, a second block, a
+//!   sigmoid. Trained with Adam on the squared error. Written by hand (ndarray products and
+//!   the backward pass of three layers) because a deep-learning crate would be the largest
+//!   dependency of ursa for a network of three layers.
+
+use ndarray::{Array1, Array2, Axis, s};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+/// One training scene: its reference view's features and its views' angles and scores.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainingScene {
+    /// Category code: the automatic choice of neighbours validates across categories.
+    pub category: usize,
+    pub reference: Vec<f32>,
+    /// `(theta_deg, phi_deg, scaled score)` of each view.
+    pub views: Vec<(f64, f64, f64)>,
+}
+
+/// A trained scorer of either kind, as persisted.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum ViewScorer {
+    Knn(KnnScorer),
+    Mlp(MlpScorer),
+}
+
+impl ViewScorer {
+    pub fn kind(&self) -> &'static str {
+        match self {
+            ViewScorer::Knn(_) => "knn",
+            ViewScorer::Mlp(_) => "mlp",
+        }
+    }
+
+    /// Feature length the scorer expects.
+    pub fn dim(&self) -> usize {
+        match self {
+            ViewScorer::Knn(k) => k.mean.len(),
+            ViewScorer::Mlp(m) => m.mean.len(),
+        }
+    }
+
+    /// Predicted scores of `candidates` (`(theta_deg, phi_deg)`) for the scene whose
+    /// reference view has `reference` features.
+    pub fn predict(&self, reference: &[f32], candidates: &[(f64, f64)]) -> Vec<f64> {
+        match self {
+            ViewScorer::Knn(k) => k.predict(reference, candidates),
+            ViewScorer::Mlp(m) => m.predict(reference, candidates),
+        }
+    }
+}
+
+/// Unit vector of a pose on the sphere (theta azimuth, phi elevation).
+fn direction(theta_deg: f64, phi_deg: f64) -> [f64; 3] {
+    let (st, ct) = theta_deg.to_radians().sin_cos();
+    let (sp, cp) = phi_deg.to_radians().sin_cos();
+    [cp * ct, cp * st, sp]
+}
+
+/// Angle between two poses, degrees.
+fn angle_between(a: (f64, f64), b: (f64, f64)) -> f64 {
+    let (u, v) = (direction(a.0, a.1), direction(b.0, b.1));
+    let dot = (u[0] * v[0] + u[1] * v[1] + u[2] * v[2]).clamp(-1.0, 1.0);
+    dot.acos().to_degrees()
+}
+
+fn mean_of(rows: &[&[f32]]) -> Vec<f32> {
+    let d = rows.first().map_or(0, |r| r.len());
+    let mut m = vec![0f32; d];
+    for r in rows {
+        for (a, b) in m.iter_mut().zip(r.iter()) {
+            *a += b;
+        }
+    }
+    m.iter_mut().for_each(|v| *v /= rows.len().max(1) as f32);
+    m
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// Centred and L2-normalised.
+fn unit_centred(x: &[f32], mean: &[f32]) -> Vec<f32> {
+    let c: Vec<f32> = x.iter().zip(mean).map(|(a, b)| a - b).collect();
+    let norm = c.iter().map(|v| v * v).sum::<f32>().sqrt();
+    if norm > 0.0 {
+        c.iter().map(|v| v / norm).collect()
+    } else {
+        c
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct KnnParams {
+    /// Neighbouring scenes consulted; 0 chooses among [`NEIGHBOUR_CHOICES`] by
+    /// leave-one-category-out validation on the training scenes.
+    pub neighbours: usize,
+    /// Width of the kernel over poses, degrees; 0 chooses among [`BANDWIDTH_CHOICES`] with
+    /// the neighbours.
+    pub bandwidth_deg: f64,
+}
+
+impl Default for KnnParams {
+    fn default() -> Self {
+        KnnParams {
+            neighbours: 0,
+            bandwidth_deg: 0.0,
+        }
+    }
+}
+
+/// Neighbour counts the automatic choice tries.
+pub const NEIGHBOUR_CHOICES: [usize; 7] = [1, 2, 3, 5, 8, 13, 21];
+/// Kernel widths (degrees) the automatic choice tries.
+pub const BANDWIDTH_CHOICES: [f64; 4] = [2.0, 5.0, 10.0, 20.0];
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KnnScorer {
+    /// With the neighbour count in use (the chosen one when it was automatic).
+    pub params: KnnParams,
+    /// Mean true score of the view each (neighbours, bandwidth) choice picked, held out
+    /// category by category.
+    #[serde(default)]
+    pub validation: Vec<(usize, f64, f64)>,
+    pub mean: Vec<f32>,
+    /// Centred unit reference features of the training scenes.
+    pub references: Vec<Vec<f32>>,
+    pub views: Vec<Vec<(f64, f64, f64)>>,
+}
+
+impl KnnScorer {
+    pub fn fit(scenes: &[TrainingScene], params: KnnParams) -> KnnScorer {
+        let rows: Vec<&[f32]> = scenes.iter().map(|s| s.reference.as_slice()).collect();
+        let mean = mean_of(&rows);
+        let mut scorer = KnnScorer {
+            params,
+            validation: Vec::new(),
+            references: rows.iter().map(|r| unit_centred(r, &mean)).collect(),
+            views: scenes.iter().map(|s| s.views.clone()).collect(),
+            mean,
+        };
+        if params.neighbours == 0 || params.bandwidth_deg == 0.0 {
+            let ks: Vec<usize> = if params.neighbours == 0 {
+                NEIGHBOUR_CHOICES.to_vec()
+            } else {
+                vec![params.neighbours]
+            };
+            let hs: Vec<f64> = if params.bandwidth_deg == 0.0 {
+                BANDWIDTH_CHOICES.to_vec()
+            } else {
+                vec![params.bandwidth_deg]
+            };
+            for &h in &hs {
+                scorer.params.bandwidth_deg = h;
+                for (k, v) in scorer.validate(scenes, &ks) {
+                    scorer.validation.push((k, h, v));
+                }
+            }
+            // The best choice; ties go to fewer neighbours, then the narrower kernel.
+            let best = scorer
+                .validation
+                .iter()
+                .copied()
+                .fold(None::<(usize, f64, f64)>, |best, c| match best {
+                    Some(b) if b.2 >= c.2 => Some(b),
+                    _ => Some(c),
+                })
+                .unwrap_or((NEIGHBOUR_CHOICES[0], BANDWIDTH_CHOICES[1], 0.0));
+            scorer.params.neighbours = best.0;
+            scorer.params.bandwidth_deg = best.1;
+        }
+        scorer
+    }
+
+    /// For each choice of neighbours: every training scene predicted from the scenes of the
+    /// other categories, scored by the true (scaled) score of the view it would pick.
+    fn validate(&self, scenes: &[TrainingScene], choices: &[usize]) -> Vec<(usize, f64)> {
+        let mut totals = vec![0.0; choices.len()];
+        let mut counted = 0usize;
+        for (i, scene) in scenes.iter().enumerate() {
+            let mut sims: Vec<(f32, usize)> = (0..scenes.len())
+                .filter(|&j| scenes[j].category != scene.category)
+                .map(|j| (dot(&self.references[i], &self.references[j]), j))
+                .collect();
+            if sims.is_empty() {
+                continue;
+            }
+            sims.sort_by(|a, b| b.0.total_cmp(&a.0));
+            counted += 1;
+            for (c, &k) in choices.iter().enumerate() {
+                let neighbours: Vec<usize> = sims.iter().take(k).map(|s| s.1).collect();
+                let predicted: Vec<f64> = scene
+                    .views
+                    .iter()
+                    .map(|&(t, p, _)| {
+                        neighbours
+                            .iter()
+                            .map(|&j| self.score_at(j, (t, p)))
+                            .sum::<f64>()
+                            / neighbours.len() as f64
+                    })
+                    .collect();
+                let best = (0..predicted.len())
+                    .max_by(|&a, &b| predicted[a].total_cmp(&predicted[b]).then(b.cmp(&a)))
+                    .unwrap_or(0);
+                totals[c] += scene.views.get(best).map_or(0.0, |v| v.2);
+            }
+        }
+        choices
+            .iter()
+            .zip(totals)
+            .map(|(&k, t)| (k, t / counted.max(1) as f64))
+            .collect()
+    }
+
+    pub fn predict(&self, reference: &[f32], candidates: &[(f64, f64)]) -> Vec<f64> {
+        let q = unit_centred(reference, &self.mean);
+        let mut sims: Vec<(f32, usize)> = self
+            .references
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (dot(r, &q), i))
+            .collect();
+        let k = self.params.neighbours.clamp(1, sims.len().max(1));
+        if sims.is_empty() {
+            return vec![0.0; candidates.len()];
+        }
+        sims.select_nth_unstable_by(k - 1, |a, b| b.0.total_cmp(&a.0));
+        let neighbours = &sims[..k];
+        candidates
+            .iter()
+            .map(|&c| {
+                neighbours
+                    .iter()
+                    .map(|&(_, i)| self.score_at(i, c))
+                    .sum::<f64>()
+                    / k as f64
+            })
+            .collect()
+    }
+
+    /// Training scene `i`'s score at pose `c`: kernel-weighted mean over its views, or its
+    /// nearest view's score when every weight underflows.
+    fn score_at(&self, i: usize, c: (f64, f64)) -> f64 {
+        let h = self.params.bandwidth_deg.max(1e-9);
+        let (mut num, mut den) = (0.0, 0.0);
+        let mut nearest = (f64::INFINITY, 0.0);
+        for &(t, p, score) in &self.views[i] {
+            let a = angle_between(c, (t, p));
+            let w = (-0.5 * (a / h).powi(2)).exp();
+            num += w * score;
+            den += w;
+            if a < nearest.0 {
+                nearest = (a, score);
+            }
+        }
+        if den > 1e-12 { num / den } else { nearest.1 }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MlpParams {
+    pub hidden_features: usize,
+    pub hidden_joint: usize,
+    pub dropout: f64,
+    pub epochs: usize,
+    pub batch: usize,
+    pub learning_rate: f64,
+    pub weight_decay: f64,
+    pub seed: u64,
+}
+
+impl Default for MlpParams {
+    fn default() -> Self {
+        MlpParams {
+            hidden_features: 64,
+            hidden_joint: 32,
+            dropout: 0.3,
+            epochs: 30,
+            batch: 64,
+            learning_rate: 1e-3,
+            weight_decay: 1e-4,
+            seed: 0,
+        }
+    }
+}
+
+/// Harmonics of the angles fed beside the features (the thesis feeds the raw angles; sines
+/// and cosines make 0 and 360 degrees the same pose).
+const ANGLE_HARMONICS: usize = 3;
+const ANGLE_INPUTS: usize = 4 * ANGLE_HARMONICS;
+
+fn encode_angles(theta_deg: f64, phi_deg: f64, out: &mut [f32]) {
+    let (t, p) = (theta_deg.to_radians(), phi_deg.to_radians());
+    for h in 0..ANGLE_HARMONICS {
+        let f = (h + 1) as f64;
+        out[4 * h] = (f * t).cos() as f32;
+        out[4 * h + 1] = (f * t).sin() as f32;
+        out[4 * h + 2] = (f * p).cos() as f32;
+        out[4 * h + 3] = (f * p).sin() as f32;
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MlpScorer {
+    pub params: MlpParams,
+    pub mean: Vec<f32>,
+    pub scale: Vec<f32>,
+    /// Layers as (rows, cols, row-major weights, bias).
+    pub w1: Layer,
+    pub w2: Layer,
+    pub w3: Layer,
+    /// Mean squared error on the training pairs after the last epoch.
+    pub train_mse: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Layer {
+    pub inputs: usize,
+    pub outputs: usize,
+    pub weights: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+impl Layer {
+    fn init(inputs: usize, outputs: usize, rng: &mut ChaCha8Rng) -> Layer {
+        let s = (2.0 / inputs as f64).sqrt();
+        Layer {
+            inputs,
+            outputs,
+            weights: (0..inputs * outputs)
+                .map(|_| (rng.sample::<f64, _>(StandardNormal) * s) as f32)
+                .collect(),
+            bias: vec![0.0; outputs],
+        }
+    }
+
+    fn matrix(&self) -> Array2<f32> {
+        Array2::from_shape_vec((self.inputs, self.outputs), self.weights.clone())
+            .expect("layer shape")
+    }
+
+    fn forward(&self, x: &Array2<f32>) -> Array2<f32> {
+        x.dot(&self.matrix()) + &Array1::from(self.bias.clone())
+    }
+}
+
+/// Adam state of one layer.
+struct Adam {
+    m_w: Vec<f32>,
+    v_w: Vec<f32>,
+    m_b: Vec<f32>,
+    v_b: Vec<f32>,
+}
+
+impl Adam {
+    fn new(l: &Layer) -> Adam {
+        Adam {
+            m_w: vec![0.0; l.weights.len()],
+            v_w: vec![0.0; l.weights.len()],
+            m_b: vec![0.0; l.bias.len()],
+            v_b: vec![0.0; l.bias.len()],
+        }
+    }
+
+    fn step(&mut self, l: &mut Layer, gw: &Array2<f32>, gb: &Array1<f32>, p: &MlpParams, t: i32) {
+        let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-8f32);
+        let lr = p.learning_rate as f32;
+        let (c1, c2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
+        let wd = p.weight_decay as f32;
+        for (i, g) in gw.iter().enumerate() {
+            let g = g + wd * l.weights[i];
+            self.m_w[i] = b1 * self.m_w[i] + (1.0 - b1) * g;
+            self.v_w[i] = b2 * self.v_w[i] + (1.0 - b2) * g * g;
+            l.weights[i] -= lr * (self.m_w[i] / c1) / ((self.v_w[i] / c2).sqrt() + eps);
+        }
+        for (i, g) in gb.iter().enumerate() {
+            self.m_b[i] = b1 * self.m_b[i] + (1.0 - b1) * g;
+            self.v_b[i] = b2 * self.v_b[i] + (1.0 - b2) * g * g;
+            l.bias[i] -= lr * (self.m_b[i] / c1) / ((self.v_b[i] / c2).sqrt() + eps);
+        }
+    }
+}
+
+fn relu(x: &mut Array2<f32>) {
+    x.mapv_inplace(|v| v.max(0.0));
+}
+
+fn sigmoid(v: f32) -> f32 {
+    1.0 / (1.0 + (-v).exp())
+}
+
+impl MlpScorer {
+    pub fn fit(scenes: &[TrainingScene], params: MlpParams) -> MlpScorer {
+        let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
+        let d = scenes.first().map_or(0, |s| s.reference.len());
+        let rows: Vec<&[f32]> = scenes.iter().map(|s| s.reference.as_slice()).collect();
+        let mean = mean_of(&rows);
+        let mut scale = vec![0f32; d];
+        for r in &rows {
+            for j in 0..d {
+                scale[j] += (r[j] - mean[j]).powi(2);
+            }
+        }
+        scale
+            .iter_mut()
+            .for_each(|v| *v = 1.0 / ((*v / rows.len().max(1) as f32).sqrt() + 1e-6));
+        let refs = Array2::from_shape_fn((scenes.len(), d), |(i, j)| {
+            (scenes[i].reference[j] - mean[j]) * scale[j]
+        });
+        let pairs: Vec<(usize, f64, f64, f64)> = scenes
+            .iter()
+            .enumerate()
+            .flat_map(|(i, s)| s.views.iter().map(move |&(t, p, y)| (i, t, p, y)))
+            .collect();
+        let mut net = MlpScorer {
+            params,
+            mean,
+            scale,
+            w1: Layer::init(d, params.hidden_features, &mut rng),
+            w2: Layer::init(
+                params.hidden_features + ANGLE_INPUTS,
+                params.hidden_joint,
+                &mut rng,
+            ),
+            w3: Layer::init(params.hidden_joint, 1, &mut rng),
+            train_mse: f64::NAN,
+        };
+        let mut adam = [Adam::new(&net.w1), Adam::new(&net.w2), Adam::new(&net.w3)];
+        let mut order: Vec<usize> = (0..pairs.len()).collect();
+        let mut t = 0;
+        for _ in 0..params.epochs {
+            order.shuffle(&mut rng);
+            let mut sse = 0.0;
+            for batch in order.chunks(params.batch.max(1)) {
+                t += 1;
+                sse += net.train_step(&refs, &pairs, batch, &mut adam, t, &mut rng);
+            }
+            net.train_mse = sse / pairs.len().max(1) as f64;
+        }
+        net
+    }
+
+    /// One minibatch: forward with dropout, backward, Adam. Returns the batch's squared error.
+    fn train_step(
+        &mut self,
+        refs: &Array2<f32>,
+        pairs: &[(usize, f64, f64, f64)],
+        batch: &[usize],
+        adam: &mut [Adam; 3],
+        t: i32,
+        rng: &mut ChaCha8Rng,
+    ) -> f64 {
+        let b = batch.len();
+        let h1n = self.params.hidden_features;
+        let x = Array2::from_shape_fn((b, refs.ncols()), |(r, j)| refs[(pairs[batch[r]].0, j)]);
+        let mut a1 = self.w1.forward(&x);
+        relu(&mut a1);
+        let keep = 1.0 - self.params.dropout as f32;
+        let mask = Array2::from_shape_fn((b, h1n), |_| {
+            if rng.random::<f32>() < keep {
+                1.0 / keep
+            } else {
+                0.0
+            }
+        });
+        let a1 = &a1 * &mask;
+        let mut joint = Array2::<f32>::zeros((b, h1n + ANGLE_INPUTS));
+        joint.slice_mut(s![.., ..h1n]).assign(&a1);
+        for (r, &i) in batch.iter().enumerate() {
+            let (_, th, ph, _) = pairs[i];
+            let mut row = joint.row_mut(r);
+            encode_angles(
+                th,
+                ph,
+                row.as_slice_mut().expect("row-major").split_at_mut(h1n).1,
+            );
+        }
+        let mut a2 = self.w2.forward(&joint);
+        relu(&mut a2);
+        let z3 = self.w3.forward(&a2);
+        let y = z3.mapv(sigmoid);
+        // d(MSE)/dz3 = 2 (y - target) y (1 - y) / b
+        let mut sse = 0.0;
+        let g3 = Array2::from_shape_fn((b, 1), |(r, _)| {
+            let target = pairs[batch[r]].3 as f32;
+            let e = y[(r, 0)] - target;
+            sse += (e * e) as f64;
+            2.0 * e * y[(r, 0)] * (1.0 - y[(r, 0)]) / b as f32
+        });
+        let gw3 = a2.t().dot(&g3);
+        let gb3 = g3.sum_axis(Axis(0));
+        let mut g2 = g3.dot(&self.w3.matrix().t());
+        g2.zip_mut_with(&a2, |g, &a| {
+            if a <= 0.0 {
+                *g = 0.0
+            }
+        });
+        let gw2 = joint.t().dot(&g2);
+        let gb2 = g2.sum_axis(Axis(0));
+        let mut g1 = g2
+            .dot(&self.w2.matrix().t())
+            .slice(s![.., ..h1n])
+            .to_owned();
+        g1.zip_mut_with(&a1, |g, &a| {
+            if a <= 0.0 {
+                *g = 0.0
+            }
+        });
+        g1 = &g1 * &mask;
+        let gw1 = x.t().dot(&g1);
+        let gb1 = g1.sum_axis(Axis(0));
+        let p = self.params;
+        adam[0].step(&mut self.w1, &gw1, &gb1, &p, t);
+        adam[1].step(&mut self.w2, &gw2, &gb2, &p, t);
+        adam[2].step(&mut self.w3, &gw3, &gb3, &p, t);
+        sse
+    }
+
+    pub fn predict(&self, reference: &[f32], candidates: &[(f64, f64)]) -> Vec<f64> {
+        let x: Array1<f32> = reference
+            .iter()
+            .zip(&self.mean)
+            .zip(&self.scale)
+            .map(|((v, m), s)| (v - m) * s)
+            .collect();
+        let x = x.insert_axis(Axis(0));
+        let mut a1 = self.w1.forward(&x);
+        relu(&mut a1);
+        let h1n = self.params.hidden_features;
+        let mut joint = Array2::<f32>::zeros((candidates.len(), h1n + ANGLE_INPUTS));
+        for (r, &(th, ph)) in candidates.iter().enumerate() {
+            joint.slice_mut(s![r, ..h1n]).assign(&a1.row(0));
+            let mut row = joint.row_mut(r);
+            encode_angles(
+                th,
+                ph,
+                row.as_slice_mut().expect("row-major").split_at_mut(h1n).1,
+            );
+        }
+        let mut a2 = self.w2.forward(&joint);
+        relu(&mut a2);
+        let z3 = self.w3.forward(&a2);
+        z3.column(0).iter().map(|&v| sigmoid(v) as f64).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Scenes of two looks: look A scores well near theta 0, look B near theta 90.
+    fn scenes(n: usize, seed: u64) -> Vec<TrainingScene> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..n)
+            .map(|i| {
+                let a = i % 2 == 0;
+                let reference: Vec<f32> = (0..16)
+                    .map(|j| {
+                        let base = if (j < 8) == a { 1.0 } else { 0.0 };
+                        base + rng.random_range(-0.3..0.3)
+                    })
+                    .collect();
+                let best = if a { 0.0 } else { 90.0 };
+                let views = (0..24)
+                    .map(|v| {
+                        let t = 5.0 * v as f64;
+                        (t, 0.0, (-((t - best) / 30.0).powi(2)).exp())
+                    })
+                    .collect();
+                TrainingScene {
+                    category: i % 2,
+                    reference,
+                    views,
+                }
+            })
+            .collect()
+    }
+
+    fn best_pose(scorer: &ViewScorer, s: &TrainingScene) -> f64 {
+        let cands: Vec<(f64, f64)> = s.views.iter().map(|v| (v.0, v.1)).collect();
+        let p = scorer.predict(&s.reference, &cands);
+        let i = (0..p.len()).max_by(|&a, &b| p[a].total_cmp(&p[b])).unwrap();
+        cands[i].0
+    }
+
+    #[test]
+    fn both_scorers_transfer_the_good_rotation_to_unseen_scenes() {
+        let train = scenes(40, 1);
+        let test = scenes(10, 2);
+        let knn = ViewScorer::Knn(KnnScorer::fit(&train, KnnParams::default()));
+        let mlp = ViewScorer::Mlp(MlpScorer::fit(
+            &train,
+            MlpParams {
+                epochs: 60,
+                ..Default::default()
+            },
+        ));
+        for scorer in [&knn, &mlp] {
+            for (i, s) in test.iter().enumerate() {
+                let expected = if i % 2 == 0 { 0.0 } else { 90.0 };
+                let got = best_pose(scorer, s);
+                assert!(
+                    (got - expected).abs() <= 15.0,
+                    "{} scene {i}: {got}",
+                    scorer.kind()
+                );
+            }
+        }
+        let json = serde_json::to_string(&mlp).unwrap();
+        let back: ViewScorer = serde_json::from_str(&json).unwrap();
+        assert_eq!(
+            back.predict(&test[0].reference, &[(0.0, 0.0)]),
+            mlp.predict(&test[0].reference, &[(0.0, 0.0)])
+        );
+    }
+
+    #[test]
+    fn angles_between_poses() {
+        assert!((angle_between((0.0, 0.0), (90.0, 0.0)) - 90.0).abs() < 1e-9);
+        assert!(
+            (angle_between((10.0, 90.0), (200.0, 90.0))).abs() < 1e-6,
+            "the pole is one pose"
+        );
+        assert!((angle_between((350.0, 0.0), (10.0, 0.0)) - 20.0).abs() < 1e-9);
+    }
+}
