@@ -4,6 +4,7 @@
 
 pub mod extraction;
 pub mod trajectory;
+pub mod view_scores;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -135,6 +135,10 @@ pub enum BenchCommand {
     Extraction(crate::bench::extraction::ExtractionBench),
     /// Trajectory learning: wall time per iteration on the simulated iiwa.
     Trajectory(crate::bench::trajectory::TrajectoryBench),
+    /// Semantic view scores: clustering problems per second, ursa vs scikit-learn and
+    /// batched numpy on the same problems.
+    #[command(name = "view-scores")]
+    ViewScores(crate::bench::view_scores::ViewScoresBench),
 }
 
 /// Runs the parsed command line.
@@ -161,6 +165,10 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Bench(BenchCommand::Extraction(b)) => {
             tokio::task::spawn_blocking(move || crate::bench::extraction::run_extraction(&b))
+                .await?
+        }
+        Command::Bench(BenchCommand::ViewScores(b)) => {
+            tokio::task::spawn_blocking(move || crate::bench::view_scores::run_view_scores(&b))
                 .await?
         }
         Command::Bench(BenchCommand::Trajectory(b)) => {
