@@ -27,6 +27,7 @@ async fn store_toy_scorer(store: &dyn Store, name: &str) {
             category: i,
             reference: vec![i as f32, 1.0, 0.0, 2.0],
             views: vec![(0.0, 0.0, 1.0), (30.0, 0.0, 0.0)],
+            raw: vec![0.9, 0.5],
         })
         .collect();
     let scorer = ViewScorer::Knn(KnnScorer::fit(&scenes, KnnParams::default()));

@@ -27,6 +27,8 @@ pub struct TrainingScene {
     pub reference: Vec<f32>,
     /// `(theta_deg, phi_deg, scaled score)` of each view.
     pub views: Vec<(f64, f64, f64)>,
+    /// The raw score s(I) of each view (same order).
+    pub raw: Vec<f64>,
 }
 
 /// A trained scorer of either kind, as persisted.
@@ -140,6 +142,7 @@ pub struct KnnScorer {
     pub mean: Vec<f32>,
     /// Centred unit reference features of the training scenes.
     pub references: Vec<Vec<f32>>,
+    /// `(theta_deg, phi_deg, raw score)` of each training scene's views.
     pub views: Vec<Vec<(f64, f64, f64)>>,
 }
 
@@ -151,7 +154,19 @@ impl KnnScorer {
             params,
             validation: Vec::new(),
             references: rows.iter().map(|r| unit_centred(r, &mean)).collect(),
-            views: scenes.iter().map(|s| s.views.clone()).collect(),
+            // Raw scores, not the per-scene rescaled ones: averaged over neighbours, a scene
+            // whose views all cluster equally well should add a flat profile, not its
+            // Monte Carlo noise stretched to [0, 1].
+            views: scenes
+                .iter()
+                .map(|s| {
+                    s.views
+                        .iter()
+                        .zip(&s.raw)
+                        .map(|(v, &r)| (v.0, v.1, r))
+                        .collect()
+                })
+                .collect(),
             mean,
         };
         if params.neighbours == 0 || params.bandwidth_deg == 0.0 {
@@ -218,7 +233,7 @@ impl KnnScorer {
                 let best = (0..predicted.len())
                     .max_by(|&a, &b| predicted[a].total_cmp(&predicted[b]).then(b.cmp(&a)))
                     .unwrap_or(0);
-                totals[c] += scene.views.get(best).map_or(0.0, |v| v.2);
+                totals[c] += scene.raw.get(best).copied().unwrap_or(0.0);
             }
         }
         choices
@@ -578,16 +593,18 @@ mod tests {
                     })
                     .collect();
                 let best = if a { 0.0 } else { 90.0 };
-                let views = (0..24)
+                let views: Vec<(f64, f64, f64)> = (0..24)
                     .map(|v| {
                         let t = 5.0 * v as f64;
                         (t, 0.0, (-((t - best) / 30.0).powi(2)).exp())
                     })
                     .collect();
+                let raw = views.iter().map(|v| 0.5 + 0.4 * v.2).collect();
                 TrainingScene {
                     category: i % 2,
                     reference,
                     views,
+                    raw,
                 }
             })
             .collect()

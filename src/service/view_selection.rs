@@ -993,18 +993,22 @@ fn training_scenes(
         .iter()
         .filter_map(|s| {
             let r = s.reference?;
-            let views: Vec<(f64, f64, f64)> = s
+            let (views, raw): (Vec<(f64, f64, f64)>, Vec<f64>) = s
                 .pictures
                 .iter()
                 .filter_map(|&p| {
-                    scores.individual_scaled[p]
-                        .map(|v| (catalog.angles[p].0, catalog.angles[p].1, v))
+                    let (theta, phi) = catalog.angles[p];
+                    Some((
+                        (theta, phi, scores.individual_scaled[p]?),
+                        scores.individual[p]?,
+                    ))
                 })
-                .collect();
+                .unzip();
             (!views.is_empty()).then(|| TrainingScene {
                 category: s.category,
                 reference: features.row(r).to_vec(),
                 views,
+                raw,
             })
         })
         .collect()
