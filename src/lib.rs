@@ -1,7 +1,8 @@
 //! ursa: unsupervised robotic sorting as a service.
 //!
 //! The crate has two halves (see ARCHITECTURE.md):
-//! - science without I/O: [`cluster`], [`metrics`], [`datagen`];
+//! - science without I/O: [`cluster`], [`metrics`], [`semantic`], [`robot`], [`trajopt`],
+//!   [`views`], [`datagen`];
 //! - the service around it: [`service`] (the one core both transports call), [`store`]
 //!   (persistence behind a trait), [`http`] and [`grpc`] (the two faces), [`cli`].
 
