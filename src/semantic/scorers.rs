@@ -115,6 +115,9 @@ pub struct KnnParams {
     /// Width of the kernel over poses, degrees; 0 chooses among [`BANDWIDTH_CHOICES`] with
     /// the neighbours.
     pub bandwidth_deg: f64,
+    /// Neighbours weigh `exp(cosine similarity / temperature)` relative to the closest; 0
+    /// weighs them equally; `None` chooses among [`TEMPERATURE_CHOICES`] with the rest.
+    pub temperature: Option<f64>,
 }
 
 impl Default for KnnParams {
@@ -122,6 +125,7 @@ impl Default for KnnParams {
         KnnParams {
             neighbours: 0,
             bandwidth_deg: 0.0,
+            temperature: None,
         }
     }
 }
@@ -130,15 +134,48 @@ impl Default for KnnParams {
 pub const NEIGHBOUR_CHOICES: [usize; 7] = [1, 2, 3, 5, 8, 13, 21];
 /// Kernel widths (degrees) the automatic choice tries.
 pub const BANDWIDTH_CHOICES: [f64; 4] = [2.0, 5.0, 10.0, 20.0];
+/// Similarity temperatures the automatic choice tries (0: equal weights). Cosine
+/// similarities of neighbours differ by a few hundredths, hence the scale.
+pub const TEMPERATURE_CHOICES: [f64; 5] = [0.0, 0.01, 0.02, 0.05, 0.1];
+
+/// One combination tried by the automatic choice and the mean raw score of its picks.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ValidationRow {
+    pub neighbours: usize,
+    pub bandwidth_deg: f64,
+    pub temperature: f64,
+    pub mean_score: f64,
+}
+
+/// Normalised weights `exp((sim - max sim) / temperature)`; equal at temperature 0.
+fn blend_weights(neighbours: &[(f32, usize)], temperature: f64) -> Vec<f64> {
+    let top = neighbours
+        .iter()
+        .map(|n| n.0)
+        .fold(f32::NEG_INFINITY, f32::max) as f64;
+    let w: Vec<f64> = neighbours
+        .iter()
+        .map(|&(sim, _)| {
+            if temperature > 0.0 {
+                ((sim as f64 - top) / temperature).exp()
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    let total: f64 = w.iter().sum();
+    w.into_iter()
+        .map(|v| v / total.max(f64::MIN_POSITIVE))
+        .collect()
+}
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct KnnScorer {
     /// With the neighbour count in use (the chosen one when it was automatic).
     pub params: KnnParams,
-    /// Mean true score of the view each (neighbours, bandwidth) choice picked, held out
-    /// category by category.
+    /// Every combination the automatic choice tried.
     #[serde(default)]
-    pub validation: Vec<(usize, f64, f64)>,
+    pub validation: Vec<ValidationRow>,
     pub mean: Vec<f32>,
     /// Centred unit reference features of the training scenes.
     pub references: Vec<Vec<f32>>,
@@ -169,43 +206,56 @@ impl KnnScorer {
                 .collect(),
             mean,
         };
-        if params.neighbours == 0 || params.bandwidth_deg == 0.0 {
-            let ks: Vec<usize> = if params.neighbours == 0 {
-                NEIGHBOUR_CHOICES.to_vec()
-            } else {
-                vec![params.neighbours]
-            };
-            let hs: Vec<f64> = if params.bandwidth_deg == 0.0 {
-                BANDWIDTH_CHOICES.to_vec()
-            } else {
-                vec![params.bandwidth_deg]
-            };
-            for &h in &hs {
-                scorer.params.bandwidth_deg = h;
-                for (k, v) in scorer.validate(scenes, &ks) {
-                    scorer.validation.push((k, h, v));
-                }
-            }
-            // The best choice; ties go to fewer neighbours, then the narrower kernel.
-            let best = scorer
-                .validation
-                .iter()
-                .copied()
-                .fold(None::<(usize, f64, f64)>, |best, c| match best {
-                    Some(b) if b.2 >= c.2 => Some(b),
-                    _ => Some(c),
-                })
-                .unwrap_or((NEIGHBOUR_CHOICES[0], BANDWIDTH_CHOICES[1], 0.0));
-            scorer.params.neighbours = best.0;
-            scorer.params.bandwidth_deg = best.1;
-        }
+        scorer.choose_by_validation(scenes);
         scorer
     }
 
-    /// For each choice of neighbours: every training scene predicted from the scenes of the
-    /// other categories, scored by the true (scaled) score of the view it would pick.
-    fn validate(&self, scenes: &[TrainingScene], choices: &[usize]) -> Vec<(usize, f64)> {
-        let mut totals = vec![0.0; choices.len()];
+    /// Fills the parameters left to validation (neighbours 0, bandwidth 0, temperature
+    /// `None`) with the combination whose picks score best when every training scene is
+    /// predicted from the scenes of the other categories; every combination tried is kept in
+    /// `validation`. Ties go to the earlier choice (fewer neighbours, narrower kernel,
+    /// uniform weights).
+    fn choose_by_validation(&mut self, scenes: &[TrainingScene]) {
+        let p = self.params;
+        let ks: Vec<usize> = if p.neighbours == 0 {
+            NEIGHBOUR_CHOICES.to_vec()
+        } else {
+            vec![p.neighbours]
+        };
+        let hs: Vec<f64> = if p.bandwidth_deg == 0.0 {
+            BANDWIDTH_CHOICES.to_vec()
+        } else {
+            vec![p.bandwidth_deg]
+        };
+        let ts: Vec<f64> = match p.temperature {
+            None => TEMPERATURE_CHOICES.to_vec(),
+            Some(t) => vec![t],
+        };
+        if ks.len() * hs.len() * ts.len() == 1 {
+            return;
+        }
+        let mut best: Option<ValidationRow> = None;
+        for &h in &hs {
+            self.params.bandwidth_deg = h;
+            for row in self.validate(scenes, &ks, &ts) {
+                if best.is_none_or(|b| row.mean_score > b.mean_score) {
+                    best = Some(row);
+                }
+                self.validation.push(row);
+            }
+        }
+        if let Some(b) = best {
+            self.params.neighbours = b.neighbours;
+            self.params.bandwidth_deg = b.bandwidth_deg;
+            self.params.temperature = Some(b.temperature);
+        }
+    }
+
+    /// Mean raw score of the view each (neighbours, temperature) choice picks, at the
+    /// current bandwidth, each training scene predicted from the other categories' scenes.
+    fn validate(&self, scenes: &[TrainingScene], ks: &[usize], ts: &[f64]) -> Vec<ValidationRow> {
+        let max_k = ks.iter().copied().max().unwrap_or(1);
+        let mut totals = vec![0.0; ks.len() * ts.len()];
         let mut counted = 0usize;
         for (i, scene) in scenes.iter().enumerate() {
             let mut sims: Vec<(f32, usize)> = (0..scenes.len())
@@ -216,31 +266,45 @@ impl KnnScorer {
                 continue;
             }
             sims.sort_by(|a, b| b.0.total_cmp(&a.0));
+            sims.truncate(max_k);
             counted += 1;
-            for (c, &k) in choices.iter().enumerate() {
-                let neighbours: Vec<usize> = sims.iter().take(k).map(|s| s.1).collect();
-                let predicted: Vec<f64> = scene
-                    .views
-                    .iter()
-                    .map(|&(t, p, _)| {
-                        neighbours
-                            .iter()
-                            .map(|&j| self.score_at(j, (t, p)))
-                            .sum::<f64>()
-                            / neighbours.len() as f64
-                    })
-                    .collect();
-                let best = (0..predicted.len())
-                    .max_by(|&a, &b| predicted[a].total_cmp(&predicted[b]).then(b.cmp(&a)))
-                    .unwrap_or(0);
-                totals[c] += scene.raw.get(best).copied().unwrap_or(0.0);
+            // profile[n][v]: neighbour n's score at this scene's view v (computed once).
+            let profile: Vec<Vec<f64>> = sims
+                .iter()
+                .map(|&(_, j)| {
+                    scene
+                        .views
+                        .iter()
+                        .map(|&(t, p, _)| self.score_at(j, (t, p)))
+                        .collect()
+                })
+                .collect();
+            for (ki, &k) in ks.iter().enumerate() {
+                for (ti, &t) in ts.iter().enumerate() {
+                    let neighbours = &sims[..k.min(sims.len())];
+                    let w = blend_weights(neighbours, t);
+                    let predicted: Vec<f64> = (0..scene.views.len())
+                        .map(|v| w.iter().enumerate().map(|(n, w)| w * profile[n][v]).sum())
+                        .collect();
+                    let pick = (0..predicted.len())
+                        .max_by(|&a, &b| predicted[a].total_cmp(&predicted[b]).then(b.cmp(&a)))
+                        .unwrap_or(0);
+                    totals[ki * ts.len() + ti] += scene.raw.get(pick).copied().unwrap_or(0.0);
+                }
             }
         }
-        choices
-            .iter()
-            .zip(totals)
-            .map(|(&k, t)| (k, t / counted.max(1) as f64))
-            .collect()
+        let mut rows = Vec::new();
+        for (ki, &k) in ks.iter().enumerate() {
+            for (ti, &t) in ts.iter().enumerate() {
+                rows.push(ValidationRow {
+                    neighbours: k,
+                    bandwidth_deg: self.params.bandwidth_deg,
+                    temperature: t,
+                    mean_score: totals[ki * ts.len() + ti] / counted.max(1) as f64,
+                });
+            }
+        }
+        rows
     }
 
     pub fn predict(&self, reference: &[f32], candidates: &[(f64, f64)]) -> Vec<f64> {
@@ -259,14 +323,18 @@ impl KnnScorer {
         let neighbours = &sims[..k];
         candidates
             .iter()
-            .map(|&c| {
-                neighbours
-                    .iter()
-                    .map(|&(_, i)| self.score_at(i, c))
-                    .sum::<f64>()
-                    / k as f64
-            })
+            .map(|&c| self.blend(neighbours, c))
             .collect()
+    }
+
+    /// The neighbours' scores at pose `c`, blended with [`blend_weights`].
+    fn blend(&self, neighbours: &[(f32, usize)], c: (f64, f64)) -> f64 {
+        let w = blend_weights(neighbours, self.params.temperature.unwrap_or(0.0));
+        neighbours
+            .iter()
+            .zip(w)
+            .map(|(&(_, i), w)| w * self.score_at(i, c))
+            .sum()
     }
 
     /// Training scene `i`'s score at pose `c`: kernel-weighted mean over its views, or its

@@ -202,6 +202,12 @@ impl ViewScorerRequest {
             ));
         }
         let k = self.knn;
+        if k.temperature.is_some_and(|t| !(t.is_finite() && t >= 0.0)) {
+            return Err(UrsaError::invalid(
+                "knn.temperature",
+                "must be a finite number >= 0 (0: equal weights; absent: chosen by validation)",
+            ));
+        }
         if k.neighbours > 10_000 {
             return Err(UrsaError::invalid(
                 "knn.neighbours",
