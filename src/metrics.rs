@@ -131,19 +131,23 @@ pub fn fowlkes_mallows_local(truth: &[usize], pred: &[usize]) -> Vec<f64> {
     truth
         .iter()
         .zip(pred)
-        .map(|(&t, &p)| {
-            let tp = (c.cells[&(t, p)] - 1) as f64;
-            let in_cluster = (c.cluster_sizes[p] - 1) as f64;
-            let in_class = (c.class_sizes[t] - 1) as f64;
-            if in_cluster == 0.0 && in_class == 0.0 {
-                1.0
-            } else if tp == 0.0 {
-                0.0
-            } else {
-                tp / (in_cluster * in_class).sqrt()
-            }
-        })
+        .map(|(&t, &p)| local_fm(c.cells[&(t, p)], c.cluster_sizes[p], c.class_sizes[t]))
         .collect()
+}
+
+/// Eq. 6.9 for one item from the sizes of its cell, its cluster and its class (the item
+/// included).
+fn local_fm(cell: usize, cluster: usize, class: usize) -> f64 {
+    let tp = (cell - 1) as f64;
+    let in_cluster = (cluster - 1) as f64;
+    let in_class = (class - 1) as f64;
+    if in_cluster == 0.0 && in_class == 0.0 {
+        1.0
+    } else if tp == 0.0 {
+        0.0
+    } else {
+        tp / (in_cluster * in_class).sqrt()
+    }
 }
 
 /// Global (eq. 6.8) and local (eq. 6.9) Fowlkes-Mallows at once, for codes below `classes`
@@ -168,16 +172,11 @@ pub fn fowlkes_mallows_dense(
     }
     local.clear();
     local.extend(truth.iter().zip(pred).map(|(&t, &p)| {
-        let tp = (cells[t * width + p] - 1) as f64;
-        let in_cluster = (cells[classes * width + p] - 1) as f64;
-        let in_class = (cells[t * width + clusters] - 1) as f64;
-        if in_cluster == 0.0 && in_class == 0.0 {
-            1.0
-        } else if tp == 0.0 {
-            0.0
-        } else {
-            tp / (in_cluster * in_class).sqrt()
-        }
+        local_fm(
+            cells[t * width + p],
+            cells[classes * width + p],
+            cells[t * width + clusters],
+        )
     }));
     let (mut tp, mut pred_pairs, mut true_pairs) = (0.0, 0.0, 0.0);
     for t in 0..classes {

@@ -481,6 +481,20 @@ impl Adam {
     }
 }
 
+/// The second block's input: each row of the first block's output beside the encoding of
+/// its pose.
+fn joint_input(hidden: &Array2<f32>, angles: &[(f64, f64)]) -> Array2<f32> {
+    let h = hidden.ncols();
+    let mut joint = Array2::<f32>::zeros((hidden.nrows(), h + ANGLE_INPUTS));
+    joint.slice_mut(s![.., ..h]).assign(hidden);
+    for (r, &(theta, phi)) in angles.iter().enumerate() {
+        let mut row = joint.row_mut(r);
+        let slice = row.as_slice_mut().expect("row-major");
+        encode_angles(theta, phi, &mut slice[h..]);
+    }
+    joint
+}
+
 fn relu(x: &mut Array2<f32>) {
     x.mapv_inplace(|v| v.max(0.0));
 }
@@ -564,17 +578,8 @@ impl MlpScorer {
             }
         });
         let a1 = &a1 * &mask;
-        let mut joint = Array2::<f32>::zeros((b, h1n + ANGLE_INPUTS));
-        joint.slice_mut(s![.., ..h1n]).assign(&a1);
-        for (r, &i) in batch.iter().enumerate() {
-            let (_, th, ph, _) = pairs[i];
-            let mut row = joint.row_mut(r);
-            encode_angles(
-                th,
-                ph,
-                row.as_slice_mut().expect("row-major").split_at_mut(h1n).1,
-            );
-        }
+        let angles: Vec<(f64, f64)> = batch.iter().map(|&i| (pairs[i].1, pairs[i].2)).collect();
+        let joint = joint_input(&a1, &angles);
         let mut a2 = self.w2.forward(&joint);
         relu(&mut a2);
         let z3 = self.w3.forward(&a2);
@@ -626,17 +631,11 @@ impl MlpScorer {
         let x = x.insert_axis(Axis(0));
         let mut a1 = self.w1.forward(&x);
         relu(&mut a1);
-        let h1n = self.params.hidden_features;
-        let mut joint = Array2::<f32>::zeros((candidates.len(), h1n + ANGLE_INPUTS));
-        for (r, &(th, ph)) in candidates.iter().enumerate() {
-            joint.slice_mut(s![r, ..h1n]).assign(&a1.row(0));
-            let mut row = joint.row_mut(r);
-            encode_angles(
-                th,
-                ph,
-                row.as_slice_mut().expect("row-major").split_at_mut(h1n).1,
-            );
-        }
+        let a1 = a1
+            .broadcast((candidates.len(), a1.ncols()))
+            .expect("one row broadcasts")
+            .to_owned();
+        let joint = joint_input(&a1, candidates);
         let mut a2 = self.w2.forward(&joint);
         relu(&mut a2);
         let z3 = self.w3.forward(&a2);
