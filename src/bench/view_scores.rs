@@ -180,7 +180,7 @@ pub fn run_view_scores(b: &ViewScoresBench) -> anyhow::Result<()> {
     let per_chunk = 2_000;
     let chunks = b.monte_carlo_problems.div_ceil(per_chunk);
     let t = Instant::now();
-    let sums = score_chunks(&setup, 0..chunks, per_chunk);
+    let sums = score_chunks(&setup, 0..chunks, per_chunk, b.monte_carlo_problems);
     let monte_carlo_seconds = t.elapsed().as_secs_f64();
 
     // The reference side: features, problem list, partitions back.

@@ -110,11 +110,18 @@ pub fn score_chunk(setup: &ScoreSetup, chunk: u64, problems: u64) -> ScoreSums {
     sums
 }
 
-/// Sums of chunks `chunks` (each of `per_chunk` problems) in parallel.
-pub fn score_chunks(setup: &ScoreSetup, chunks: std::ops::Range<u64>, per_chunk: u64) -> ScoreSums {
+/// Sums of chunks `chunks` in parallel, out of `total` problems cut into chunks of
+/// `per_chunk`: the last chunk of `total` holds the remainder, so any range of chunks adds
+/// up to exactly the problems it covers.
+pub fn score_chunks(
+    setup: &ScoreSetup,
+    chunks: std::ops::Range<u64>,
+    per_chunk: u64,
+    total: u64,
+) -> ScoreSums {
     chunks
         .into_par_iter()
-        .map(|c| score_chunk(setup, c, per_chunk))
+        .map(|c| score_chunk(setup, c, per_chunk.min(total.saturating_sub(c * per_chunk))))
         .reduce(
             || ScoreSums::zeros(setup.catalog.n_pictures),
             |mut a, b| {
@@ -208,13 +215,15 @@ pub(crate) mod tests {
             shape: ProblemShape::default(),
             seed: 4,
         };
-        let sums = score_chunks(&setup, 0..8, 500);
+        let sums = score_chunks(&setup, 0..8, 500, 4000);
         let mut serial = ScoreSums::zeros(catalog.n_pictures);
         for c in 0..8 {
             serial.add(&score_chunk(&setup, c, 500));
         }
         assert_eq!(sums.count, serial.count);
         assert_eq!(sums.problems, 4000);
+        // A total that is no multiple of the chunk: the last chunk holds the remainder.
+        assert_eq!(score_chunks(&setup, 0..3, 2000, 4500).problems, 4500);
         let scores = ViewScores::from_sums(&catalog, &sums);
         let mean_of_view = |v: usize| {
             let vals: Vec<f64> = (0..catalog.n_pictures)

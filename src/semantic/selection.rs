@@ -111,7 +111,7 @@ pub fn evaluate_selectors(
             evaluate_chunk(catalog, shape, selectors, pipelines, n, seed, c)
         })
         .collect();
-    let mut out = vec![vec![Outcomes::default(); pipelines.len()]; selectors.len()];
+    let mut out = no_outcomes(selectors, pipelines);
     for part in parts {
         for (o, p) in out.iter_mut().zip(part) {
             for (oo, pp) in o.iter_mut().zip(p) {
@@ -124,6 +124,11 @@ pub fn evaluate_selectors(
     out
 }
 
+/// An empty `outcomes[selector][pipeline]`.
+fn no_outcomes(selectors: &[Selector], pipelines: &[Pipeline]) -> Vec<Vec<Outcomes>> {
+    vec![vec![Outcomes::default(); pipelines.len()]; selectors.len()]
+}
+
 fn evaluate_chunk(
     catalog: &ViewCatalog,
     shape: &ProblemShape,
@@ -134,7 +139,7 @@ fn evaluate_chunk(
     chunk: u64,
 ) -> Vec<Vec<Outcomes>> {
     let mut rng = chunk_rng(seed, chunk);
-    let mut out = vec![vec![Outcomes::default(); pipelines.len()]; selectors.len()];
+    let mut out = no_outcomes(selectors, pipelines);
     let mut problem = Problem::default();
     let (mut pictures, mut labels, mut scratch) = (Vec::new(), Vec::new(), Scratch::default());
     for _ in 0..problems {
@@ -181,7 +186,7 @@ mod tests {
             shape,
             seed: 1,
         };
-        let scores = ViewScores::from_sums(&catalog, &score_chunks(&setup, 0..4, 1000));
+        let scores = ViewScores::from_sums(&catalog, &score_chunks(&setup, 0..4, 1000, 4000));
         let pipelines = [
             Pipeline {
                 distances: &distances,

@@ -525,7 +525,6 @@ impl Ursa {
                     let (catalog, distances) = (catalog.clone(), distances.clone());
                     let first = g * CHUNKS_PER_CHECKPOINT;
                     let last = ((g + 1) * CHUNKS_PER_CHECKPOINT).min(chunks);
-                    // The last chunk may be partial: problems stay exactly `problems`.
                     let _permit = self.compute_permit().await?;
                     let sums = tokio::task::spawn_blocking(move || {
                         let setup = ScoreSetup {
@@ -535,21 +534,7 @@ impl Ursa {
                             shape,
                             seed,
                         };
-                        let full_last = last * CHUNK_PROBLEMS <= problems;
-                        let mut s = score_chunks(
-                            &setup,
-                            first..if full_last { last } else { last - 1 },
-                            CHUNK_PROBLEMS,
-                        );
-                        if !full_last {
-                            let rest = problems - (last - 1) * CHUNK_PROBLEMS;
-                            s.add(&crate::semantic::scores::score_chunk(
-                                &setup,
-                                last - 1,
-                                rest,
-                            ));
-                        }
-                        s
+                        score_chunks(&setup, first..last, CHUNK_PROBLEMS, problems)
                     })
                     .await
                     .map_err(|e| UrsaError::Internal(format!("score task failed: {e}")))?;
@@ -1088,7 +1073,8 @@ fn summarize(folds: Vec<FoldReport>, request: &ViewScorerRequest) -> SelectionRe
                     pipeline: p.label(),
                     metric: metric.into(),
                     mean: (l - rand) / (opt - rand),
-                    ci95: f64::NAN,
+                    // Intervals of a ratio are not estimated.
+                    ci95: 0.0,
                     n: 0,
                 });
             }
@@ -1100,10 +1086,6 @@ fn summarize(folds: Vec<FoldReport>, request: &ViewScorerRequest) -> SelectionRe
     } else {
         "knn"
     };
-    // NaN is not JSON: intervals of a ratio are not estimated.
-    for h in &mut headroom {
-        h.ci95 = 0.0;
-    }
     SelectionReport {
         folds,
         summary,
