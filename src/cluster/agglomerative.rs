@@ -184,6 +184,12 @@ fn check_distances(d: ArrayView2<f64>) -> Result<(), ClusterError> {
 /// The NN-chain loop on a full symmetric working matrix (consumed). Only active clusters
 /// are scanned and updated (a sorted index list), so the work shrinks as clusters merge: about
 /// `n^2 / 2` reads and writes in total besides the chain walks.
+///
+/// A merge writes the new distances into the row of the surviving slot only, never into its
+/// column: on a large matrix each column write is a cache miss one row (`8 n` bytes) away from
+/// the last, and these writes were two thirds of the loop's time at n = 10,000. The entries
+/// the skipped column writes would have changed are read back from the new row when their own
+/// row is next needed; see [`LazyRows`].
 fn nn_chain(mut d: Array2<f64>, linkage: Linkage) -> Dendrogram {
     let n = d.nrows();
     let dm = d.as_slice_mut().expect("standard layout");
@@ -191,6 +197,7 @@ fn nn_chain(mut d: Array2<f64>, linkage: Linkage) -> Dendrogram {
         // A cluster is never its own neighbour.
         dm[i * n + i] = f64::INFINITY;
     }
+    let mut rows = LazyRows::new(n);
     let mut size = vec![1usize; n];
     let mut active: Vec<usize> = (0..n).collect();
     let mut chain: Vec<usize> = Vec::with_capacity(n);
@@ -202,6 +209,7 @@ fn nn_chain(mut d: Array2<f64>, linkage: Linkage) -> Dendrogram {
         let (a, b, dist) = loop {
             let a = *chain.last().expect("chain is not empty");
             let prev = chain.len().checked_sub(2).map(|p| chain[p]);
+            rows.refresh(dm, n, a);
             let row = &dm[a * n..(a + 1) * n];
             // Start from the previous element so that ties keep the chain going back, which
             // is what guarantees termination.
@@ -220,15 +228,15 @@ fn nn_chain(mut d: Array2<f64>, linkage: Linkage) -> Dendrogram {
             chain.push(b);
         };
         // The union lives on in slot `b`; slot `a` is retired.
+        rows.refresh(dm, n, b);
         let (n_a, n_b) = (size[a] as f64, size[b] as f64);
         for &k in &active {
             if k != a && k != b {
-                let v =
+                dm[b * n + k] =
                     linkage.update(dm[a * n + k], dm[b * n + k], dist, n_a, n_b, size[k] as f64);
-                dm[b * n + k] = v;
-                dm[k * n + b] = v;
             }
         }
+        rows.merged(a, b);
         let pos = active.binary_search(&a).expect("a is active");
         active.remove(pos);
         size[b] += size[a];
@@ -240,6 +248,74 @@ fn nn_chain(mut d: Array2<f64>, linkage: Linkage) -> Dendrogram {
         raw.push((a, b, height));
     }
     Dendrogram::from_unsorted(n, raw)
+}
+
+/// Which entries of the working matrix are current when merges write rows only.
+///
+/// Slot `s` was last (re)created by merge number `born[s]` (0 for a leaf); at that moment its
+/// whole row was written, against every cluster then active. So the distance between two
+/// active slots is right in the row of the younger one, and an entry `(k, j)` of the older row
+/// `k` is stale exactly when `j` was born after `k`'s row was last brought up to date. Before a
+/// row is read, [`LazyRows::refresh`] copies those entries over from the younger rows (a
+/// strided read each, the cost the column writes used to pay, but only for rows that are read
+/// again and only once per merge since their last refresh). The log of births keeps that
+/// lookup proportional to the merges since then.
+struct LazyRows {
+    /// Merge that created the slot's current cluster.
+    born: Vec<usize>,
+    /// Row `k` is current for every `j` with `born[j] <= synced[k]`.
+    synced: Vec<usize>,
+    alive: Vec<bool>,
+    /// `(merge, slot)` in merge order; entries whose slot died or was reborn are skipped and
+    /// dropped from time to time.
+    births: Vec<(usize, usize)>,
+    live_births: usize,
+    merges: usize,
+}
+
+impl LazyRows {
+    fn new(n: usize) -> Self {
+        LazyRows {
+            born: vec![0; n],
+            synced: vec![0; n],
+            alive: vec![true; n],
+            births: Vec::new(),
+            live_births: 0,
+            merges: 0,
+        }
+    }
+
+    /// Brings row `k` of the `n x n` matrix `dm` up to date.
+    fn refresh(&mut self, dm: &mut [f64], n: usize, k: usize) {
+        let since = self.synced[k];
+        let start = self.births.partition_point(|&(t, _)| t <= since);
+        for &(t, j) in &self.births[start..] {
+            if self.alive[j] && self.born[j] == t {
+                dm[k * n + j] = dm[j * n + k];
+            }
+        }
+        self.synced[k] = self.merges;
+    }
+
+    /// Records that `a` and `b` merged into slot `b`, whose row (refreshed before) now holds
+    /// the distances of the union.
+    fn merged(&mut self, a: usize, b: usize) {
+        self.merges += 1;
+        for slot in [a, b] {
+            if self.born[slot] > 0 {
+                self.live_births -= 1;
+            }
+        }
+        self.alive[a] = false;
+        self.born[b] = self.merges;
+        self.synced[b] = self.merges;
+        self.births.push((self.merges, b));
+        self.live_births += 1;
+        if self.births.len() > 2 * self.live_births + 64 {
+            let (alive, born) = (&self.alive, &self.born);
+            self.births.retain(|&(t, j)| alive[j] && born[j] == t);
+        }
+    }
 }
 
 /// Union-find over cluster ids `0..2n-1` (leaves then merges), as SciPy's `label` step.
@@ -327,6 +403,67 @@ impl Dendrogram {
 mod tests {
     use super::*;
     use ndarray::array;
+
+    /// The textbook algorithm: merge the globally closest pair, update by Lance-Williams,
+    /// repeat. O(n^3), written independently of the NN-chain and its lazy rows.
+    fn naive_heights(x: ArrayView2<f64>, linkage: Linkage) -> Vec<f64> {
+        let mut d = pairwise_sq_distances(x);
+        if linkage != Linkage::Ward {
+            d.mapv_inplace(f64::sqrt);
+        }
+        let n = x.nrows();
+        let mut size = vec![1.0; n];
+        let mut alive = vec![true; n];
+        let mut heights = Vec::new();
+        for _ in 1..n {
+            let mut best = (f64::INFINITY, 0, 0);
+            for i in (0..n).filter(|&i| alive[i]) {
+                for j in (i + 1..n).filter(|&j| alive[j]) {
+                    if d[(i, j)] < best.0 {
+                        best = (d[(i, j)], i, j);
+                    }
+                }
+            }
+            let (dist, a, b) = best;
+            for k in (0..n).filter(|&k| alive[k] && k != a && k != b) {
+                let v = linkage.update(d[(a, k)], d[(b, k)], dist, size[a], size[b], size[k]);
+                d[(b, k)] = v;
+                d[(k, b)] = v;
+            }
+            alive[a] = false;
+            size[b] += size[a];
+            heights.push(if linkage == Linkage::Ward {
+                dist.sqrt()
+            } else {
+                dist
+            });
+        }
+        heights.sort_by(f64::total_cmp);
+        heights
+    }
+
+    #[test]
+    fn nn_chain_equals_the_naive_algorithm() {
+        // Enough points for many rounds of lazy row refreshes and births-log compaction.
+        let (x, _) = crate::datagen::blobs(300, 4, 6, 2.0, 7);
+        for linkage in [
+            Linkage::Ward,
+            Linkage::Average,
+            Linkage::Complete,
+            Linkage::Single,
+        ] {
+            let ours = linkage_from_features(x.view(), linkage);
+            let naive = naive_heights(x.view(), linkage);
+            assert_eq!(ours.merges.len(), naive.len());
+            for (m, h) in ours.merges.iter().zip(&naive) {
+                assert!(
+                    (m.height - h).abs() <= 1e-9 * h.max(1.0),
+                    "{linkage:?}: {} vs {h}",
+                    m.height
+                );
+            }
+        }
+    }
 
     #[test]
     fn single_point_has_no_merges() {
