@@ -51,6 +51,9 @@ struct Case {
 struct Reference {
     seconds: f64,
     inertia: Option<f64>,
+    /// One inertia per start (`kmeans-from`).
+    #[serde(default)]
+    inertias: Vec<f64>,
     n_iter: Option<usize>,
     version: String,
 }
@@ -106,6 +109,7 @@ fn run_reference(
     x: &Array2<f64>,
     k: usize,
     labels_out: &Path,
+    extra: &[&std::ffi::OsStr],
 ) -> anyhow::Result<Reference> {
     let out = Command::new(&b.python)
         .arg(reference_script())
@@ -127,6 +131,7 @@ fn run_reference(
         .arg(data)
         .arg("--labels-out")
         .arg(labels_out)
+        .args(extra)
         .output()
         .with_context(|| format!("cannot run {}", b.python))?;
     if !out.status.success() {
@@ -140,6 +145,135 @@ fn read_labels(path: &Path) -> anyhow::Result<Vec<usize>> {
         .split_whitespace()
         .map(|s| s.parse())
         .collect::<Result<_, _>>()?)
+}
+
+/// Full K-means with `n_init` k-means++ restarts on both sides, `--seeds` runs each: times and
+/// inertias are means over the runs, so seeding luck averages out.
+fn kmeans_restarts_row(
+    b: &ClusteringBench,
+    case: &Case,
+    data_path: &Path,
+    labels_path: &Path,
+) -> anyhow::Result<Vec<String>> {
+    let seeds = b.seeds.max(1);
+    let seeds_arg = seeds.to_string();
+    let reference = run_reference(
+        b,
+        "kmeans",
+        data_path,
+        &case.data,
+        case.k,
+        labels_path,
+        &["--seeds".as_ref(), seeds_arg.as_ref()],
+    )?;
+    let t = Instant::now();
+    let runs = (0..seeds)
+        .map(|seed| {
+            KMeansParams {
+                n_init: b.n_init,
+                seed,
+                ..KMeansParams::new(case.k)
+            }
+            .fit(case.data.view())
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let ours_s = t.elapsed().as_secs_f64() / seeds as f64;
+    let ours_inertia = runs.iter().map(|r| r.inertia).sum::<f64>() / seeds as f64;
+    let mut iters: Vec<usize> = runs.iter().map(|r| r.n_iter).collect();
+    iters.sort_unstable();
+    let ref_inertia = reference.inertia.unwrap_or(f64::NAN);
+    Ok(vec![
+        case.name.clone(),
+        format!("kmeans k={} n_init={}", case.k, b.n_init),
+        format!("{ours_s:.2}"),
+        format!("{:.2}", reference.seconds),
+        format!("{:.1}x", reference.seconds / ours_s),
+        format!(
+            "mean inertia {:+.3}% vs sklearn {}",
+            100.0 * (ours_inertia - ref_inertia) / ref_inertia,
+            reference.version
+        ),
+        format!(
+            "{} / {}",
+            iters[iters.len() / 2],
+            reference.n_iter.map_or("-".into(), |n| n.to_string())
+        ),
+    ])
+}
+
+/// Lloyd alone from identical starts: ursa's k-means++ centres (seed 0) are handed to
+/// scikit-learn as `init`, one fit per start. Equal algorithms must then reach equal
+/// inertias, which shows the quality bar (0.1%) without the spread between seedings.
+fn kmeans_same_starts_row(
+    b: &ClusteringBench,
+    case: &Case,
+    dir: &Path,
+    labels_path: &Path,
+) -> anyhow::Result<Vec<String>> {
+    let params = KMeansParams {
+        n_init: b.n_init,
+        ..KMeansParams::new(case.k)
+    };
+    let starts = params.initial_centers(case.data.view())?;
+    let starts_path = dir.join("starts.f64");
+    let flat: Vec<u8> = starts
+        .iter()
+        .flat_map(|c| c.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<_>>())
+        .collect();
+    std::fs::write(&starts_path, flat)?;
+    let data_path = dir.join("x.f64");
+    let reference = run_reference(
+        b,
+        "kmeans-from",
+        &data_path,
+        &case.data,
+        case.k,
+        labels_path,
+        &["--starts".as_ref(), starts_path.as_os_str()],
+    )?;
+    let t = Instant::now();
+    let ours = params.fit_from(case.data.view(), &starts)?;
+    let ours_s = t.elapsed().as_secs_f64();
+    if reference.inertias.len() != ours.len() {
+        bail!(
+            "reference returned {} inertias for {} starts",
+            reference.inertias.len(),
+            ours.len()
+        );
+    }
+    let gaps: Vec<f64> = ours
+        .iter()
+        .zip(&reference.inertias)
+        .map(|(o, &r)| (o.inertia - r) / r)
+        .collect();
+    let worst = gaps
+        .iter()
+        .copied()
+        .fold(0.0f64, |a, g| if g.abs() > a.abs() { g } else { a });
+    let identical = gaps.iter().filter(|g| g.abs() < 1e-9).count();
+    let best = |v: &mut dyn Iterator<Item = f64>| v.fold(f64::INFINITY, f64::min);
+    let ours_best = best(&mut ours.iter().map(|r| r.inertia));
+    let ref_best = best(&mut reference.inertias.iter().copied());
+    let mut iters: Vec<usize> = ours.iter().map(|r| r.n_iter).collect();
+    iters.sort_unstable();
+    Ok(vec![
+        case.name.clone(),
+        format!("Lloyd from the same {} starts", ours.len()),
+        format!("{ours_s:.2}"),
+        format!("{:.2}", reference.seconds),
+        format!("{:.1}x", reference.seconds / ours_s),
+        format!(
+            "best {:+.4}%, worst start {:+.4}%, {identical}/{} equal",
+            100.0 * (ours_best - ref_best) / ref_best,
+            100.0 * worst,
+            ours.len()
+        ),
+        format!(
+            "{} / {}",
+            iters[iters.len() / 2],
+            reference.n_iter.map_or("-".into(), |n| n.to_string())
+        ),
+    ])
 }
 
 /// Runs every case and prints one table; returns an error if the reference cannot run.
@@ -162,43 +296,10 @@ pub fn run_clustering(b: &ClusteringBench) -> anyhow::Result<()> {
         let labels_path = dir.path().join("labels.txt");
         write_matrix(&case.data, &data_path)?;
 
-        let reference = run_reference(b, "kmeans", &data_path, &case.data, case.k, &labels_path)?;
-        let seeds = b.seeds.max(1);
-        let t = Instant::now();
-        let runs = (0..seeds)
-            .map(|seed| {
-                KMeansParams {
-                    n_init: b.n_init,
-                    seed,
-                    ..KMeansParams::new(case.k)
-                }
-                .fit(case.data.view())
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let ours_s = t.elapsed().as_secs_f64() / seeds as f64;
-        let ours_inertia = runs.iter().map(|r| r.inertia).sum::<f64>() / seeds as f64;
-        let mut iters: Vec<usize> = runs.iter().map(|r| r.n_iter).collect();
-        iters.sort_unstable();
-        let ref_inertia = reference.inertia.unwrap_or(f64::NAN);
-        table.add_row(vec![
-            case.name.clone(),
-            format!("kmeans k={} n_init={}", case.k, b.n_init),
-            format!("{ours_s:.2}"),
-            format!("{:.2}", reference.seconds),
-            format!("{:.1}x", reference.seconds / ours_s),
-            format!(
-                "mean inertia {:+.3}% vs sklearn {}",
-                100.0 * (ours_inertia - ref_inertia) / ref_inertia,
-                reference.version
-            ),
-            format!(
-                "{} / {}",
-                iters[iters.len() / 2],
-                reference.n_iter.map_or("-".into(), |n| n.to_string())
-            ),
-        ]);
-
-        let reference = run_reference(b, "ward", &data_path, &case.data, case.k, &labels_path)?;
+        table.add_row(kmeans_restarts_row(b, &case, &data_path, &labels_path)?);
+        table.add_row(kmeans_same_starts_row(b, &case, dir.path(), &labels_path)?);
+        let reference =
+            run_reference(b, "ward", &data_path, &case.data, case.k, &labels_path, &[])?;
         let t = Instant::now();
         let ours = linkage_from_features(case.data.view(), Linkage::Ward).cut(case.k);
         let ours_s = t.elapsed().as_secs_f64();

@@ -116,26 +116,9 @@ impl KMeansParams {
     /// Fits K-means to the rows of `data`.
     pub fn fit(&self, data: ArrayView2<f64>) -> Result<KMeans, ClusterError> {
         self.check(data)?;
-        // Distances do not change under translation, and centring keeps the expansion
-        // |x|^2 + |c|^2 - 2 x.c from cancelling catastrophically in single precision.
-        let mean = data.mean_axis(Axis(0)).expect("non-empty data");
-        let centred = &data - &mean;
-        let runs = match self.precision {
-            Precision::Single => self.restarts(centred.mapv(|v| v as f32).view()),
-            Precision::Double => self.restarts(centred.view()),
-        };
-        let best = runs
+        let best = self
+            .runs(data, None)
             .into_iter()
-            .map(|(labels, n_iter)| {
-                let centroids = cluster_means(data, &labels, self.k);
-                let inertia = exact_inertia(data, centroids.view(), &labels);
-                KMeans {
-                    centroids,
-                    labels,
-                    inertia,
-                    n_iter,
-                }
-            })
             .reduce(|best, run| {
                 if run.inertia < best.inertia {
                     run
@@ -147,10 +130,87 @@ impl KMeansParams {
         Ok(best)
     }
 
-    /// Labels and iteration counts of every restart, computed in `T`.
-    fn restarts<T: Real>(&self, data: ArrayView2<T>) -> Vec<(Vec<usize>, usize)> {
-        let norms = row_norms_sq(data);
-        let tol = T::of(self.tol * mean_variance(data));
+    /// The k-means++ centres every restart of [`KMeansParams::fit`] starts Lloyd from, in the
+    /// data's coordinates (exact data rows up to the rounding of the working precision).
+    /// With [`KMeansParams::fit_from`] this lets another implementation be compared from the
+    /// very same starts, which isolates the Lloyd iterations from the luck of the seeding.
+    pub fn initial_centers(&self, data: ArrayView2<f64>) -> Result<Vec<Array2<f64>>, ClusterError> {
+        self.check(data)?;
+        let mean = data.mean_axis(Axis(0)).expect("non-empty data");
+        let centred = &data - &mean;
+        let seeds = match self.precision {
+            Precision::Single => {
+                let work = centred.mapv(|v| v as f32);
+                self.seeds(work.view(), &row_norms_sq(work.view()))
+                    .into_iter()
+                    .map(|c| c.mapv(f64::from))
+                    .collect()
+            }
+            Precision::Double => self.seeds(centred.view(), &row_norms_sq(centred.view())),
+        };
+        Ok(seeds.into_iter().map(|c| c + &mean).collect())
+    }
+
+    /// Lloyd iterations from each of `starts` (`k x n_features` each), one model per start;
+    /// `n_init` and `seed` are not used.
+    pub fn fit_from(
+        &self,
+        data: ArrayView2<f64>,
+        starts: &[Array2<f64>],
+    ) -> Result<Vec<KMeans>, ClusterError> {
+        self.check(data)?;
+        if starts.is_empty() {
+            return Err(ClusterError::param("starts", "at least one", 0));
+        }
+        if let Some(bad) = starts.iter().find(|c| c.dim() != (self.k, data.ncols())) {
+            return Err(ClusterError::param(
+                "starts",
+                "k x n_features each",
+                format!("{} x {}", bad.nrows(), bad.ncols()),
+            ));
+        }
+        if starts.iter().any(|c| c.iter().any(|v| !v.is_finite())) {
+            return Err(ClusterError::param(
+                "starts",
+                "finite",
+                "a non-finite value",
+            ));
+        }
+        Ok(self.runs(data, Some(starts)))
+    }
+
+    /// Every restart, from `starts` or else from k-means++, with centroids and inertia in
+    /// double precision. Centring first: distances do not change under translation, and it
+    /// keeps the expansion |x|^2 + |c|^2 - 2 x.c from cancelling catastrophically in single
+    /// precision.
+    fn runs(&self, data: ArrayView2<f64>, starts: Option<&[Array2<f64>]>) -> Vec<KMeans> {
+        let mean = data.mean_axis(Axis(0)).expect("non-empty data");
+        let centred = &data - &mean;
+        let starts: Option<Vec<Array2<f64>>> =
+            starts.map(|s| s.iter().map(|c| c - &mean).collect());
+        let runs = match self.precision {
+            Precision::Single => {
+                let starts = starts.map(|s| s.iter().map(|c| c.mapv(|v| v as f32)).collect());
+                self.restarts(centred.mapv(|v| v as f32).view(), starts)
+            }
+            Precision::Double => self.restarts(centred.view(), starts),
+        };
+        runs.into_iter()
+            .map(|(labels, n_iter)| {
+                let centroids = cluster_means(data, &labels, self.k);
+                let inertia = exact_inertia(data, centroids.view(), &labels);
+                KMeans {
+                    centroids,
+                    labels,
+                    inertia,
+                    n_iter,
+                }
+            })
+            .collect()
+    }
+
+    /// The k-means++ centres of every restart, computed in `T` on centred data.
+    fn seeds<T: Real>(&self, data: ArrayView2<T>, norms: &Array1<T>) -> Vec<Array2<T>> {
         // One generator per restart, derived from the seed: restarts are independent of each
         // other and of the thread count.
         let mut rngs: Vec<ChaCha8Rng> = (0..self.n_init)
@@ -160,7 +220,20 @@ impl KMeansParams {
                 rng
             })
             .collect();
-        kmeans_plus_plus_batch(data, &norms, self.k, &mut rngs)
+        kmeans_plus_plus_batch(data, norms, self.k, &mut rngs)
+    }
+
+    /// Labels and iteration counts of every restart, computed in `T`, from `starts` or else
+    /// from k-means++.
+    fn restarts<T: Real>(
+        &self,
+        data: ArrayView2<T>,
+        starts: Option<Vec<Array2<T>>>,
+    ) -> Vec<(Vec<usize>, usize)> {
+        let norms = row_norms_sq(data);
+        let tol = T::of(self.tol * mean_variance(data));
+        starts
+            .unwrap_or_else(|| self.seeds(data, &norms))
             .into_iter()
             .map(|centers| {
                 let run = lloyd(data, &norms, centers, self.max_iter, tol);
@@ -676,6 +749,49 @@ mod tests {
         .unwrap();
         let ari = crate::metrics::adjusted_rand(&truth, &model.labels);
         assert!(ari > 0.99, "ari {ari}");
+    }
+
+    #[test]
+    fn fit_is_the_best_run_from_its_own_initial_centers() {
+        let (x, _) = blobs(400, 6, 8, 2.0, 5);
+        for precision in [Precision::Single, Precision::Double] {
+            let p = KMeansParams {
+                seed: 3,
+                n_init: 4,
+                precision,
+                ..KMeansParams::new(8)
+            };
+            let starts = p.initial_centers(x.view()).unwrap();
+            assert_eq!(starts.len(), 4);
+            // k-means++ picks data points.
+            for c in starts[0].rows() {
+                let nearest = x
+                    .rows()
+                    .into_iter()
+                    .map(|r| sq_dist(r, c))
+                    .fold(f64::INFINITY, f64::min);
+                assert!(
+                    nearest < 1e-9,
+                    "{precision:?}: start {nearest} from the data"
+                );
+            }
+            let runs = p.fit_from(x.view(), &starts).unwrap();
+            let best = runs.iter().map(|r| r.inertia).fold(f64::INFINITY, f64::min);
+            let fitted = p.fit(x.view()).unwrap();
+            assert_eq!(best, fitted.inertia, "{precision:?}");
+        }
+    }
+
+    #[test]
+    fn fit_from_rejects_malformed_starts() {
+        let (x, _) = blobs(50, 3, 2, 1.0, 1);
+        let p = KMeansParams::new(2);
+        let wrong = vec![Array2::<f64>::zeros((3, 3))];
+        assert!(p.fit_from(x.view(), &wrong).is_err());
+        assert!(p.fit_from(x.view(), &[]).is_err());
+        let mut nan = Array2::<f64>::zeros((2, 3));
+        nan[(0, 0)] = f64::NAN;
+        assert!(p.fit_from(x.view(), &[nan]).is_err());
     }
 
     #[test]
