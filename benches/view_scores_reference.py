@@ -22,16 +22,7 @@ from sklearn.cluster import AgglomerativeClustering
 
 def local_fm(truth, pred):
     """Local FM of each item (eq. 6.9): 1 when alone in class and cluster, 0 when tp = 0."""
-    same_c = pred[:, None] == pred[None, :]
-    same_t = truth[:, None] == truth[None, :]
-    np.fill_diagonal(same_c, False)
-    np.fill_diagonal(same_t, False)
-    tp = (same_c & same_t).sum(1).astype(float)
-    inc = same_c.sum(1).astype(float)
-    incl = same_t.sum(1).astype(float)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        v = np.where(tp > 0, tp / np.sqrt(inc * incl), 0.0)
-    return np.where((inc == 0) & (incl == 0), 1.0, v)
+    return local_fm_batch(truth[None], pred[None])[0]
 
 
 def local_fm_batch(truth, pred):

@@ -251,9 +251,12 @@ fn kmeans_same_starts_row(
         .copied()
         .fold(0.0f64, |a, g| if g.abs() > a.abs() { g } else { a });
     let identical = gaps.iter().filter(|g| g.abs() < 1e-9).count();
-    let best = |v: &mut dyn Iterator<Item = f64>| v.fold(f64::INFINITY, f64::min);
-    let ours_best = best(&mut ours.iter().map(|r| r.inertia));
-    let ref_best = best(&mut reference.inertias.iter().copied());
+    let ours_best = ours.iter().map(|r| r.inertia).fold(f64::INFINITY, f64::min);
+    let ref_best = reference
+        .inertias
+        .iter()
+        .copied()
+        .fold(f64::INFINITY, f64::min);
     let mut iters: Vec<usize> = ours.iter().map(|r| r.n_iter).collect();
     iters.sort_unstable();
     Ok(vec![
