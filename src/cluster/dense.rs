@@ -9,6 +9,48 @@
 use ndarray::{Array1, Array2, ArrayView2, ArrayViewMut2, Axis, s};
 use rayon::prelude::*;
 
+/// Defines a generic kernel compiled three times, for AVX-512, for AVX2 with FMA and for
+/// baseline x86-64, and picks one at run time. The crate is built for baseline x86-64 (SSE2),
+/// so without this the element loops around the products (adding norms, finding the nearest
+/// centres) run in SSE2 or scalar code: a profile of Lloyd's iterations had them at a third
+/// of the time, next to a quarter in the products. The body is inlined into each version
+/// (`#[inline(always)]`), so everything it calls is compiled for that version's features.
+macro_rules! simd_kernel {
+    ($(#[$attr:meta])* $vis:vis fn $name:ident<T: Real>($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+        $(#[$attr])*
+        $vis fn $name<T: Real>($($arg: $ty),*) $(-> $ret)? {
+            #[inline(always)]
+            fn body<T: Real>($($arg: $ty),*) $(-> $ret)? $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+                fn v4<T: Real>($($arg: $ty),*) $(-> $ret)? {
+                    body($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                fn v3<T: Real>($($arg: $ty),*) $(-> $ret)? {
+                    body($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+                    && std::arch::is_x86_feature_detected!("avx512dq")
+                {
+                    // SAFETY: the features `v4` is compiled for were detected at run time.
+                    return unsafe { v4($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: as above, for `v3`.
+                    return unsafe { v3($($arg),*) };
+                }
+            }
+            body($($arg),*)
+        }
+    };
+}
+pub(crate) use simd_kernel;
+
 /// The floating-point types the kernels run in: `f64`, and `f32` where twice the speed is worth
 /// seven fewer digits (K-means assignments; see [`super::kmeans::Precision`]).
 pub trait Real:
@@ -64,6 +106,45 @@ pub fn sq_distances_into<T: Real>(
     c_norms: &[T],
     mut out: ArrayViewMut2<T>,
 ) {
+    neg_two_dots_into(x, c, out.view_mut());
+    let width = out.ncols();
+    match out.as_slice_mut() {
+        Some(out) => add_norms(out, width, x_norms, c_norms),
+        None => {
+            for (mut row, &xn) in out.rows_mut().into_iter().zip(x_norms) {
+                row.iter_mut()
+                    .zip(c_norms)
+                    .for_each(|(v, &cn)| *v = clamped_sum(*v, xn, cn));
+            }
+        }
+    }
+}
+
+simd_kernel! {
+    /// `out[i * width + j] = max(out[i * width + j] + x_norms[i] + c_norms[j], 0)`.
+    fn add_norms<T: Real>(out: &mut [T], width: usize, x_norms: &[T], c_norms: &[T]) {
+        for (row, &xn) in out.chunks_exact_mut(width).zip(x_norms) {
+            for (v, &cn) in row.iter_mut().zip(c_norms) {
+                *v = clamped_sum(*v, xn, cn);
+            }
+        }
+    }
+}
+
+/// `max(dot + x_norm + c_norm, 0)`, written as a select so that it vectorises.
+#[inline(always)]
+fn clamped_sum<T: Real>(neg_two_dot: T, x_norm: T, c_norm: T) -> T {
+    let v = neg_two_dot + x_norm + c_norm;
+    if v > T::zero() { v } else { T::zero() }
+}
+
+/// Writes `-2 x_i . c_j` into `out` (`x.nrows() x c.nrows()`): the cross term of the squared
+/// distances, one matrix product.
+///
+/// Layout matters for speed: with `out` row-major (the `c` index contiguous) and `c` the smaller
+/// side, `gemm` ran 1.3-2x faster here than the other way round (e.g. 1,024 x 60 x 256 in f32:
+/// 145 against 70-90 GFLOP/s on one core), so callers put the many data rows in `x`.
+pub fn neg_two_dots_into<T: Real>(x: ArrayView2<T>, c: ArrayView2<T>, mut out: ArrayViewMut2<T>) {
     let (m, p, d) = (x.nrows(), c.nrows(), x.ncols());
     assert_eq!(out.dim(), (m, p), "output shape");
     assert_eq!(c.ncols(), d, "inner dimensions");
@@ -96,11 +177,135 @@ pub fn sq_distances_into<T: Real>(
             gemm::Parallelism::None,
         );
     }
-    for (mut row, &xn) in out.rows_mut().into_iter().zip(x_norms) {
-        for (v, &cn) in row.iter_mut().zip(c_norms) {
-            *v = (*v + xn + cn).max(T::zero());
+}
+
+/// Lanes of the vectorised reductions: 16 `f32` fill one AVX-512 register.
+const LANES: usize = 16;
+
+simd_kernel! {
+    /// [`nearest_two`] of every row of `neg_two_dots` (`x_norms.len()` rows of `c_norms.len()`),
+    /// appended to `out`.
+    pub fn nearest_two_rows<T: Real>(
+        neg_two_dots: &[T],
+        x_norms: &[T],
+        c_norms: &[T],
+        out: &mut Vec<(usize, T, T)>,
+    ) {
+        let k = c_norms.len();
+        for (row, &xn) in neg_two_dots.chunks_exact(k).zip(x_norms) {
+            out.push(nearest_two(row, xn, c_norms));
         }
     }
+}
+
+simd_kernel! {
+    /// Adds every row of `rows` (row-major, `sums.len() / counts.len()` columns) to the row of
+    /// `sums` its label names, in `f64`, and counts the rows per label.
+    pub fn add_rows_by_label<T: Real>(
+        rows: &[T],
+        labels: &[usize],
+        sums: &mut [f64],
+        counts: &mut [usize],
+    ) {
+        let d = sums.len() / counts.len().max(1);
+        for (row, &l) in rows.chunks_exact(d.max(1)).zip(labels) {
+            counts[l] += 1;
+            for (s, &v) in sums[l * d..(l + 1) * d].iter_mut().zip(row) {
+                *s += v.f64();
+            }
+        }
+    }
+}
+
+simd_kernel! {
+    /// `sum_i |rows_i - centers_(labels_i)|^2`, rows and centres row-major with equal widths,
+    /// as sums of squared differences (exact, unlike the product expansion).
+    pub fn labelled_sq_dist_sum<T: Real>(rows: &[T], centers: &[T], labels: &[usize]) -> T {
+        let d = if labels.is_empty() { 1 } else { rows.len() / labels.len() };
+        let mut total = T::zero();
+        for (row, &l) in rows.chunks_exact(d.max(1)).zip(labels) {
+            total += sq_dist(row, &centers[l * d..(l + 1) * d]);
+        }
+        total
+    }
+}
+
+/// `|a - b|^2` in `LANES` partial sums, so that it vectorises.
+#[inline(always)]
+fn sq_dist<T: Real>(a: &[T], b: &[T]) -> T {
+    let mut acc = [T::zero(); LANES];
+    let full = a.len() / LANES * LANES;
+    for (ca, cb) in a[..full]
+        .chunks_exact(LANES)
+        .zip(b[..full].chunks_exact(LANES))
+    {
+        for lane in 0..LANES {
+            let t = ca[lane] - cb[lane];
+            acc[lane] += t * t;
+        }
+    }
+    let mut total = T::zero();
+    for (&x, &y) in a[full..].iter().zip(&b[full..]) {
+        total += (x - y) * (x - y);
+    }
+    acc.iter().fold(total, |s, &v| s + v)
+}
+
+/// Index of the nearest centre, squared distance to it and to the second nearest, for one
+/// row of cross terms `-2 x.c_j` (`neg_two_dots`), the row's squared norm and the centres'.
+/// Equal to the sequential scan `if v < best { second = best; best = v } else if v < second`
+/// (the first index wins ties), but kept in `LANES` independent lanes so that it vectorises.
+#[inline(always)]
+fn nearest_two<T: Real>(neg_two_dots: &[T], x_norm: T, c_norms: &[T]) -> (usize, T, T) {
+    let mut best = [T::infinity(); LANES];
+    let mut second = [T::infinity(); LANES];
+    let mut arg = [0u32; LANES];
+    let mut update = |lane: usize, j: usize, v: T| {
+        let better = v < best[lane];
+        second[lane] = if better {
+            best[lane]
+        } else if v < second[lane] {
+            v
+        } else {
+            second[lane]
+        };
+        arg[lane] = if better { j as u32 } else { arg[lane] };
+        best[lane] = if better { v } else { best[lane] };
+    };
+    let full = neg_two_dots.len() / LANES * LANES;
+    for (chunk, (dots, norms)) in neg_two_dots[..full]
+        .chunks_exact(LANES)
+        .zip(c_norms[..full].chunks_exact(LANES))
+        .enumerate()
+    {
+        for lane in 0..LANES {
+            let v = clamped_sum(dots[lane], x_norm, norms[lane]);
+            update(lane, chunk * LANES + lane, v);
+        }
+    }
+    for j in full..neg_two_dots.len() {
+        update(
+            j - full,
+            j,
+            clamped_sum(neg_two_dots[j], x_norm, c_norms[j]),
+        );
+    }
+    // Across lanes: the smallest value, the first index among lanes that hold it, and the
+    // smallest of everything else.
+    let mut winner = 0;
+    for lane in 1..LANES {
+        if best[lane] < best[winner] || (best[lane] == best[winner] && arg[lane] < arg[winner]) {
+            winner = lane;
+        }
+    }
+    let mut runner_up = T::infinity();
+    for lane in 0..LANES {
+        runner_up = runner_up.min(second[lane]);
+        if lane != winner {
+            runner_up = runner_up.min(best[lane]);
+        }
+    }
+    (arg[winner] as usize, best[winner], runner_up)
 }
 
 /// Full symmetric matrix of squared distances between the rows of `x`, with an exact zero

@@ -19,7 +19,10 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use super::ClusterError;
-use super::dense::{ROW_BLOCK, Real, row_norms_sq, sq_distances_into};
+use super::dense::{
+    ROW_BLOCK, Real, add_rows_by_label, labelled_sq_dist_sum, nearest_two_rows, neg_two_dots_into,
+    row_norms_sq, simd_kernel, sq_distances_into,
+};
 
 /// Floating-point precision of the distance computations (the data and the results stay in
 /// double precision).
@@ -289,15 +292,23 @@ pub fn kmeans_plus_plus<T: Real>(
 /// Largest distance matrix one batched seeding step may hold (rows x candidates), in values.
 const SEEDING_BATCH_VALUES: usize = 32 << 20;
 
+/// Data rows per product in seeding: larger than [`ROW_BLOCK`] because the other side (the
+/// candidates) is narrow, and the product runs faster on tall blocks.
+const SEEDING_ROW_BLOCK: usize = 1024;
+
 /// k-means++ for several restarts at once, one generator each; the result for each generator
 /// is exactly what [`kmeans_plus_plus`] alone would give.
 ///
-/// Seeding is bound by memory bandwidth, not arithmetic: each step reads the whole data to
-/// measure a handful of candidates (a product with 6 columns). Running the restarts in
-/// lockstep measures all their candidates in one pass, 10 restarts reading the data once
-/// instead of 10 times. (Triangle-inequality pruning of points, after Raff 2021, was tried
-/// and pruned nothing on 256- and 1280-dimensional data, where a cluster's radius exceeds half
-/// the distance between centres.)
+/// Seeding is bound by the products: each step measures a handful of candidates per restart
+/// against every row (10 restarts x 6 trials = 60 columns on 256-d data). Running the
+/// restarts in lockstep makes that one product with 60 columns per step instead of ten with
+/// six, which `gemm` runs far closer to its peak. (Triangle-inequality pruning of points,
+/// after Raff 2021, was tried and pruned nothing on 256- and 1280-dimensional data, where a
+/// cluster's radius exceeds half the distance between centres.)
+///
+/// Layouts, point-major so that the loops over restarts and candidates are contiguous:
+/// `closest[x * r + i]` is row x's squared distance to restart i's nearest centre, and the
+/// candidates of a step are numbered `t * r + i` (trial t of restart i).
 pub fn kmeans_plus_plus_batch<T: Real>(
     data: ArrayView2<T>,
     norms: &Array1<T>,
@@ -312,53 +323,49 @@ pub fn kmeans_plus_plus_batch<T: Real>(
         let r = group.len();
         let mut centers = vec![Array2::<T>::zeros((k, d)); r];
         let firsts: Vec<usize> = group.iter_mut().map(|rng| rng.random_range(0..n)).collect();
-        let first_dist = distances_from(data.select(Axis(0), &firsts).view(), data, norms);
-        let mut closest: Vec<Vec<T>> = first_dist.rows().into_iter().map(|r| r.to_vec()).collect();
+        let mut closest = distances_to(data, norms, data.select(Axis(0), &firsts).view());
         for (i, &f) in firsts.iter().enumerate() {
             centers[i].row_mut(0).assign(&data.row(f));
         }
-        let mut potential: Vec<T> = closest.iter().map(|c| c.iter().copied().sum()).collect();
+        let mut potential: Vec<T> = (0..r)
+            .map(|i| {
+                closest
+                    .column(i)
+                    .iter()
+                    .copied()
+                    .fold(T::zero(), |a, v| a + v)
+            })
+            .collect();
+        let mut candidates = vec![0usize; r * trials];
         for c in 1..k {
-            // Candidates of every restart, restart i's in rows i*trials .. (i+1)*trials.
-            let candidates: Vec<usize> = group
-                .iter_mut()
-                .zip(&closest)
-                .zip(&potential)
-                .flat_map(|((rng, cl), &pot)| {
-                    let cumulative = cumsum(cl);
-                    (0..trials)
-                        .map(|_| {
-                            let target = T::of(rng.random::<f64>()) * pot;
-                            cumulative.partition_point(|&v| v < target).min(n - 1)
-                        })
-                        .collect::<Vec<_>>()
-                })
-                .collect();
-            let dist = distances_from(data.select(Axis(0), &candidates).view(), data, norms);
-            // Potential of each candidate, summed over points in index order (as a lone
-            // seeding does, so that both choose identically).
-            let pots: Vec<T> = (0..r * trials)
-                .into_par_iter()
-                .map(|row| {
-                    let cl = &closest[row / trials];
-                    dist.row(row)
-                        .iter()
-                        .zip(cl)
-                        .map(|(&dv, &c)| dv.min(c))
-                        .fold(T::zero(), |a, v| a + v)
-                })
-                .collect();
-            for i in 0..r {
-                let (best, best_pot) = (0..trials).map(|t| (t, pots[i * trials + t])).fold(
-                    (0, T::infinity()),
-                    |acc, x| if x.1 < acc.1 { x } else { acc },
-                );
-                let row = i * trials + best;
-                for (cl, &dv) in closest[i].iter_mut().zip(dist.row(row)) {
-                    *cl = cl.min(dv);
+            for (i, rng) in group.iter_mut().enumerate() {
+                let cumulative = cumsum(closest.column(i).iter().copied());
+                for t in 0..trials {
+                    let target = T::of(rng.random::<f64>()) * potential[i];
+                    candidates[t * r + i] = cumulative.partition_point(|&v| v < target).min(n - 1);
                 }
+            }
+            let dist = distances_to(data, norms, data.select(Axis(0), &candidates).view());
+            let pots = candidate_potentials(
+                dist.as_slice().expect("standard layout"),
+                closest.as_slice().expect("standard layout"),
+                r,
+                trials,
+            );
+            for i in 0..r {
+                let (best, best_pot) =
+                    (0..trials)
+                        .map(|t| (t, pots[t * r + i]))
+                        .fold(
+                            (0, T::infinity()),
+                            |acc, x| if x.1 < acc.1 { x } else { acc },
+                        );
+                let col = best * r + i;
+                closest
+                    .column_mut(i)
+                    .zip_mut_with(&dist.column(col), |cl, &dv| *cl = cl.min(dv));
                 potential[i] = best_pot;
-                centers[i].row_mut(c).assign(&data.row(candidates[row]));
+                centers[i].row_mut(c).assign(&data.row(candidates[col]));
             }
         }
         out.extend(centers);
@@ -366,39 +373,56 @@ pub fn kmeans_plus_plus_batch<T: Real>(
     out
 }
 
+simd_kernel! {
+    /// Potential of every candidate: `sum_x min(dist[x, j], closest[x, restart of j])`,
+    /// summed over the rows in index order (as a lone seeding does, so that both choose
+    /// identically) and vectorised across candidates.
+    fn candidate_potentials<T: Real>(dist: &[T], closest: &[T], r: usize, trials: usize) -> Vec<T> {
+        let width = r * trials;
+        let mut pots = vec![T::zero(); width];
+        for (row, cl) in dist.chunks_exact(width).zip(closest.chunks_exact(r)) {
+            for (pot, dv) in pots.chunks_exact_mut(r).zip(row.chunks_exact(r)) {
+                for ((p, &dv), &c) in pot.iter_mut().zip(dv).zip(cl) {
+                    *p += if dv < c { dv } else { c };
+                }
+            }
+        }
+        pots
+    }
+}
+
 fn sq_dist<T: Real>(a: ndarray::ArrayView1<T>, b: ndarray::ArrayView1<T>) -> T {
     a.iter().zip(b).map(|(&x, &y)| (x - y) * (x - y)).sum()
 }
 
-fn cumsum<T: Real>(values: &[T]) -> Vec<T> {
+fn cumsum<T: Real>(values: impl Iterator<Item = T>) -> Vec<T> {
     let mut acc = T::zero();
     values
-        .iter()
-        .map(|&v| {
+        .map(|v| {
             acc += v;
             acc
         })
         .collect()
 }
 
-/// `m x n` squared distances from every row of `points` to every row of `data`: one
-/// contiguous row per point, which is how seeding reads them.
-fn distances_from<T: Real>(
-    points: ArrayView2<T>,
+/// `n x m` squared distances from every row of `data` to every row of `points`, row-major:
+/// each data row's distances to the points are contiguous.
+fn distances_to<T: Real>(
     data: ArrayView2<T>,
     norms: &Array1<T>,
+    points: ArrayView2<T>,
 ) -> Array2<T> {
     let p_norms = row_norms_sq(points);
     let p_norms = p_norms.as_slice().expect("contiguous");
-    let mut out = Array2::<T>::zeros((points.nrows(), data.nrows()));
+    let mut out = Array2::<T>::zeros((data.nrows(), points.nrows()));
     let norms = norms.as_slice().expect("contiguous norms");
-    out.axis_chunks_iter_mut(Axis(1), ROW_BLOCK)
+    out.axis_chunks_iter_mut(Axis(0), SEEDING_ROW_BLOCK)
         .into_par_iter()
         .enumerate()
         .for_each(|(b, block)| {
-            let start = b * ROW_BLOCK;
-            let rows = data.slice(ndarray::s![start..start + block.ncols(), ..]);
-            sq_distances_into(points, p_norms, rows, &norms[start..], block);
+            let start = b * SEEDING_ROW_BLOCK;
+            let rows = data.slice(ndarray::s![start..start + block.nrows(), ..]);
+            sq_distances_into(rows, &norms[start..], points, p_norms, block);
         });
     out
 }
@@ -423,82 +447,120 @@ pub fn assign<T: Real>(
     .unzip()
 }
 
-/// Per-cluster sums of rows and counts, reduced over row blocks in parallel.
-fn cluster_sums<T: Real>(
-    data: ArrayView2<T>,
-    labels: &[usize],
-    k: usize,
-) -> (Array2<T>, Vec<usize>) {
-    let d = data.ncols();
-    data.axis_chunks_iter(Axis(0), ROW_BLOCK * 4)
-        .into_par_iter()
-        .enumerate()
-        .map(|(b, rows)| {
-            let mut sums = Array2::<T>::zeros((k, d));
-            let mut counts = vec![0usize; k];
-            let start = b * ROW_BLOCK * 4;
-            for (i, row) in rows.rows().into_iter().enumerate() {
-                let l = labels[start + i];
-                counts[l] += 1;
-                sums.row_mut(l).scaled_add(T::one(), &row);
+/// Per-cluster sums of the rows and counts of a labelling. The sums are kept in `f64`
+/// whatever the working precision, so that Lloyd can update them by the rows that changed
+/// cluster (usually a few percent after the first iterations, see [`lloyd`]) instead of
+/// summing all rows again, with a drift far below one rounding of `f32`.
+#[derive(Clone)]
+struct ClusterSums {
+    sums: Array2<f64>,
+    counts: Vec<usize>,
+}
+
+impl ClusterSums {
+    /// Sums from scratch, reduced over row blocks in parallel.
+    fn of<T: Real>(data: ArrayView2<T>, labels: &[usize], k: usize) -> Self {
+        let d = data.ncols();
+        let block = ROW_BLOCK * 4;
+        let (sums, counts) = data
+            .axis_chunks_iter(Axis(0), block)
+            .into_par_iter()
+            .enumerate()
+            .map(|(b, rows)| {
+                let mut sums = Array2::<f64>::zeros((k, d));
+                let mut counts = vec![0usize; k];
+                let start = b * block;
+                let rows = rows.as_standard_layout();
+                add_rows_by_label(
+                    rows.as_slice().expect("standard layout"),
+                    &labels[start..start + rows.nrows()],
+                    sums.as_slice_mut().expect("standard layout"),
+                    &mut counts,
+                );
+                (sums, counts)
+            })
+            .reduce(
+                || (Array2::<f64>::zeros((k, d)), vec![0usize; k]),
+                |(mut sa, mut ca), (sb, cb)| {
+                    sa += &sb;
+                    ca.iter_mut().zip(cb).for_each(|(a, b)| *a += b);
+                    (sa, ca)
+                },
+            );
+        ClusterSums { sums, counts }
+    }
+
+    /// Moves one row from cluster `from` to cluster `to`.
+    fn move_row<T: Real>(&mut self, row: ndarray::ArrayView1<T>, from: usize, to: usize) {
+        self.counts[from] -= 1;
+        self.counts[to] += 1;
+        let d = self.sums.ncols();
+        let sums = self.sums.as_slice_mut().expect("standard layout");
+        for (j, &v) in row.iter().enumerate() {
+            sums[from * d + j] -= v.f64();
+            sums[to * d + j] += v.f64();
+        }
+    }
+
+    /// The means, in `T` (an empty cluster keeps a zero centre).
+    fn means<T: Real>(&self) -> Array2<T> {
+        let mut out = Array2::<T>::zeros(self.sums.dim());
+        for ((mut o, s), &c) in out
+            .rows_mut()
+            .into_iter()
+            .zip(self.sums.rows())
+            .zip(&self.counts)
+        {
+            if c > 0 {
+                let c = c as f64;
+                o.zip_mut_with(&s, |o, &s| *o = T::of(s / c));
             }
-            (sums, counts)
-        })
-        .reduce(
-            || (Array2::<T>::zeros((k, d)), vec![0usize; k]),
-            |(mut sa, mut ca), (sb, cb)| {
-                sa += &sb;
-                ca.iter_mut().zip(cb).for_each(|(a, b)| *a += b);
-                (sa, ca)
-            },
-        )
+        }
+        out
+    }
 }
 
 /// Means of the clusters (an empty cluster keeps a zero centre).
 fn cluster_means<T: Real>(data: ArrayView2<T>, labels: &[usize], k: usize) -> Array2<T> {
-    let (mut sums, counts) = cluster_sums(data, labels, k);
-    for (mut row, &c) in sums.rows_mut().into_iter().zip(&counts) {
-        if c > 0 {
-            row /= T::of(c as f64);
-        }
-    }
-    sums
+    ClusterSums::of(data, labels, k).means()
 }
 
 /// New centres as cluster means; an empty cluster takes the row farthest from its centre (and
-/// that row leaves its old cluster), as scikit-learn does.
+/// that row leaves its old cluster), as scikit-learn does. The relocation changes the centres
+/// only: `sums` stays the sums of `labels`.
 fn update_centers<T: Real>(
     data: ArrayView2<T>,
     labels: &[usize],
+    sums: &ClusterSums,
     dists: impl FnOnce() -> Vec<T>,
-    k: usize,
 ) -> Array2<T> {
-    let (mut sums, mut counts) = cluster_sums(data, labels, k);
-    let empty: Vec<usize> = (0..k).filter(|&j| counts[j] == 0).collect();
-    if !empty.is_empty() {
-        let dists = dists();
-        let mut far: Vec<usize> = (0..data.nrows()).collect();
-        far.sort_by(|&a, &b| {
-            dists[b]
-                .partial_cmp(&dists[a])
-                .unwrap_or(std::cmp::Ordering::Equal)
-        });
-        for (&j, &i) in empty.iter().zip(&far) {
-            let old = labels[i];
-            if counts[old] > 1 {
-                sums.row_mut(old).scaled_add(-T::one(), &data.row(i));
-                counts[old] -= 1;
-            }
-            sums.row_mut(j).assign(&data.row(i));
-            counts[j] = 1;
+    let k = sums.counts.len();
+    let empty: Vec<usize> = (0..k).filter(|&j| sums.counts[j] == 0).collect();
+    if empty.is_empty() {
+        return sums.means();
+    }
+    let mut sums = sums.clone();
+    let dists = dists();
+    let mut far: Vec<usize> = (0..data.nrows()).collect();
+    far.sort_by(|&a, &b| {
+        dists[b]
+            .partial_cmp(&dists[a])
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
+    for (&j, &i) in empty.iter().zip(&far) {
+        let old = labels[i];
+        if sums.counts[old] > 1 {
+            sums.move_row(data.row(i), old, j);
+        } else {
+            // The row is its cluster's only member: the cluster keeps it and the empty one
+            // takes a copy (as scikit-learn does).
+            sums.sums
+                .row_mut(j)
+                .zip_mut_with(&data.row(i), |s, &v| *s = v.f64());
+            sums.counts[j] = 1;
         }
     }
-    for (mut row, &c) in sums.rows_mut().into_iter().zip(&counts) {
-        if c > 0 {
-            row /= T::of(c as f64);
-        }
-    }
-    sums
+    sums.means()
 }
 
 /// Plain Lloyd iterations from `centers` until labels stop changing, the centre shift falls
@@ -520,7 +582,8 @@ fn lloyd_plain<T: Real>(
         n_iter = it + 1;
         let (l, dists) = assign(data, norms, centers.view());
         labels = l;
-        let new_centers = update_centers(data, &labels, || dists, k);
+        let sums = ClusterSums::of(data, &labels, k);
+        let new_centers = update_centers(data, &labels, &sums, || dists);
         let shift: T = (&new_centers - &centers).mapv(|v| v * v).sum();
         centers = new_centers;
         if labels == labels_old {
@@ -550,8 +613,8 @@ struct Bounds<T> {
     lower: T,
 }
 
-/// Nearest and second-nearest centre of each of `points`, with their distances, by blocked
-/// matrix products over the gathered rows.
+/// Nearest and second-nearest centre of each of `points` (ascending row indices), with their
+/// distances, by blocked matrix products over the rows.
 fn assign_two<T: Real>(
     data: ArrayView2<T>,
     norms: &Array1<T>,
@@ -563,50 +626,50 @@ fn assign_two<T: Real>(
     points
         .par_chunks(ROW_BLOCK)
         .flat_map_iter(|chunk| {
-            let rows = data.select(Axis(0), chunk);
-            let row_norms: Vec<T> = chunk.iter().map(|&x| norms[x]).collect();
-            let mut dist = Array2::<T>::zeros((chunk.len(), k));
-            sq_distances_into(rows.view(), &row_norms, centers, c_norms, dist.view_mut());
-            let out: Vec<(usize, usize, Bounds<T>)> = chunk
+            let mut dots = Array2::<T>::zeros((chunk.len(), k));
+            // `points` is ascending: a chunk without gaps is a slice of the data, no copy.
+            let (first, last) = (chunk[0], chunk[chunk.len() - 1]);
+            if last - first + 1 == chunk.len() {
+                let rows = data.slice(ndarray::s![first..=last, ..]);
+                neg_two_dots_into(rows, centers, dots.view_mut());
+            } else {
+                let rows = data.select(Axis(0), chunk);
+                neg_two_dots_into(rows.view(), centers, dots.view_mut());
+            }
+            let dots = dots.as_slice().expect("standard layout");
+            let x_norms: Vec<T> = chunk.iter().map(|&x| norms[x]).collect();
+            let mut nearest = Vec::with_capacity(chunk.len());
+            nearest_two_rows(dots, &x_norms, c_norms, &mut nearest);
+            chunk
                 .iter()
-                .zip(dist.rows())
-                .map(|(&x, r)| {
-                    let (mut best, mut bd, mut second) = (0, T::infinity(), T::infinity());
-                    for (j, &v) in r.iter().enumerate() {
-                        if v < bd {
-                            second = bd;
-                            bd = v;
-                            best = j;
-                        } else if v < second {
-                            second = v;
-                        }
-                    }
-                    (
-                        x,
-                        best,
-                        Bounds {
-                            upper: bd.sqrt(),
-                            lower: second.sqrt(),
-                        },
-                    )
+                .zip(nearest)
+                .map(|(&x, (best, bd, second))| {
+                    let bounds = Bounds {
+                        upper: bd.sqrt(),
+                        lower: second.sqrt(),
+                    };
+                    (x, best, bounds)
                 })
-                .collect();
-            out
+                .collect::<Vec<_>>()
         })
         .collect()
 }
 
 /// Half the distance from each centre to its nearest other centre: a point closer than that
 /// to its centre cannot be closer to any other.
-fn half_separation<T: Real>(centers: ArrayView2<T>) -> Vec<T> {
+fn half_separation<T: Real>(centers: ArrayView2<T>, c_norms: &[T]) -> Vec<T> {
     let k = centers.nrows();
-    (0..k)
-        .into_par_iter()
-        .map(|j| {
-            let nearest = (0..k)
-                .filter(|&i| i != j)
-                .map(|i| sq_dist(centers.row(i), centers.row(j)))
-                .fold(T::infinity(), T::min);
+    let mut d = Array2::<T>::zeros((k, k));
+    sq_distances_into(centers, c_norms, centers, c_norms, d.view_mut());
+    d.rows()
+        .into_iter()
+        .enumerate()
+        .map(|(j, row)| {
+            let nearest = row
+                .iter()
+                .enumerate()
+                .filter(|&(i, _)| i != j)
+                .fold(T::infinity(), |m, (_, &v)| m.min(v));
             T::of(0.5) * nearest.sqrt()
         })
         .collect()
@@ -634,6 +697,7 @@ fn lloyd<T: Real>(
         };
         n
     ];
+    let mut sums: Option<ClusterSums> = None;
     let mut labels_old: Vec<usize> = Vec::new();
     let mut strict = false;
     let mut n_iter = 0;
@@ -641,7 +705,7 @@ fn lloyd<T: Real>(
         n_iter = it + 1;
         let c_norms = row_norms_sq(centers.view());
         let c_norms = c_norms.as_slice().expect("contiguous");
-        let half = half_separation(centers.view());
+        let half = half_separation(centers.view(), c_norms);
         // Points whose bounds cannot rule out a change of centre, after tightening the upper
         // bound to the exact distance.
         let unsure: Vec<usize> = bounds
@@ -664,12 +728,31 @@ fn lloyd<T: Real>(
                 (b.upper > m).then_some(x)
             })
             .collect();
+        let mut moved = Vec::new();
         for (x, label, b) in assign_two(data, norms, centers.view(), c_norms, &unsure) {
+            if labels[x] != label {
+                moved.push((x, labels[x], label));
+            }
             labels[x] = label;
             bounds[x] = b;
         }
+        // Summing all rows again costs a pass over the data; updating by the moved rows costs
+        // two row operations each, cheaper while fewer than about a quarter moved.
+        match sums.as_mut() {
+            Some(sums) if moved.len() < n / 4 => {
+                for &(x, from, to) in &moved {
+                    sums.move_row(data.row(x), from, to);
+                }
+            }
+            _ => sums = Some(ClusterSums::of(data, &labels, k)),
+        }
         let exact_dists = || assign(data, norms, centers.view()).1;
-        let new_centers = update_centers(data, &labels, exact_dists, k);
+        let new_centers = update_centers(
+            data,
+            &labels,
+            sums.as_ref().expect("set above"),
+            exact_dists,
+        );
         let moves: Vec<T> = (0..k)
             .map(|j| sq_dist(new_centers.row(j), centers.row(j)).sqrt())
             .collect();
@@ -720,15 +803,18 @@ fn two_largest<T: Real>(values: &[T]) -> ((T, usize), T) {
 /// Inertia computed directly as sums of squared differences (the product expansion used for
 /// the assignment loses digits when points sit close to their centre).
 pub fn exact_inertia(data: ArrayView2<f64>, centers: ArrayView2<f64>, labels: &[usize]) -> f64 {
+    let centers = centers.as_standard_layout();
     data.axis_chunks_iter(Axis(0), ROW_BLOCK)
         .into_par_iter()
         .enumerate()
         .map(|(b, rows)| {
-            rows.rows()
-                .into_iter()
-                .enumerate()
-                .map(|(i, r)| sq_dist(r, centers.row(labels[b * ROW_BLOCK + i])))
-                .sum::<f64>()
+            let start = b * ROW_BLOCK;
+            let rows = rows.as_standard_layout();
+            labelled_sq_dist_sum(
+                rows.as_slice().expect("standard layout"),
+                centers.as_slice().expect("standard layout"),
+                &labels[start..start + rows.nrows()],
+            )
         })
         .sum()
 }
@@ -899,7 +985,9 @@ mod tests {
             let plain = lloyd_plain(x.view(), &norms, init, 300, tol);
             assert_eq!(fast.labels, plain.labels);
             assert_eq!(fast.n_iter, plain.n_iter);
-            assert_eq!(fast.centers, plain.centers);
+            // Equal up to the rounding of the sums, which Lloyd updates by the moved rows.
+            let gap = (&fast.centers - &plain.centers).mapv(f64::abs);
+            assert!(gap.iter().all(|&g| g < 1e-12), "centres differ by {gap}");
         }
     }
 
