@@ -16,19 +16,19 @@ use rayon::prelude::*;
 /// of the time, next to a quarter in the products. The body is inlined into each version
 /// (`#[inline(always)]`), so everything it calls is compiled for that version's features.
 macro_rules! simd_kernel {
-    ($(#[$attr:meta])* $vis:vis fn $name:ident<T: Real>($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+    ($(#[$attr:meta])* $vis:vis fn $name:ident$(<$t:ident: $bound:ident>)?($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
         $(#[$attr])*
-        $vis fn $name<T: Real>($($arg: $ty),*) $(-> $ret)? {
+        $vis fn $name$(<$t: $bound>)?($($arg: $ty),*) $(-> $ret)? {
             #[inline(always)]
-            fn body<T: Real>($($arg: $ty),*) $(-> $ret)? $body
+            fn body$(<$t: $bound>)?($($arg: $ty),*) $(-> $ret)? $body
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-                fn v4<T: Real>($($arg: $ty),*) $(-> $ret)? {
+                fn v4$(<$t: $bound>)?($($arg: $ty),*) $(-> $ret)? {
                     body($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
-                fn v3<T: Real>($($arg: $ty),*) $(-> $ret)? {
+                fn v3$(<$t: $bound>)?($($arg: $ty),*) $(-> $ret)? {
                     body($($arg),*)
                 }
                 if std::arch::is_x86_feature_detected!("avx512f")
@@ -108,14 +108,16 @@ pub fn sq_distances_into<T: Real>(
 ) {
     neg_two_dots_into(x, c, out.view_mut());
     let width = out.ncols();
-    match out.as_slice_mut() {
-        Some(out) => add_norms(out, width, x_norms, c_norms),
-        None => {
-            for (mut row, &xn) in out.rows_mut().into_iter().zip(x_norms) {
-                row.iter_mut()
-                    .zip(c_norms)
-                    .for_each(|(v, &cn)| *v = clamped_sum(*v, xn, cn));
-            }
+    if let Some(out) = out.as_slice_mut() {
+        return add_norms(out, width, x_norms, c_norms);
+    }
+    for (mut row, xn) in out.rows_mut().into_iter().zip(x_norms.chunks(1)) {
+        match row.as_slice_mut() {
+            Some(row) => add_norms(row, width, xn, c_norms),
+            None => row
+                .iter_mut()
+                .zip(c_norms)
+                .for_each(|(v, &cn)| *v = clamped_sum(*v, xn[0], cn)),
         }
     }
 }
@@ -251,6 +253,42 @@ fn sq_dist<T: Real>(a: &[T], b: &[T]) -> T {
     acc.iter().fold(total, |s, &v| s + v)
 }
 
+simd_kernel! {
+    /// The smallest value of a non-empty slice and the first index that holds it, in `LANES`
+    /// independent lanes so that it vectorises.
+    pub fn first_min<T: Real>(values: &[T]) -> (usize, T) {
+        let mut best = [T::infinity(); LANES];
+        let mut arg = [usize::MAX; LANES];
+        let full = values.len() / LANES * LANES;
+        for (chunk, vals) in values[..full].chunks_exact(LANES).enumerate() {
+            for lane in 0..LANES {
+                let better = vals[lane] < best[lane];
+                best[lane] = if better { vals[lane] } else { best[lane] };
+                arg[lane] = if better { chunk * LANES + lane } else { arg[lane] };
+            }
+        }
+        for (j, &v) in values.iter().enumerate().skip(full) {
+            let lane = j - full;
+            if v < best[lane] {
+                best[lane] = v;
+                arg[lane] = j;
+            }
+        }
+        let mut winner = 0;
+        for lane in 1..LANES {
+            if best[lane] < best[winner] || (best[lane] == best[winner] && arg[lane] < arg[winner])
+            {
+                winner = lane;
+            }
+        }
+        if arg[winner] == usize::MAX {
+            // Every value is +inf (or the slice is empty): the first index, as a scan would.
+            return (0, values.first().copied().unwrap_or(T::infinity()));
+        }
+        (arg[winner], best[winner])
+    }
+}
+
 /// Index of the nearest centre, squared distance to it and to the second nearest, for one
 /// row of cross terms `-2 x.c_j` (`neg_two_dots`), the row's squared norm and the centres'.
 /// Equal to the sequential scan `if v < best { second = best; best = v } else if v < second`
@@ -325,7 +363,8 @@ pub fn pairwise_sq_distances(x: ArrayView2<f64>) -> Array2<f64> {
             let start = b * ROW_BLOCK;
             let rows = x.slice(s![start..start + block.nrows(), ..]);
             // Touch the lower part of these rows now, so that its first-touch page faults
-            // happen here in parallel rather than in the serial mirror pass below.
+            // happen here, row by row, rather than in the mirror pass below, between its
+            // strided reads.
             block.slice_mut(s![.., ..start]).fill(0.0);
             let upper = block.slice_mut(s![.., start..]);
             sq_distances_into(
@@ -341,22 +380,44 @@ pub fn pairwise_sq_distances(x: ArrayView2<f64>) -> Array2<f64> {
 }
 
 /// Copies the upper triangle onto the lower one and zeroes the diagonal, in square tiles so
-/// that both the reads and the writes stay in cache.
-fn mirror_upper_triangle(m: &mut Array2<f64>) {
+/// that both the reads and the writes stay in cache, one band of tile rows per task.
+pub(crate) fn mirror_upper_triangle(m: &mut Array2<f64>) {
     const TILE: usize = 64;
     let n = m.nrows();
+    assert_eq!(m.ncols(), n, "square matrix");
     let data = m.as_slice_mut().expect("standard layout");
-    for ti in (0..n).step_by(TILE) {
+    let matrix = SharedRows(data.as_mut_ptr());
+    (0..n.div_ceil(TILE)).into_par_iter().for_each(|band| {
+        let ti = band * TILE;
         for tj in (0..=ti).step_by(TILE) {
             for i in ti..(ti + TILE).min(n) {
                 for j in tj..(tj + TILE).min(i) {
-                    data[i * n + j] = data[j * n + i];
+                    // SAFETY: both indices are below n * n, inside `data`, which outlives the
+                    // loop. This task writes only entries (i, j) with j < i of its own band of
+                    // rows and reads only entries (j, i) with j < i, which lie strictly above
+                    // the diagonal, where no task writes: no entry is written by one task and
+                    // read or written by another.
+                    unsafe { *matrix.at(i * n + j) = *matrix.at(j * n + i) };
                 }
             }
         }
-    }
+    });
     for i in 0..n {
         data[i * n + i] = 0.0;
+    }
+}
+
+/// The matrix of [`mirror_upper_triangle`], shared between its tasks (see the safety note
+/// there for why their accesses do not overlap).
+struct SharedRows(*mut f64);
+
+// SAFETY: the pointer is only dereferenced under the disjointness argument above.
+unsafe impl Sync for SharedRows {}
+
+impl SharedRows {
+    /// Pointer to element `i` (a method, so that closures capture the whole `Sync` wrapper).
+    fn at(&self, i: usize) -> *mut f64 {
+        self.0.wrapping_add(i)
     }
 }
 
