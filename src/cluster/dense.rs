@@ -232,6 +232,24 @@ simd_kernel! {
     }
 }
 
+simd_kernel! {
+    /// `a . b` in `LANES` partial sums, so that it vectorises.
+    pub fn dot<T: Real>(a: &[T], b: &[T]) -> T {
+        let mut acc = [T::zero(); LANES];
+        let full = a.len() / LANES * LANES;
+        for (ca, cb) in a[..full].chunks_exact(LANES).zip(b[..full].chunks_exact(LANES)) {
+            for lane in 0..LANES {
+                acc[lane] += ca[lane] * cb[lane];
+            }
+        }
+        let mut total = T::zero();
+        for (&x, &y) in a[full..].iter().zip(&b[full..]) {
+            total += x * y;
+        }
+        acc.iter().fold(total, |s, &v| s + v)
+    }
+}
+
 /// `|a - b|^2` in `LANES` partial sums, so that it vectorises.
 #[inline(always)]
 fn sq_dist<T: Real>(a: &[T], b: &[T]) -> T {

@@ -20,8 +20,8 @@ use rayon::prelude::*;
 
 use super::ClusterError;
 use super::dense::{
-    ROW_BLOCK, Real, add_rows_by_label, labelled_sq_dist_sum, nearest_two_rows, neg_two_dots_into,
-    row_norms_sq, simd_kernel, sq_distances_into,
+    ROW_BLOCK, Real, add_rows_by_label, dot, labelled_sq_dist_sum, nearest_two_rows,
+    neg_two_dots_into, row_norms_sq, simd_kernel, sq_distances_into,
 };
 
 /// Floating-point precision of the distance computations (the data and the results stay in
@@ -233,6 +233,9 @@ impl KMeansParams {
         data: ArrayView2<T>,
         starts: Option<Vec<Array2<T>>>,
     ) -> Vec<(Vec<usize>, usize)> {
+        // The kernels read rows as slices; a copy only if the caller's layout is not row-major.
+        let data = data.as_standard_layout();
+        let data = data.view();
         let norms = row_norms_sq(data);
         let tol = T::of(self.tol * mean_variance(data));
         starts
@@ -352,6 +355,7 @@ pub fn kmeans_plus_plus_batch<T: Real>(
                 r,
                 trials,
             );
+            let mut chosen = vec![0usize; r];
             for i in 0..r {
                 let (best, best_pot) =
                     (0..trials)
@@ -360,13 +364,17 @@ pub fn kmeans_plus_plus_batch<T: Real>(
                             (0, T::infinity()),
                             |acc, x| if x.1 < acc.1 { x } else { acc },
                         );
-                let col = best * r + i;
-                closest
-                    .column_mut(i)
-                    .zip_mut_with(&dist.column(col), |cl, &dv| *cl = cl.min(dv));
+                chosen[i] = best * r + i;
                 potential[i] = best_pot;
-                centers[i].row_mut(c).assign(&data.row(candidates[col]));
+                centers[i]
+                    .row_mut(c)
+                    .assign(&data.row(candidates[chosen[i]]));
             }
+            lower_closest(
+                closest.as_slice_mut().expect("standard layout"),
+                dist.as_slice().expect("standard layout"),
+                &chosen,
+            );
         }
         out.extend(centers);
     }
@@ -388,6 +396,21 @@ simd_kernel! {
             }
         }
         pots
+    }
+}
+
+simd_kernel! {
+    /// `closest[x, i] = min(closest[x, i], dist[x, chosen[i]])` for every row x and restart i
+    /// (`closest` is `n x r`, `dist` is `n x candidates`, both row-major).
+    fn lower_closest<T: Real>(closest: &mut [T], dist: &[T], chosen: &[usize]) {
+        let r = chosen.len();
+        let width = dist.len() / (closest.len() / r).max(1);
+        for (cl, row) in closest.chunks_exact_mut(r).zip(dist.chunks_exact(width)) {
+            for (c, &j) in cl.iter_mut().zip(chosen) {
+                let v = row[j];
+                *c = if v < *c { v } else { *c };
+            }
+        }
     }
 }
 
@@ -689,6 +712,9 @@ fn lloyd<T: Real>(
     tol: T,
 ) -> LloydRun<T> {
     let (n, k) = (data.nrows(), centers.nrows());
+    if !centers.is_standard_layout() {
+        centers = centers.as_standard_layout().into_owned();
+    }
     let mut labels = vec![0usize; n];
     let mut bounds = vec![
         Bounds {
@@ -706,6 +732,11 @@ fn lloyd<T: Real>(
         let c_norms = row_norms_sq(centers.view());
         let c_norms = c_norms.as_slice().expect("contiguous");
         let half = half_separation(centers.view(), c_norms);
+        let (data_rows, center_rows) = (
+            data.as_slice().expect("standard layout"),
+            centers.as_slice().expect("standard layout"),
+        );
+        let d = data.ncols();
         // Points whose bounds cannot rule out a change of centre, after tightening the upper
         // bound to the exact distance.
         let unsure: Vec<usize> = bounds
@@ -721,7 +752,10 @@ fn lloyd<T: Real>(
                 if b.upper.is_infinite() {
                     return Some(x); // first iteration: no bounds yet
                 }
-                let dot = data.row(x).dot(&centers.row(a));
+                let dot = dot(
+                    &data_rows[x * d..(x + 1) * d],
+                    &center_rows[a * d..(a + 1) * d],
+                );
                 b.upper = (norms[x] + c_norms[a] - T::of(2.0) * dot)
                     .max(T::zero())
                     .sqrt();
