@@ -39,12 +39,21 @@ pub struct ClusteringBench {
     /// given as `PATH:ROWS:COLS:K`.
     #[arg(long)]
     pub features: Option<String>,
+    /// Also cluster COIL-100's CNN features under this model (the real-data case),
+    /// extracted through the core into the evaluation's store (`var/eval`, shared with
+    /// `ursa eval images`, so a second run reads them from the cache).
+    #[arg(long)]
+    pub coil_100_model: Option<String>,
+    /// Folder of the shared datasets (for `--coil-100-model`).
+    #[arg(long, default_value = "../shared/datasets")]
+    pub shared: PathBuf,
 }
 
-struct Case {
-    name: String,
-    data: Array2<f64>,
-    k: usize,
+/// One matrix both sides cluster into `k` groups.
+pub struct Case {
+    pub name: String,
+    pub data: Array2<f64>,
+    pub k: usize,
 }
 
 #[derive(Debug, Deserialize)]
@@ -280,7 +289,8 @@ fn kmeans_same_starts_row(
 }
 
 /// Runs every case and prints one table; returns an error if the reference cannot run.
-pub fn run_clustering(b: &ClusteringBench) -> anyhow::Result<()> {
+/// The bench on the generated cases and `extra` ones (real features prepared by the caller).
+pub fn run_clustering(b: &ClusteringBench, extra: Vec<Case>) -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
     let mut table = Table::new();
     table.load_preset(comfy_table::presets::UTF8_BORDERS_ONLY);
@@ -294,7 +304,7 @@ pub fn run_clustering(b: &ClusteringBench) -> anyhow::Result<()> {
         "iterations ursa / ref",
     ]);
     let threads = rayon::current_num_threads();
-    for case in cases(b)? {
+    for case in cases(b)?.into_iter().chain(extra) {
         let data_path = dir.path().join("x.f64");
         let labels_path = dir.path().join("labels.txt");
         write_matrix(&case.data, &data_path)?;

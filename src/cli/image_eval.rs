@@ -97,6 +97,25 @@ fn numbered(root: &Path, folder: &str) -> anyhow::Result<Vec<Item>> {
         .collect())
 }
 
+/// COIL-100's features under `model`, in picture order, as a clustering-bench case with
+/// k = 100; extracted through the evaluation's own store (default dirs of `eval images`).
+pub(crate) async fn coil_100_features(
+    shared: &Path,
+    model: &str,
+) -> anyhow::Result<crate::bench::Case> {
+    let defaults = ["var/eval", "var/models", "var/onnxruntime"].map(Path::new);
+    let ursa = open_core(defaults[0], defaults[1], defaults[2]).await?;
+    let items = numbered(&shared.join("coil-100"), "Images")?;
+    let set = ensure_set(&ursa, "eval:coil-100", &items).await?;
+    let images = ursa.get_image_set(&set).await?.images;
+    let f = ursa.features_of(&images, model).await?;
+    Ok(crate::bench::Case {
+        name: format!("COIL-100 {model} {}x{}", f.n, f.dim),
+        data: ndarray::Array2::from_shape_vec((f.n, f.dim), f.data)?,
+        k: 100,
+    })
+}
+
 /// `DIR/CLASS/IJ.jpg` of one condition folder: object I of CLASS, picture J.
 fn tool_condition(dir: &Path) -> anyhow::Result<Vec<Item>> {
     let condition = dir

@@ -176,7 +176,11 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
                 .await?
         }
         Command::Bench(BenchCommand::Clustering(b)) => {
-            tokio::task::spawn_blocking(move || crate::bench::run_clustering(&b)).await?
+            let mut extra = Vec::new();
+            if let Some(model) = &b.coil_100_model {
+                extra.push(image_eval::coil_100_features(&b.shared, model).await?);
+            }
+            tokio::task::spawn_blocking(move || crate::bench::run_clustering(&b, extra)).await?
         }
     }
 }
