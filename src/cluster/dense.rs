@@ -6,7 +6,7 @@
 //! `matrixmultiply`, ndarray's default. Rows are processed in blocks in parallel with rayon,
 //! each block with a single-threaded product, so that parallelism is controlled in one place.
 
-use ndarray::{Array1, Array2, ArrayView2, ArrayViewMut2, Axis, s};
+use ndarray::{Array1, Array2, ArrayView2, ArrayViewMut2, s};
 use rayon::prelude::*;
 
 /// Defines a generic kernel compiled three times, for AVX-512, for AVX2 with FMA and for
@@ -367,33 +367,57 @@ fn nearest_two<T: Real>(neg_two_dots: &[T], x_norm: T, c_norms: &[T]) -> (usize,
 /// Full symmetric matrix of squared distances between the rows of `x`, with an exact zero
 /// diagonal. Memory is `n^2` doubles; the agglomerative module needs all of it anyway.
 ///
-/// Only the blocks on and above the diagonal are computed (half the products); the lower
-/// triangle is then mirrored tile by tile, which also makes the matrix exactly symmetric.
+/// Only the tiles on and above the diagonal are computed (half the products), each into a
+/// scratch tile that stays in cache and is written twice from there, as itself and
+/// transposed: the matrix comes out exactly symmetric, and each entry is written to memory
+/// once. (A separate mirror pass reads the upper triangle back and writes the lower one
+/// again: for 10,000 x 256 the tiles took 0.47 to 0.51 s against 0.52 to 0.70 s for row
+/// blocks plus the mirror, in six paired runs.)
 pub fn pairwise_sq_distances(x: ArrayView2<f64>) -> Array2<f64> {
+    const TILE: usize = 256;
     let n = x.nrows();
     let norms = row_norms_sq(x);
     let norms = norms.as_slice().expect("contiguous norms");
     let mut out = Array2::<f64>::zeros((n, n));
-    out.axis_chunks_iter_mut(Axis(0), ROW_BLOCK)
-        .into_par_iter()
-        .enumerate()
-        .for_each(|(b, mut block)| {
-            let start = b * ROW_BLOCK;
-            let rows = x.slice(s![start..start + block.nrows(), ..]);
-            // Touch the lower part of these rows now, so that its first-touch page faults
-            // happen here, row by row, rather than in the mirror pass below, between its
-            // strided reads.
-            block.slice_mut(s![.., ..start]).fill(0.0);
-            let upper = block.slice_mut(s![.., start..]);
+    let tiles = n.div_ceil(TILE);
+    let pairs: Vec<(usize, usize)> = (0..tiles)
+        .flat_map(|i| (i..tiles).map(move |j| (i, j)))
+        .collect();
+    let matrix = SharedRows(out.as_mut_ptr());
+    pairs.into_par_iter().for_each_init(
+        || Array2::<f64>::zeros((TILE, TILE)),
+        |scratch, (ti, tj)| {
+            let (r0, c0) = (ti * TILE, tj * TILE);
+            let (h, w) = (TILE.min(n - r0), TILE.min(n - c0));
+            let mut tile = scratch.slice_mut(s![..h, ..w]);
             sq_distances_into(
-                rows,
-                &norms[start..],
-                x.slice(s![start.., ..]),
-                &norms[start..],
-                upper,
+                x.slice(s![r0..r0 + h, ..]),
+                &norms[r0..r0 + h],
+                x.slice(s![c0..c0 + w, ..]),
+                &norms[c0..c0 + w],
+                tile.view_mut(),
             );
-        });
-    mirror_upper_triangle(&mut out);
+            let diagonal = ti == tj;
+            // SAFETY: every offset below is (i, j) with i, j < n, inside `out`, which outlives
+            // the loop. This task alone writes the tile pair (ti, tj) and (tj, ti): the pairs
+            // are distinct, and a diagonal tile writes (i, j) and (j, i) for j > i only, so
+            // no entry is written by two tasks, and no task reads `out`.
+            for a in 0..h {
+                let from = if diagonal { a + 1 } else { 0 };
+                let row = unsafe { matrix.row((r0 + a) * n + c0 + from, w - from) };
+                for (o, &v) in row.iter_mut().zip(tile.row(a).iter().skip(from)) {
+                    *o = v;
+                }
+            }
+            for b in 0..w {
+                let to = if diagonal { b } else { h };
+                let row = unsafe { matrix.row((c0 + b) * n + r0, to) };
+                for (a, o) in row.iter_mut().enumerate() {
+                    *o = tile[(a, b)];
+                }
+            }
+        },
+    );
     out
 }
 
@@ -437,6 +461,17 @@ impl SharedRows {
     fn at(&self, i: usize) -> *mut f64 {
         self.0.wrapping_add(i)
     }
+
+    /// The `len` elements from `i` on, as a slice.
+    ///
+    /// # Safety
+    /// They must lie inside the matrix, and no other task may access them while the slice
+    /// lives.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn row(&self, i: usize, len: usize) -> &mut [f64] {
+        // SAFETY: the caller's contract.
+        unsafe { std::slice::from_raw_parts_mut(self.at(i), len) }
+    }
 }
 
 #[cfg(test)]
@@ -452,5 +487,25 @@ mod tests {
         assert_eq!(d[(1, 0)], 25.0);
         assert!((d[(1, 2)] - 13.0).abs() < 1e-12);
         assert_eq!(d[(2, 2)], 0.0);
+    }
+
+    #[test]
+    fn tiled_distances_are_exact_symmetric_and_match_direct_sums() {
+        // 600 rows: two full tiles and a partial one, so every tile shape occurs.
+        let x = crate::datagen::blobs(600, 7, 5, 3.0, 1).0;
+        let d = pairwise_sq_distances(x.view());
+        for i in 0..600 {
+            assert_eq!(d[(i, i)], 0.0);
+            for j in 0..i {
+                assert_eq!(d[(i, j)], d[(j, i)], "({i}, {j})");
+                let direct: f64 = x
+                    .row(i)
+                    .iter()
+                    .zip(x.row(j))
+                    .map(|(a, b)| (a - b) * (a - b))
+                    .sum();
+                assert!((d[(i, j)] - direct).abs() <= 1e-9 * direct.max(1.0));
+            }
+        }
     }
 }
