@@ -373,6 +373,7 @@ pub fn kmeans_plus_plus_batch<T: Real>(
             lower_closest(
                 closest.as_slice_mut().expect("standard layout"),
                 dist.as_slice().expect("standard layout"),
+                dist.ncols(),
                 &chosen,
             );
         }
@@ -401,10 +402,12 @@ simd_kernel! {
 
 simd_kernel! {
     /// `closest[x, i] = min(closest[x, i], dist[x, chosen[i]])` for every row x and restart i
-    /// (`closest` is `n x r`, `dist` is `n x candidates`, both row-major).
-    fn lower_closest<T: Real>(closest: &mut [T], dist: &[T], chosen: &[usize]) {
+    /// (`closest` is `n x r`, `dist` is `n x width`, both row-major).
+    fn lower_closest<T: Real>(closest: &mut [T], dist: &[T], width: usize, chosen: &[usize]) {
         let r = chosen.len();
-        let width = dist.len() / (closest.len() / r).max(1);
+        if r == 0 || width == 0 {
+            return;
+        }
         for (cl, row) in closest.chunks_exact_mut(r).zip(dist.chunks_exact(width)) {
             for (c, &j) in cl.iter_mut().zip(chosen) {
                 let v = row[j];
