@@ -449,8 +449,9 @@ pub(crate) fn mirror_upper_triangle(m: &mut Array2<f64>) {
     }
 }
 
-/// The matrix of [`mirror_upper_triangle`], shared between its tasks (see the safety note
-/// there for why their accesses do not overlap).
+/// A square matrix shared between the tasks of [`pairwise_sq_distances`] and
+/// [`mirror_upper_triangle`] (see the safety notes there for why their accesses do not
+/// overlap).
 struct SharedRows(*mut f64);
 
 // SAFETY: the pointer is only dereferenced under the disjointness argument above.
