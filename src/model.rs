@@ -157,7 +157,15 @@ pub struct ImageSetMeta {
 #[serde(untagged)]
 pub enum View {
     Index(u32),
-    Angles { theta_deg: f64, phi_deg: f64 },
+    Angles {
+        theta_deg: f64,
+        phi_deg: f64,
+        /// The view's azimuth in its object's own frame, common to every scene of the
+        /// object (a turntable's angle), when it is known. With it, scorer training can use
+        /// every picture of an object as a reference view (see `semantic::catalog`).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        object_azimuth_deg: Option<f64>,
+    },
 }
 
 /// What is known about one picture besides its pixels (all optional).

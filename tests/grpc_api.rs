@@ -222,6 +222,7 @@ async fn grpc_streaming_image_upload() {
                     view: Some(view::View::Angles(Angles {
                         theta_deg: 15.0,
                         phi_deg: 30.0,
+                        object_azimuth_deg: Some(195.0),
                     })),
                 }),
                 ..Default::default()
@@ -263,6 +264,12 @@ async fn grpc_streaming_image_upload() {
         Some("o1")
     );
     assert_eq!(full.images[2].position, 2);
+    // The view, with the object-frame azimuth, makes the round trip through the store.
+    let view = full.images[2].metadata.as_ref().unwrap().view;
+    let Some(view::View::Angles(angles)) = view.and_then(|v| v.view) else {
+        panic!("view lost")
+    };
+    assert_eq!(angles.object_azimuth_deg, Some(195.0));
 
     let bad = client
         .upload_images(tokio_stream::iter(vec![

@@ -320,6 +320,7 @@ fn multi_view_objects() -> (Vec<UploadedImage>, Vec<ImageMetadata>) {
                         view: Some(View::Angles {
                             theta_deg: theta,
                             phi_deg: 0.0,
+                            object_azimuth_deg: None,
                         }),
                         ..Default::default()
                     });

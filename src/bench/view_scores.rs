@@ -79,6 +79,7 @@ fn dataset(dim: usize, seed: u64) -> (ViewCatalog, Array2<f32>) {
                     scene: format!("c{c}@{s}"),
                     theta_deg: 5.0 * v as f64,
                     phi_deg: 0.0,
+                    object_azimuth_deg: None,
                 });
                 row += 1;
             }

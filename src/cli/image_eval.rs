@@ -154,8 +154,19 @@ fn tool_condition(dir: &Path) -> anyhow::Result<Vec<Item>> {
     Ok(items)
 }
 
-/// The image set named `name` holding `items`, uploaded unless a set of that name and size
-/// is already in the evaluation store.
+fn metadata_of(it: &Item) -> ImageMetadata {
+    ImageMetadata {
+        object_id: Some(it.object.clone()),
+        label: Some(it.label.clone()),
+        condition: it.condition.clone(),
+        scene: it.scene.clone(),
+        view: it.view.clone(),
+    }
+}
+
+/// The image set named `name` holding `items`, uploaded unless a set of that name, size and
+/// metadata is already in the evaluation store (a set stored before the metadata gained a
+/// field is uploaded again; the features cache keeps the pictures' features).
 pub(crate) async fn ensure_set(ursa: &Ursa, name: &str, items: &[Item]) -> anyhow::Result<String> {
     let mut page = PageRequest {
         limit: 500,
@@ -163,12 +174,19 @@ pub(crate) async fn ensure_set(ursa: &Ursa, name: &str, items: &[Item]) -> anyho
     };
     loop {
         let listed = ursa.list_image_sets(page.clone()).await?;
-        if let Some(s) = listed
+        for s in listed
             .items
             .iter()
-            .find(|s| s.name == name && s.n_images == items.len())
+            .filter(|s| s.name == name && s.n_images == items.len())
         {
-            return Ok(s.id.clone());
+            let stored = ursa.get_image_set(&s.id).await?.images;
+            if stored
+                .iter()
+                .zip(items)
+                .all(|(im, it)| im.metadata == metadata_of(it))
+            {
+                return Ok(s.id.clone());
+            }
         }
         match listed.next_page_token {
             Some(t) => page.after = Some(t.parse()?),
@@ -188,16 +206,7 @@ pub(crate) async fn ensure_set(ursa: &Ursa, name: &str, items: &[Item]) -> anyho
                 })
             })
             .collect::<anyhow::Result<Vec<_>>>()?;
-        let metadata = chunk
-            .iter()
-            .map(|it| ImageMetadata {
-                object_id: Some(it.object.clone()),
-                label: Some(it.label.clone()),
-                condition: it.condition.clone(),
-                scene: it.scene.clone(),
-                view: it.view.clone(),
-            })
-            .collect();
+        let metadata = chunk.iter().map(metadata_of).collect();
         id = Some(match &id {
             None => {
                 ursa.create_image_set(Some(name.into()), files, Some(metadata))

@@ -73,6 +73,7 @@ fn coil_scenes(root: &std::path::Path) -> anyhow::Result<Vec<Item>> {
                 view: Some(View::Angles {
                     theta_deg: angle - offset,
                     phi_deg: 0.0,
+                    object_azimuth_deg: Some(angle),
                 }),
                 label,
                 condition: None,

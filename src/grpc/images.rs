@@ -27,18 +27,30 @@ fn set_to_pb(m: ImageSetMeta) -> pb::ImageSet {
 fn view_from_pb(v: pb::View) -> Option<View> {
     match v.view? {
         pb::view::View::Index(i) => Some(View::Index(i)),
-        pb::view::View::Angles(pb::Angles { theta_deg, phi_deg }) => {
-            Some(View::Angles { theta_deg, phi_deg })
-        }
+        pb::view::View::Angles(pb::Angles {
+            theta_deg,
+            phi_deg,
+            object_azimuth_deg,
+        }) => Some(View::Angles {
+            theta_deg,
+            phi_deg,
+            object_azimuth_deg,
+        }),
     }
 }
 
 fn view_to_pb(v: View) -> pb::View {
     let view = match v {
         View::Index(i) => pb::view::View::Index(i),
-        View::Angles { theta_deg, phi_deg } => {
-            pb::view::View::Angles(pb::Angles { theta_deg, phi_deg })
-        }
+        View::Angles {
+            theta_deg,
+            phi_deg,
+            object_azimuth_deg,
+        } => pb::view::View::Angles(pb::Angles {
+            theta_deg,
+            phi_deg,
+            object_azimuth_deg,
+        }),
     };
     pb::View { view: Some(view) }
 }

@@ -50,6 +50,8 @@ pub struct PictureInfo {
     pub scene: String,
     pub theta_deg: f64,
     pub phi_deg: f64,
+    /// Azimuth in the object's own frame, shared by its scenes, when known.
+    pub object_azimuth_deg: Option<f64>,
 }
 
 /// A scene: one object in one pose, and the pictures (views) taken of it.
@@ -71,6 +73,8 @@ pub struct ViewCatalog {
     pub n_pictures: usize,
     /// `(theta, phi)` of every picture of the full set, degrees.
     pub angles: Vec<(f64, f64)>,
+    /// Azimuth of every picture in its object's frame, where the set gives it.
+    pub object_azimuths: Vec<Option<f64>>,
     pub category_names: Vec<String>,
     pub scenes: Vec<Scene>,
     /// Scenes of each object, objects of each category (indices into the vectors above).
@@ -91,6 +95,7 @@ impl ViewCatalog {
         let mut catalog = ViewCatalog {
             n_pictures: pictures.len(),
             angles: Vec::with_capacity(pictures.len()),
+            object_azimuths: Vec::with_capacity(pictures.len()),
             category_names: Vec::new(),
             scenes: Vec::new(),
             scenes_of_object: Vec::new(),
@@ -103,7 +108,14 @@ impl ViewCatalog {
                     format!("picture {i}: angles must be finite"),
                 ));
             }
+            if p.object_azimuth_deg.is_some_and(|a| !a.is_finite()) {
+                return Err(invalid(
+                    "view.object_azimuth_deg",
+                    format!("picture {i}: must be finite"),
+                ));
+            }
             catalog.angles.push((p.theta_deg, p.phi_deg));
+            catalog.object_azimuths.push(p.object_azimuth_deg);
             let category = *categories.entry(&p.category).or_insert_with(|| {
                 catalog.category_names.push(p.category.clone());
                 catalog.objects_of_category.push(Vec::new());
@@ -161,6 +173,7 @@ impl ViewCatalog {
         let mut out = ViewCatalog {
             n_pictures: self.n_pictures,
             angles: self.angles.clone(),
+            object_azimuths: self.object_azimuths.clone(),
             category_names: Vec::new(),
             scenes: Vec::new(),
             scenes_of_object: Vec::new(),
@@ -202,6 +215,115 @@ impl ViewCatalog {
         }
         out
     }
+
+    /// The scenes a view scorer learns from: every scene with a reference view as it is
+    /// and, for objects whose pictures all carry their azimuth in the object's frame, one
+    /// *turned* scene per other picture at the reference elevation: the object as if turned
+    /// so that this picture were taken from the reference pose, its views the object's
+    /// pictures at the same poses relative to it as the scene's own views (those that
+    /// exist). COIL-100's turntable gives 72 scenes per object instead of 3; a scorer that
+    /// transfers "which rotation was good for an object that looked like this" then has
+    /// every starting angle of the training objects to match a new reference view against.
+    pub fn training_layouts(&self) -> Vec<SceneLayout> {
+        let mut out = Vec::new();
+        for (si, s) in self.scenes.iter().enumerate() {
+            let Some(r) = s.reference else { continue };
+            let own: Vec<ViewOf> = s
+                .pictures
+                .iter()
+                .map(|&p| ViewOf {
+                    pose: self.angles[p],
+                    picture: p,
+                })
+                .collect();
+            out.push(SceneLayout {
+                scene: si,
+                reference: r,
+                views: own,
+                turned: false,
+            });
+        }
+        let originals = out.len();
+        for i in 0..originals {
+            let (si, r) = (out[i].scene, out[i].reference);
+            out.extend(self.turned_layouts(si, r));
+        }
+        out
+    }
+
+    /// The turned scenes of scene `si` (reference picture `r`), see [`Self::training_layouts`].
+    fn turned_layouts(&self, si: usize, r: usize) -> Vec<SceneLayout> {
+        let s = &self.scenes[si];
+        let object_pictures: Vec<usize> = self.scenes_of_object[s.object]
+            .iter()
+            .flat_map(|&o| self.scenes[o].pictures.iter().copied())
+            .collect();
+        let Some(azimuths) = object_pictures
+            .iter()
+            .map(|&p| self.object_azimuths[p])
+            .collect::<Option<Vec<f64>>>()
+        else {
+            return Vec::new();
+        };
+        let key = |azimuth: f64, phi: f64| {
+            let a = (azimuth.rem_euclid(360.0) * 1e3).round() as i64 % 360_000;
+            (a, (phi * 1e3).round() as i64)
+        };
+        let by_pose: HashMap<(i64, i64), usize> = object_pictures
+            .iter()
+            .zip(&azimuths)
+            .map(|(&p, &a)| (key(a, self.angles[p].1), p))
+            .collect();
+        let (ref_theta, ref_phi) = self.angles[r];
+        let mut out = Vec::new();
+        // Only this scene's pictures become references of its turned copies, so that each
+        // picture of the object is a reference once.
+        for &p in &s.pictures {
+            if p == r || (self.angles[p].1 - ref_phi).abs() > SAME_ANGLE_DEG {
+                continue;
+            }
+            let base = self.object_azimuths[p].unwrap_or(0.0);
+            let views: Vec<ViewOf> = s
+                .pictures
+                .iter()
+                .filter_map(|&v| {
+                    let (theta, phi) = self.angles[v];
+                    let turned = base + (theta - ref_theta);
+                    by_pose.get(&key(turned, phi)).map(|&picture| ViewOf {
+                        pose: (theta, phi),
+                        picture,
+                    })
+                })
+                .collect();
+            if views.len() > 1 {
+                out.push(SceneLayout {
+                    scene: si,
+                    reference: p,
+                    views,
+                    turned: true,
+                });
+            }
+        }
+        out
+    }
+}
+
+/// A scene as a scorer sees it: the reference picture and which picture shows each pose.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneLayout {
+    /// The scene it comes from (category and object).
+    pub scene: usize,
+    pub reference: usize,
+    pub views: Vec<ViewOf>,
+    /// Made from another picture of the object ([`ViewCatalog::training_layouts`]).
+    pub turned: bool,
+}
+
+/// The picture of a layout seen from `pose` (the scene's own angles).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ViewOf {
+    pub pose: (f64, f64),
+    pub picture: usize,
 }
 
 #[cfg(test)]
@@ -226,6 +348,7 @@ pub(crate) mod tests {
                             scene: format!("c{c}-o{o}-s{s}"),
                             theta_deg: 5.0 * v as f64,
                             phi_deg: 0.0,
+                            object_azimuth_deg: None,
                         });
                     }
                 }
@@ -261,5 +384,49 @@ pub(crate) mod tests {
         p[0].theta_deg = f64::NAN;
         assert!(ViewCatalog::new(&p, (0.0, 0.0)).is_err());
         assert!(ViewCatalog::new(&grid(1, 2, 2, 2), (0.0, 0.0)).is_err());
+        let mut p = grid(2, 1, 1, 2);
+        p[1].object_azimuth_deg = Some(f64::INFINITY);
+        assert!(ViewCatalog::new(&p, (0.0, 0.0)).is_err());
+    }
+
+    /// Objects on a turntable: 3 scenes of 4 views 30 degrees apart cover the circle.
+    fn turntable(categories: usize, with_azimuths: bool) -> Vec<PictureInfo> {
+        let mut p = grid(categories, 1, 3, 4);
+        for (i, pic) in p.iter_mut().enumerate() {
+            pic.theta_deg = 30.0 * (i % 4) as f64;
+            let scene = (i / 4) % 3;
+            pic.object_azimuth_deg =
+                with_azimuths.then_some(120.0 * scene as f64 + pic.theta_deg + 360.0);
+        }
+        p
+    }
+
+    #[test]
+    fn training_layouts_turn_objects_with_known_azimuths() {
+        let plain = ViewCatalog::new(&turntable(2, false), (0.0, 0.0)).unwrap();
+        let layouts = plain.training_layouts();
+        assert_eq!(layouts.len(), 6, "without azimuths, the scenes as they are");
+        assert!(layouts.iter().all(|l| !l.turned && l.views.len() == 4));
+
+        let c = ViewCatalog::new(&turntable(2, true), (0.0, 0.0)).unwrap();
+        let layouts = c.training_layouts();
+        assert_eq!(layouts.len(), 24, "every picture is a reference once");
+        assert_eq!(layouts.iter().filter(|l| l.turned).count(), 18);
+        let mut references: Vec<usize> = layouts.iter().map(|l| l.reference).collect();
+        references.sort();
+        assert_eq!(references, (0..24).collect::<Vec<_>>());
+        let azimuth = |p: usize| c.object_azimuths[p].unwrap().rem_euclid(360.0);
+        for l in &layouts {
+            assert_eq!(l.views.len(), 4, "the circle is covered");
+            let object = c.scenes[l.scene].object;
+            for v in &l.views {
+                let p = v.picture;
+                let scene = c.scenes.iter().find(|s| s.pictures.contains(&p)).unwrap();
+                assert_eq!(scene.object, object);
+                let expected = (azimuth(l.reference) + v.pose.0).rem_euclid(360.0);
+                assert!((azimuth(p) - expected).abs() < 1e-9, "{l:?}");
+                assert_eq!(c.angles[p].1, v.pose.1);
+            }
+        }
     }
 }

@@ -178,6 +178,7 @@ pub struct KnnScorer {
     pub validation: Vec<ValidationRow>,
     pub mean: Vec<f32>,
     /// Centred unit reference features of the training scenes.
+    #[serde(with = "packed_rows")]
     pub references: Vec<Vec<f32>>,
     /// `(theta_deg, phi_deg, raw score)` of each training scene's views.
     pub views: Vec<Vec<(f64, f64, f64)>>,
@@ -235,9 +236,10 @@ impl KnnScorer {
             return;
         }
         let mut best: Option<ValidationRow> = None;
+        let sims = self.similarities();
         for &h in &hs {
             self.params.bandwidth_deg = h;
-            for row in self.validate(scenes, &ks, &ts) {
+            for row in self.validate(scenes, &sims, &ks, &ts) {
                 if best.is_none_or(|b| row.mean_score > b.mean_score) {
                     best = Some(row);
                 }
@@ -253,20 +255,30 @@ impl KnnScorer {
 
     /// Mean raw score of the view each (neighbours, temperature) choice picks, at the
     /// current bandwidth, each training scene predicted from the other categories' scenes.
-    fn validate(&self, scenes: &[TrainingScene], ks: &[usize], ts: &[f64]) -> Vec<ValidationRow> {
+    fn validate(
+        &self,
+        scenes: &[TrainingScene],
+        similarities: &Array2<f32>,
+        ks: &[usize],
+        ts: &[f64],
+    ) -> Vec<ValidationRow> {
         let max_k = ks.iter().copied().max().unwrap_or(1);
         let mut totals = vec![0.0; ks.len() * ts.len()];
         let mut counted = 0usize;
         for (i, scene) in scenes.iter().enumerate() {
             let mut sims: Vec<(f32, usize)> = (0..scenes.len())
                 .filter(|&j| scenes[j].category != scene.category)
-                .map(|j| (dot(&self.references[i], &self.references[j]), j))
+                .map(|j| (similarities[[i, j]], j))
                 .collect();
             if sims.is_empty() {
                 continue;
             }
+            // The closest max_k, in order (a partial selection first: with every view of
+            // every object as a scene there are thousands of candidates).
+            let keep = max_k.min(sims.len());
+            sims.select_nth_unstable_by(keep - 1, |a, b| b.0.total_cmp(&a.0));
+            sims.truncate(keep);
             sims.sort_by(|a, b| b.0.total_cmp(&a.0));
-            sims.truncate(max_k);
             counted += 1;
             // profile[n][v]: neighbour n's score at this scene's view v (computed once).
             let profile: Vec<Vec<f64>> = sims
@@ -305,6 +317,17 @@ impl KnnScorer {
             }
         }
         rows
+    }
+
+    /// Cosine similarities of every pair of training scenes, by one matrix product (the
+    /// validation reads each pair once per kernel width; thousands of scenes when every view
+    /// of an object serves as a reference).
+    fn similarities(&self) -> Array2<f32> {
+        let mut r = Array2::<f32>::zeros((self.references.len(), self.mean.len()));
+        for (mut row, reference) in r.rows_mut().into_iter().zip(&self.references) {
+            row.assign(&ndarray::ArrayView1::from(reference.as_slice()));
+        }
+        r.dot(&r.t())
     }
 
     pub fn predict(&self, reference: &[f32], candidates: &[(f64, f64)]) -> Vec<f64> {
@@ -353,6 +376,77 @@ impl KnnScorer {
             }
         }
         if den > 1e-12 { num / den } else { nearest.1 }
+    }
+}
+
+/// Serde form of a kNN scorer's reference features: the rows' little-endian `f32` bytes in
+/// one base64 string. Trained on turned scenes, the COIL-100 scorer holds 7,200 rows of
+/// 1,280 features: 125 MB as JSON numbers, 49 MB packed and read without parsing 9 million
+/// numbers. Scorers stored as nested arrays (before the packing) still load.
+mod packed_rows {
+    use base64::Engine;
+    use base64::engine::general_purpose::STANDARD;
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    #[derive(Serialize, Deserialize)]
+    struct Packed {
+        rows: usize,
+        dim: usize,
+        f32_le_base64: String,
+    }
+
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Stored {
+        Packed(Packed),
+        Nested(Vec<Vec<f32>>),
+    }
+
+    pub fn serialize<S: Serializer>(rows: &[Vec<f32>], s: S) -> Result<S::Ok, S::Error> {
+        let dim = rows.first().map_or(0, Vec::len);
+        if rows.iter().any(|r| r.len() != dim) {
+            return Err(serde::ser::Error::custom(
+                "reference rows of unequal length",
+            ));
+        }
+        let bytes: Vec<u8> = rows
+            .iter()
+            .flatten()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        Packed {
+            rows: rows.len(),
+            dim,
+            f32_le_base64: STANDARD.encode(bytes),
+        }
+        .serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Vec<f32>>, D::Error> {
+        let packed = match Stored::deserialize(d)? {
+            Stored::Nested(rows) => return Ok(rows),
+            Stored::Packed(p) => p,
+        };
+        let bytes = STANDARD
+            .decode(packed.f32_le_base64.as_bytes())
+            .map_err(serde::de::Error::custom)?;
+        if bytes.len() != packed.rows.saturating_mul(packed.dim).saturating_mul(4) {
+            return Err(serde::de::Error::custom(format!(
+                "{} bytes for {} rows of {} features",
+                bytes.len(),
+                packed.rows,
+                packed.dim
+            )));
+        }
+        let values: Vec<f32> = bytes
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        Ok(values
+            .chunks(packed.dim.max(1))
+            .take(packed.rows)
+            .map(<[f32]>::to_vec)
+            .collect())
     }
 }
 
@@ -713,6 +807,26 @@ mod tests {
             back.predict(&test[0].reference, &[(0.0, 0.0)]),
             mlp.predict(&test[0].reference, &[(0.0, 0.0)])
         );
+    }
+
+    #[test]
+    fn knn_scorers_store_their_references_packed_and_read_the_old_nested_form() {
+        let knn = ViewScorer::Knn(KnnScorer::fit(&scenes(12, 3), KnnParams::default()));
+        let json = serde_json::to_value(&knn).unwrap();
+        assert!(json["references"]["f32_le_base64"].is_string(), "{json}");
+        let back: ViewScorer = serde_json::from_value(json.clone()).unwrap();
+        assert_eq!(back, knn, "bit-exact round trip");
+
+        let ViewScorer::Knn(k) = &knn else {
+            unreachable!()
+        };
+        let mut nested = json.clone();
+        nested["references"] = serde_json::to_value(&k.references).unwrap();
+        assert_eq!(serde_json::from_value::<ViewScorer>(nested).unwrap(), knn);
+
+        let mut short = json;
+        short["references"]["rows"] = serde_json::json!(13);
+        assert!(serde_json::from_value::<ViewScorer>(short).is_err());
     }
 
     #[test]

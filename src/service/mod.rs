@@ -18,7 +18,7 @@ pub mod trajectories;
 pub mod view_selection;
 pub mod views;
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -58,6 +58,16 @@ pub struct Ursa {
     /// Clusterings running at once. Each one already uses every core (rayon), so more would
     /// only add memory (a copy of the data and a distance matrix each), not throughput.
     compute: Arc<tokio::sync::Semaphore>,
+    /// Parsed view scorers by name with the `created_at` they were stored with: a kNN
+    /// scorer is tens of megabytes, too much to read and parse on every scoring request.
+    view_scorers: Arc<std::sync::Mutex<HashMap<String, LoadedScorer>>>,
+}
+
+/// A view scorer parsed from the store, and which stored version it is.
+#[derive(Clone)]
+pub(crate) struct LoadedScorer {
+    pub created_at: String,
+    pub scorer: Arc<crate::semantic::scorers::ViewScorer>,
 }
 
 /// Longest accepted resource name, in characters.
@@ -165,6 +175,7 @@ impl Ursa {
             limits,
             job_wake: Arc::new(tokio::sync::Notify::new()),
             compute,
+            view_scorers: Default::default(),
         }
     }
 

@@ -22,7 +22,7 @@ use serde_json::json;
 
 use super::jobs::JobContext;
 use super::views::{Candidate, MAX_CANDIDATES};
-use super::{UploadedImage, Ursa, UrsaError};
+use super::{LoadedScorer, UploadedImage, Ursa, UrsaError};
 use crate::model::{ImageRecord, View, ViewScorerInfo, now_rfc3339};
 use crate::semantic::problems::ProblemShape;
 use crate::semantic::scorers::{
@@ -380,7 +380,12 @@ fn catalog_of(images: &[ImageRecord], reference: ReferenceView) -> Result<ViewCa
                 "view selection needs every picture's category",
             )
         })?;
-        let Some(View::Angles { theta_deg, phi_deg }) = m.view else {
+        let Some(View::Angles {
+            theta_deg,
+            phi_deg,
+            object_azimuth_deg,
+        }) = m.view
+        else {
             return Err(UrsaError::invalid(
                 format!("metadata[{i}].view"),
                 "view selection needs every picture's pose as {\"theta_deg\", \"phi_deg\"}",
@@ -393,6 +398,7 @@ fn catalog_of(images: &[ImageRecord], reference: ReferenceView) -> Result<ViewCa
             category: label,
             theta_deg,
             phi_deg,
+            object_azimuth_deg,
         });
     }
     ViewCatalog::new(&pictures, (reference.theta_deg, reference.phi_deg)).map_err(
@@ -718,8 +724,8 @@ impl Ursa {
         let (features, cat, req) = (main.features.clone(), catalog.clone(), request.clone());
         let kind_for_fit = kind.clone();
         let scorer = tokio::task::spawn_blocking(move || {
-            let scenes = training_scenes(&cat, &ViewScores::from_sums(&cat, &all_sums), &features);
-            fit(&kind_for_fit, &scenes, &req)
+            let scores = ViewScores::from_sums(&cat, &all_sums);
+            fit(&kind_for_fit, &cat, &scores, &features, &req)
         })
         .await
         .map_err(|e| UrsaError::Internal(format!("training task failed: {e}")))?;
@@ -787,10 +793,9 @@ impl Ursa {
         let req = request.clone();
         let _permit = self.compute_permit().await?;
         tokio::task::spawn_blocking(move || {
-            let scenes = training_scenes(&train, &train_scores, &features);
             let fitted: Vec<ViewScorer> = LEARNED
                 .iter()
-                .map(|kind| fit(kind, &scenes, &req))
+                .map(|kind| fit(kind, &train, &train_scores, &features, &req))
                 .collect();
             let predicted: Vec<Vec<Option<f64>>> = fitted
                 .iter()
@@ -868,10 +873,45 @@ impl Ursa {
 
     pub async fn get_view_scorer(&self, name: &str) -> Result<ViewScorerInfo, UrsaError> {
         self.store
+            .get_view_scorer_info(name)
+            .await?
+            .ok_or_else(|| UrsaError::not_found("view scorer", name))
+    }
+
+    /// The scorer `name` parsed, from the in-process cache when the stored version is the
+    /// cached one (a scorer replaced under the same name is read again).
+    async fn loaded_view_scorer(
+        &self,
+        name: &str,
+    ) -> Result<(ViewScorerInfo, Arc<ViewScorer>), UrsaError> {
+        let info = self.get_view_scorer(name).await?;
+        let cached = self
+            .view_scorers
+            .lock()
+            .expect("scorer cache")
+            .get(name)
+            .cloned();
+        if let Some(c) = cached.filter(|c| c.created_at == info.created_at) {
+            return Ok((info, c.scorer));
+        }
+        let (info, text) = self
+            .store
             .get_view_scorer(name)
             .await?
-            .map(|(info, _)| info)
-            .ok_or_else(|| UrsaError::not_found("view scorer", name))
+            .ok_or_else(|| UrsaError::not_found("view scorer", name))?;
+        let scorer: ViewScorer = tokio::task::spawn_blocking(move || serde_json::from_str(&text))
+            .await
+            .map_err(|e| UrsaError::Internal(format!("parse task failed: {e}")))?
+            .map_err(|e| UrsaError::Internal(format!("stored view scorer {}: {e}", info.name)))?;
+        let scorer = Arc::new(scorer);
+        self.view_scorers.lock().expect("scorer cache").insert(
+            name.to_string(),
+            LoadedScorer {
+                created_at: info.created_at.clone(),
+                scorer: scorer.clone(),
+            },
+        );
+        Ok((info, scorer))
     }
 
     /// Scores candidate poses for the scene seen in the reference picture.
@@ -892,13 +932,7 @@ impl Ursa {
         candidates: &[Candidate],
     ) -> Result<ViewScoreAnswer, UrsaError> {
         check_candidates(candidates)?;
-        let (info, text) = self
-            .store
-            .get_view_scorer(scorer_name)
-            .await?
-            .ok_or_else(|| UrsaError::not_found("view scorer", scorer_name))?;
-        let scorer: ViewScorer = serde_json::from_str(&text)
-            .map_err(|e| UrsaError::Internal(format!("stored view scorer {}: {e}", info.name)))?;
+        let (info, scorer) = self.loaded_view_scorer(scorer_name).await?;
         let features = match reference {
             Reference::ImageId(id) => {
                 let record = self
@@ -966,43 +1000,55 @@ fn scorer_facts(scorer: &ViewScorer) -> serde_json::Value {
     }
 }
 
-fn fit(kind: &str, scenes: &[TrainingScene], request: &ViewScorerRequest) -> ViewScorer {
-    match kind {
-        "mlp" => ViewScorer::Mlp(MlpScorer::fit(scenes, request.mlp)),
-        _ => ViewScorer::Knn(KnnScorer::fit(scenes, request.knn)),
-    }
-}
-
-/// Training pairs of the scenes that have a reference view.
+/// Training scenes of the scenes that have a reference view ([`ViewCatalog::training_layouts`]:
+/// with the turned copies of objects whose azimuths are known, or without them).
 fn training_scenes(
     catalog: &ViewCatalog,
     scores: &ViewScores,
     features: &Array2<f32>,
+    with_turned: bool,
 ) -> Vec<TrainingScene> {
     catalog
-        .scenes
-        .iter()
-        .filter_map(|s| {
-            let r = s.reference?;
-            let (views, raw): (Vec<(f64, f64, f64)>, Vec<f64>) = s
-                .pictures
+        .training_layouts()
+        .into_iter()
+        .filter(|l| with_turned || !l.turned)
+        .filter_map(|l| {
+            let (views, raw): (Vec<(f64, f64, f64)>, Vec<f64>) = l
+                .views
                 .iter()
-                .filter_map(|&p| {
-                    let (theta, phi) = catalog.angles[p];
+                .filter_map(|v| {
+                    let (theta, phi) = v.pose;
                     Some((
-                        (theta, phi, scores.individual_scaled[p]?),
-                        scores.individual[p]?,
+                        (theta, phi, scores.individual_scaled[v.picture]?),
+                        scores.individual[v.picture]?,
                     ))
                 })
                 .unzip();
             (!views.is_empty()).then(|| TrainingScene {
-                category: s.category,
-                reference: features.row(r).to_vec(),
+                category: catalog.scenes[l.scene].category,
+                reference: features.row(l.reference).to_vec(),
                 views,
                 raw,
             })
         })
         .collect()
+}
+
+/// Fits a scorer of `kind`. The kNN learns from the turned scenes too (more reference views
+/// to match); the network from the scenes as they are (24 times the pairs would multiply its
+/// training time, and the neighbours are the shipped scorer).
+fn fit(
+    kind: &str,
+    catalog: &ViewCatalog,
+    scores: &ViewScores,
+    features: &Array2<f32>,
+    request: &ViewScorerRequest,
+) -> ViewScorer {
+    let scenes = training_scenes(catalog, scores, features, kind == "knn");
+    match kind {
+        "mlp" => ViewScorer::Mlp(MlpScorer::fit(&scenes, request.mlp)),
+        _ => ViewScorer::Knn(KnnScorer::fit(&scenes, request.knn)),
+    }
 }
 
 /// A scorer's predictions for every picture of the catalog's scenes (`None` elsewhere and

@@ -176,6 +176,8 @@ pub trait Store: JobStore + Send + Sync + 'static {
         &self,
         name: &str,
     ) -> Result<Option<(ViewScorerInfo, String)>, StoreError>;
+    /// The scorer named `name` without its model (cheap: the model can be large).
+    async fn get_view_scorer_info(&self, name: &str) -> Result<Option<ViewScorerInfo>, StoreError>;
     async fn list_view_scorers(&self) -> Result<Vec<ViewScorerInfo>, StoreError>;
 
     /// A finished piece of a job's work (JSON), kept until the job is deleted.

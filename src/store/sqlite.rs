@@ -168,6 +168,21 @@ fn image_from_row(row: &SqliteRow) -> Result<ImageRecord, StoreError> {
     })
 }
 
+/// `name, kind, model, summary, created_at` of a `view_scorers` row.
+type ViewScorerRow = (String, String, String, String, String);
+
+fn view_scorer_info(
+    (name, kind, model, summary, created_at): ViewScorerRow,
+) -> Result<ViewScorerInfo, StoreError> {
+    Ok(ViewScorerInfo {
+        name,
+        kind,
+        model,
+        summary: json(&summary, "view scorer")?,
+        created_at,
+    })
+}
+
 /// Inserts image records inside an open transaction.
 async fn insert_images(
     tx: &mut sqlx::SqliteConnection,
@@ -525,36 +540,30 @@ impl Store for SqliteStore {
         .await?;
         row.map(|(name, kind, model, summary, created_at, scorer)| {
             Ok((
-                ViewScorerInfo {
-                    name,
-                    kind,
-                    model,
-                    summary: json(&summary, "view scorer")?,
-                    created_at,
-                },
+                view_scorer_info((name, kind, model, summary, created_at))?,
                 scorer,
             ))
         })
         .transpose()
     }
 
+    async fn get_view_scorer_info(&self, name: &str) -> Result<Option<ViewScorerInfo>, StoreError> {
+        let row: Option<ViewScorerRow> = sqlx::query_as(
+            "SELECT name, kind, model, summary, created_at FROM view_scorers WHERE name = ?",
+        )
+        .bind(name)
+        .fetch_optional(&self.reader)
+        .await?;
+        row.map(view_scorer_info).transpose()
+    }
+
     async fn list_view_scorers(&self) -> Result<Vec<ViewScorerInfo>, StoreError> {
-        let rows: Vec<(String, String, String, String, String)> = sqlx::query_as(
+        let rows: Vec<ViewScorerRow> = sqlx::query_as(
             "SELECT name, kind, model, summary, created_at FROM view_scorers ORDER BY name",
         )
         .fetch_all(&self.reader)
         .await?;
-        rows.into_iter()
-            .map(|(name, kind, model, summary, created_at)| {
-                Ok(ViewScorerInfo {
-                    name,
-                    kind,
-                    model,
-                    summary: json(&summary, "view scorer")?,
-                    created_at,
-                })
-            })
-            .collect()
+        rows.into_iter().map(view_scorer_info).collect()
     }
 
     async fn save_checkpoint(
