@@ -162,7 +162,7 @@ pub enum View {
         phi_deg: f64,
         /// The view's azimuth in its object's own frame, common to every scene of the
         /// object (a turntable's angle), when it is known. With it, scorer training can use
-        /// every picture of an object as a reference view (see `semantic::catalog`).
+        /// every picture of an object as a reference view (`ViewCatalog::training_layouts`).
         #[serde(default, skip_serializing_if = "Option::is_none")]
         object_azimuth_deg: Option<f64>,
     },
