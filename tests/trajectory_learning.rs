@@ -41,16 +41,18 @@ fn iiwa_reaches_a_tenth_of_a_millimetre_with_horizons_one_and_three() {
     // N = 40, second order, sigma_ini 1, v 0.1, alpha 1e-7, at most 16 iterations.
     let (t1, _) = iiwa_converged(10, LearnParams::default());
     assert!(t1 >= 9, "T = 1: {t1}/10 seeds reached 0.1 mm");
-    // The "8 of 10" for T = 3, as a rate over 20 seeds: seeds 0..9 alone give 6/10,
-    // 10..19 give 10/10 (README, trajectory learning; 44/50 over seeds 0..49).
-    let (t3, _) = iiwa_converged(
-        20,
-        LearnParams {
-            horizon: 3,
-            ..Default::default()
-        },
-    );
-    assert!(t3 >= 16, "T = 3: {t3}/20 seeds reached 0.1 mm");
+    // The "8 of 10" for T = 3 on seeds 0..9 (10/10 with the cost pooled over the
+    // time steps; 6/10 with one cost model per step), and T = 5 held to the same bar.
+    for horizon in [3, 5] {
+        let (n, _) = iiwa_converged(
+            10,
+            LearnParams {
+                horizon,
+                ..Default::default()
+            },
+        );
+        assert!(n >= 8, "T = {horizon}: {n}/10 seeds reached 0.1 mm");
+    }
 }
 
 #[test]

@@ -71,6 +71,8 @@ pub struct TrajectoryParams {
     pub tolerance_mm: Option<f64>,
     /// Earlier batches reused by the regressions (default 0).
     pub reuse_batches: Option<u64>,
+    /// One cost model for all time steps (default true), or one per step (false).
+    pub pooled_cost: Option<bool>,
 }
 
 #[derive(Debug, Clone, Copy, Default, Deserialize, Serialize, PartialEq)]
@@ -262,6 +264,7 @@ impl LearnerSettings {
             cost_model,
             update,
             reuse_batches: reuse_batches as usize,
+            pooled_cost: p.pooled_cost.unwrap_or(d.pooled_cost),
             seed,
         })
     }

@@ -91,7 +91,20 @@ pub struct LearnParams {
     pub update: Update,
     /// Earlier batches also used by the regressions (0: only the current batch).
     pub reuse_batches: usize,
+    /// One quadratic cost model of the reached state for every time step, fitted on the
+    /// states of all steps (T x N samples); false: one model per step from its N samples,
+    /// as in section 7.2.2.2. The sensor maps a state to the same reading at every step,
+    /// so one function serves them all, and with T x N samples its 36 coefficients (7
+    /// joints) are far better determined: T = 3 reaches 0.1 mm on 200 of 200 seeds instead
+    /// of 165 (README, trajectory learning). Only the quadratic regression has it: the
+    /// state-augmented baseline expands l(d) around each step's own distance.
+    #[serde(default = "pooled_by_default")]
+    pub pooled_cost: bool,
     pub seed: u64,
+}
+
+fn pooled_by_default() -> bool {
+    true
 }
 
 impl Default for LearnParams {
@@ -109,6 +122,7 @@ impl Default for LearnParams {
             cost_model: CostModel::QuadraticRegression,
             update: Update::SecondOrder,
             reuse_batches: 0,
+            pooled_cost: true,
             seed: 0,
         }
     }
@@ -228,6 +242,21 @@ impl Setting<'_> {
         let horizon = self.p.horizon;
         let mut dynamics = Vec::with_capacity(horizon);
         let mut costs = Vec::with_capacity(horizon);
+        let pooled = (self.p.pooled_cost
+            && horizon > 1
+            && self.p.cost_model == CostModel::QuadraticRegression)
+            .then(|| {
+                let (states, readings): (Vec<DVector<f64>>, Vec<f64>) = data
+                    .iter()
+                    .flat_map(|r| {
+                        r.states[1..]
+                            .iter()
+                            .cloned()
+                            .zip(r.readings.iter().copied())
+                    })
+                    .unzip();
+                self.state_cost(&states, &readings)
+            });
         for t in 0..horizon {
             let inputs: Vec<DVector<f64>> = data
                 .iter()
@@ -239,8 +268,13 @@ impl Setting<'_> {
                 .collect();
             let next: Vec<DVector<f64>> = data.iter().map(|r| r.states[t + 1].clone()).collect();
             dynamics.push(fit::fit_linear(&inputs, &next, 1e-8));
-            let readings: Vec<f64> = data.iter().map(|r| r.readings[t]).collect();
-            costs.push(self.state_cost(&next, &readings)?);
+            match &pooled {
+                Some(cost) => costs.push(cost.clone()?),
+                None => {
+                    let readings: Vec<f64> = data.iter().map(|r| r.readings[t]).collect();
+                    costs.push(self.state_cost(&next, &readings)?);
+                }
+            }
         }
         let starts: Vec<DVector<f64>> = data.iter().map(|r| r.states[0].clone()).collect();
         let (s0_mean, s0_cov) = fit::mean_and_covariance(&starts);
