@@ -134,7 +134,9 @@ fn print_tables(report: &SelectionReport) {
     table.load_preset(comfy_table::presets::UTF8_BORDERS_ONLY);
     table.set_header(vec!["pipeline", "selector", "FM", "NMI", "PUR"]);
     for p in &pipelines {
-        for sel in ["FIXED", "RAND", "OPT_glob", "OPT_ind", "knn", "mlp"] {
+        for sel in [
+            "FIXED", "RAND", "OPT_glob", "OPT_ind", "knn", "mlp", "ensemble",
+        ] {
             let cell = |metric: &str| {
                 report
                     .summary

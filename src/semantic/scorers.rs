@@ -11,6 +11,11 @@
 //!   sigmoid. Trained with Adam on the squared error. Written by hand (ndarray products and
 //!   the backward pass of three layers) because a deep-learning crate would be the largest
 //!   dependency of ursa for a network of three layers.
+//! - [`EnsembleScorer`]: the kNN and the mean of a few networks, each side's predictions
+//!   standardised over the request's candidates and averaged. The two make different
+//!   mistakes (the neighbours copy the profiles of look-alike objects, the networks
+//!   generalise over all of them), so the mean ranks candidates better than either alone
+//!   where both are about as good.
 
 use ndarray::{Array1, Array2, Axis, s};
 use rand::seq::SliceRandom;
@@ -37,6 +42,7 @@ pub struct TrainingScene {
 pub enum ViewScorer {
     Knn(KnnScorer),
     Mlp(MlpScorer),
+    Ensemble(EnsembleScorer),
 }
 
 impl ViewScorer {
@@ -44,6 +50,7 @@ impl ViewScorer {
         match self {
             ViewScorer::Knn(_) => "knn",
             ViewScorer::Mlp(_) => "mlp",
+            ViewScorer::Ensemble(_) => "ensemble",
         }
     }
 
@@ -52,6 +59,7 @@ impl ViewScorer {
         match self {
             ViewScorer::Knn(k) => k.mean.len(),
             ViewScorer::Mlp(m) => m.mean.len(),
+            ViewScorer::Ensemble(e) => e.knn.mean.len(),
         }
     }
 
@@ -61,8 +69,88 @@ impl ViewScorer {
         match self {
             ViewScorer::Knn(k) => k.predict(reference, candidates),
             ViewScorer::Mlp(m) => m.predict(reference, candidates),
+            ViewScorer::Ensemble(e) => e.predict(reference, candidates),
         }
     }
+}
+
+/// The kNN and a few networks together. The networks differ only in their seeds; their
+/// mean prediction is steadier than any one of them (a single network's headroom moved
+/// between 34% and 45% over the fold splits of COIL-100). Each side's predictions are
+/// standardised over the candidates of the request (the kNN predicts raw scores, the
+/// networks per-scene rescaled ones, so their scales differ), then the two are averaged.
+/// The score is therefore relative: it ranks the candidates of one request, and a lone
+/// candidate scores 0.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnsembleScorer {
+    pub knn: KnnScorer,
+    pub networks: Vec<MlpScorer>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnsembleParams {
+    /// Networks beside the kNN, trained with the MLP parameters from seeds `seed`,
+    /// `seed + 1`, ...
+    pub networks: usize,
+}
+
+impl Default for EnsembleParams {
+    fn default() -> Self {
+        EnsembleParams { networks: 3 }
+    }
+}
+
+impl EnsembleScorer {
+    /// Fits the networks the kNN is not given (`networks[0]` may be passed in already
+    /// trained, with `mlp.seed`), in parallel.
+    pub fn fit(
+        scenes: &[TrainingScene],
+        knn: KnnScorer,
+        first_network: Option<MlpScorer>,
+        mlp: MlpParams,
+        params: EnsembleParams,
+    ) -> EnsembleScorer {
+        use rayon::prelude::*;
+        let have = usize::from(first_network.is_some());
+        let rest: Vec<MlpScorer> = (have..params.networks.max(1))
+            .into_par_iter()
+            .map(|i| {
+                let seed = mlp.seed.wrapping_add(i as u64);
+                MlpScorer::fit(scenes, MlpParams { seed, ..mlp })
+            })
+            .collect();
+        EnsembleScorer {
+            knn,
+            networks: first_network.into_iter().chain(rest).collect(),
+        }
+    }
+
+    pub fn predict(&self, reference: &[f32], candidates: &[(f64, f64)]) -> Vec<f64> {
+        let neighbours = standardised(self.knn.predict(reference, candidates));
+        let mut networks = vec![0.0; candidates.len()];
+        for net in &self.networks {
+            for (sum, y) in networks.iter_mut().zip(net.predict(reference, candidates)) {
+                *sum += y;
+            }
+        }
+        let networks = standardised(networks);
+        neighbours
+            .iter()
+            .zip(&networks)
+            .map(|(a, b)| 0.5 * (a + b))
+            .collect()
+    }
+}
+
+/// `(x - mean) / standard deviation`; all zeros when the values are equal.
+fn standardised(mut x: Vec<f64>) -> Vec<f64> {
+    let n = x.len().max(1) as f64;
+    let mean = x.iter().sum::<f64>() / n;
+    let sd = (x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
+    let scale = if sd > 1e-12 { 1.0 / sd } else { 0.0 };
+    x.iter_mut().for_each(|v| *v = (*v - mean) * scale);
+    x
 }
 
 /// Unit vector of a pose on the sphere (theta azimuth, phi elevation).
@@ -457,6 +545,8 @@ pub struct MlpParams {
     pub hidden_joint: usize,
     pub dropout: f64,
     pub epochs: usize,
+    /// (Scene, view) pairs per minibatch, rounded to whole scenes: a minibatch holds every
+    /// view of the scenes in it (see [`MlpScorer::train_step`]).
     pub batch: usize,
     pub learning_rate: f64,
     pub weight_decay: f64,
@@ -546,6 +636,12 @@ struct Adam {
     v_b: Vec<f32>,
 }
 
+/// Moments below this are set to zero. The moments of a dead unit's weights decay by 0.9 and
+/// 0.999 per step and would otherwise spend thousands of steps as subnormal numbers, whose
+/// arithmetic is some hundred times slower (30 epochs on 4,608 scenes took 145 s instead of
+/// 23 s).
+const MOMENT_FLOOR: f32 = 1e-30;
+
 impl Adam {
     fn new(l: &Layer) -> Adam {
         Adam {
@@ -557,21 +653,42 @@ impl Adam {
     }
 
     fn step(&mut self, l: &mut Layer, gw: &Array2<f32>, gb: &Array1<f32>, p: &MlpParams, t: i32) {
-        let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-8f32);
-        let lr = p.learning_rate as f32;
-        let (c1, c2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
         let wd = p.weight_decay as f32;
-        for (i, g) in gw.iter().enumerate() {
-            let g = g + wd * l.weights[i];
-            self.m_w[i] = b1 * self.m_w[i] + (1.0 - b1) * g;
-            self.v_w[i] = b2 * self.v_w[i] + (1.0 - b2) * g * g;
-            l.weights[i] -= lr * (self.m_w[i] / c1) / ((self.v_w[i] / c2).sqrt() + eps);
-        }
-        for (i, g) in gb.iter().enumerate() {
-            self.m_b[i] = b1 * self.m_b[i] + (1.0 - b1) * g;
-            self.v_b[i] = b2 * self.v_b[i] + (1.0 - b2) * g * g;
-            l.bias[i] -= lr * (self.m_b[i] / c1) / ((self.v_b[i] / c2).sqrt() + eps);
-        }
+        // Products of transposes may come out column-major; the weights are row-major.
+        let gw = gw.as_standard_layout();
+        let gb = gb.as_standard_layout();
+        let (gw, gb) = (gw.as_slice(), gb.as_slice());
+        let (Some(gw), Some(gb)) = (gw, gb) else {
+            unreachable!("standard layout is contiguous")
+        };
+        adam_update(&mut l.weights, gw, &mut self.m_w, &mut self.v_w, wd, p, t);
+        adam_update(&mut l.bias, gb, &mut self.m_b, &mut self.v_b, 0.0, p, t);
+    }
+}
+
+/// One Adam update of `weights` (with L2 weight decay `wd` added to the gradient), written
+/// over equal-length slices so that it vectorises.
+fn adam_update(
+    weights: &mut [f32],
+    grad: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    wd: f32,
+    p: &MlpParams,
+    t: i32,
+) {
+    let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-8f32);
+    let lr = p.learning_rate as f32;
+    let (c1, c2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
+    let n = weights.len();
+    let (grad, m, v) = (&grad[..n], &mut m[..n], &mut v[..n]);
+    for i in 0..n {
+        let g = grad[i] + wd * weights[i];
+        let mi = b1 * m[i] + (1.0 - b1) * g;
+        let vi = b2 * v[i] + (1.0 - b2) * g * g;
+        m[i] = if mi.abs() < MOMENT_FLOOR { 0.0 } else { mi };
+        v[i] = if vi < MOMENT_FLOOR { 0.0 } else { vi };
+        weights[i] -= lr * (m[i] / c1) / ((v[i] / c2).sqrt() + eps);
     }
 }
 
@@ -587,6 +704,12 @@ fn joint_input(hidden: &Array2<f32>, angles: &[(f64, f64)]) -> Array2<f32> {
         encode_angles(theta, phi, &mut slice[h..]);
     }
     joint
+}
+
+/// Scenes per minibatch: `batch` pairs at the scenes' mean number of views, at least one.
+fn scenes_per_batch(batch: usize, pairs: usize, scenes: usize) -> usize {
+    let views_per_scene = pairs as f64 / scenes.max(1) as f64;
+    ((batch as f64 / views_per_scene.max(1.0)).round() as usize).max(1)
 }
 
 fn relu(x: &mut Array2<f32>) {
@@ -615,11 +738,6 @@ impl MlpScorer {
         let refs = Array2::from_shape_fn((scenes.len(), d), |(i, j)| {
             (scenes[i].reference[j] - mean[j]) * scale[j]
         });
-        let pairs: Vec<(usize, f64, f64, f64)> = scenes
-            .iter()
-            .enumerate()
-            .flat_map(|(i, s)| s.views.iter().map(move |&(t, p, y)| (i, t, p, y)))
-            .collect();
         let mut net = MlpScorer {
             params,
             mean,
@@ -633,34 +751,56 @@ impl MlpScorer {
             w3: Layer::init(params.hidden_joint, 1, &mut rng),
             train_mse: f64::NAN,
         };
+        let pairs: usize = scenes.iter().map(|s| s.views.len()).sum();
+        let per_batch = scenes_per_batch(params.batch, pairs, scenes.len());
         let mut adam = [Adam::new(&net.w1), Adam::new(&net.w2), Adam::new(&net.w3)];
-        let mut order: Vec<usize> = (0..pairs.len()).collect();
+        let mut order: Vec<usize> = (0..scenes.len()).collect();
         let mut t = 0;
         for _ in 0..params.epochs {
             order.shuffle(&mut rng);
             let mut sse = 0.0;
-            for batch in order.chunks(params.batch.max(1)) {
+            for batch in order.chunks(per_batch) {
                 t += 1;
-                sse += net.train_step(&refs, &pairs, batch, &mut adam, t, &mut rng);
+                sse += net.train_step(&refs, scenes, batch, &mut adam, t, &mut rng);
             }
-            net.train_mse = sse / pairs.len().max(1) as f64;
+            net.train_mse = sse / pairs.max(1) as f64;
         }
         net
     }
 
-    /// One minibatch: forward with dropout, backward, Adam. Returns the batch's squared error.
+    /// One minibatch of whole scenes (every view of each): forward with dropout, backward,
+    /// Adam. Returns the batch's squared error.
+    ///
+    /// The first block reads only the reference view, so it runs once per scene and its
+    /// output is repeated for the scene's views; its gradient sums over them. With every
+    /// azimuth of an object as a reference (turned scenes) this is what keeps training in
+    /// seconds: the 1,280 x 64 first block would otherwise run once per (scene, view) pair.
     fn train_step(
         &mut self,
         refs: &Array2<f32>,
-        pairs: &[(usize, f64, f64, f64)],
+        scenes: &[TrainingScene],
         batch: &[usize],
         adam: &mut [Adam; 3],
         t: i32,
         rng: &mut ChaCha8Rng,
     ) -> f64 {
-        let b = batch.len();
         let h1n = self.params.hidden_features;
-        let x = Array2::from_shape_fn((b, refs.ncols()), |(r, j)| refs[(pairs[batch[r]].0, j)]);
+        // Pair r belongs to the batch's scene owner[r].
+        let mut owner = Vec::new();
+        let mut angles = Vec::new();
+        let mut targets = Vec::new();
+        for (k, &i) in batch.iter().enumerate() {
+            for &(theta, phi, y) in &scenes[i].views {
+                owner.push(k);
+                angles.push((theta, phi));
+                targets.push(y as f32);
+            }
+        }
+        let b = owner.len();
+        if b == 0 {
+            return 0.0;
+        }
+        let x = refs.select(Axis(0), batch);
         let mut a1 = self.w1.forward(&x);
         relu(&mut a1);
         let keep = 1.0 - self.params.dropout as f32;
@@ -671,9 +811,8 @@ impl MlpScorer {
                 0.0
             }
         });
-        let a1 = &a1 * &mask;
-        let angles: Vec<(f64, f64)> = batch.iter().map(|&i| (pairs[i].1, pairs[i].2)).collect();
-        let joint = joint_input(&a1, &angles);
+        let a1_pairs = &a1.select(Axis(0), &owner) * &mask;
+        let joint = joint_input(&a1_pairs, &angles);
         let mut a2 = self.w2.forward(&joint);
         relu(&mut a2);
         let z3 = self.w3.forward(&a2);
@@ -681,8 +820,7 @@ impl MlpScorer {
         // d(MSE)/dz3 = 2 (y - target) y (1 - y) / b
         let mut sse = 0.0;
         let g3 = Array2::from_shape_fn((b, 1), |(r, _)| {
-            let target = pairs[batch[r]].3 as f32;
-            let e = y[(r, 0)] - target;
+            let e = y[(r, 0)] - targets[r];
             sse += (e * e) as f64;
             2.0 * e * y[(r, 0)] * (1.0 - y[(r, 0)]) / b as f32
         });
@@ -696,16 +834,21 @@ impl MlpScorer {
         });
         let gw2 = joint.t().dot(&g2);
         let gb2 = g2.sum_axis(Axis(0));
-        let mut g1 = g2
+        let g1_pairs = &g2
             .dot(&self.w2.matrix().t())
             .slice(s![.., ..h1n])
-            .to_owned();
+            .to_owned()
+            * &mask;
+        let mut g1 = Array2::<f32>::zeros((batch.len(), h1n));
+        for (r, &k) in owner.iter().enumerate() {
+            let mut row = g1.row_mut(k);
+            row += &g1_pairs.row(r);
+        }
         g1.zip_mut_with(&a1, |g, &a| {
             if a <= 0.0 {
                 *g = 0.0
             }
         });
-        g1 = &g1 * &mask;
         let gw1 = x.t().dot(&g1);
         let gb1 = g1.sum_axis(Axis(0));
         let p = self.params;
@@ -782,15 +925,29 @@ mod tests {
     fn both_scorers_transfer_the_good_rotation_to_unseen_scenes() {
         let train = scenes(40, 1);
         let test = scenes(10, 2);
-        let knn = ViewScorer::Knn(KnnScorer::fit(&train, KnnParams::default()));
-        let mlp = ViewScorer::Mlp(MlpScorer::fit(
+        let knn_fit = KnnScorer::fit(&train, KnnParams::default());
+        let mlp_fit = MlpScorer::fit(
             &train,
             MlpParams {
                 epochs: 60,
                 ..Default::default()
             },
+        );
+        let (knn, mlp) = (
+            ViewScorer::Knn(knn_fit.clone()),
+            ViewScorer::Mlp(mlp_fit.clone()),
+        );
+        let ensemble = ViewScorer::Ensemble(EnsembleScorer::fit(
+            &train,
+            knn_fit,
+            Some(mlp_fit),
+            MlpParams {
+                epochs: 60,
+                ..Default::default()
+            },
+            EnsembleParams { networks: 2 },
         ));
-        for scorer in [&knn, &mlp] {
+        for scorer in [&knn, &mlp, &ensemble] {
             for (i, s) in test.iter().enumerate() {
                 let expected = if i % 2 == 0 { 0.0 } else { 90.0 };
                 let got = best_pose(scorer, s);
@@ -827,6 +984,18 @@ mod tests {
         let mut short = json;
         short["references"]["rows"] = serde_json::json!(13);
         assert!(serde_json::from_value::<ViewScorer>(short).is_err());
+    }
+
+    #[test]
+    fn standardised_predictions_have_zero_mean_and_unit_spread() {
+        let z = standardised(vec![1.0, 2.0, 3.0, 6.0]);
+        assert!(z.iter().sum::<f64>().abs() < 1e-12);
+        let var = z.iter().map(|v| v * v).sum::<f64>() / 4.0;
+        assert!((var - 1.0).abs() < 1e-12);
+        assert!(z[3] > z[2] && z[2] > z[1] && z[1] > z[0], "order kept");
+        assert_eq!(standardised(vec![0.7; 3]), vec![0.0; 3], "equal values");
+        assert_eq!(standardised(vec![0.7]), vec![0.0], "a lone candidate");
+        assert!(standardised(Vec::new()).is_empty());
     }
 
     #[test]

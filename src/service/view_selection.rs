@@ -26,7 +26,8 @@ use super::{LoadedScorer, UploadedImage, Ursa, UrsaError};
 use crate::model::{ImageRecord, View, ViewScorerInfo, now_rfc3339};
 use crate::semantic::problems::ProblemShape;
 use crate::semantic::scorers::{
-    KnnParams, KnnScorer, MlpParams, MlpScorer, TrainingScene, ViewScorer,
+    EnsembleParams, EnsembleScorer, KnnParams, KnnScorer, MlpParams, MlpScorer, TrainingScene,
+    ViewScorer,
 };
 use crate::semantic::scores::{ScoreSetup, ScoreSums, ViewScores, score_chunks};
 use crate::semantic::selection::{Estimate, METRICS, Pipeline, Selector, evaluate_selectors};
@@ -141,13 +142,16 @@ pub struct ViewScorerRequest {
     /// Pipelines of the evaluation; default: the scoring pipeline and K-means on its features.
     #[serde(default)]
     pub evaluation_pipelines: Vec<PipelineSpec>,
-    /// `auto` (the kind that wins the cross-validation), `knn` or `mlp`.
+    /// `auto` (the kind that wins the cross-validation), `knn`, `mlp` or `ensemble` (both,
+    /// their rankings averaged).
     #[serde(default = "default_scorer")]
     pub scorer: String,
     #[serde(default)]
     pub knn: KnnParams,
     #[serde(default)]
     pub mlp: MlpParams,
+    #[serde(default)]
+    pub ensemble: EnsembleParams,
     #[serde(default)]
     pub seed: Option<u64>,
 }
@@ -191,8 +195,11 @@ impl ViewScorerRequest {
         for (i, p) in self.evaluation_pipelines.iter().enumerate() {
             p.method(&format!("evaluation_pipelines[{i}]"))?;
         }
-        if !matches!(self.scorer.as_str(), "auto" | "knn" | "mlp") {
-            return Err(UrsaError::invalid("scorer", "must be auto, knn or mlp"));
+        if self.scorer != "auto" && !LEARNED.contains(&self.scorer.as_str()) {
+            return Err(UrsaError::invalid(
+                "scorer",
+                "must be auto, knn, mlp or ensemble",
+            ));
         }
         let r = self.reference_view;
         if !(r.theta_deg.is_finite() && r.phi_deg.is_finite()) {
@@ -242,6 +249,9 @@ impl ViewScorerRequest {
         }
         if !(m.weight_decay.is_finite() && (0.0..1.0).contains(&m.weight_decay)) {
             return bad("weight_decay", "must be in [0, 1)");
+        }
+        if !(1..=16).contains(&self.ensemble.networks) {
+            return Err(UrsaError::invalid("ensemble.networks", "must be in 1..=16"));
         }
         Ok(())
     }
@@ -469,8 +479,11 @@ pub struct SelectionReport {
     pub winner: String,
 }
 
-const LEARNED: [&str; 2] = ["knn", "mlp"];
-const SELECTORS: [&str; 6] = ["FIXED", "RAND", "OPT_glob", "OPT_ind", "knn", "mlp"];
+/// The learned scorer kinds, in the order of the selectors after the four baselines.
+const LEARNED: [&str; 3] = ["knn", "mlp", "ensemble"];
+const SELECTORS: [&str; 7] = [
+    "FIXED", "RAND", "OPT_glob", "OPT_ind", "knn", "mlp", "ensemble",
+];
 
 impl Ursa {
     /// The features of `images` under `model` as `f32` and their distance matrix.
@@ -616,7 +629,7 @@ impl Ursa {
         }))
     }
 
-    /// The `view-scorer` job: cross-validate both scorer kinds by category, train the chosen
+    /// The `view-scorer` job: cross-validate the scorer kinds by category, train the chosen
     /// kind on every category, store it under `name`.
     pub async fn train_view_scorer(
         &self,
@@ -793,10 +806,7 @@ impl Ursa {
         let req = request.clone();
         let _permit = self.compute_permit().await?;
         tokio::task::spawn_blocking(move || {
-            let fitted: Vec<ViewScorer> = LEARNED
-                .iter()
-                .map(|kind| fit(kind, &train, &train_scores, &features, &req))
-                .collect();
+            let fitted = fit_every_kind(&train, &train_scores, &features, &req);
             let predicted: Vec<Vec<Option<f64>>> = fitted
                 .iter()
                 .map(|scorer| predict_pictures(scorer, &test, &features))
@@ -809,6 +819,7 @@ impl Ursa {
                 Selector::Best(&oracle.individual),
                 Selector::Best(&predicted[0]),
                 Selector::Best(&predicted[1]),
+                Selector::Best(&predicted[2]),
             ];
             let pipes: Vec<Pipeline> = evaluated
                 .iter()
@@ -992,26 +1003,32 @@ fn row(selector: &str, pipeline: &str, metric: &str, e: Estimate) -> SelectorRow
 
 /// The parameters a trained scorer ended up with, for the report.
 fn scorer_facts(scorer: &ViewScorer) -> serde_json::Value {
+    let knn =
+        |k: &KnnScorer| json!({"kind": "knn", "params": k.params, "validation": k.validation});
+    let mlp = |m: &MlpScorer| json!({"kind": "mlp", "params": m.params, "train_mse": m.train_mse});
     match scorer {
-        ViewScorer::Knn(k) => {
-            json!({"kind": "knn", "params": k.params, "validation": k.validation})
+        ViewScorer::Knn(k) => knn(k),
+        ViewScorer::Mlp(m) => mlp(m),
+        ViewScorer::Ensemble(e) => {
+            json!({
+                "kind": "ensemble",
+                "knn": knn(&e.knn),
+                "networks": e.networks.iter().map(mlp).collect::<Vec<_>>(),
+            })
         }
-        ViewScorer::Mlp(m) => json!({"kind": "mlp", "params": m.params, "train_mse": m.train_mse}),
     }
 }
 
-/// Training scenes of the scenes that have a reference view ([`ViewCatalog::training_layouts`]:
-/// with the turned copies of objects whose azimuths are known, or without them).
+/// Training scenes of the scenes that have a reference view, with the turned copies of the
+/// objects whose azimuths are known ([`ViewCatalog::training_layouts`]).
 fn training_scenes(
     catalog: &ViewCatalog,
     scores: &ViewScores,
     features: &Array2<f32>,
-    with_turned: bool,
 ) -> Vec<TrainingScene> {
     catalog
         .training_layouts()
         .into_iter()
-        .filter(|l| with_turned || !l.turned)
         .filter_map(|l| {
             let (views, raw): (Vec<(f64, f64, f64)>, Vec<f64>) = l
                 .views
@@ -1034,9 +1051,8 @@ fn training_scenes(
         .collect()
 }
 
-/// Fits a scorer of `kind`. The kNN learns from the turned scenes too (more reference views
-/// to match); the network from the scenes as they are (24 times the pairs would multiply its
-/// training time, and the neighbours are the shipped scorer).
+/// Fits a scorer of `kind` (one of [`LEARNED`]), from the turned scenes too (more reference
+/// views to match and to learn from).
 fn fit(
     kind: &str,
     catalog: &ViewCatalog,
@@ -1044,11 +1060,42 @@ fn fit(
     features: &Array2<f32>,
     request: &ViewScorerRequest,
 ) -> ViewScorer {
-    let scenes = training_scenes(catalog, scores, features, kind == "knn");
+    let scenes = training_scenes(catalog, scores, features);
     match kind {
         "mlp" => ViewScorer::Mlp(MlpScorer::fit(&scenes, request.mlp)),
+        "ensemble" => ViewScorer::Ensemble(EnsembleScorer::fit(
+            &scenes,
+            KnnScorer::fit(&scenes, request.knn),
+            None,
+            request.mlp,
+            request.ensemble,
+        )),
         _ => ViewScorer::Knn(KnnScorer::fit(&scenes, request.knn)),
     }
+}
+
+/// One scorer of every kind of [`LEARNED`], in its order; the ensemble is made of the other
+/// two (and its further networks) rather than fitted again.
+fn fit_every_kind(
+    catalog: &ViewCatalog,
+    scores: &ViewScores,
+    features: &Array2<f32>,
+    request: &ViewScorerRequest,
+) -> Vec<ViewScorer> {
+    let scenes = training_scenes(catalog, scores, features);
+    let knn = KnnScorer::fit(&scenes, request.knn);
+    let mlp = MlpScorer::fit(&scenes, request.mlp);
+    vec![
+        ViewScorer::Knn(knn.clone()),
+        ViewScorer::Mlp(mlp.clone()),
+        ViewScorer::Ensemble(EnsembleScorer::fit(
+            &scenes,
+            knn,
+            Some(mlp),
+            request.mlp,
+            request.ensemble,
+        )),
+    ]
 }
 
 /// A scorer's predictions for every picture of the catalog's scenes (`None` elsewhere and
@@ -1127,11 +1174,18 @@ fn summarize(folds: Vec<FoldReport>, request: &ViewScorerRequest) -> SelectionRe
         }
     }
     let first = pipelines[0].label();
-    let winner = if find("mlp", &first, "fm") > find("knn", &first, "fm") {
-        "mlp"
-    } else {
-        "knn"
-    };
+    // Ties go to the simpler kind (the earlier in LEARNED).
+    let winner = LEARNED
+        .iter()
+        .copied()
+        .reduce(|best, kind| {
+            if find(kind, &first, "fm") > find(best, &first, "fm") {
+                kind
+            } else {
+                best
+            }
+        })
+        .unwrap_or("knn");
     SelectionReport {
         folds,
         summary,
