@@ -171,6 +171,10 @@ async fn bad_scoring_and_training_requests_are_rejected_naming_the_field() {
             json!({"ensemble": {"networks": 0}}),
             "params.ensemble.networks",
         ),
+        (
+            json!({"ensemble": {"networks": 0}}),
+            "params.ensemble.networks",
+        ),
         (json!({"colour": 1}), "params"),
     ] {
         let mut params = base.clone();

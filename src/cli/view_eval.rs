@@ -195,7 +195,7 @@ fn print_tables(report: &SelectionReport) {
         );
     }
     println!(
-        "default scorer (better mean FM under the first pipeline): {}",
+        "default scorer (the kNN unless another kind beats it in FM under the first pipeline beyond the 95% interval): {}",
         report.winner
     );
 }

@@ -638,8 +638,8 @@ struct Adam {
 
 /// Moments below this are set to zero. The moments of a dead unit's weights decay by 0.9 and
 /// 0.999 per step and would otherwise spend thousands of steps as subnormal numbers, whose
-/// arithmetic is some hundred times slower (30 epochs on 4,608 scenes took 145 s instead of
-/// 23 s).
+/// arithmetic is some hundred times slower (30 epochs on 4,608 generated scenes took 145 s;
+/// 11.4 s with the floor and the update written to vectorise).
 const MOMENT_FLOOR: f32 = 1e-30;
 
 impl Adam {

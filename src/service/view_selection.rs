@@ -847,7 +847,11 @@ impl Ursa {
                 }
             }
             for (li, kind) in LEARNED.iter().enumerate() {
-                for (bi, baseline) in SELECTORS[..2].iter().enumerate() {
+                // FIXED and RAND; the later kinds also against the kNN, the simplest, which
+                // the winner rule of `summarize` needs.
+                let baselines = (0..2).chain((li > 0).then_some(4));
+                for bi in baselines {
+                    let baseline = SELECTORS[bi];
                     for (pi, (_, _, label)) in evaluated.iter().enumerate() {
                         for (mi, metric) in METRICS.iter().enumerate() {
                             let d = Estimate::of_difference(
@@ -1174,23 +1178,97 @@ fn summarize(folds: Vec<FoldReport>, request: &ViewScorerRequest) -> SelectionRe
         }
     }
     let first = pipelines[0].label();
-    // Ties go to the simpler kind (the earlier in LEARNED).
-    let winner = LEARNED
-        .iter()
-        .copied()
-        .reduce(|best, kind| {
-            if find(kind, &first, "fm") > find(best, &first, "fm") {
-                kind
-            } else {
-                best
-            }
-        })
-        .unwrap_or("knn");
+    let winner = choose_winner(&summary, &comparisons, &first);
     SelectionReport {
         folds,
         summary,
         comparisons,
         headroom_recovered: headroom,
         winner: winner.into(),
+    }
+}
+
+/// The kind a `view-scorer` job ships: the kNN, unless another kind beats it in FM under
+/// pipeline `first` by more than the 95% interval of their paired difference; then the best
+/// such kind. A kind that wins by noise is not worth its complexity, and the networks of a
+/// small set can tie the kNN in the folds and still be far worse when trained once on
+/// everything.
+fn choose_winner(summary: &[SelectorRow], comparisons: &[Comparison], first: &str) -> &'static str {
+    let fm = |kind: &str| {
+        summary
+            .iter()
+            .find(|r| r.selector == kind && r.pipeline == first && r.metric == "fm")
+            .map_or(f64::NAN, |r| r.mean)
+    };
+    let clearly_better = |kind: &str| {
+        comparisons.iter().any(|c| {
+            c.scorer == kind
+                && c.baseline == "knn"
+                && c.pipeline == first
+                && c.metric == "fm"
+                && c.difference - c.ci95 > 0.0
+        })
+    };
+    LEARNED
+        .iter()
+        .copied()
+        .filter(|&kind| kind == "knn" || clearly_better(kind))
+        .reduce(|best, kind| if fm(kind) > fm(best) { kind } else { best })
+        .unwrap_or("knn")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fm_row(selector: &str, mean: f64) -> SelectorRow {
+        SelectorRow {
+            selector: selector.into(),
+            pipeline: "p".into(),
+            metric: "fm".into(),
+            mean,
+            ci95: 0.001,
+            n: 100,
+        }
+    }
+
+    fn against_knn(scorer: &str, difference: f64, ci95: f64) -> Comparison {
+        Comparison {
+            scorer: scorer.into(),
+            baseline: "knn".into(),
+            pipeline: "p".into(),
+            metric: "fm".into(),
+            difference,
+            ci95,
+        }
+    }
+
+    #[test]
+    fn the_knn_ships_unless_another_kind_is_clearly_better() {
+        let summary = [
+            fm_row("knn", 0.90),
+            fm_row("mlp", 0.91),
+            fm_row("ensemble", 0.92),
+        ];
+        // Both ahead by less than their intervals: the kNN.
+        let tied = [
+            against_knn("mlp", 0.01, 0.02),
+            against_knn("ensemble", 0.02, 0.03),
+        ];
+        assert_eq!(choose_winner(&summary, &tied, "p"), "knn");
+        // Both clearly ahead: the better one.
+        let ahead = [
+            against_knn("mlp", 0.01, 0.002),
+            against_knn("ensemble", 0.02, 0.002),
+        ];
+        assert_eq!(choose_winner(&summary, &ahead, "p"), "ensemble");
+        // Only the network clearly ahead: the network, though the ensemble's mean is higher.
+        let one = [
+            against_knn("mlp", 0.01, 0.002),
+            against_knn("ensemble", 0.02, 0.03),
+        ];
+        assert_eq!(choose_winner(&summary, &one, "p"), "mlp");
+        // Another pipeline's comparisons do not count.
+        assert_eq!(choose_winner(&summary, &ahead, "q"), "knn");
     }
 }
