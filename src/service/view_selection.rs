@@ -142,8 +142,8 @@ pub struct ViewScorerRequest {
     /// Pipelines of the evaluation; default: the scoring pipeline and K-means on its features.
     #[serde(default)]
     pub evaluation_pipelines: Vec<PipelineSpec>,
-    /// `auto` (the kind that wins the cross-validation), `knn`, `mlp` or `ensemble` (both,
-    /// their rankings averaged).
+    /// `auto` (the kind that wins the cross-validation), `knn`, `mlp` or `ensemble` (the kNN
+    /// and `ensemble.networks` networks, their standardised predictions averaged).
     #[serde(default = "default_scorer")]
     pub scorer: String,
     #[serde(default)]
@@ -737,8 +737,8 @@ impl Ursa {
         let (features, cat, req) = (main.features.clone(), catalog.clone(), request.clone());
         let kind_for_fit = kind.clone();
         let scorer = tokio::task::spawn_blocking(move || {
-            let scores = ViewScores::from_sums(&cat, &all_sums);
-            fit(&kind_for_fit, &cat, &scores, &features, &req)
+            let scenes = training_scenes(&cat, &ViewScores::from_sums(&cat, &all_sums), &features);
+            fit(&kind_for_fit, &scenes, &req)
         })
         .await
         .map_err(|e| UrsaError::Internal(format!("training task failed: {e}")))?;
@@ -806,7 +806,8 @@ impl Ursa {
         let req = request.clone();
         let _permit = self.compute_permit().await?;
         tokio::task::spawn_blocking(move || {
-            let fitted = fit_every_kind(&train, &train_scores, &features, &req);
+            let scenes = training_scenes(&train, &train_scores, &features);
+            let fitted = fit_every_kind(&scenes, &req);
             let predicted: Vec<Vec<Option<f64>>> = fitted
                 .iter()
                 .map(|scorer| predict_pictures(scorer, &test, &features))
@@ -1055,45 +1056,32 @@ fn training_scenes(
         .collect()
 }
 
-/// Fits a scorer of `kind` (one of [`LEARNED`]), from the turned scenes too (more reference
-/// views to match and to learn from).
-fn fit(
-    kind: &str,
-    catalog: &ViewCatalog,
-    scores: &ViewScores,
-    features: &Array2<f32>,
-    request: &ViewScorerRequest,
-) -> ViewScorer {
-    let scenes = training_scenes(catalog, scores, features);
+/// Fits a scorer of `kind` (one of [`LEARNED`]) on `scenes` ([`training_scenes`]).
+fn fit(kind: &str, scenes: &[TrainingScene], request: &ViewScorerRequest) -> ViewScorer {
+    let knn = || KnnScorer::fit(scenes, request.knn);
     match kind {
-        "mlp" => ViewScorer::Mlp(MlpScorer::fit(&scenes, request.mlp)),
+        "mlp" => ViewScorer::Mlp(MlpScorer::fit(scenes, request.mlp)),
         "ensemble" => ViewScorer::Ensemble(EnsembleScorer::fit(
-            &scenes,
-            KnnScorer::fit(&scenes, request.knn),
+            scenes,
+            knn(),
             None,
             request.mlp,
             request.ensemble,
         )),
-        _ => ViewScorer::Knn(KnnScorer::fit(&scenes, request.knn)),
+        _ => ViewScorer::Knn(knn()),
     }
 }
 
 /// One scorer of every kind of [`LEARNED`], in its order; the ensemble is made of the other
 /// two (and its further networks) rather than fitted again.
-fn fit_every_kind(
-    catalog: &ViewCatalog,
-    scores: &ViewScores,
-    features: &Array2<f32>,
-    request: &ViewScorerRequest,
-) -> Vec<ViewScorer> {
-    let scenes = training_scenes(catalog, scores, features);
-    let knn = KnnScorer::fit(&scenes, request.knn);
-    let mlp = MlpScorer::fit(&scenes, request.mlp);
+fn fit_every_kind(scenes: &[TrainingScene], request: &ViewScorerRequest) -> Vec<ViewScorer> {
+    let knn = KnnScorer::fit(scenes, request.knn);
+    let mlp = MlpScorer::fit(scenes, request.mlp);
     vec![
         ViewScorer::Knn(knn.clone()),
         ViewScorer::Mlp(mlp.clone()),
         ViewScorer::Ensemble(EnsembleScorer::fit(
-            &scenes,
+            scenes,
             knn,
             Some(mlp),
             request.mlp,
