@@ -26,6 +26,9 @@ pub struct WorkerConfig {
     /// Worker loops in this process (jobs running at once).
     pub workers: usize,
     pub lease: Duration,
+    /// Attempts of a job before it ends `failed` (attempts handed back on shutdown do not
+    /// count; see [`crate::store::JobStore::claim_job`]).
+    pub max_attempts: u32,
     /// Wait between looks at an empty queue (new jobs of this process wake workers at once).
     pub poll: Duration,
     /// Identifies this process in leases.
@@ -37,6 +40,7 @@ impl Default for WorkerConfig {
         WorkerConfig {
             workers: 1,
             lease: Duration::from_secs(30),
+            max_attempts: 3,
             poll: Duration::from_secs(1),
             owner: format!("ursa-{}-{}", std::process::id(), crate::model::new_id()),
         }
@@ -88,7 +92,12 @@ impl Worker {
             let claimed = self
                 .ursa
                 .store()
-                .claim_job(&self.owner, now_ms(), now_ms() + lease_ms)
+                .claim_job(
+                    &self.owner,
+                    now_ms(),
+                    now_ms() + lease_ms,
+                    self.config.max_attempts,
+                )
                 .await;
             match claimed {
                 Ok(Some(job)) => self.run_job(job, &mut shutdown).await,

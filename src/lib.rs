@@ -2,7 +2,7 @@
 //!
 //! The crate has two halves (see ARCHITECTURE.md):
 //! - science without I/O: [`cluster`], [`metrics`], [`semantic`], [`robot`], [`trajopt`],
-//!   [`views`], [`datagen`];
+//!   [`views`], [`datagen`], [`work`] (costs and cooperative interruption);
 //! - the service around it: [`service`] (the one core both transports call), [`store`]
 //!   (persistence behind a trait), [`http`] and [`grpc`] (the two faces), [`cli`].
 
@@ -25,3 +25,4 @@ pub mod sorting;
 pub mod store;
 pub mod trajopt;
 pub mod views;
+pub mod work;

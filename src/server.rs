@@ -8,6 +8,7 @@
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::time::Duration;
 
 use anyhow::Context;
 use tokio::net::TcpListener;
@@ -72,12 +73,49 @@ pub struct ServeConfig {
     /// Lease of a claimed job, in seconds: how long after a crash another process resumes it.
     #[arg(long, env = "URSA_JOB_LEASE_SECS", default_value_t = 30)]
     pub job_lease_secs: u64,
+    /// Peak memory of one request's computation, e.g. `6GB` or `512MiB` (default: a quarter
+    /// of the machine's or container's memory). Larger requests are refused with 413 /
+    /// RESOURCE_EXHAUSTED before anything is allocated.
+    #[arg(long, env = "URSA_MAX_REQUEST_MEMORY", value_parser = parse_bytes)]
+    pub max_request_memory: Option<u64>,
+    /// Deadline of a synchronous request (a gRPC client's shorter deadline wins); work past
+    /// it stops and answers 504 / DEADLINE_EXCEEDED. Background jobs have none.
+    #[arg(long, env = "URSA_REQUEST_DEADLINE", default_value = "30s", value_parser = humantime::parse_duration)]
+    pub request_deadline: std::time::Duration,
+    /// Attempts of a background job; a job whose attempts all ended with the process dying
+    /// (or losing its lease) ends `failed` instead of being claimed again.
+    #[arg(long, env = "URSA_JOB_MAX_ATTEMPTS", default_value_t = 3)]
+    pub job_max_attempts: u32,
+    /// Drive sessions (real cells driving the learner) at once.
+    #[arg(long, env = "URSA_MAX_DRIVE_SESSIONS", default_value_t = 64)]
+    pub max_drive_sessions: usize,
+    /// A Drive session ends when its cell does not answer within this time.
+    #[arg(long, env = "URSA_DRIVE_IDLE_TIMEOUT", default_value = "60s", value_parser = humantime::parse_duration)]
+    pub drive_idle_timeout: std::time::Duration,
+    /// Open HTTP connections at once; more are closed on arrival.
+    #[arg(long, env = "URSA_MAX_CONNECTIONS", default_value_t = 1024)]
+    pub max_connections: usize,
+    /// How long a client may take to send a request's headers, and to send each part of
+    /// its body; slower connections are closed.
+    #[arg(long, env = "URSA_CLIENT_TIMEOUT", default_value = "10s", value_parser = humantime::parse_duration)]
+    pub client_timeout: std::time::Duration,
     /// Threads of one inference call (default: every core).
     #[arg(long, env = "URSA_INFERENCE_THREADS")]
     pub inference_threads: Option<usize>,
 }
 
 impl ServeConfig {
+    /// Every setting at its default (environment variables included), as `ursa serve` with
+    /// no flags would have them.
+    pub fn defaults() -> ServeConfig {
+        #[derive(clap::Parser)]
+        struct Args {
+            #[command(flatten)]
+            serve: ServeConfig,
+        }
+        <Args as clap::Parser>::parse_from(["ursa"]).serve
+    }
+
     /// The ONNX Runtime library to load, by the precedence documented on the flag.
     pub fn onnxruntime_library(&self) -> Option<PathBuf> {
         self.onnxruntime_lib
@@ -147,7 +185,99 @@ pub struct Server {
     pub store: Arc<SqliteStore>,
     pub max_body_bytes: usize,
     pub workers: crate::jobs::WorkerConfig,
+    pub connections: ConnectionLimits,
 }
+
+/// How the listeners treat slow and idle clients.
+#[derive(Debug, Clone, Copy)]
+pub struct ConnectionLimits {
+    /// Open HTTP connections at once.
+    pub max_connections: usize,
+    /// Longest wait for a request's headers, and for each part of its body.
+    pub client_timeout: Duration,
+}
+
+impl Default for ConnectionLimits {
+    fn default() -> Self {
+        ConnectionLimits {
+            max_connections: 1024,
+            client_timeout: Duration::from_secs(10),
+        }
+    }
+}
+
+/// Serves `app` on `listener` until `stop` turns true, then lets open connections finish
+/// (for at most [`DRAIN`]).
+///
+/// axum's own `serve` has no header-read timeout and no connection limit: 100 clients that
+/// send their headers one byte at a time, or 3,000 that connect and say nothing, kept their
+/// connections forever. This loop is hyper's server with those settings; connections past
+/// the limit are closed on arrival.
+pub async fn serve_http(
+    listener: TcpListener,
+    app: axum::Router,
+    mut stop: watch::Receiver<bool>,
+    limits: ConnectionLimits,
+) {
+    use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
+    use hyper_util::server::conn::auto;
+    use hyper_util::service::TowerToHyperService;
+    let graceful = hyper_util::server::graceful::GracefulShutdown::new();
+    let slots = Arc::new(tokio::sync::Semaphore::new(limits.max_connections.max(1)));
+    let mut builder = auto::Builder::new(TokioExecutor::new());
+    builder
+        .http1()
+        .timer(TokioTimer::new())
+        .header_read_timeout(limits.client_timeout);
+    builder
+        .http2()
+        .timer(TokioTimer::new())
+        .keep_alive_interval(Some(Duration::from_secs(30)))
+        .keep_alive_timeout(limits.client_timeout)
+        .max_concurrent_streams(256);
+    loop {
+        let stream = tokio::select! {
+            accepted = listener.accept() => match accepted {
+                Ok((stream, _)) => stream,
+                Err(e) => {
+                    // Out of file descriptors, for example: wait instead of spinning.
+                    tracing::warn!(error = %e, "cannot accept a connection");
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                    continue;
+                }
+            },
+            _ = async { let _ = stop.wait_for(|&s| s).await; } => break,
+        };
+        let Ok(slot) = slots.clone().try_acquire_owned() else {
+            tracing::warn!(
+                limit = limits.max_connections,
+                "connection limit reached; closing a new connection"
+            );
+            drop(stream);
+            continue;
+        };
+        let _ = stream.set_nodelay(true);
+        let connection = builder
+            .serve_connection_with_upgrades(
+                TokioIo::new(stream),
+                TowerToHyperService::new(app.clone()),
+            )
+            .into_owned();
+        let connection = graceful.watch(connection);
+        tokio::spawn(async move {
+            let _slot = slot;
+            let _ = connection.await;
+        });
+    }
+    drop(listener);
+    tokio::select! {
+        _ = graceful.shutdown() => {}
+        _ = tokio::time::sleep(DRAIN) => tracing::warn!("HTTP connections still open after {DRAIN:?}; closing them"),
+    }
+}
+
+/// Longest wait for open connections at shutdown.
+const DRAIN: Duration = Duration::from_secs(20);
 
 impl Server {
     /// Creates the data directory, opens and migrates the database, binds both addresses.
@@ -161,6 +291,9 @@ impl Server {
                 .with_context(|| format!("cannot open {}", db.display()))?,
         );
         let blobs = Arc::new(DiskBlobStore::new(config.data_dir.join("blobs")));
+        let max_request_memory = config
+            .max_request_memory
+            .unwrap_or_else(crate::service::budget::default_request_memory);
         let limits = Limits {
             dataset: DatasetLimits {
                 max_values: config.max_dataset_values,
@@ -168,8 +301,18 @@ impl Server {
             image: ImageLimits {
                 max_bytes: config.max_image_bytes,
                 max_pixels: config.max_image_pixels,
+                max_upload_bytes: config.max_body_bytes,
+                max_decoded_bytes: max_request_memory / rayon::current_num_threads().max(1) as u64,
             },
             max_concurrent_jobs: config.max_concurrent_jobs,
+            drive: crate::service::cell::DriveLimits {
+                max_sessions: config.max_drive_sessions.max(1),
+                idle: config.drive_idle_timeout,
+            },
+            budget: crate::service::Budget {
+                max_request_memory,
+                request_deadline: config.request_deadline,
+            },
         };
         let models = Arc::new(config.model_registry());
         let ursa = Ursa::new(store.clone(), blobs, limits).with_models(models);
@@ -189,7 +332,12 @@ impl Server {
             workers: crate::jobs::WorkerConfig {
                 workers: config.job_workers,
                 lease: std::time::Duration::from_secs(config.job_lease_secs.max(1)),
+                max_attempts: config.job_max_attempts.max(1),
                 ..Default::default()
+            },
+            connections: ConnectionLimits {
+                max_connections: config.max_connections,
+                client_timeout: config.client_timeout,
             },
         })
     }
@@ -205,8 +353,10 @@ impl Server {
         };
         tracing::info!(http = %self.http.local_addr()?, grpc = %self.grpc.local_addr()?, "ursa listening");
 
-        let app = crate::http::router(self.ursa.clone(), self.max_body_bytes);
-        let http = axum::serve(self.http, app).with_graceful_shutdown(stopped(stop_rx.clone()));
+        let app = crate::http::router(self.ursa.clone(), self.max_body_bytes).layer(
+            tower_http::timeout::RequestBodyTimeoutLayer::new(self.connections.client_timeout),
+        );
+        let http = serve_http(self.http, app, stop_rx.clone(), self.connections);
 
         let (health_reporter, health) = tonic_health::server::health_reporter();
         health_reporter
@@ -248,6 +398,14 @@ impl Server {
             views,
         } = grpc::services(self.ursa.clone(), self.max_body_bytes);
         let grpc = tonic::transport::Server::builder()
+            // Dead peers and idle connections are found by pings, not kept forever.
+            .http2_keepalive_interval(Some(Duration::from_secs(30)))
+            .http2_keepalive_timeout(Some(self.connections.client_timeout))
+            .tcp_keepalive(Some(Duration::from_secs(60)))
+            .max_concurrent_streams(Some(256))
+            .layer(tower::util::MapResponseLayer::new(
+                grpc::too_large_is_resource_exhausted,
+            ))
             .add_service(health)
             .add_service(reflection)
             .add_service(datasets)
@@ -271,21 +429,53 @@ impl Server {
             );
 
         let workers = crate::jobs::spawn_workers(self.ursa.clone(), self.workers, stop_rx.clone());
+        let stopping = self.ursa.clone();
         tokio::spawn(async move {
             shutdown.await;
             tracing::info!("shutting down: finishing in-flight requests");
+            stopping.begin_shutdown();
             let _ = stop_tx.send(true);
         });
-        let (h, g) = tokio::join!(http, grpc);
+        let ((), g) = tokio::join!(http, grpc);
         // Workers hand their running jobs back to the queue before the store closes.
         for w in workers {
             let _ = w.await;
         }
-        h.context("HTTP server failed")?;
         g.context("gRPC server failed")?;
         self.store.close().await;
         tracing::info!("ursa stopped");
         Ok(())
+    }
+}
+
+/// Parses a byte count: a number with an optional unit (`B`, `KB`, `MB`, `GB`, `TB` in
+/// powers of 1000, `KiB`, `MiB`, `GiB`, `TiB` in powers of 1024).
+pub fn parse_bytes(text: &str) -> Result<u64, String> {
+    let t = text.trim();
+    let split = t
+        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .unwrap_or(t.len());
+    let (number, unit) = t.split_at(split);
+    let number: f64 = number
+        .parse()
+        .map_err(|_| format!("'{text}' is not a byte count such as 6GB or 512MiB"))?;
+    let factor: f64 = match unit.trim().to_ascii_lowercase().as_str() {
+        "" | "b" => 1.0,
+        "kb" => 1e3,
+        "mb" => 1e6,
+        "gb" => 1e9,
+        "tb" => 1e12,
+        "kib" => 1024.0,
+        "mib" => 1024.0 * 1024.0,
+        "gib" => 1024.0 * 1024.0 * 1024.0,
+        "tib" => 1024.0 * 1024.0 * 1024.0 * 1024.0,
+        other => return Err(format!("unknown unit '{other}' in '{text}'")),
+    };
+    let bytes = number * factor;
+    if (1.0..1.8e19).contains(&bytes) {
+        Ok(bytes as u64)
+    } else {
+        Err(format!("'{text}' is out of range"))
     }
 }
 

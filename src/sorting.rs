@@ -10,6 +10,7 @@ use crate::cluster::ClusterError;
 use crate::cluster::agglomerative::{AgglomerativeParams, Linkage};
 use crate::cluster::dense::pairwise_sq_distances;
 use crate::cluster::ensemble::{confidences, one_picture_per_object, picture_draws};
+use crate::work::{Cost, Stop};
 
 /// How the partitions behind a decision are generated.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -66,6 +67,8 @@ pub struct SortProblem<'a> {
     pub seed: u64,
     /// Linkage of the per-view clusterings (ward, scikit-learn's default, in the thesis).
     pub linkage: Linkage,
+    /// Checked before each draw's clusterings.
+    pub stop: Stop,
 }
 
 /// The decisions: per object its bin and confidence, per bin its medoid picture.
@@ -92,6 +95,34 @@ fn cluster_pictures(
     AgglomerativeParams { k: bins, linkage }.fit(x.view())
 }
 
+/// Peak memory and least arithmetic of sorting `objects` objects whose pictures have
+/// `dims[m]` features in view m: per worker thread a co-association accumulator and one
+/// ward working matrix, then the consensus' distance matrix.
+pub fn sort_cost(method: SortMethod, objects: usize, dims: &[usize], draws: u64) -> Cost {
+    let n = objects as f64;
+    let threads = rayon::current_num_threads() as f64;
+    let used: &[usize] = match method {
+        SortMethod::SingleView | SortMethod::MvecPictures => &dims[..dims.len().min(1)],
+        SortMethod::MvecModels | SortMethod::MvecAll => dims,
+    };
+    let widest = used.iter().copied().max().unwrap_or(0);
+    let draws = method.draws(draws) as f64;
+    let per_thread = Cost::values(n * n / 2.0, 4)
+        .plus(crate::cluster::agglomerative::AgglomerativeParams::cost(
+            objects, widest,
+        ))
+        .plus(Cost::values(n * widest as f64, 8));
+    let consensus = Cost::values(n * n / 2.0, 4).plus(Cost::values(n * n, 8));
+    let work: f64 = used
+        .iter()
+        .map(|&d| crate::cluster::agglomerative::AgglomerativeParams::cost(objects, d).flops)
+        .sum();
+    per_thread
+        .times(threads)
+        .then(consensus)
+        .plus(Cost::flops(work * draws + n * n * draws / 2.0))
+}
+
 /// Runs the problem. Errors: no views or objects, more bins than objects, bad features.
 pub fn sort_objects(p: &SortProblem) -> Result<SortOutcome, ClusterError> {
     let n = p.objects.len();
@@ -110,6 +141,7 @@ pub fn sort_objects(p: &SortProblem) -> Result<SortOutcome, ClusterError> {
     };
     // Each draw of one picture per object is clustered in every view used.
     let co = picture_draws(&p.objects, p.method.draws(p.draws), p.seed, |picked, _| {
+        p.stop.check()?;
         views
             .iter()
             .map(|v| cluster_pictures(*v, picked, p.bins, p.linkage))
@@ -247,6 +279,7 @@ mod tests {
             draws: 200,
             seed: 3,
             linkage: Linkage::Ward,
+            stop: Stop::never(),
         };
         let out = sort_objects(&p).unwrap();
         assert_eq!(out.partitions, 200);
@@ -278,6 +311,7 @@ mod tests {
             draws: 10,
             seed: 1,
             linkage: Linkage::Ward,
+            stop: Stop::never(),
         };
         let single = sort_objects(&p).unwrap();
         assert_eq!(single.partitions, 1);

@@ -20,7 +20,10 @@
 use ndarray::{Array2, ArrayView2};
 
 use super::ClusterError;
-use super::dense::{first_min, mirror_upper_triangle, pairwise_sq_distances, simd_kernel};
+#[cfg(test)]
+use super::dense::pairwise_sq_distances;
+use super::dense::{first_min, mirror_upper_triangle, pairwise_sq_distances_until, simd_kernel};
+use crate::work::{Cost, Interrupted, Stop};
 
 /// How the distance between two clusters is derived from the distances between their members.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -107,8 +110,27 @@ impl AgglomerativeParams {
 
     /// Clusters the rows of `data` (Euclidean distances) into `k` clusters.
     pub fn fit(&self, data: ArrayView2<f64>) -> Result<Vec<usize>, ClusterError> {
+        self.fit_until(data, &Stop::never())
+    }
+
+    /// [`AgglomerativeParams::fit`], checking `stop` while the distances are computed and
+    /// every few merges of the chain.
+    pub fn fit_until(
+        &self,
+        data: ArrayView2<f64>,
+        stop: &Stop,
+    ) -> Result<Vec<usize>, ClusterError> {
         super::check_data(data, self.k)?;
-        Ok(linkage_from_features(data, self.linkage).cut(self.k))
+        Ok(linkage_from_features_until(data, self.linkage, stop)?.cut(self.k))
+    }
+
+    /// Peak memory and arithmetic of a fit on `n` rows of `d` features: the `n x n` working
+    /// matrix dominates (8 n^2 bytes: 320 GB at n = 200,000).
+    pub fn cost(n: usize, d: usize) -> Cost {
+        let (n, d) = (n as f64, d as f64);
+        Cost::values(n * n, 8)
+            .plus(Cost::values(n * 8.0, 8))
+            .plus(Cost::flops(n * n * d + 3.0 * n * n))
     }
 
     /// Clusters `n` items given their `n x n` distance matrix into `k` clusters.
@@ -130,11 +152,23 @@ impl AgglomerativeParams {
 /// Dendrogram of the rows of `data` under Euclidean distances. `data` must be non-empty and
 /// finite (see [`super::check_data`]).
 pub fn linkage_from_features(data: ArrayView2<f64>, linkage: Linkage) -> Dendrogram {
-    let mut d = pairwise_sq_distances(data);
+    match linkage_from_features_until(data, linkage, &Stop::never()) {
+        Ok(d) => d,
+        Err(_) => unreachable!("Stop::never() does not interrupt"),
+    }
+}
+
+/// [`linkage_from_features`], interrupted by `stop`.
+pub fn linkage_from_features_until(
+    data: ArrayView2<f64>,
+    linkage: Linkage,
+    stop: &Stop,
+) -> Result<Dendrogram, Interrupted> {
+    let mut d = pairwise_sq_distances_until(data, stop)?;
     if linkage != Linkage::Ward {
         d.mapv_inplace(f64::sqrt);
     }
-    nn_chain(d, linkage)
+    nn_chain(d, linkage, stop)
 }
 
 /// Dendrogram from a precomputed distance matrix (for example `1 - A` of a co-association
@@ -154,7 +188,8 @@ pub fn linkage_from_distances(
     if linkage == Linkage::Ward {
         d.mapv_inplace(|v| v * v);
     }
-    Ok(nn_chain(d, linkage))
+    nn_chain(d, linkage, &Stop::never())
+        .map_err(|_| ClusterError::Interrupted(Interrupted::Cancelled))
 }
 
 fn check_distances(d: ArrayView2<f64>) -> Result<(), ClusterError> {
@@ -190,12 +225,15 @@ fn check_distances(d: ArrayView2<f64>) -> Result<(), ClusterError> {
 
 /// The NN-chain loop on a full symmetric working matrix (consumed); see [`ChainMatrix`] for
 /// how the matrix is kept.
-fn nn_chain(d: Array2<f64>, linkage: Linkage) -> Dendrogram {
+fn nn_chain(d: Array2<f64>, linkage: Linkage, stop: &Stop) -> Result<Dendrogram, Interrupted> {
     let n = d.nrows();
     let mut m = ChainMatrix::new(d);
     let mut chain: Vec<usize> = Vec::with_capacity(n);
     let mut raw: Vec<(usize, usize, f64)> = Vec::with_capacity(n.saturating_sub(1));
-    for _ in 1..n {
+    for merge in 1..n {
+        if merge % 256 == 0 {
+            stop.check()?;
+        }
         if chain.is_empty() {
             chain.push(m.first_live());
         }
@@ -217,7 +255,7 @@ fn nn_chain(d: Array2<f64>, linkage: Linkage) -> Dendrogram {
         raw.push((a, b, height));
         m.merge(a, b, dist, linkage);
     }
-    Dendrogram::from_unsorted(n, raw)
+    Ok(Dendrogram::from_unsorted(n, raw))
 }
 
 /// The working matrix of the NN-chain: distances between the current clusters ("slots";

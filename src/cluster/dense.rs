@@ -374,6 +374,17 @@ fn nearest_two<T: Real>(neg_two_dots: &[T], x_norm: T, c_norms: &[T]) -> (usize,
 /// again: for 10,000 x 256 the tiles took 0.47 to 0.51 s against 0.52 to 0.70 s for row
 /// blocks plus the mirror, in six paired runs.)
 pub fn pairwise_sq_distances(x: ArrayView2<f64>) -> Array2<f64> {
+    match pairwise_sq_distances_until(x, &crate::work::Stop::never()) {
+        Ok(d) => d,
+        Err(_) => unreachable!("Stop::never() does not interrupt"),
+    }
+}
+
+/// [`pairwise_sq_distances`], abandoned (remaining tiles skipped) once `stop` is set.
+pub fn pairwise_sq_distances_until(
+    x: ArrayView2<f64>,
+    stop: &crate::work::Stop,
+) -> Result<Array2<f64>, crate::work::Interrupted> {
     const TILE: usize = 256;
     let n = x.nrows();
     let norms = row_norms_sq(x);
@@ -387,6 +398,9 @@ pub fn pairwise_sq_distances(x: ArrayView2<f64>) -> Array2<f64> {
     pairs.into_par_iter().for_each_init(
         || Array2::<f64>::zeros((TILE, TILE)),
         |scratch, (ti, tj)| {
+            if stop.is_set() {
+                return;
+            }
             let (r0, c0) = (ti * TILE, tj * TILE);
             let (h, w) = (TILE.min(n - r0), TILE.min(n - c0));
             let mut tile = scratch.slice_mut(s![..h, ..w]);
@@ -418,7 +432,8 @@ pub fn pairwise_sq_distances(x: ArrayView2<f64>) -> Array2<f64> {
             }
         },
     );
-    out
+    stop.check()?;
+    Ok(out)
 }
 
 /// Copies the upper triangle onto the lower one and zeroes the diagonal, in square tiles so

@@ -23,6 +23,7 @@ use super::dense::{
     ROW_BLOCK, Real, add_rows_by_label, dot, labelled_sq_dist_sum, nearest_two_rows,
     neg_two_dots_into, row_norms_sq, simd_kernel, sq_distances_into,
 };
+use crate::work::{Cost, Interrupted, Stop};
 
 /// Floating-point precision of the distance computations (the data and the results stay in
 /// double precision).
@@ -118,9 +119,14 @@ impl KMeansParams {
 
     /// Fits K-means to the rows of `data`.
     pub fn fit(&self, data: ArrayView2<f64>) -> Result<KMeans, ClusterError> {
+        self.fit_until(data, &Stop::never())
+    }
+
+    /// [`KMeansParams::fit`], checking `stop` between seeding steps and Lloyd iterations.
+    pub fn fit_until(&self, data: ArrayView2<f64>, stop: &Stop) -> Result<KMeans, ClusterError> {
         self.check(data)?;
         let best = self
-            .runs(data, None)
+            .runs(data, None, stop)?
             .into_iter()
             .reduce(|best, run| {
                 if run.inertia < best.inertia {
@@ -129,8 +135,48 @@ impl KMeansParams {
                     best
                 }
             })
-            .expect("n_init >= 1");
+            .ok_or(ClusterError::param("n_init", "at least 1", 0))?;
         Ok(best)
+    }
+
+    /// Peak memory and arithmetic of a fit on `n` rows of `d` features (an upper bound on
+    /// memory; the arithmetic of the seeding and of one Lloyd iteration per restart, the
+    /// least the fit will do).
+    pub fn cost(&self, n: usize, d: usize) -> Cost {
+        let (n, d, k, r) = (n as f64, d as f64, self.k as f64, self.n_init as f64);
+        let t = match self.precision {
+            Precision::Single => 4,
+            Precision::Double => 8,
+        };
+        let trials = 2.0 + k.ln().max(0.0).floor();
+        let threads = rayon::current_num_threads() as f64;
+        // The centred copy in f64 and the working copy, norms, every restart's centres.
+        let data = Cost::values(n * d, 8)
+            .plus(Cost::values(n * d + n, t))
+            .plus(Cost::values(r * k * d, t));
+        // Seeding: closest distances of a group of restarts and one step's candidates
+        // (bounded by SEEDING_BATCH_VALUES), cumulative sums.
+        let group = (SEEDING_BATCH_VALUES as f64 / (n * trials).max(1.0))
+            .floor()
+            .clamp(1.0, r);
+        let seeding = Cost::values(n * group * (1.0 + trials) + n, t)
+            .plus(Cost::values(
+                (n * group * trials).min(SEEDING_BATCH_VALUES as f64),
+                t,
+            ))
+            .plus(Cost::flops(2.0 * n * d * k * trials * r));
+        // Lloyd: labels, bounds, moved rows, per-thread products of a row block and of a
+        // block of centres, sums in f64; labels of every restart are kept to the end.
+        let lloyd = Cost::values(n * 3.0, 8)
+            .plus(Cost::values(n * 2.0, t))
+            .plus(Cost::values(
+                threads * (ROW_BLOCK as f64 + CENTRE_BLOCK as f64) * k,
+                t,
+            ))
+            .plus(Cost::values(k * d * 2.0, 8))
+            .plus(Cost::flops(2.0 * n * d * k * r + 2.0 * k * k * d * r));
+        let results = Cost::values(r * (n + k * d), 8);
+        data.plus(results).plus(seeding.then(lloyd))
     }
 
     /// The k-means++ centres every restart of [`KMeansParams::fit`] starts Lloyd from, in the
@@ -141,15 +187,23 @@ impl KMeansParams {
         self.check(data)?;
         let mean = data.mean_axis(Axis(0)).expect("non-empty data");
         let centred = &data - &mean;
-        let seeds = match self.precision {
+        let scale = working_scale(centred.view());
+        let never = Stop::never();
+        let seeds: Vec<Array2<f64>> = match self.precision {
             Precision::Single => {
-                let work = centred.mapv(|v| v as f32);
-                self.seeds(work.view(), &row_norms_sq(work.view()))
+                let work = centred.mapv(|v| (v * scale) as f32);
+                self.seeds(work.view(), &row_norms_sq(work.view()), &never)?
                     .into_iter()
-                    .map(|c| c.mapv(f64::from))
+                    .map(|c| c.mapv(|v| f64::from(v) / scale))
                     .collect()
             }
-            Precision::Double => self.seeds(centred.view(), &row_norms_sq(centred.view())),
+            Precision::Double => {
+                let work = centred.mapv(|v| v * scale);
+                self.seeds(work.view(), &row_norms_sq(work.view()), &never)?
+                    .into_iter()
+                    .map(|c| c.mapv(|v| v / scale))
+                    .collect()
+            }
         };
         Ok(seeds.into_iter().map(|c| c + &mean).collect())
     }
@@ -179,26 +233,40 @@ impl KMeansParams {
                 "a non-finite value",
             ));
         }
-        Ok(self.runs(data, Some(starts)))
+        self.runs(data, Some(starts), &Stop::never())
     }
 
     /// Every restart, from `starts` or else from k-means++, with centroids and inertia in
     /// double precision. Centring first: distances do not change under translation, and it
     /// keeps the expansion |x|^2 + |c|^2 - 2 x.c from cancelling catastrophically in single
     /// precision.
-    fn runs(&self, data: ArrayView2<f64>, starts: Option<&[Array2<f64>]>) -> Vec<KMeans> {
-        let mean = data.mean_axis(Axis(0)).expect("non-empty data");
+    ///
+    /// The working copy is also scaled by a power of two so that its largest magnitude is
+    /// near one: exact (only the exponent changes), invisible to the assignments, and it
+    /// keeps squared distances of data near [`super::MAX_ABS_VALUE`] from overflowing `f32`
+    /// (and of tiny data from underflowing it).
+    fn runs(
+        &self,
+        data: ArrayView2<f64>,
+        starts: Option<&[Array2<f64>]>,
+        stop: &Stop,
+    ) -> Result<Vec<KMeans>, ClusterError> {
+        let Some(mean) = data.mean_axis(Axis(0)) else {
+            return Err(ClusterError::EmptyData);
+        };
         let centred = &data - &mean;
+        let scale = working_scale(centred.view());
         let starts: Option<Vec<Array2<f64>>> =
-            starts.map(|s| s.iter().map(|c| c - &mean).collect());
+            starts.map(|s| s.iter().map(|c| (c - &mean) * scale).collect());
         let runs = match self.precision {
             Precision::Single => {
                 let starts = starts.map(|s| s.iter().map(|c| c.mapv(|v| v as f32)).collect());
-                self.restarts(centred.mapv(|v| v as f32).view(), starts)
+                self.restarts(centred.mapv(|v| (v * scale) as f32).view(), starts, stop)?
             }
-            Precision::Double => self.restarts(centred.view(), starts),
+            Precision::Double => self.restarts(centred.mapv(|v| v * scale).view(), starts, stop)?,
         };
-        runs.into_iter()
+        Ok(runs
+            .into_iter()
             .map(|(labels, n_iter)| {
                 let centroids = cluster_means(data, &labels, self.k);
                 let inertia = exact_inertia(data, centroids.view(), &labels);
@@ -209,11 +277,16 @@ impl KMeansParams {
                     n_iter,
                 }
             })
-            .collect()
+            .collect())
     }
 
     /// The k-means++ centres of every restart, computed in `T` on centred data.
-    fn seeds<T: Real>(&self, data: ArrayView2<T>, norms: &Array1<T>) -> Vec<Array2<T>> {
+    fn seeds<T: Real>(
+        &self,
+        data: ArrayView2<T>,
+        norms: &Array1<T>,
+        stop: &Stop,
+    ) -> Result<Vec<Array2<T>>, Interrupted> {
         // One generator per restart, derived from the seed: restarts are independent of each
         // other and of the thread count.
         let mut rngs: Vec<ChaCha8Rng> = (0..self.n_init)
@@ -223,7 +296,7 @@ impl KMeansParams {
                 rng
             })
             .collect();
-        kmeans_plus_plus_batch(data, norms, self.k, &mut rngs)
+        kmeans_plus_plus_batch_until(data, norms, self.k, &mut rngs, stop)
     }
 
     /// Labels and iteration counts of every restart, computed in `T`, from `starts` or else
@@ -232,18 +305,22 @@ impl KMeansParams {
         &self,
         data: ArrayView2<T>,
         starts: Option<Vec<Array2<T>>>,
-    ) -> Vec<(Vec<usize>, usize)> {
+        stop: &Stop,
+    ) -> Result<Vec<(Vec<usize>, usize)>, Interrupted> {
         // The kernels read rows as slices; a copy only if the caller's layout is not row-major.
         let data = data.as_standard_layout();
         let data = data.view();
         let norms = row_norms_sq(data);
         let tol = T::of(self.tol * mean_variance(data));
+        let starts = match starts {
+            Some(s) => s,
+            None => self.seeds(data, &norms, stop)?,
+        };
         starts
-            .unwrap_or_else(|| self.seeds(data, &norms))
             .into_iter()
             .map(|centers| {
-                let run = lloyd(data, &norms, centers, self.max_iter, tol);
-                (run.labels, run.n_iter)
+                let run = lloyd(data, &norms, centers, self.max_iter, tol, stop)?;
+                Ok((run.labels, run.n_iter))
             })
             .collect()
     }
@@ -289,7 +366,7 @@ pub fn kmeans_plus_plus<T: Real>(
 ) -> Array2<T> {
     kmeans_plus_plus_batch(data, norms, k, std::slice::from_mut(rng))
         .pop()
-        .expect("one seeding")
+        .unwrap_or_else(|| Array2::zeros((0, data.ncols())))
 }
 
 /// Largest distance matrix one batched seeding step may hold (rows x candidates), in values.
@@ -318,6 +395,20 @@ pub fn kmeans_plus_plus_batch<T: Real>(
     k: usize,
     rngs: &mut [ChaCha8Rng],
 ) -> Vec<Array2<T>> {
+    match kmeans_plus_plus_batch_until(data, norms, k, rngs, &Stop::never()) {
+        Ok(centers) => centers,
+        Err(_) => unreachable!("Stop::never() does not interrupt"),
+    }
+}
+
+/// [`kmeans_plus_plus_batch`], checking `stop` before each new centre.
+pub fn kmeans_plus_plus_batch_until<T: Real>(
+    data: ArrayView2<T>,
+    norms: &Array1<T>,
+    k: usize,
+    rngs: &mut [ChaCha8Rng],
+    stop: &Stop,
+) -> Result<Vec<Array2<T>>, Interrupted> {
     let (n, d) = data.dim();
     let trials = 2 + (k as f64).ln() as usize;
     let per_group = (SEEDING_BATCH_VALUES / (n * trials).max(1)).max(1);
@@ -341,6 +432,7 @@ pub fn kmeans_plus_plus_batch<T: Real>(
             .collect();
         let mut candidates = vec![0usize; r * trials];
         for c in 1..k {
+            stop.check()?;
             for (i, rng) in group.iter_mut().enumerate() {
                 let cumulative = cumsum(closest.column(i).iter().copied());
                 for t in 0..trials {
@@ -379,7 +471,19 @@ pub fn kmeans_plus_plus_batch<T: Real>(
         }
         out.extend(centers);
     }
-    out
+    Ok(out)
+}
+
+/// The power of two that brings the largest magnitude of `data` near one (1 for all-zero
+/// data): see [`KMeansParams::fit`]'s working copy.
+fn working_scale(data: ArrayView2<f64>) -> f64 {
+    let max = data.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    if max > 0.0 && max.is_finite() {
+        // 2^-e with 2^e the power of two nearest max; clamped so the factor itself is finite.
+        (-max.log2().round()).clamp(-1000.0, 1000.0).exp2()
+    } else {
+        1.0
+    }
 }
 
 simd_kernel! {
@@ -683,23 +787,44 @@ fn assign_two<T: Real>(
 
 /// Half the distance from each centre to its nearest other centre: a point closer than that
 /// to its centre cannot be closer to any other.
+///
+/// Computed for blocks of [`CENTRE_BLOCK`] centres at a time, so that memory stays
+/// `CENTRE_BLOCK x k` per thread instead of `k x k` (20 GB at k = 50,000).
 fn half_separation<T: Real>(centers: ArrayView2<T>, c_norms: &[T]) -> Vec<T> {
     let k = centers.nrows();
-    let mut d = Array2::<T>::zeros((k, k));
-    sq_distances_into(centers, c_norms, centers, c_norms, d.view_mut());
-    d.rows()
-        .into_iter()
-        .enumerate()
-        .map(|(j, row)| {
-            let nearest = row
-                .iter()
+    (0..k)
+        .step_by(CENTRE_BLOCK)
+        .collect::<Vec<_>>()
+        .into_par_iter()
+        .flat_map_iter(|start| {
+            let end = (start + CENTRE_BLOCK).min(k);
+            let mut d = Array2::<T>::zeros((end - start, k));
+            sq_distances_into(
+                centers.slice(ndarray::s![start..end, ..]),
+                &c_norms[start..end],
+                centers,
+                c_norms,
+                d.view_mut(),
+            );
+            d.rows()
+                .into_iter()
                 .enumerate()
-                .filter(|&(i, _)| i != j)
-                .fold(T::infinity(), |m, (_, &v)| m.min(v));
-            T::of(0.5) * nearest.sqrt()
+                .map(|(r, row)| {
+                    let j = start + r;
+                    let nearest = row
+                        .iter()
+                        .enumerate()
+                        .filter(|&(i, _)| i != j)
+                        .fold(T::infinity(), |m, (_, &v)| m.min(v));
+                    T::of(0.5) * nearest.sqrt()
+                })
+                .collect::<Vec<_>>()
         })
         .collect()
 }
+
+/// Centres per block of [`half_separation`].
+const CENTRE_BLOCK: usize = 256;
 
 /// Lloyd iterations from `centers` until labels stop changing, the centre shift falls under
 /// `tol`, or `max_iter` is reached, with the stopping rules of scikit-learn.
@@ -713,7 +838,8 @@ fn lloyd<T: Real>(
     mut centers: Array2<T>,
     max_iter: usize,
     tol: T,
-) -> LloydRun<T> {
+    stop: &Stop,
+) -> Result<LloydRun<T>, Interrupted> {
     let (n, k) = (data.nrows(), centers.nrows());
     if !centers.is_standard_layout() {
         centers = centers.as_standard_layout().into_owned();
@@ -731,6 +857,7 @@ fn lloyd<T: Real>(
     let mut strict = false;
     let mut n_iter = 0;
     for it in 0..max_iter {
+        stop.check()?;
         n_iter = it + 1;
         let c_norms = row_norms_sq(centers.view());
         let c_norms = c_norms.as_slice().expect("contiguous");
@@ -815,11 +942,11 @@ fn lloyd<T: Real>(
     if !strict {
         labels = assign(data, norms, centers.view()).0;
     }
-    LloydRun {
+    Ok(LloydRun {
         labels,
         centers,
         n_iter,
-    }
+    })
 }
 
 /// The largest value with its index, and the second largest value.
@@ -1018,7 +1145,7 @@ mod tests {
             let norms = row_norms_sq(x.view());
             let init = kmeans_plus_plus(x.view(), &norms, k, &mut ChaCha8Rng::seed_from_u64(seed));
             let tol = 1e-4 * mean_variance(x.view());
-            let fast = lloyd(x.view(), &norms, init.clone(), 300, tol);
+            let fast = lloyd(x.view(), &norms, init.clone(), 300, tol, &Stop::never()).unwrap();
             let plain = lloyd_plain(x.view(), &norms, init, 300, tol);
             assert_eq!(fast.labels, plain.labels);
             assert_eq!(fast.n_iter, plain.n_iter);

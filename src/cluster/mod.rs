@@ -39,9 +39,29 @@ pub enum ClusterError {
         rule: &'static str,
         value: String,
     },
+    #[error(
+        "value at row {row}, column {col} is {value:e}, beyond the largest accepted magnitude {MAX_ABS_VALUE:e}"
+    )]
+    TooLarge { row: usize, col: usize, value: f64 },
     #[error("the distance matrix must be square and symmetric with a zero diagonal: {0}")]
     InvalidDistances(String),
+    #[error("interrupted: {0:?}")]
+    Interrupted(crate::work::Interrupted),
 }
+
+impl From<crate::work::Interrupted> for ClusterError {
+    fn from(i: crate::work::Interrupted) -> Self {
+        ClusterError::Interrupted(i)
+    }
+}
+
+/// Largest magnitude of a feature value. Squared distances, variances and inertias sum
+/// squares of differences over rows and columns; below 1e100 they stay far inside `f64`
+/// (4e200 per squared difference, times up to 1e100 terms). Every algorithm checks it
+/// through [`check_data`], so data near the overflow limit is refused the same way by all of
+/// them instead of giving a panic in one and a non-finite inertia in another. (Single
+/// precision K-means rescales its working copy by a power of two, see `kmeans`.)
+pub const MAX_ABS_VALUE: f64 = 1e100;
 
 impl ClusterError {
     pub(crate) fn param(name: &'static str, rule: &'static str, value: impl ToString) -> Self {
@@ -53,7 +73,8 @@ impl ClusterError {
     }
 }
 
-/// Checks the rules every feature matrix must satisfy: non-empty, finite, and `k` in range.
+/// Checks the rules every feature matrix must satisfy: non-empty, finite, at most
+/// [`MAX_ABS_VALUE`] in magnitude, and `k` in range.
 pub fn check_data(data: ndarray::ArrayView2<f64>, k: usize) -> Result<(), ClusterError> {
     let (n, d) = data.dim();
     if n == 0 {
@@ -65,8 +86,15 @@ pub fn check_data(data: ndarray::ArrayView2<f64>, k: usize) -> Result<(), Cluste
     if k < 1 || k > n {
         return Err(ClusterError::InvalidK { k, n_items: n });
     }
-    if let Some(((row, col), _)) = data.indexed_iter().find(|(_, v)| !v.is_finite()) {
-        return Err(ClusterError::NonFinite { row, col });
+    if let Some(((row, col), &value)) = data
+        .indexed_iter()
+        .find(|(_, v)| !(v.is_finite() && v.abs() <= MAX_ABS_VALUE))
+    {
+        return Err(if value.is_finite() {
+            ClusterError::TooLarge { row, col, value }
+        } else {
+            ClusterError::NonFinite { row, col }
+        });
     }
     Ok(())
 }

@@ -8,6 +8,7 @@ use super::ClusterError;
 use super::agglomerative::{AgglomerativeParams, Linkage};
 use super::kmeans::KMeansParams;
 use super::weights::{WeightKind, feature_weights, standardize, weighted_feature_map};
+use crate::work::{Cost, Stop};
 
 /// A fully specified clustering algorithm with its parameters.
 #[derive(Debug, Clone, PartialEq)]
@@ -49,6 +50,26 @@ impl Algorithm {
         }
     }
 
+    /// Peak memory and least arithmetic of clustering `n` rows of `d` features, including
+    /// the standardised or mapped copy of the data some algorithms make.
+    pub fn cost(&self, n: usize, d: usize) -> Cost {
+        let copy = Cost::values(n as f64 * d as f64, 8);
+        match self {
+            Algorithm::KMeans {
+                params,
+                standardize,
+            } => {
+                let c = params.cost(n, d);
+                if *standardize { c.plus(copy) } else { c }
+            }
+            Algorithm::WeightedKMeans { params, .. } => params.cost(n, d).plus(copy),
+            Algorithm::Agglomerative { standardize, .. } => {
+                let c = AgglomerativeParams::cost(n, d);
+                if *standardize { c.plus(copy) } else { c }
+            }
+        }
+    }
+
     pub fn k(&self) -> usize {
         match self {
             Algorithm::KMeans { params, .. } | Algorithm::WeightedKMeans { params, .. } => params.k,
@@ -73,6 +94,15 @@ pub struct Outcome {
 
 /// Runs `algorithm` on the rows of `data`.
 pub fn cluster(algorithm: &Algorithm, data: ArrayView2<f64>) -> Result<Outcome, ClusterError> {
+    cluster_until(algorithm, data, &Stop::never())
+}
+
+/// [`cluster`], stopping with [`ClusterError::Interrupted`] once `stop` is set.
+pub fn cluster_until(
+    algorithm: &Algorithm,
+    data: ArrayView2<f64>,
+    stop: &Stop,
+) -> Result<Outcome, ClusterError> {
     super::check_data(data, algorithm.k())?;
     match algorithm {
         Algorithm::KMeans {
@@ -80,9 +110,9 @@ pub fn cluster(algorithm: &Algorithm, data: ArrayView2<f64>) -> Result<Outcome, 
             standardize: z,
         } => {
             let fitted = if *z {
-                params.fit(standardize(data).view())?
+                params.fit_until(standardize(data).view(), stop)?
             } else {
-                params.fit(data)?
+                params.fit_until(data, stop)?
             };
             Ok(kmeans_outcome(fitted, None))
         }
@@ -96,7 +126,10 @@ pub fn cluster(algorithm: &Algorithm, data: ArrayView2<f64>) -> Result<Outcome, 
             }
             let weights = feature_weights(data, *kind);
             let mapped = weighted_feature_map(data, &weights, *exponent);
-            Ok(kmeans_outcome(params.fit(mapped.view())?, Some(weights)))
+            Ok(kmeans_outcome(
+                params.fit_until(mapped.view(), stop)?,
+                Some(weights),
+            ))
         }
         Algorithm::Agglomerative {
             k,
@@ -108,9 +141,9 @@ pub fn cluster(algorithm: &Algorithm, data: ArrayView2<f64>) -> Result<Outcome, 
                 linkage: *linkage,
             };
             let labels = if *z {
-                params.fit(standardize(data).view())?
+                params.fit_until(standardize(data).view(), stop)?
             } else {
-                params.fit(data)?
+                params.fit_until(data, stop)?
             };
             Ok(Outcome {
                 labels,

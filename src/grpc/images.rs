@@ -55,7 +55,8 @@ fn view_to_pb(v: View) -> pb::View {
     pb::View { view: Some(view) }
 }
 
-fn metadata_from_pb(m: pb::ImageMetadata) -> ImageMetadata {
+/// Metadata of an uploaded picture, as the core takes it.
+pub fn metadata_from_pb(m: pb::ImageMetadata) -> ImageMetadata {
     let pb::ImageMetadata {
         object_id,
         view,
@@ -125,7 +126,11 @@ impl ImageSetService for GrpcApi {
         let mut header: Option<pb::UploadHeader> = None;
         let mut files = Vec::new();
         let mut metadata = Vec::new();
-        while let Some(message) = stream.message().await? {
+        // The whole stream is capped, not only each message: the core's rule, checked as
+        // the bytes arrive so that nothing past it is buffered.
+        let limits = self.ursa.image_limits();
+        let mut total = 0usize;
+        while let Some(message) = stream.message().await.map_err(super::stream_status)? {
             match message.part {
                 Some(Part::Header(h)) if header.is_none() && files.is_empty() => header = Some(h),
                 Some(Part::Header(_)) => {
@@ -139,6 +144,8 @@ impl ImageSetService for GrpcApi {
                     data,
                     metadata: m,
                 })) => {
+                    total = total.saturating_add(data.len());
+                    limits.check_upload_total(total).map_err(status)?;
                     files.push(UploadedImage {
                         file_name,
                         bytes: data,

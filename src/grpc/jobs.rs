@@ -7,8 +7,8 @@ use tonic::{Request, Response, Status};
 
 use super::{GrpcApi, non_empty, pb, status};
 use crate::model::{Job, JobEvent, RunStatus};
-use crate::service::cell::{CellCommand, CellReport, ChannelBackend};
-use crate::service::trajectories::{LearnerSettings, learn_with_backend};
+use crate::service::cell::{CellCommand, DriveEvent};
+use crate::service::trajectories::LearnerSettings;
 use crate::service::{UrsaError, page_request};
 use crate::store::JobFilter;
 use pb::job_service_server::JobService;
@@ -223,59 +223,63 @@ impl pb::trajectory_service_server::TrajectoryService for GrpcApi {
                 )));
             }
         };
-        settings.learn_params(0, 0.1).map_err(status)?;
+        let crate::service::cell::DriveSession {
+            mut commands,
+            reports,
+            mut events,
+        } = self.ursa.start_drive(settings).map_err(status)?;
         let (out_tx, out_rx) = tokio::sync::mpsc::channel(16);
-        let (command_tx, mut command_rx) = tokio::sync::mpsc::channel::<CellCommand>(1);
-        let (report_tx, report_rx) = tokio::sync::mpsc::channel::<CellReport>(1);
-        // The learner's commands out to the cell.
-        let commands_out = out_tx.clone();
-        tokio::spawn(async move {
-            while let Some(c) = command_rx.recv().await {
-                let command = match c {
-                    CellCommand::Reset => pb::CellCommand {
-                        reset: true,
-                        command_deg: Vec::new(),
-                    },
-                    CellCommand::Step(u) => pb::CellCommand {
-                        reset: false,
-                        command_deg: u,
-                    },
-                };
-                let message = pb::DriveMessage {
-                    message: Some(pb::drive_message::Message::Command(command)),
-                };
-                if commands_out.send(Ok(message)).await.is_err() {
-                    break;
-                }
-            }
-        });
         // The cell's answers in to the learner; a closed stream ends the learning.
         tokio::spawn(async move {
             while let Ok(Some(m)) = incoming.message().await {
                 if let Some(pb::cell_message::Message::State(s)) = m.message
-                    && report_tx.send((s.joints_deg, s.reading)).await.is_err()
+                    && reports.send((s.joints_deg, s.reading)).await.is_err()
                 {
                     break;
                 }
             }
         });
-        tokio::task::spawn_blocking(move || {
-            let mut backend = ChannelBackend::new(command_tx, report_rx);
-            let progress = out_tx.clone();
-            let result = learn_with_backend(&settings, &mut backend, &mut |it| {
-                let message = pb::DriveMessage {
-                    message: Some(pb::drive_message::Message::IterationJson(
-                        serde_json::json!(it).to_string(),
-                    )),
+        // The learner's commands and reports out to the cell, until its outcome.
+        tokio::spawn(async move {
+            loop {
+                let message = tokio::select! {
+                    Some(c) = commands.recv() => {
+                        let command = match c {
+                            CellCommand::Reset => pb::CellCommand {
+                                reset: true,
+                                command_deg: Vec::new(),
+                            },
+                            CellCommand::Step(u) => pb::CellCommand {
+                                reset: false,
+                                command_deg: u,
+                            },
+                        };
+                        Ok(pb::DriveMessage {
+                            message: Some(pb::drive_message::Message::Command(command)),
+                        })
+                    }
+                    event = events.recv() => match event {
+                        Some(DriveEvent::Iteration(it)) => Ok(pb::DriveMessage {
+                            message: Some(pb::drive_message::Message::IterationJson(
+                                serde_json::json!(it).to_string(),
+                            )),
+                        }),
+                        Some(DriveEvent::Finished(result)) => {
+                            let last = result.map_err(status).map(|out| pb::DriveMessage {
+                                message: Some(pb::drive_message::Message::OutcomeJson(
+                                    serde_json::json!(out).to_string(),
+                                )),
+                            });
+                            let _ = out_tx.send(last).await;
+                            break;
+                        }
+                        None => break,
+                    },
                 };
-                progress.blocking_send(Ok(message)).is_ok()
-            });
-            let last = result.map_err(status).map(|out| pb::DriveMessage {
-                message: Some(pb::drive_message::Message::OutcomeJson(
-                    serde_json::json!(out).to_string(),
-                )),
-            });
-            let _ = out_tx.blocking_send(last);
+                if out_tx.send(message).await.is_err() {
+                    break;
+                }
+            }
         });
         Ok(Response::new(Box::pin(
             tokio_stream::wrappers::ReceiverStream::new(out_rx),

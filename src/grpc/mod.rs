@@ -12,7 +12,7 @@ pub mod pb {
         include_bytes!(concat!(env!("OUT_DIR"), "/ursa_descriptor.bin"));
 }
 
-mod images;
+pub mod images;
 mod jobs;
 mod models;
 mod sorting;
@@ -41,7 +41,10 @@ pub fn status(e: UrsaError) -> Status {
     match e {
         UrsaError::InvalidArgument { .. } => Status::invalid_argument(e.to_string()),
         UrsaError::NotFound { .. } => Status::not_found(e.to_string()),
-        UrsaError::TooLarge { .. } => Status::resource_exhausted(e.to_string()),
+        UrsaError::TooLarge { .. } | UrsaError::ResourceExhausted { .. } => {
+            Status::resource_exhausted(e.to_string())
+        }
+        UrsaError::DeadlineExceeded { .. } => Status::deadline_exceeded(e.to_string()),
         UrsaError::Unavailable(_) => Status::unavailable(e.to_string()),
         UrsaError::Cancelled => Status::cancelled(e.to_string()),
         UrsaError::Internal(detail) => {
@@ -49,6 +52,57 @@ pub fn status(e: UrsaError) -> Status {
             Status::internal("internal error, see the server log")
         }
     }
+}
+
+/// tonic answers a request message over the size limit with OUT_OF_RANGE; the API's code
+/// for "too large" is RESOURCE_EXHAUSTED, as for every other limit. (Streams' later messages
+/// are read by the handlers, which map the same error through [`stream_status`].) The
+/// response is trailers-only there, so the code is in its headers.
+pub fn too_large_is_resource_exhausted(
+    mut response: tonic::codegen::http::Response<tonic::body::Body>,
+) -> tonic::codegen::http::Response<tonic::body::Body> {
+    let headers = response.headers_mut();
+    let oversized = headers.get("grpc-status").is_some_and(|v| v == "11")
+        && headers
+            .get("grpc-message")
+            .and_then(|m| m.to_str().ok())
+            .is_some_and(|m| {
+                m.contains("message%20length%20too%20large")
+                    || m.contains("message length too large")
+            });
+    if oversized {
+        headers.insert(
+            "grpc-status",
+            tonic::codegen::http::HeaderValue::from_static("8"),
+        );
+    }
+    response
+}
+
+/// A stream's read error, with an oversized message as RESOURCE_EXHAUSTED.
+pub fn stream_status(s: Status) -> Status {
+    if s.code() == tonic::Code::OutOfRange && s.message().contains("message length too large") {
+        Status::resource_exhausted(s.message().to_string())
+    } else {
+        s
+    }
+}
+
+/// The deadline a client sent (`grpc-timeout`: digits and a unit of H, M, S, m, u or n).
+pub fn client_deadline<T>(request: &Request<T>) -> Option<std::time::Duration> {
+    use std::time::Duration;
+    let text = request.metadata().get("grpc-timeout")?.to_str().ok()?;
+    let (digits, unit) = text.split_at(text.len().checked_sub(1)?);
+    let value: u64 = digits.parse().ok()?;
+    Some(match unit {
+        "H" => Duration::from_secs(value.saturating_mul(3600)),
+        "M" => Duration::from_secs(value.saturating_mul(60)),
+        "S" => Duration::from_secs(value),
+        "m" => Duration::from_millis(value),
+        "u" => Duration::from_micros(value),
+        "n" => Duration::from_nanos(value),
+        _ => return None,
+    })
 }
 
 /// The ursa services, ready to add to a tonic router.
@@ -76,7 +130,8 @@ pub fn services(ursa: Ursa, max_message_bytes: usize) -> Services {
         jobs: JobServiceServer::new(api.clone()).max_decoding_message_size(max_message_bytes),
         sorting: SortingServiceServer::new(api.clone())
             .max_decoding_message_size(max_message_bytes),
-        trajectories: TrajectoryServiceServer::new(api.clone()),
+        trajectories: TrajectoryServiceServer::new(api.clone())
+            .max_decoding_message_size(max_message_bytes),
         views: ViewServiceServer::new(api).max_decoding_message_size(max_message_bytes),
     }
 }
@@ -203,7 +258,20 @@ impl DatasetService for GrpcApi {
             csv,
         } = request.into_inner();
         let name = if name.is_empty() { None } else { Some(name) };
+        // The message carries both forms side by side (HTTP tells them apart by content
+        // type): a CSV with features as well is ambiguous, not a CSV. (A `oneof` in the
+        // typed API will make this unrepresentable.)
         let upload = if !csv.is_empty() {
+            if !(features.is_empty()
+                && labels.is_empty()
+                && feature_names.is_empty()
+                && object_ids.is_empty())
+            {
+                return Err(status(UrsaError::invalid(
+                    "csv",
+                    "give either csv or features (with labels, feature_names, object_ids), not both",
+                )));
+            }
             parse_csv(&csv, name).map_err(status)?
         } else {
             NewDataset {
@@ -277,6 +345,7 @@ impl ClusteringService for GrpcApi {
         &self,
         request: Request<pb::CreateClusteringRequest>,
     ) -> Result<Response<pb::Clustering>, Status> {
+        let deadline = client_deadline(&request);
         let pb::CreateClusteringRequest {
             dataset_id,
             algorithm,
@@ -324,7 +393,11 @@ impl ClusteringService for GrpcApi {
             k: i64::from(k),
             params,
         };
-        let run = self.ursa.create_clustering(request).await.map_err(status)?;
+        let run = self
+            .ursa
+            .create_clustering_within(request, deadline)
+            .await
+            .map_err(status)?;
         Ok(Response::new(run_to_pb(run)))
     }
 

@@ -76,6 +76,7 @@ impl SortingService for GrpcApi {
         &self,
         request: Request<pb::SortRequest>,
     ) -> Result<Response<pb::SortingSession>, Status> {
+        let deadline = super::client_deadline(&request);
         let pb::SortRequest {
             image_set_id,
             bins,
@@ -94,7 +95,7 @@ impl SortingService for GrpcApi {
         };
         let session = self
             .ursa
-            .create_sorting_session(request)
+            .create_sorting_session_within(request, deadline)
             .await
             .map_err(status)?;
         Ok(Response::new(session_to_pb(session)))

@@ -115,6 +115,18 @@ impl IntoResponse for ApiError {
                 None,
                 self.0.to_string(),
             ),
+            UrsaError::ResourceExhausted { .. } => (
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "resource_exhausted",
+                None,
+                self.0.to_string(),
+            ),
+            UrsaError::DeadlineExceeded { .. } => (
+                StatusCode::GATEWAY_TIMEOUT,
+                "deadline_exceeded",
+                None,
+                self.0.to_string(),
+            ),
             UrsaError::Cancelled => (StatusCode::CONFLICT, "cancelled", None, self.0.to_string()),
             UrsaError::Unavailable(_) => (
                 StatusCode::SERVICE_UNAVAILABLE,
@@ -174,8 +186,8 @@ async fn healthz() -> Json<serde_json::Value> {
 }
 
 async fn readyz(State(s): State<Arc<HttpState>>) -> ApiResult<Json<serde_json::Value>> {
-    s.ursa.ready().await?;
-    Ok(Json(json!({"status": "ready"})))
+    let load = s.ursa.ready().await?;
+    Ok(Json(json!({"status": "ready", "load": load})))
 }
 
 #[derive(Debug, Deserialize)]
@@ -437,7 +449,14 @@ async fn get_image_bytes(
     } else {
         "image/jpeg"
     };
-    Ok(([(header::CONTENT_TYPE, ctype)], bytes).into_response())
+    Ok((
+        [
+            (header::CONTENT_TYPE, ctype),
+            (header::X_CONTENT_TYPE_OPTIONS, "nosniff"),
+        ],
+        bytes,
+    )
+        .into_response())
 }
 
 async fn list_models(State(s): State<Arc<HttpState>>) -> Json<serde_json::Value> {
@@ -461,5 +480,5 @@ async fn camera_poses(
     body: Result<Bytes, BytesRejection>,
 ) -> ApiResult<Json<serde_json::Value>> {
     let request: crate::service::views::CameraPosesRequest = parse_json(&body_bytes(&s, body)?)?;
-    Ok(Json(json!(request.compute()?)))
+    Ok(Json(json!(s.ursa.camera_poses(request).await?)))
 }

@@ -1,11 +1,119 @@
 //! A backend driven by someone else: commands go out on one channel and the states and
 //! readings come back on another. The gRPC `Drive` session connects these to a real cell's
-//! stream; the learner, running on a blocking thread, cannot tell it from the simulator.
+//! stream; the learner, running on a thread of its own, cannot tell it from the simulator.
 //! (It lives in the service layer because it speaks tokio; `robot` stays free of it.)
+//!
+//! A session is admitted by [`Ursa::start_drive`]: at most `max_drive_sessions` at once
+//! (each holds a thread while the cell moves), and a cell that does not answer (or a client
+//! that does not read) within the idle timeout ends its session. Sessions never run on
+//! tokio's blocking pool, so idle cells cannot starve uploads and clusterings of it.
+
+use std::sync::Arc;
+use std::time::Duration;
 
 use tokio::sync::mpsc;
 
+use super::trajectories::{LearnerSettings, learn_with_backend};
+use super::{Ursa, UrsaError};
 use crate::robot::Backend;
+use crate::trajopt::{IterationReport, LearnOutcome};
+
+/// What a Drive session reports to its client besides the commands.
+#[derive(Debug)]
+pub enum DriveEvent {
+    Iteration(IterationReport),
+    Finished(Result<LearnOutcome, UrsaError>),
+}
+
+/// The core's end of a Drive session, for the transport to connect to its stream.
+pub struct DriveSession {
+    /// Commands for the cell.
+    pub commands: mpsc::Receiver<CellCommand>,
+    /// The cell's answers.
+    pub reports: mpsc::Sender<CellReport>,
+    /// Iterations, then the outcome; the channel closes after it.
+    pub events: mpsc::Receiver<DriveEvent>,
+}
+
+/// Limits of Drive sessions.
+#[derive(Debug, Clone, Copy)]
+pub struct DriveLimits {
+    pub max_sessions: usize,
+    /// Longest wait for the cell's answer (or for the client to take a command).
+    pub idle: Duration,
+}
+
+impl Default for DriveLimits {
+    fn default() -> Self {
+        DriveLimits {
+            max_sessions: 64,
+            idle: Duration::from_secs(60),
+        }
+    }
+}
+
+/// Joints assumed when a session's cost is estimated before the cell said how many it has.
+const MAX_CELL_JOINTS: usize = 12;
+
+impl Ursa {
+    /// Starts learning against a cell: checks the settings, admits the session (count and
+    /// memory), and runs the learner on a thread of its own.
+    pub fn start_drive(&self, settings: LearnerSettings) -> Result<DriveSession, UrsaError> {
+        let params = settings.learn_params(0, 0.1)?;
+        self.limits.budget.admit(
+            "a Drive session",
+            params.cost(MAX_CELL_JOINTS),
+            |_| "fewer samples or a shorter horizon".to_string(),
+            None,
+        )?;
+        let limits = self.limits.drive;
+        let permit = self
+            .drive_sessions
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| UrsaError::ResourceExhausted {
+                what: "a Drive session".into(),
+                needed: "one more session".into(),
+                limit: format!("{} sessions at once", limits.max_sessions),
+                flag: "--max-drive-sessions",
+                hint: "retry when a session ends".into(),
+            })?;
+        let handle = tokio::runtime::Handle::current();
+        let (command_tx, command_rx) = mpsc::channel::<CellCommand>(1);
+        let (report_tx, report_rx) = mpsc::channel::<CellReport>(1);
+        let (event_tx, event_rx) = mpsc::channel::<DriveEvent>(16);
+        std::thread::Builder::new()
+            .name("ursa-drive".into())
+            .spawn(move || {
+                let _permit = permit;
+                let mut backend = ChannelBackend::new(command_tx, report_rx)
+                    .with_idle_timeout(handle.clone(), limits.idle);
+                let progress = event_tx.clone();
+                let result = learn_with_backend(&settings, &mut backend, &mut |it| {
+                    progress
+                        .blocking_send(DriveEvent::Iteration(it.clone()))
+                        .is_ok()
+                });
+                let _ = event_tx.blocking_send(DriveEvent::Finished(result));
+            })
+            .map_err(|e| UrsaError::Unavailable(format!("cannot start a Drive session: {e}")))?;
+        Ok(DriveSession {
+            commands: command_rx,
+            reports: report_tx,
+            events: event_rx,
+        })
+    }
+
+    /// Drive sessions running now.
+    pub fn drive_sessions(&self) -> usize {
+        self.limits.drive.max_sessions - self.drive_sessions.available_permits()
+    }
+}
+
+/// The semaphore of Drive sessions.
+pub(crate) fn drive_semaphore(limits: DriveLimits) -> Arc<tokio::sync::Semaphore> {
+    Arc::new(tokio::sync::Semaphore::new(limits.max_sessions))
+}
 
 /// What the cell is asked to do.
 #[derive(Debug, Clone, PartialEq)]
@@ -21,6 +129,8 @@ pub struct ChannelBackend {
     commands: mpsc::Sender<CellCommand>,
     reports: mpsc::Receiver<CellReport>,
     joints: Option<usize>,
+    /// The runtime that times the waits, and how long one may last.
+    idle: Option<(tokio::runtime::Handle, Duration)>,
 }
 
 impl ChannelBackend {
@@ -29,18 +139,41 @@ impl ChannelBackend {
             commands,
             reports,
             joints: None,
+            idle: None,
         }
+    }
+
+    /// Gives up on a cell that does not answer within `idle` (from a thread outside the
+    /// runtime of `handle`).
+    pub fn with_idle_timeout(mut self, handle: tokio::runtime::Handle, idle: Duration) -> Self {
+        self.idle = Some((handle, idle));
+        self
     }
 
     /// Sends a command and waits for the answer (blocking: not on an async thread).
     fn exchange(&mut self, command: CellCommand) -> Result<CellReport, String> {
-        self.commands
-            .blocking_send(command)
-            .map_err(|_| "the cell went away".to_string())?;
-        let (joints, reading) = self
-            .reports
-            .blocking_recv()
-            .ok_or_else(|| "the cell went away".to_string())?;
+        let gone = || "the cell went away".to_string();
+        let (joints, reading) = match &self.idle {
+            None => {
+                self.commands.blocking_send(command).map_err(|_| gone())?;
+                self.reports.blocking_recv().ok_or_else(gone)?
+            }
+            Some((handle, idle)) => {
+                let idle = *idle;
+                let late = || format!("the cell did not answer within {} s", idle.as_secs());
+                let (commands, reports) = (&self.commands, &mut self.reports);
+                handle.block_on(async {
+                    tokio::time::timeout(idle, commands.send(command))
+                        .await
+                        .map_err(|_| late())?
+                        .map_err(|_| gone())?;
+                    tokio::time::timeout(idle, reports.recv())
+                        .await
+                        .map_err(|_| late())?
+                        .ok_or_else(gone)
+                })?
+            }
+        };
         if joints.is_empty() || joints.iter().any(|q| !q.is_finite()) || !reading.is_finite() {
             return Err("the cell sent non-finite or empty values".into());
         }

@@ -15,6 +15,20 @@ pub enum UrsaError {
     /// The request body is over the configured limit.
     #[error("request body is larger than the limit of {limit} bytes")]
     TooLarge { limit: usize },
+    /// The request would need more of a resource (memory, compute time) than its budget
+    /// allows; `message` says what would fit. Nothing was allocated or stored.
+    #[error("{what} needs {needed} but the limit is {limit} ({flag}); {hint}")]
+    ResourceExhausted {
+        what: String,
+        needed: String,
+        limit: String,
+        /// The setting that sets the limit (`--max-request-memory`).
+        flag: &'static str,
+        hint: String,
+    },
+    /// The request's deadline passed; the work was stopped.
+    #[error("the deadline of {seconds:.1} s passed before the work finished; {hint}")]
+    DeadlineExceeded { seconds: f64, hint: String },
     /// The work was cancelled before it finished.
     #[error("cancelled")]
     Cancelled,
@@ -46,6 +60,15 @@ impl UrsaError {
         }
     }
 
+    /// A deadline passed; the core fills in the seconds where it knows them
+    /// ([`super::budget::Deadline::explain`]).
+    pub fn deadline() -> Self {
+        UrsaError::DeadlineExceeded {
+            seconds: 0.0,
+            hint: super::budget::DEADLINE_HINT.to_string(),
+        }
+    }
+
     pub fn not_found(resource: &'static str, id: impl Into<String>) -> Self {
         UrsaError::NotFound {
             resource,
@@ -69,9 +92,16 @@ impl From<StoreError> for UrsaError {
 impl From<ClusterError> for UrsaError {
     fn from(e: ClusterError) -> Self {
         let field = match &e {
-            ClusterError::EmptyData | ClusterError::NoFeatures | ClusterError::NonFinite { .. } => {
-                "features".to_string()
+            ClusterError::Interrupted(crate::work::Interrupted::Cancelled) => {
+                return UrsaError::Cancelled;
             }
+            ClusterError::Interrupted(crate::work::Interrupted::DeadlineExceeded) => {
+                return UrsaError::deadline();
+            }
+            ClusterError::EmptyData
+            | ClusterError::NoFeatures
+            | ClusterError::NonFinite { .. }
+            | ClusterError::TooLarge { .. } => "features".to_string(),
             ClusterError::InvalidK { .. } => "k".to_string(),
             ClusterError::InvalidParam { name, .. } => format!("params.{name}"),
             ClusterError::InvalidDistances(_) => "distances".to_string(),

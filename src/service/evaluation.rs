@@ -42,6 +42,35 @@ pub struct EvaluationRequest {
     pub seed: u64,
 }
 
+/// Most sampled problems and MVEC repeats of one evaluation.
+pub const MAX_PROBLEMS: u64 = 1_000_000;
+pub const MAX_REPEATS: u64 = 1_000;
+
+impl EvaluationRequest {
+    /// Checks the counts, naming the field.
+    pub fn check(&self) -> Result<(), UrsaError> {
+        if !(1..=MAX_PROBLEMS).contains(&self.problems) {
+            return Err(UrsaError::invalid(
+                "problems",
+                format!("must be 1 to {MAX_PROBLEMS}"),
+            ));
+        }
+        if !(1..=super::sorting::MAX_DRAWS).contains(&self.draws) {
+            return Err(UrsaError::invalid(
+                "draws",
+                format!("must be 1 to {}", super::sorting::MAX_DRAWS),
+            ));
+        }
+        if !(1..=MAX_REPEATS).contains(&self.repeats) {
+            return Err(UrsaError::invalid(
+                "repeats",
+                format!("must be 1 to {MAX_REPEATS}"),
+            ));
+        }
+        Ok(())
+    }
+}
+
 fn default_problems() -> u64 {
     1000
 }
@@ -146,12 +175,7 @@ impl Ursa {
         r: &EvaluationRequest,
         ctx: &JobContext,
     ) -> Result<EvaluationReport, UrsaError> {
-        if r.problems == 0 || r.draws == 0 || r.repeats == 0 {
-            return Err(UrsaError::invalid(
-                "problems",
-                "problems, draws and repeats must be at least 1",
-            ));
-        }
+        r.check()?;
         let models = r
             .models
             .clone()
@@ -181,6 +205,7 @@ impl Ursa {
                     c.object_classes.clone(),
                 );
                 let r2 = r.clone();
+                let stop = ctx.interrupt();
                 let new_rows = tokio::task::spawn_blocking(move || {
                     evaluate_condition(
                         &name,
@@ -193,6 +218,7 @@ impl Ursa {
                         &op,
                         &oc,
                         &r2,
+                        &stop,
                     )
                 })
                 .await
@@ -228,6 +254,7 @@ fn evaluate_condition(
     object_of_picture: &[usize],
     object_classes: &[usize],
     r: &EvaluationRequest,
+    stop: &crate::work::Stop,
 ) -> Result<Vec<EvaluationRow>, UrsaError> {
     let x = ArrayView2::from_shape((n, dim), data)
         .map_err(|e| UrsaError::Internal(format!("feature matrix: {e}")))?;
@@ -288,6 +315,7 @@ fn evaluate_condition(
             draws: r.draws,
             seed: r.seed.wrapping_add(rep.wrapping_mul(1_000_003)),
             linkage: Linkage::Ward,
+            stop: stop.clone(),
         };
         let out = sort_objects(&problem)?;
         nmi += metrics::nmi(object_classes, &out.bins);

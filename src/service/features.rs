@@ -26,6 +26,18 @@ pub struct SetFeatures {
 }
 
 impl Ursa {
+    /// The feature width a model declares in its config, for cost estimates before any
+    /// extraction (1280, the widest default model's, when it declares none).
+    pub(crate) fn declared_dim(&self, model: &str) -> Result<usize, UrsaError> {
+        Ok(self
+            .models
+            .info(model)?
+            .config
+            .as_ref()
+            .and_then(|c| c.feature_dim)
+            .unwrap_or(1280))
+    }
+
     pub fn list_models(&self) -> Vec<ModelInfo> {
         self.models.list()
     }
@@ -92,11 +104,14 @@ impl Ursa {
             let done = (i * EXTRACTION_CHUNK + chunk.len()).min(missing.len());
             let rate = done as f64 / seconds.max(1e-9);
             images_per_s = Some(rate);
+            // Progress counts the distinct pictures with features, cached ones included, so
+            // that a job resumed after a crash goes on from where it was instead of from 0.
+            let have = unique.len() - missing.len() + done;
             ctx.report(
-                done as f64 / missing.len() as f64,
+                have as f64 / unique.len() as f64,
                 format!(
-                    "{done}/{} pictures through {model} ({rate:.1} images/s)",
-                    missing.len()
+                    "{have}/{} pictures through {model} ({done} extracted now, {rate:.1} images/s)",
+                    unique.len()
                 ),
             );
         }

@@ -7,7 +7,7 @@ use image::ImageReader;
 use rayon::prelude::*;
 
 use super::UrsaError;
-use crate::model::{ImageMetadata, ImageRecord, new_id};
+use crate::model::{ImageMetadata, ImageRecord, View, new_id};
 use crate::store::blobs::sha256_hex;
 
 /// One uploaded file.
@@ -22,6 +22,11 @@ pub struct UploadedImage {
 pub struct ImageLimits {
     pub max_bytes: usize,
     pub max_pixels: u64,
+    /// All files of one upload together (a gRPC stream of many messages included).
+    pub max_upload_bytes: usize,
+    /// Largest decoded pixel buffer of one picture (pictures are decoded in parallel, one
+    /// per core): a 6,000 x 6,000 16-bit RGB PNG decodes to 216 MB.
+    pub max_decoded_bytes: u64,
 }
 
 impl Default for ImageLimits {
@@ -29,8 +34,73 @@ impl Default for ImageLimits {
         ImageLimits {
             max_bytes: 32 << 20,
             max_pixels: 40_000_000,
+            max_upload_bytes: 64 << 20,
+            max_decoded_bytes: 256 << 20,
         }
     }
+}
+
+impl ImageLimits {
+    /// Refuses an upload once its files add up to more than `max_upload_bytes`; a
+    /// streaming transport calls it as the bytes arrive, before it buffers more.
+    pub fn check_upload_total(&self, total: usize) -> Result<(), UrsaError> {
+        if total > self.max_upload_bytes {
+            return Err(UrsaError::TooLarge {
+                limit: self.max_upload_bytes,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Longest text of a metadata field (`object_id`, `scene`, ...) and of a file name.
+pub const MAX_TEXT_CHARS: usize = 1000;
+
+/// Checks a picture's metadata: texts of at most [`MAX_TEXT_CHARS`], view angles finite and
+/// in range (azimuths in [-360, 360], elevation in [-90, 90]); errors name
+/// `metadata[i].field`. HTTP and gRPC uploads both go through it, so nothing stored can
+/// fail to read back.
+pub fn check_metadata(i: usize, m: &ImageMetadata) -> Result<(), UrsaError> {
+    let field = |name: &str| format!("metadata[{i}].{name}");
+    for (name, text) in [
+        ("object_id", &m.object_id),
+        ("scene", &m.scene),
+        ("condition", &m.condition),
+        ("label", &m.label),
+    ] {
+        if text
+            .as_ref()
+            .is_some_and(|t| t.chars().count() > MAX_TEXT_CHARS)
+        {
+            return Err(UrsaError::invalid(
+                field(name),
+                format!("must be at most {MAX_TEXT_CHARS} characters"),
+            ));
+        }
+    }
+    if let Some(View::Angles {
+        theta_deg,
+        phi_deg,
+        object_azimuth_deg,
+    }) = &m.view
+    {
+        let angles = [
+            ("view.theta_deg", Some(*theta_deg), 360.0),
+            ("view.phi_deg", Some(*phi_deg), 90.0),
+            ("view.object_azimuth_deg", *object_azimuth_deg, 360.0),
+        ];
+        for (name, value, bound) in angles {
+            if let Some(v) = value
+                && !(v.is_finite() && v.abs() <= bound)
+            {
+                return Err(UrsaError::invalid(
+                    field(name),
+                    format!("must be a finite angle in [-{bound}, {bound}] degrees, got {v}"),
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// A validated picture ready to store: its record (ids assigned, position within the upload)
@@ -95,14 +165,101 @@ fn check_one(
             ),
         ));
     }
+    if format == "jpeg"
+        && let Err(why) = jpeg_structure(&file.bytes)
+    {
+        return Err(UrsaError::invalid(
+            field(),
+            format!("{name}: corrupt or truncated JPEG: {why}"),
+        ));
+    }
     let mut reader = ImageReader::new(std::io::Cursor::new(&file.bytes))
         .with_guessed_format()
-        .expect("read above");
-    reader.no_limits();
-    reader
-        .decode()
-        .map_err(|e| UrsaError::invalid(field(), format!("{name}: corrupt or truncated: {e}")))?;
+        .map_err(|e| UrsaError::invalid(field(), format!("{name}: {e}")))?;
+    let mut decode_limits = image::Limits::default();
+    decode_limits.max_alloc = Some(limits.max_decoded_bytes);
+    decode_limits.max_image_width = Some(w);
+    decode_limits.max_image_height = Some(h);
+    reader.limits(decode_limits);
+    reader.decode().map_err(|e| match e {
+        image::ImageError::Limits(_) => UrsaError::invalid(
+            field(),
+            format!(
+                "{name}: decoding {w} x {h} pixels needs more than the limit of {} bytes",
+                limits.max_decoded_bytes
+            ),
+        ),
+        other => UrsaError::invalid(field(), format!("{name}: corrupt or truncated: {other}")),
+    })?;
     Ok((format.to_string(), w, h))
+}
+
+/// Walks a JPEG's marker structure from SOI to EOI: headers by their lengths, entropy-coded
+/// scans up to the next marker. The decoder fills a truncated scan with grey and reports no
+/// error, so a file cut anywhere after its headers decodes "fine"; a complete file ends its
+/// last scan with EOI. (Bytes after EOI, which some cameras append, are allowed.)
+pub fn jpeg_structure(b: &[u8]) -> Result<(), String> {
+    if b.len() < 4 || b[0] != 0xFF || b[1] != 0xD8 {
+        return Err("no start-of-image marker".into());
+    }
+    let mut i = 2;
+    loop {
+        // Fill bytes (0xFF) may precede a marker.
+        while i < b.len() && b[i] == 0xFF && i + 1 < b.len() && b[i + 1] == 0xFF {
+            i += 1;
+        }
+        if i + 1 >= b.len() {
+            return Err("the file ends before its end-of-image marker".into());
+        }
+        if b[i] != 0xFF {
+            return Err(format!("expected a marker at byte {i}"));
+        }
+        let marker = b[i + 1];
+        i += 2;
+        match marker {
+            0xD9 => return Ok(()),
+            0x01 | 0xD0..=0xD7 => continue,
+            _ => {}
+        }
+        if i + 2 > b.len() {
+            return Err("the file ends inside a segment header".into());
+        }
+        let len = usize::from(b[i]) << 8 | usize::from(b[i + 1]);
+        if len < 2 || i + len > b.len() {
+            return Err(format!(
+                "segment {marker:#04x} at byte {} runs past the end",
+                i - 2
+            ));
+        }
+        i += len;
+        if marker == 0xDA {
+            // Entropy-coded data: up to the next marker that is not a stuffed zero or a
+            // restart marker.
+            loop {
+                match b.get(i..i + 2) {
+                    None => return Err("the file ends inside a scan".into()),
+                    Some([0xFF, 0x00]) | Some([0xFF, 0xD0..=0xD7]) => i += 2,
+                    Some([0xFF, 0xFF]) => i += 1,
+                    Some([0xFF, _]) => break,
+                    Some(_) => i += 1,
+                }
+            }
+        }
+    }
+}
+
+fn check_upload_total_of(files: &[UploadedImage], limits: ImageLimits) -> Result<(), UrsaError> {
+    limits.check_upload_total(files.iter().map(|f| f.bytes.len()).sum())?;
+    if let Some(i) = files
+        .iter()
+        .position(|f| f.file_name.chars().count() > MAX_TEXT_CHARS)
+    {
+        return Err(UrsaError::invalid(
+            format!("image[{i}]"),
+            format!("the file name must be at most {MAX_TEXT_CHARS} characters"),
+        ));
+    }
+    Ok(())
 }
 
 /// Decodes every file and pairs it with its metadata; the first problem rejects the upload.
@@ -128,6 +285,10 @@ pub fn check_images(
         Some(m) => m,
         None => vec![ImageMetadata::default(); files.len()],
     };
+    for (i, m) in metadata.iter().enumerate() {
+        check_metadata(i, m)?;
+    }
+    check_upload_total_of(&files, limits)?;
     let checked: Vec<Result<(String, u32, u32), UrsaError>> = files
         .par_iter()
         .enumerate()

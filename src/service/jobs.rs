@@ -84,11 +84,11 @@ impl JobSpec {
                 "params",
                 "params.",
             )?)),
-            "evaluation" => Ok(JobSpec::Evaluation(parse_json(
-                bytes.as_bytes(),
-                "params",
-                "params.",
-            )?)),
+            "evaluation" => {
+                let r: EvaluationRequest = parse_json(bytes.as_bytes(), "params", "params.")?;
+                r.check().map_err(|e| e.prefixed("params."))?;
+                Ok(JobSpec::Evaluation(r))
+            }
             "trajectory" => {
                 // Trajectory requests are posted whole to /v1/trajectory-jobs: no prefix.
                 let r: TrajectoryRequest = parse_json(bytes.as_bytes(), "body", "")?;
@@ -143,6 +143,8 @@ fn pin_seed(kind: &str, mut params: serde_json::Value) -> serde_json::Value {
 pub struct JobContext {
     pub job_id: String,
     stop: Arc<AtomicBool>,
+    /// A synchronous request's deadline (jobs have none).
+    deadline: Option<super::budget::Deadline>,
     progress: Arc<tokio::sync::watch::Sender<(f64, String)>>,
     /// Structured events that must all be kept (one per learning iteration), unthrottled.
     log: tokio::sync::mpsc::UnboundedSender<serde_json::Value>,
@@ -162,6 +164,7 @@ impl JobContext {
             JobContext {
                 job_id: job_id.to_string(),
                 stop: Arc::new(AtomicBool::new(false)),
+                deadline: None,
                 progress: Arc::new(tx),
                 log: log_tx,
             },
@@ -177,9 +180,36 @@ impl JobContext {
         let _ = self.log.send(data);
     }
 
-    /// A context that nobody watches (synchronous requests).
+    /// A context that nobody watches and that never stops by itself (local tools, tests).
     pub fn detached() -> JobContext {
         JobContext::new("").0
+    }
+
+    /// A synchronous request's context: nobody watches it, and it stops at `deadline`.
+    pub fn with_deadline(deadline: super::budget::Deadline) -> JobContext {
+        JobContext {
+            deadline: Some(deadline),
+            ..JobContext::detached()
+        }
+    }
+
+    /// The request's deadline, if it has one.
+    pub fn deadline(&self) -> Option<&super::budget::Deadline> {
+        self.deadline.as_ref()
+    }
+
+    /// The handle the pure modules poll ([`crate::work::Stop`]): set by cancellation and by
+    /// the deadline.
+    pub fn interrupt(&self) -> crate::work::Stop {
+        crate::work::Stop::new(self.stop.clone(), self.deadline.map(|d| d.at))
+    }
+
+    /// `e` explained by the deadline when the deadline stopped the work.
+    pub fn explain(&self, e: UrsaError) -> UrsaError {
+        match &self.deadline {
+            Some(d) => d.explain(e),
+            None => e,
+        }
     }
 
     /// Records progress; the worker writes the latest value to the store periodically.
@@ -192,6 +222,9 @@ impl JobContext {
     /// True once cancellation was requested (or the worker lost its lease or is stopping).
     pub fn should_stop(&self) -> bool {
         self.stop.load(Ordering::Relaxed)
+            || self
+                .deadline
+                .is_some_and(|d| std::time::Instant::now() >= d.at)
     }
 
     pub fn stop(&self) {
@@ -230,7 +263,32 @@ impl Ursa {
                     self.known_model(&p.model, &format!("params.evaluation_pipelines[{i}].model"))?;
                 }
             }
-            JobSpec::Clustering(_) | JobSpec::Trajectory(_) | JobSpec::TrajectorySweep(_) => {}
+            JobSpec::Clustering(r) => {
+                // A job has no deadline, but it has the memory budget: refused now, not
+                // failed later. (Image sets are checked when their features are known.)
+                if let Some(id) = r.dataset_id.as_deref() {
+                    let meta = self
+                        .get_dataset_meta(id)
+                        .await
+                        .map_err(|e| e.prefixed("params."))?;
+                    let (algorithm, _) =
+                        r.resolve(meta.n_items).map_err(|e| e.prefixed("params."))?;
+                    self.admit_clustering(
+                        &algorithm,
+                        meta.n_items,
+                        meta.n_features,
+                        &JobContext::detached(),
+                    )?;
+                }
+            }
+            JobSpec::Trajectory(r) => {
+                let plan = r.plan()?;
+                self.admit_learning(&plan, 1)?;
+            }
+            JobSpec::TrajectorySweep(r) => {
+                let plan = r.check()?;
+                self.admit_learning(&plan, rayon::current_num_threads())?;
+            }
         }
         let params = pin_seed(kind, params);
         let job = Job {
@@ -311,36 +369,56 @@ impl Ursa {
             buffer: VecDeque::new(),
             done: false,
         };
-        Ok(futures::stream::unfold(state, |mut s| async move {
-            loop {
-                if let Some(event) = s.buffer.pop_front() {
-                    s.after = event.seq;
-                    return Some((Ok(event), s));
-                }
-                if s.done {
-                    return None;
-                }
-                // Read the status before the events: if it is final now, the events read
-                // next include its final event, and the stream can end after them.
-                let terminal = match s.ursa.store.get_job(&s.id).await {
-                    Ok(Some(job)) => job.status.is_terminal(),
-                    Ok(None) => true,
-                    Err(e) => {
-                        s.done = true;
-                        return Some((Err(e.into()), s));
+        let stopping = self.stopping.subscribe();
+        Ok(futures::stream::unfold(state, move |mut s| {
+            let mut stopping = stopping.clone();
+            async move {
+                loop {
+                    if let Some(event) = s.buffer.pop_front() {
+                        s.after = event.seq;
+                        return Some((Ok(event), s));
                     }
-                };
-                match s.ursa.store.job_events(&s.id, s.after, 256).await {
-                    Ok(events) => s.buffer.extend(events),
-                    Err(e) => {
-                        s.done = true;
-                        return Some((Err(e.into()), s));
+                    if s.done {
+                        return None;
                     }
-                }
-                if terminal {
-                    s.done = true;
-                } else if s.buffer.is_empty() {
-                    tokio::time::sleep(WATCH_POLL).await;
+                    // Read the status before the events: if it is final now, the events read
+                    // next include its final event, and the stream can end after them.
+                    let terminal = match s.ursa.store.get_job(&s.id).await {
+                        Ok(Some(job)) => job.status.is_terminal(),
+                        Ok(None) => true,
+                        Err(e) => {
+                            s.done = true;
+                            return Some((Err(e.into()), s));
+                        }
+                    };
+                    match s.ursa.store.job_events(&s.id, s.after, 256).await {
+                        Ok(events) => s.buffer.extend(events),
+                        Err(e) => {
+                            s.done = true;
+                            return Some((Err(e.into()), s));
+                        }
+                    }
+                    if terminal {
+                        s.done = true;
+                    } else if s.buffer.is_empty() {
+                        tokio::select! {
+                            _ = tokio::time::sleep(WATCH_POLL) => {}
+                            _ = async { let _ = stopping.wait_for(|&stop| stop).await; } => {
+                                // The server is stopping: a final event, then the end of the
+                                // stream, so that shutdown does not wait for the watcher.
+                                s.done = true;
+                                let event = JobEvent {
+                                    seq: s.after,
+                                    at: now_rfc3339(),
+                                    kind: "shutdown".into(),
+                                    data: json!({
+                                        "reason": "the server is shutting down; reconnect (with Last-Event-ID) to resume watching"
+                                    }),
+                                };
+                                return Some((Ok(event), s));
+                            }
+                        }
+                    }
                 }
             }
         }))

@@ -5,6 +5,7 @@
 //! CPU-heavy work (the clustering itself) runs on the blocking pool, never on the async
 //! executor, so that a long clustering does not stall other requests.
 
+pub mod budget;
 pub mod cell;
 pub mod clusterings;
 pub mod datasets;
@@ -24,6 +25,7 @@ use std::time::Instant;
 
 use ndarray::ArrayView2;
 
+pub use budget::Budget;
 pub use clusterings::{ClusterParams, ClusterRequest, FeatureRequest, Source};
 pub use datasets::{DatasetLimits, NewDataset, parse_csv};
 pub use error::UrsaError;
@@ -32,7 +34,7 @@ pub use jobs::{JobContext, JobSpec};
 pub use sorting::SortRequest;
 pub use trajectories::TrajectoryRequest;
 
-use crate::cluster::spec::cluster;
+use crate::cluster::spec::{Algorithm, cluster_until};
 use crate::features::ModelRegistry;
 use crate::metrics::{self, Scores};
 use crate::model::{
@@ -46,6 +48,19 @@ use crate::store::{RunFilter, Store};
 pub const DEFAULT_PAGE_SIZE: usize = 50;
 pub const MAX_PAGE_SIZE: usize = 500;
 
+/// Requests waiting for a compute slot beyond which the process reports itself not ready.
+pub const MAX_COMPUTE_WAITING: usize = 32;
+
+/// What `/readyz` reports of the process' load.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Readiness {
+    pub compute_slots: usize,
+    pub compute_busy: usize,
+    pub compute_waiting: usize,
+    pub drive_sessions: usize,
+    pub max_drive_sessions: usize,
+}
+
 /// The core, cheap to clone: transports hold one each.
 #[derive(Clone)]
 pub struct Ursa {
@@ -58,6 +73,13 @@ pub struct Ursa {
     /// Clusterings running at once. Each one already uses every core (rayon), so more would
     /// only add memory (a copy of the data and a distance matrix each), not throughput.
     compute: Arc<tokio::sync::Semaphore>,
+    /// Requests waiting for a compute slot now (readiness reports saturation).
+    compute_waiting: Arc<std::sync::atomic::AtomicUsize>,
+    /// Turns true when the process begins to shut down: watch streams end with a final
+    /// event instead of holding the shutdown until their clients leave.
+    stopping: Arc<tokio::sync::watch::Sender<bool>>,
+    /// Drive sessions: one permit each.
+    drive_sessions: Arc<tokio::sync::Semaphore>,
     /// Parsed view scorers by name with the `created_at` they were stored with: a kNN
     /// scorer is tens of megabytes, too much to read and parse on every scoring request.
     view_scorers: Arc<std::sync::Mutex<HashMap<String, LoadedScorer>>>,
@@ -113,6 +135,10 @@ pub struct Limits {
     pub image: ImageLimits,
     /// Clusterings computed at the same time; later requests wait their turn.
     pub max_concurrent_jobs: usize,
+    /// Memory and time of one request.
+    pub budget: Budget,
+    /// Drive sessions (a real cell as the learner's backend).
+    pub drive: cell::DriveLimits,
 }
 
 impl Default for Limits {
@@ -123,6 +149,8 @@ impl Default for Limits {
             },
             image: ImageLimits::default(),
             max_concurrent_jobs: 2,
+            budget: Budget::default(),
+            drive: cell::DriveLimits::default(),
         }
     }
 }
@@ -175,6 +203,9 @@ impl Ursa {
             limits,
             job_wake: Arc::new(tokio::sync::Notify::new()),
             compute,
+            compute_waiting: Default::default(),
+            stopping: Arc::new(tokio::sync::watch::channel(false).0),
+            drive_sessions: cell::drive_semaphore(limits.drive),
             view_scorers: Default::default(),
         }
     }
@@ -197,17 +228,43 @@ impl Ursa {
 
     /// Waits for a turn on the compute slots (clustering, feature extraction).
     async fn compute_permit(&self) -> Result<tokio::sync::SemaphorePermit<'_>, UrsaError> {
-        self.compute
-            .acquire()
-            .await
-            .map_err(|_| UrsaError::Unavailable("shutting down".into()))
+        use std::sync::atomic::Ordering;
+        self.compute_waiting.fetch_add(1, Ordering::Relaxed);
+        let permit = self.compute.acquire().await;
+        self.compute_waiting.fetch_sub(1, Ordering::Relaxed);
+        permit.map_err(|_| UrsaError::Unavailable("shutting down".into()))
     }
 
-    pub async fn ready(&self) -> Result<(), UrsaError> {
+    /// Ready when the store answers and the process is not saturated: every Drive session
+    /// slot taken, or more requests waiting for compute than [`MAX_COMPUTE_WAITING`], make
+    /// a load balancer send new work elsewhere (`/healthz` stays 200: the process is alive).
+    pub async fn ready(&self) -> Result<Readiness, UrsaError> {
         self.store
             .ready()
             .await
-            .map_err(|e| UrsaError::Unavailable(e.to_string()))
+            .map_err(|e| UrsaError::Unavailable(e.to_string()))?;
+        let r = Readiness {
+            compute_slots: self.limits.max_concurrent_jobs.max(1),
+            compute_busy: self.limits.max_concurrent_jobs.max(1) - self.compute.available_permits(),
+            compute_waiting: self
+                .compute_waiting
+                .load(std::sync::atomic::Ordering::Relaxed),
+            drive_sessions: self.drive_sessions(),
+            max_drive_sessions: self.limits.drive.max_sessions,
+        };
+        if r.drive_sessions >= r.max_drive_sessions {
+            return Err(UrsaError::Unavailable(format!(
+                "saturated: all {} Drive sessions are taken",
+                r.max_drive_sessions
+            )));
+        }
+        if r.compute_waiting > MAX_COMPUTE_WAITING {
+            return Err(UrsaError::Unavailable(format!(
+                "saturated: {} requests are waiting for the {} compute slots",
+                r.compute_waiting, r.compute_slots
+            )));
+        }
+        Ok(r)
     }
 
     pub async fn create_dataset(&self, upload: NewDataset) -> Result<DatasetMeta, UrsaError> {
@@ -289,8 +346,35 @@ impl Ursa {
         &self,
         request: ClusterRequest,
     ) -> Result<ClusteringRun, UrsaError> {
-        self.create_clustering_with(request, &JobContext::detached())
+        self.create_clustering_within(request, None).await
+    }
+
+    /// [`Ursa::create_clustering`] within the client's deadline when it gave one (gRPC),
+    /// else within the server's.
+    pub async fn create_clustering_within(
+        &self,
+        request: ClusterRequest,
+        client_deadline: Option<std::time::Duration>,
+    ) -> Result<ClusteringRun, UrsaError> {
+        let ctx = JobContext::with_deadline(self.limits.budget.deadline(client_deadline));
+        self.create_clustering_with(request, &ctx)
             .await
+            .map_err(|e| ctx.explain(e))
+    }
+
+    /// Begins the shutdown: open watch streams send their final event and end.
+    pub fn begin_shutdown(&self) {
+        self.stopping.send_replace(true);
+    }
+
+    /// The limits on uploaded pictures.
+    pub fn image_limits(&self) -> ImageLimits {
+        self.limits.image
+    }
+
+    /// The budgets of this core.
+    pub fn budget(&self) -> &Budget {
+        &self.limits.budget
     }
 
     /// [`Ursa::create_clustering`] reporting the feature extraction's progress to `ctx` and
@@ -315,20 +399,29 @@ impl Ursa {
             }
         };
         let (algorithm, params) = request.resolve(n_known)?;
+        let dim_known = match source {
+            Source::Dataset(id) => self.get_dataset_meta(id).await?.n_features,
+            // Before extraction only the model's declared width is known; checked again on
+            // the real one.
+            Source::ImageSet { ref models, .. } => self.declared_dim(models[0])?,
+        };
+        self.admit_clustering(&algorithm, n_known, dim_known, ctx)?;
         let mut input = self.clustering_input(&source, ctx).await?;
-        if input.n != n_known {
-            // Images were added meanwhile: check k against what is clustered.
+        if input.n != n_known || input.dim != dim_known {
+            // Images were added meanwhile: check k and the budget against what is clustered.
             request.resolve(input.n)?;
+            self.admit_clustering(&algorithm, input.n, input.dim, ctx)?;
         }
         let load_ms = elapsed_ms(started) - input.extract_ms.unwrap_or(0.0);
         let _permit = self.compute_permit().await?;
 
         let labels = input.labels.take();
+        let stop = ctx.interrupt();
         let (outcome, cluster_ms, scores, metrics_ms) = tokio::task::spawn_blocking(move || {
             let t = Instant::now();
             let data = ArrayView2::from_shape((input.n, input.dim), &input.data)
                 .map_err(|e| UrsaError::Internal(format!("feature matrix: {e}")))?;
-            let outcome = cluster(&algorithm, data)?;
+            let outcome = cluster_until(&algorithm, data, &stop)?;
             let cluster_ms = elapsed_ms(t);
             let t = Instant::now();
             let scores = labels
@@ -376,6 +469,55 @@ impl Ursa {
         tracing::info!(id = %run.id, algorithm = %run.algorithm, k = run.k, ms = run.timings_ms["total"], "clustering finished");
         Ok(run)
     }
+    /// Admits clustering `n` items of `dim` features with `algorithm` into the budget.
+    pub(crate) fn admit_clustering(
+        &self,
+        algorithm: &Algorithm,
+        n: usize,
+        dim: usize,
+        ctx: &JobContext,
+    ) -> Result<(), UrsaError> {
+        let name = algorithm.name();
+        self.limits.budget.admit(
+            &format!("{name} clustering of {n} x {dim}"),
+            algorithm.cost(n, dim),
+            |limit| {
+                let most = budget::largest_fitting(limit, |m| algorithm.cost(m, dim));
+                format!(
+                    "at most {most} items of {dim} features fit one {name} request; \
+                     cluster a sample, or use kmeans, whose memory grows linearly"
+                )
+            },
+            ctx.deadline(),
+        )
+    }
+
+    /// Admits trajectory learning of `plan`, `parallel` learners at once (a sweep's).
+    pub(crate) fn admit_learning(
+        &self,
+        plan: &trajectories::TrajectoryPlan,
+        parallel: usize,
+    ) -> Result<(), UrsaError> {
+        let joints = plan.arm.joints();
+        let cost = plan.learn.cost(joints).times(parallel as f64);
+        self.limits.budget.admit(
+            &format!(
+                "trajectory learning with {} samples over horizon {}",
+                plan.learn.samples, plan.learn.horizon
+            ),
+            cost,
+            |limit| {
+                let most = budget::largest_fitting(limit, |n| {
+                    let mut p = plan.learn;
+                    p.samples = n;
+                    p.cost(joints).times(parallel as f64)
+                });
+                format!("at most {most} samples fit at this horizon")
+            },
+            None,
+        )
+    }
+
     /// Checks every picture, stores the bytes (content-addressed, so a retry after a failure
     /// stores nothing twice), then the records in one transaction.
     async fn checked_images(

@@ -16,7 +16,9 @@ use crate::model::{
     BinSummary, ClusteringRun, FeatureSummary, ImageRecord, ObjectDecision, Page, PageRequest,
     RunStatus, SortingSession, new_id, now_rfc3339,
 };
-use crate::sorting::{AMBIGUOUS_BELOW, SortMethod, SortOutcome, SortProblem, sort_objects};
+use crate::sorting::{
+    AMBIGUOUS_BELOW, SortMethod, SortOutcome, SortProblem, sort_cost, sort_objects,
+};
 
 /// MVEC draws when not given: the thesis' N = 1000.
 pub const DEFAULT_DRAWS: u64 = 1000;
@@ -195,6 +197,23 @@ impl Ursa {
                 ),
             ));
         }
+        let dims = plan
+            .models
+            .iter()
+            .map(|m| self.declared_dim(m))
+            .collect::<Result<Vec<usize>, UrsaError>>()?;
+        let n_objects = objects.ids.len();
+        self.limits.budget.admit(
+            &format!("sorting {n_objects} objects ({})", plan.method.name()),
+            sort_cost(plan.method, n_objects, &dims, plan.draws),
+            |limit| {
+                let most = super::budget::largest_fitting(limit, |n| {
+                    sort_cost(plan.method, n, &dims, plan.draws)
+                });
+                format!("at most {most} objects fit one sorting request")
+            },
+            ctx.deadline(),
+        )?;
         let started = Instant::now();
         let mut views = Vec::new();
         let mut features = Vec::new();
@@ -207,6 +226,7 @@ impl Ursa {
         let _permit = self.compute_permit().await?;
         let t = Instant::now();
         let (method, bins, draws, seed) = (plan.method, plan.bins, plan.draws, plan.seed);
+        let stop = ctx.interrupt();
         let (outcome, objects) = tokio::task::spawn_blocking(move || {
             let matrices = views
                 .iter()
@@ -221,6 +241,7 @@ impl Ursa {
                 draws,
                 seed,
                 linkage: Linkage::Ward,
+                stop,
             };
             Ok::<_, UrsaError>((sort_objects(&problem)?, objects))
         })
@@ -243,8 +264,19 @@ impl Ursa {
         &self,
         r: SortRequest,
     ) -> Result<SortingSession, UrsaError> {
-        self.create_sorting_session_with(r, &JobContext::detached())
+        self.create_sorting_session_within(r, None).await
+    }
+
+    /// [`Ursa::create_sorting_session`] within the client's deadline when it gave one.
+    pub async fn create_sorting_session_within(
+        &self,
+        r: SortRequest,
+        client_deadline: Option<std::time::Duration>,
+    ) -> Result<SortingSession, UrsaError> {
+        let ctx = JobContext::with_deadline(self.limits.budget.deadline(client_deadline));
+        self.create_sorting_session_with(r, &ctx)
             .await
+            .map_err(|e| ctx.explain(e))
     }
 
     pub async fn create_sorting_session_with(

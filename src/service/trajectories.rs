@@ -519,14 +519,20 @@ impl super::Ursa {
         }
         let entries: Vec<serde_json::Value> = match &job.result {
             Some(r) => r[list].as_array().cloned().unwrap_or_default(),
-            None => self
-                .store
-                .job_events(id, 0, 100_000)
-                .await?
-                .into_iter()
-                .filter(|e| e.kind == "log")
-                .filter_map(|e| e.data.get(event).cloned())
-                .collect(),
+            None => {
+                // Only the current attempt's entries: an attempt after a crash starts its
+                // learning again, and its iterations would interleave with the lost ones.
+                let events = self.store.job_events(id, 0, 100_000).await?;
+                let start = events
+                    .iter()
+                    .rposition(|e| e.kind == "status" && e.data["status"] == "running")
+                    .map_or(0, |i| i + 1);
+                events[start..]
+                    .iter()
+                    .filter(|e| e.kind == "log")
+                    .filter_map(|e| e.data.get(event).cloned())
+                    .collect()
+            }
         };
         let mut view = json!({
             "id": job.id,

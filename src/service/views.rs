@@ -35,6 +35,20 @@ pub struct Candidate {
     pub phi_deg: f64,
 }
 
+impl super::Ursa {
+    /// Camera poses of a request, computed on the blocking pool: with a robot each candidate
+    /// needs an inverse-kinematics search (about 2 s for 1,000), which must not stall the
+    /// async executor.
+    pub async fn camera_poses(
+        &self,
+        request: CameraPosesRequest,
+    ) -> Result<CameraPoses, UrsaError> {
+        tokio::task::spawn_blocking(move || request.compute())
+            .await
+            .map_err(|e| UrsaError::Internal(format!("camera poses task failed: {e}")))?
+    }
+}
+
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct CameraPoses {
     pub radius_m: f64,

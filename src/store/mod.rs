@@ -67,12 +67,15 @@ pub trait JobStore: Send + Sync + 'static {
     ) -> Result<Page<Job>, StoreError>;
     /// Claims the oldest job that is queued, or running under a lease that ran out before
     /// `now_ms` (its worker died), for `owner` until `expires_ms`. Jobs whose cancellation
-    /// was requested while their worker was gone are marked cancelled instead.
+    /// was requested while their worker was gone are marked cancelled instead, and jobs
+    /// that already had `max_attempts` attempts lost this way end `failed`. A claim after a
+    /// lost attempt says so in its status event (`previous_attempt: "lost"`).
     async fn claim_job(
         &self,
         owner: &str,
         now_ms: i64,
         expires_ms: i64,
+        max_attempts: u32,
     ) -> Result<Option<Job>, StoreError>;
     async fn renew_lease(
         &self,

@@ -129,6 +129,7 @@ impl JobStore for SqliteStore {
         owner: &str,
         now_ms: i64,
         expires_ms: i64,
+        max_attempts: u32,
     ) -> Result<Option<Job>, StoreError> {
         let mut tx = self.writer.begin().await?;
         // Orphans whose cancellation was asked for while nobody held them: cancel, not rerun.
@@ -150,23 +151,68 @@ impl JobStore for SqliteStore {
             )
             .await?;
         }
+        // Jobs whose every attempt ended with the process dying (the lease ran out): a poison
+        // job would otherwise kill every process that claims it, forever.
+        let poisoned: Vec<(String, i64)> = sqlx::query_as(
+            "UPDATE jobs SET status = 'failed', finished_at = ?, lease_owner = NULL,
+                    error = 'gave up after ' || attempts || ' attempts: each ended with the process dying or losing its lease'
+             WHERE status = 'running' AND lease_expires_ms < ? AND attempts >= ?
+             RETURNING id, attempts",
+        )
+        .bind(now_rfc3339())
+        .bind(now_ms)
+        .bind(i64::from(max_attempts))
+        .fetch_all(&mut *tx)
+        .await?;
+        for (id, attempts) in &poisoned {
+            let extra = json!({
+                "attempt": attempts,
+                "previous_attempt": "lost",
+                "error": format!("gave up after {attempts} attempts: each ended with the process dying or losing its lease"),
+            });
+            append_event(
+                &mut tx,
+                id,
+                "status",
+                status_event(RunStatus::Failed, extra),
+            )
+            .await?;
+        }
+        // The next job, and whether its last attempt was lost (still `running` under a lease
+        // that ran out: its process died) rather than queued or handed back.
+        let next: Option<(String, String)> = sqlx::query_as(
+            "SELECT id, status FROM jobs
+             WHERE status = 'queued' OR (status = 'running' AND lease_expires_ms < ?)
+             ORDER BY seq LIMIT 1",
+        )
+        .bind(now_ms)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let Some((next_id, was)) = next else {
+            tx.commit().await?;
+            return Ok(None);
+        };
         let row = sqlx::query(
             "UPDATE jobs SET status = 'running', lease_owner = ?, lease_expires_ms = ?,
                     attempts = attempts + 1, started_at = COALESCE(started_at, ?)
-             WHERE id = (SELECT id FROM jobs
-                         WHERE status = 'queued' OR (status = 'running' AND lease_expires_ms < ?)
-                         ORDER BY seq LIMIT 1)
+             WHERE id = ?
              RETURNING *",
         )
         .bind(owner)
         .bind(expires_ms)
         .bind(now_rfc3339())
-        .bind(now_ms)
+        .bind(&next_id)
         .fetch_optional(&mut *tx)
         .await?;
         let job = row.as_ref().map(job_from_row).transpose()?;
         if let Some(j) = &job {
-            let extra = json!({"attempt": j.attempts, "worker": owner});
+            let mut extra = json!({"attempt": j.attempts, "worker": owner});
+            if was == "running" {
+                extra["previous_attempt"] = json!("lost");
+                extra["reason"] = json!(
+                    "the previous attempt ended without finishing (its process died or lost its lease)"
+                );
+            }
             append_event(
                 &mut tx,
                 &j.id,
@@ -299,7 +345,8 @@ impl JobStore for SqliteStore {
     async fn release_job(&self, id: &str, owner: &str) -> Result<bool, StoreError> {
         let mut tx = self.writer.begin().await?;
         let done = sqlx::query(
-            "UPDATE jobs SET status = 'queued', lease_owner = NULL, lease_expires_ms = NULL
+            "UPDATE jobs SET status = 'queued', lease_owner = NULL, lease_expires_ms = NULL,
+                    attempts = MAX(attempts - 1, 0)
              WHERE id = ? AND lease_owner = ? AND status = 'running'",
         )
         .bind(id)
@@ -308,6 +355,7 @@ impl JobStore for SqliteStore {
         .await?;
         let held = done.rows_affected() > 0;
         if held {
+            // A handed-back attempt does not count against the job's attempts.
             let extra = json!({"reason": "worker shut down; the job will resume"});
             append_event(
                 &mut tx,

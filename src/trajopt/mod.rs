@@ -107,6 +107,31 @@ fn pooled_by_default() -> bool {
     true
 }
 
+impl LearnParams {
+    /// Peak memory and arithmetic of learning on an arm of `joints` joints: the batches
+    /// alive at once (the current one, the accepted one, the reused ones) and the design
+    /// matrices of the regressions over them.
+    pub fn cost(&self, joints: usize) -> crate::work::Cost {
+        use crate::work::Cost;
+        let ns = joints as f64 + 1.0;
+        let (n, t) = (self.samples as f64, self.horizon as f64);
+        let batches = self.reuse_batches as f64 + 2.0;
+        // Each vector of a rollout: its values and an allocation of about 64 bytes.
+        let per_rollout = (2.0 * t + 1.0) * (ns * 8.0 + 64.0) + t * 8.0;
+        let rollouts = Cost::values(n * batches, 1).times(per_rollout);
+        let rows = n * (self.reuse_batches as f64 + 1.0) * if self.pooled_cost { t } else { 1.0 };
+        let features = (ns + 1.0) * (ns + 2.0) / 2.0;
+        let regression = Cost::values(2.0 * rows * features, 8)
+            .plus(Cost::flops(rows * features * features * t));
+        // The least work: one iteration's rollouts and regressions; the report of every
+        // iteration is kept.
+        rollouts
+            .plus(regression)
+            .plus(Cost::flops(n * t * ns * ns * 4.0))
+            .plus(Cost::values(self.max_iterations as f64 * 128.0, 1))
+    }
+}
+
 impl Default for LearnParams {
     fn default() -> Self {
         LearnParams {
@@ -349,7 +374,10 @@ pub fn learn(
     let mut epsilon = epsilon_max;
     // The last accepted controller with its mean cost and batch; earlier batches for reuse.
     let mut accepted_base: Option<(Controller, f64, Vec<Rollout>)> = None;
-    let mut history: Vec<Vec<Rollout>> = Vec::new();
+    // Only the batches the regressions reuse are kept: all of them grew without bound
+    // (1.3 GB after 14 s at 2,000 samples and horizon 10).
+    let mut history: std::collections::VecDeque<Vec<Rollout>> =
+        std::collections::VecDeque::with_capacity(p.reuse_batches + 1);
     let mut iterations = Vec::new();
     let mut rollouts = 1;
     let mut distance = start_reading;
@@ -415,7 +443,12 @@ pub fn learn(
         let base_cost = accepted_base.as_ref().map_or(0.0, |b| b.1);
         let predicted = lqr::expected_cost(&model, base) - lqr::expected_cost(&model, &next);
         pending = Some((predicted, base_cost));
-        history.push(batch);
+        if p.reuse_batches > 0 {
+            if history.len() == p.reuse_batches {
+                history.pop_front();
+            }
+            history.push_back(batch);
+        }
         controller = next;
         let mean_run = setting.rollout(backend, &controller, None)?;
         rollouts += 1;

@@ -1,0 +1,225 @@
+//! The resource model: every request's cost is estimated from its shape before the work
+//! starts ([`crate::work::Cost`], computed by the pure modules that know their buffers) and
+//! checked here against the configured budgets, for HTTP, gRPC and jobs alike.
+//!
+//! - Memory: one request may use at most `max_request_memory` bytes (`--max-request-memory`,
+//!   by default a quarter of the machine's memory: two compute slots at a time leave half of
+//!   it to the process, the page cache and the other requests). Over it, the request is
+//!   refused with [`UrsaError::ResourceExhausted`] (413 / RESOURCE_EXHAUSTED) saying what
+//!   would fit, before anything is allocated.
+//! - Time: a synchronous request has a deadline (`--request-deadline`, or a gRPC client's own
+//!   deadline when shorter). Work whose least arithmetic cannot fit it even at an optimistic
+//!   rate is refused at once; other work checks the deadline inside its loops and stops with
+//!   [`UrsaError::DeadlineExceeded`]. Jobs have no deadline (they are cancelled instead).
+
+use std::time::{Duration, Instant};
+
+use super::UrsaError;
+use crate::work::Cost;
+
+/// What a client can do about a deadline.
+pub const DEADLINE_HINT: &str =
+    "submit it as a background job (POST /v1/jobs, gRPC JobService.CreateJob), which has none";
+
+/// Optimistic arithmetic rate of one core, flop/s: work estimated to need more than the
+/// deadline even at this rate on every core is refused before it starts.
+const OPTIMISTIC_FLOPS_PER_CORE: f64 = 50e9;
+
+/// The budgets of one request.
+#[derive(Debug, Clone, Copy)]
+pub struct Budget {
+    /// Peak memory of one request's computation, bytes.
+    pub max_request_memory: u64,
+    /// Deadline of a synchronous request that names none shorter.
+    pub request_deadline: Duration,
+}
+
+impl Default for Budget {
+    fn default() -> Self {
+        Budget {
+            max_request_memory: default_request_memory(),
+            request_deadline: Duration::from_secs(30),
+        }
+    }
+}
+
+/// A quarter of the memory this process may use: the smaller of the machine's (`MemTotal`)
+/// and its cgroup's limit (a container's), 1 GiB when neither can be read.
+pub fn default_request_memory() -> u64 {
+    let total = std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|m| {
+            m.lines()
+                .find(|l| l.starts_with("MemTotal:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<u64>().ok())
+        })
+        .map(|kb| kb * 1024);
+    let cgroup = std::fs::read_to_string("/sys/fs/cgroup/memory.max")
+        .ok()
+        .and_then(|v| v.trim().parse::<u64>().ok());
+    let usable = match (total, cgroup) {
+        (Some(t), Some(c)) => t.min(c),
+        (Some(t), None) => t,
+        (None, Some(c)) => c,
+        (None, None) => 4 << 30,
+    };
+    usable / 4
+}
+
+/// Bytes in the units a person reads (`1.5 GB`, `320.0 GB`).
+pub fn human_bytes(bytes: f64) -> String {
+    const UNITS: [&str; 6] = ["B", "KB", "MB", "GB", "TB", "PB"];
+    let mut v = bytes.max(0.0);
+    let mut unit = 0;
+    while v >= 1000.0 && unit + 1 < UNITS.len() {
+        v /= 1000.0;
+        unit += 1;
+    }
+    if unit == 0 {
+        format!("{v:.0} B")
+    } else {
+        format!("{v:.1} {}", UNITS[unit])
+    }
+}
+
+impl Budget {
+    /// Admits work of `cost` described as `what` (`agglomerative clustering of 200000 x 1`),
+    /// or refuses it naming the limit; `fits` says what would fit ("at most 27000 items"),
+    /// `deadline` is the request's when it has one.
+    pub fn admit(
+        &self,
+        what: &str,
+        cost: Cost,
+        fits: impl FnOnce(u64) -> String,
+        deadline: Option<&Deadline>,
+    ) -> Result<(), UrsaError> {
+        let limit = self.max_request_memory;
+        if cost.bytes.is_nan() || cost.bytes > limit as f64 {
+            return Err(UrsaError::ResourceExhausted {
+                what: what.to_string(),
+                needed: format!("about {} of memory", human_bytes(cost.bytes)),
+                limit: human_bytes(limit as f64),
+                flag: "--max-request-memory",
+                hint: fits(limit),
+            });
+        }
+        if let Some(deadline) = deadline {
+            let cores = rayon::current_num_threads().max(1) as f64;
+            let seconds = cost.flops / (OPTIMISTIC_FLOPS_PER_CORE * cores);
+            if seconds > deadline.total.as_secs_f64() {
+                return Err(UrsaError::ResourceExhausted {
+                    what: what.to_string(),
+                    needed: format!("at least {seconds:.0} s of computation"),
+                    limit: format!("{:.1} s", deadline.total.as_secs_f64()),
+                    flag: "the request's deadline (--request-deadline)",
+                    hint: DEADLINE_HINT.to_string(),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The deadline of a synchronous request: the client's when it gave one shorter than
+    /// the server's.
+    pub fn deadline(&self, client: Option<Duration>) -> Deadline {
+        let total = client.map_or(self.request_deadline, |c| c.min(self.request_deadline));
+        Deadline {
+            at: Instant::now() + total,
+            total,
+        }
+    }
+}
+
+/// When a synchronous request must be done.
+#[derive(Debug, Clone, Copy)]
+pub struct Deadline {
+    pub at: Instant,
+    pub total: Duration,
+}
+
+impl Deadline {
+    /// `e` with the deadline's length filled in when it is the deadline's doing (work stopped
+    /// by it answers `Cancelled` or a bare `DeadlineExceeded`).
+    pub fn explain(&self, e: UrsaError) -> UrsaError {
+        match e {
+            UrsaError::Cancelled | UrsaError::DeadlineExceeded { .. }
+                if Instant::now() >= self.at =>
+            {
+                UrsaError::DeadlineExceeded {
+                    seconds: self.total.as_secs_f64(),
+                    hint: DEADLINE_HINT.to_string(),
+                }
+            }
+            other => other,
+        }
+    }
+}
+
+/// The largest `n` with `cost(n)` within `limit` bytes (0 when even one does not fit), for
+/// the "what would fit" of a refusal.
+pub fn largest_fitting(limit: u64, cost: impl Fn(usize) -> Cost) -> usize {
+    let fits = |n: usize| cost(n).bytes <= limit as f64;
+    if !fits(1) {
+        return 0;
+    }
+    let (mut lo, mut hi) = (1usize, 2usize);
+    while fits(hi) && hi < (1 << 40) {
+        lo = hi;
+        hi *= 2;
+    }
+    while hi - lo > 1 {
+        let mid = lo + (hi - lo) / 2;
+        if fits(mid) {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    lo
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn refusals_name_the_limit_and_what_fits() {
+        let b = Budget {
+            max_request_memory: 1 << 30,
+            request_deadline: Duration::from_secs(30),
+        };
+        let cost = Cost::values(200_000.0 * 200_000.0, 8);
+        let e = b
+            .admit("ward on 200000 items", cost, |l| format!("limit {l}"), None)
+            .unwrap_err();
+        let text = e.to_string();
+        assert!(matches!(e, UrsaError::ResourceExhausted { .. }));
+        assert!(text.contains("320.0 GB"), "{text}");
+        assert!(text.contains("1.1 GB"), "{text}");
+        assert!(text.contains("--max-request-memory"), "{text}");
+        assert!(
+            b.admit("small", Cost::values(10.0, 8), |_| String::new(), None)
+                .is_ok()
+        );
+        // NaN costs (a broken estimate) are refused, not admitted.
+        assert!(
+            b.admit("nan", Cost::values(f64::NAN, 8), |_| String::new(), None)
+                .is_err()
+        );
+        let d = b.deadline(Some(Duration::from_secs(1)));
+        assert_eq!(d.total, Duration::from_secs(1));
+        assert!(
+            b.admit("slow", Cost::flops(1e15), |_| String::new(), Some(&d))
+                .is_err()
+        );
+    }
+
+    #[test]
+    fn largest_fitting_is_the_boundary() {
+        let n = largest_fitting(8_000_000, |n| Cost::values((n * n) as f64, 8));
+        assert_eq!(n, 1000);
+        assert_eq!(largest_fitting(4, |_| Cost::values(1.0, 8)), 0);
+        assert!(default_request_memory() > 0);
+    }
+}
