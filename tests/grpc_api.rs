@@ -1,13 +1,15 @@
 //! The gRPC API over a real socket: a server bound to 127.0.0.1:0, a tonic client, health
 //! and reflection services present, status codes for bad requests.
 
+mod common;
+
 use tonic::Code;
 use ursa::grpc::pb::clustering_service_client::ClusteringServiceClient;
 use ursa::grpc::pb::dataset_service_client::DatasetServiceClient;
 use ursa::grpc::pb::{
     ClusteringParams, CreateClusteringRequest, CreateDatasetRequest, GetClusteringRequest, Row,
 };
-use ursa::server::{ServeConfig, Server};
+use ursa::server::Server;
 
 async fn start() -> (
     String,
@@ -17,23 +19,10 @@ async fn start() -> (
     tempfile::TempDir,
 ) {
     let dir = tempfile::tempdir().unwrap();
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let config = ServeConfig {
-        http_addr: "127.0.0.1:0".parse().unwrap(),
-        grpc_addr: "127.0.0.1:0".parse().unwrap(),
-        data_dir: dir.path().join("data"),
-        max_body_bytes: 1 << 20,
-        max_dataset_values: 1_000_000,
-        max_concurrent_jobs: 2,
-        max_image_bytes: 1 << 20,
-        max_image_pixels: 1 << 22,
-        // The models provisioned by `make models`, when they are there.
-        models_dir: Some(root.join("var/models")),
-        onnxruntime_lib: ursa::features::onnx::find_library(&root.join("var/onnxruntime")),
-        inference_threads: Some(2),
-        job_workers: 1,
-        job_lease_secs: 30,
-    };
+    let mut config = common::serve_config(&dir.path().join("data"));
+    config.max_body_bytes = 1 << 20;
+    config.max_image_bytes = 1 << 20;
+    config.job_lease_secs = 30;
     let server = Server::bind(&config).await.unwrap();
     let grpc = format!("http://{}", server.grpc.local_addr().unwrap());
     let http = format!("http://{}", server.http.local_addr().unwrap());

@@ -18,22 +18,9 @@ struct Running {
 }
 
 fn config(dir: &std::path::Path) -> ServeConfig {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    ServeConfig {
-        http_addr: "127.0.0.1:0".parse().unwrap(),
-        grpc_addr: "127.0.0.1:0".parse().unwrap(),
-        data_dir: dir.to_path_buf(),
-        max_body_bytes: 1 << 24,
-        max_dataset_values: 1_000_000,
-        max_concurrent_jobs: 2,
-        max_image_bytes: 1 << 22,
-        max_image_pixels: 1 << 22,
-        models_dir: Some(root.join("var/models")),
-        onnxruntime_lib: ursa::features::onnx::find_library(&root.join("var/onnxruntime")),
-        inference_threads: Some(2),
-        job_workers: 1,
-        job_lease_secs: 2,
-    }
+    let mut c = common::serve_config(dir);
+    c.job_lease_secs = 2;
+    c
 }
 
 async fn start(dir: &std::path::Path) -> Running {
@@ -166,9 +153,37 @@ async fn bad_jobs_are_refused_naming_the_field_and_a_failed_job_says_why() {
     )
     .await;
     assert_eq!(code, 404, "{e}");
-    // A clustering of a dataset that does not exist is accepted (checked when it runs) and fails.
-    let (code, job) = post(&url, json!({"kind": "clustering", "params": {"dataset_id": "gone", "algorithm": "kmeans", "k": 2}})).await;
+    // A clustering of a dataset that does not exist is refused at once.
+    let (code, e) = post(&url, json!({"kind": "clustering", "params": {"dataset_id": "gone", "algorithm": "kmeans", "k": 2}})).await;
+    assert_eq!(code, 404, "{e}");
+    // One whose dataset is deleted while it waits fails, saying why. A long job holds the
+    // only worker meanwhile.
+    let (code, busy) = post(
+        &format!("{}/v1/trajectory-jobs", s.http),
+        json!({"robot": "iiwa14", "task": {"kind": "positioning", "target_mm": [500, 500, 500]},
+               "samples": 2000, "max_iterations": 1000, "params": {"tolerance_mm": 1e-9, "horizon": 10}}),
+    )
+    .await;
+    assert_eq!(code, 202, "{busy}");
+    let id = dataset(&s.http).await;
+    let (code, job) = post(
+        &url,
+        json!({"kind": "clustering", "params": {"dataset_id": id, "algorithm": "kmeans", "k": 2}}),
+    )
+    .await;
     assert_eq!(code, 202);
+    let deleted = reqwest::Client::new()
+        .delete(format!("{}/v1/datasets/{id}", s.http))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(deleted.status().as_u16(), 204);
+    let (code, _) = post(
+        &format!("{url}/{}/cancel", busy["id"].as_str().unwrap()),
+        json!({}),
+    )
+    .await;
+    assert_eq!(code, 200);
     let events = sse(
         &format!("{url}/{}/events", job["id"].as_str().unwrap()),
         None,
@@ -201,25 +216,11 @@ async fn a_job_whose_worker_died_is_resumed_and_a_queued_job_cancels_at_once() {
         .await
         .unwrap();
     let params = json!({"dataset_id": id, "algorithm": "agglomerative", "k": 2});
-    let job = |id: &str| ursa::model::Job {
-        id: id.into(),
-        kind: "clustering".into(),
-        status: RunStatus::Queued,
-        params: params.clone(),
-        result: None,
-        error: None,
-        progress: 0.0,
-        message: String::new(),
-        cancel_requested: false,
-        attempts: 0,
-        created_at: ursa::model::now_rfc3339(),
-        started_at: None,
-        finished_at: None,
-    };
+    let job = |id: &str| common::queued_job(id, "clustering", params.clone());
     store.insert_job(&job("crashed")).await.unwrap();
     store.insert_job(&job("unwanted")).await.unwrap();
     let claimed = store
-        .claim_job("dead-worker", now_ms(), now_ms() - 1)
+        .claim_job("dead-worker", now_ms(), now_ms() - 1, 3)
         .await
         .unwrap()
         .unwrap();

@@ -50,8 +50,15 @@ pub async fn core() -> TestCore {
         image: ImageLimits {
             max_bytes: 1 << 20,
             max_pixels: 4_000_000,
+            max_upload_bytes: 64 << 20,
+            max_decoded_bytes: 64 << 20,
         },
         max_concurrent_jobs: 2,
+        budget: ursa::service::Budget {
+            max_request_memory: 256 << 20,
+            request_deadline: std::time::Duration::from_secs(30),
+        },
+        drive: Default::default(),
     };
     let ursa = Ursa::new(store.clone(), blobs, limits);
     TestCore {
@@ -60,6 +67,43 @@ pub async fn core() -> TestCore {
         store,
         _dir: dir,
     }
+}
+
+/// A queued job of `kind` with `params`, as the store takes it.
+pub fn queued_job(id: &str, kind: &str, params: serde_json::Value) -> ursa::model::Job {
+    ursa::model::Job {
+        id: id.into(),
+        kind: kind.into(),
+        status: ursa::model::RunStatus::Queued,
+        params,
+        result: None,
+        error: None,
+        progress: 0.0,
+        message: String::new(),
+        cancel_requested: false,
+        attempts: 0,
+        created_at: ursa::model::now_rfc3339(),
+        started_at: None,
+        finished_at: None,
+    }
+}
+
+/// The settings of `ursa serve` with their defaults, on free loopback ports, over `dir`, with
+/// the models provisioned by `make models` when they are there.
+pub fn serve_config(dir: &std::path::Path) -> ursa::server::ServeConfig {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut c = ursa::server::ServeConfig::defaults();
+    c.http_addr = "127.0.0.1:0".parse().unwrap();
+    c.grpc_addr = "127.0.0.1:0".parse().unwrap();
+    c.data_dir = dir.to_path_buf();
+    c.max_body_bytes = 1 << 24;
+    c.max_dataset_values = 1_000_000;
+    c.max_image_bytes = 1 << 22;
+    c.max_image_pixels = 1 << 22;
+    c.models_dir = Some(root.join("var/models"));
+    c.onnxruntime_lib = ursa::features::onnx::find_library(&root.join("var/onnxruntime"));
+    c.inference_threads = Some(2);
+    c
 }
 
 /// Path of a file under ../shared/datasets, or None (and a message) when it is absent.

@@ -1,0 +1,778 @@
+//! The findings of the attack on the running server (issue 16), one test each: no request
+//! can abort the process, hold it hostage, or store what cannot be read back.
+
+mod common;
+
+use std::io::{Read, Write};
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+use ursa::model::{Job, RunStatus};
+use ursa::server::{ServeConfig, Server};
+use ursa::store::JobStore;
+use ursa::store::sqlite::SqliteStore;
+
+struct Running {
+    http: String,
+    grpc: String,
+    stop: tokio::sync::oneshot::Sender<()>,
+    handle: tokio::task::JoinHandle<anyhow::Result<()>>,
+    _dir: tempfile::TempDir,
+}
+
+async fn start_with(tune: impl FnOnce(&mut ServeConfig)) -> Running {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = common::serve_config(dir.path());
+    config.max_request_memory = Some(1 << 30);
+    tune(&mut config);
+    let server = Server::bind(&config).await.unwrap();
+    let http = format!("http://{}", server.http.local_addr().unwrap());
+    let grpc = format!("http://{}", server.grpc.local_addr().unwrap());
+    let (stop, rx) = tokio::sync::oneshot::channel::<()>();
+    let handle = tokio::spawn(server.run(async move {
+        let _ = rx.await;
+    }));
+    Running {
+        http,
+        grpc,
+        stop,
+        handle,
+        _dir: dir,
+    }
+}
+
+impl Running {
+    /// Stops the server and returns how long its shutdown took.
+    async fn shutdown(self) -> Duration {
+        let t = Instant::now();
+        self.stop.send(()).unwrap();
+        tokio::time::timeout(Duration::from_secs(30), self.handle)
+            .await
+            .expect("the server stops")
+            .unwrap()
+            .unwrap();
+        t.elapsed()
+    }
+
+    fn addr(&self) -> String {
+        self.http.trim_start_matches("http://").to_string()
+    }
+}
+
+async fn post(url: &str, body: Value) -> (u16, Value) {
+    let r = reqwest::Client::new()
+        .post(url)
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
+}
+
+async fn get(url: &str) -> (u16, Value) {
+    let r = reqwest::get(url).await.unwrap();
+    (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
+}
+
+async fn csv_dataset(http: &str, csv: String) -> String {
+    let r = reqwest::Client::new()
+        .post(format!("{http}/v1/datasets?name=t"))
+        .header("content-type", "text/csv")
+        .body(csv)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 201);
+    r.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string()
+}
+
+fn blobs_csv(n: usize, seed: u64) -> String {
+    let (x, _) = ursa::datagen::blobs(n, 2, 3, 0.5, seed);
+    let mut csv = String::from("a,b\n");
+    for r in x.rows() {
+        csv.push_str(&format!("{},{}\n", r[0], r[1]));
+    }
+    csv
+}
+
+/// Finding 1: a 778 KB request (200,000 x 1, agglomerative) asked for 320 GB and aborted
+/// the process. Every algorithm's memory is estimated before it allocates.
+#[tokio::test]
+async fn a_request_too_big_for_memory_is_refused_with_what_would_fit() {
+    let s = start_with(|_| {}).await;
+    let mut csv = String::from("x\n");
+    for i in 0..200_000 {
+        csv.push_str(&format!("{}\n", (i * 7919) % 1000));
+    }
+    let id = csv_dataset(&s.http, csv).await;
+    for body in [
+        json!({"dataset_id": id, "algorithm": "agglomerative", "k": 2}),
+        json!({"dataset_id": id, "algorithm": "agglomerative", "k": 2, "params": {"linkage": "single", "standardize": true}}),
+    ] {
+        let (code, err) = post(&format!("{}/v1/clusterings", s.http), body).await;
+        assert_eq!(code, 413, "{err}");
+        assert_eq!(err["error"]["code"], "resource_exhausted");
+        let message = err["error"]["message"].as_str().unwrap();
+        assert!(message.contains("320.0 GB"), "{message}");
+        assert!(message.contains("--max-request-memory"), "{message}");
+        assert!(message.contains("at most"), "{message}");
+    }
+    // The same as a job is refused at once, not failed (or crashed) later.
+    let (code, err) = post(
+        &format!("{}/v1/jobs", s.http),
+        json!({"kind": "clustering", "params": {"dataset_id": id, "algorithm": "agglomerative", "k": 2}}),
+    )
+    .await;
+    assert_eq!(code, 413, "{err}");
+    // K-means of the same data fits (its memory grows linearly) and the process is alive.
+    let (code, run) = post(
+        &format!("{}/v1/clusterings", s.http),
+        json!({"dataset_id": id, "algorithm": "kmeans", "k": 2, "params": {"n_init": 1}}),
+    )
+    .await;
+    assert_eq!(code, 201, "{run}");
+    // Trajectory learning whose sample store would not fit.
+    let (code, err) = post(
+        &format!("{}/v1/trajectory-jobs", s.http),
+        json!({"robot": "iiwa14", "task": {"kind": "positioning", "target_mm": [500, 500, 500]},
+               "samples": 10000, "max_iterations": 10, "params": {"horizon": 50, "reuse_batches": 20}}),
+    )
+    .await;
+    assert_eq!(code, 413, "{err}");
+    assert!(
+        err["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("samples fit")
+    );
+    assert_eq!(get(&format!("{}/healthz", s.http)).await.0, 200);
+    s.shutdown().await;
+}
+
+fn job(id: &str) -> Job {
+    common::queued_job(
+        id,
+        "clustering",
+        json!({"dataset_id": "x", "algorithm": "kmeans", "k": 1}),
+    )
+}
+
+fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_millis() as i64
+}
+
+/// Finding 2: a job that kills its process was claimed again on every restart, forever.
+/// Lost attempts are marked in the job's history and capped.
+#[tokio::test]
+async fn a_poison_job_ends_failed_after_its_attempts_and_each_lost_attempt_is_visible() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = SqliteStore::open(&dir.path().join("ursa.db"))
+        .await
+        .unwrap();
+    store.insert_job(&job("poison")).await.unwrap();
+    // Three processes claim it and die (their leases expire at once).
+    for attempt in 1..=3 {
+        let j = store
+            .claim_job(&format!("dead-{attempt}"), now_ms(), now_ms() - 1, 3)
+            .await
+            .unwrap()
+            .expect("claimed");
+        assert_eq!(j.attempts, attempt);
+    }
+    assert!(
+        store
+            .claim_job("next", now_ms(), now_ms() + 10_000, 3)
+            .await
+            .unwrap()
+            .is_none()
+    );
+    let j = store.get_job("poison").await.unwrap().unwrap();
+    assert_eq!(j.status, RunStatus::Failed);
+    assert!(j.error.unwrap().contains("gave up after 3 attempts"));
+    let events = store.job_events("poison", 0, 100).await.unwrap();
+    let lost: Vec<&Value> = events
+        .iter()
+        .filter(|e| e.data["previous_attempt"] == "lost")
+        .map(|e| &e.data)
+        .collect();
+    // Attempts 2 and 3 say the one before was lost, and so does the final failure.
+    assert_eq!(lost.len(), 3, "{events:?}");
+    assert_eq!(lost[0]["attempt"], 2);
+    assert_eq!(lost[2]["status"], "failed");
+    // A clean hand-back does not count as an attempt.
+    store.insert_job(&job("handed-back")).await.unwrap();
+    for _ in 0..5 {
+        let j = store
+            .claim_job("w", now_ms(), now_ms() + 10_000, 3)
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(j.attempts, 1);
+        assert!(store.release_job(&j.id, "w").await.unwrap());
+    }
+    store.close().await;
+}
+
+/// Finding 3: two long K-means requests held both compute slots past 40 s and only kill -9
+/// freed the CPU. A synchronous request stops at its deadline and frees its slot.
+#[tokio::test]
+async fn long_synchronous_work_stops_at_its_deadline_and_frees_the_slot() {
+    let s = start_with(|c| c.request_deadline = Duration::from_secs(1)).await;
+    let id = csv_dataset(&s.http, blobs_csv(20_000, 1)).await;
+    let long = json!({"dataset_id": id, "algorithm": "kmeans", "k": 5000});
+    let t = Instant::now();
+    let url = format!("{}/v1/clusterings", s.http);
+    let (a, b) = tokio::join!(post(&url, long.clone()), post(&url, long.clone()));
+    for (code, err) in [a, b] {
+        assert_eq!(code, 504, "{err}");
+        assert_eq!(err["error"]["code"], "deadline_exceeded");
+        assert!(err["error"]["message"].as_str().unwrap().contains("job"));
+    }
+    assert!(t.elapsed() < Duration::from_secs(15), "{:?}", t.elapsed());
+    // Both slots are free again: a small clustering runs at once.
+    let (code, run) = post(
+        &format!("{}/v1/clusterings", s.http),
+        json!({"dataset_id": id, "algorithm": "kmeans", "k": 3, "params": {"n_init": 1}}),
+    )
+    .await;
+    assert_eq!(code, 201, "{run}");
+    let (_, ready) = get(&format!("{}/readyz", s.http)).await;
+    assert_eq!(ready["load"]["compute_busy"], 0, "{ready}");
+
+    s.shutdown().await;
+
+    // gRPC: the client's own deadline is the request's (the server's is a minute here).
+    let s = start_with(|c| c.request_deadline = Duration::from_secs(60)).await;
+    let id = csv_dataset(&s.http, blobs_csv(100_000, 1)).await;
+    use ursa::grpc::pb::CreateClusteringRequest;
+    use ursa::grpc::pb::clustering_service_client::ClusteringServiceClient;
+    let mut client = ClusteringServiceClient::connect(s.grpc.clone())
+        .await
+        .unwrap();
+    let mut request = tonic::Request::new(CreateClusteringRequest {
+        dataset_id: id.clone(),
+        algorithm: "kmeans".into(),
+        k: 1000,
+        ..Default::default()
+    });
+    request.set_timeout(Duration::from_millis(500));
+    let e = client.create_clustering(request).await.unwrap_err();
+    assert!(
+        matches!(
+            e.code(),
+            tonic::Code::DeadlineExceeded | tonic::Code::Cancelled
+        ),
+        "{e:?}"
+    );
+    // The server stopped the work too: its slot is free soon after.
+    let mut freed = false;
+    for _ in 0..30 {
+        let (_, ready) = get(&format!("{}/readyz", s.http)).await;
+        if ready["load"]["compute_busy"] == 0 {
+            freed = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert!(freed, "the clustering stopped at the client's deadline");
+    s.shutdown().await;
+}
+
+/// A Drive session that sends its settings and then nothing.
+async fn idle_drive(
+    grpc: &str,
+) -> Result<
+    (
+        tokio::sync::mpsc::Sender<ursa::grpc::pb::CellMessage>,
+        tonic::Streaming<ursa::grpc::pb::DriveMessage>,
+    ),
+    tonic::Status,
+> {
+    use ursa::grpc::pb::trajectory_service_client::TrajectoryServiceClient;
+    use ursa::grpc::pb::{CellMessage, cell_message};
+    let mut client = TrajectoryServiceClient::connect(grpc.to_string())
+        .await
+        .unwrap();
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(CellMessage {
+        message: Some(cell_message::Message::StartJson("{}".into())),
+    })
+    .await
+    .unwrap();
+    let response = client
+        .drive(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await?;
+    Ok((tx, response.into_inner()))
+}
+
+/// Finding 4: 512 idle Drive sessions exhausted the blocking pool, after which uploads and
+/// clusterings hung while /healthz said 200.
+#[tokio::test]
+async fn idle_drive_sessions_are_limited_timed_out_and_reported_by_readiness() {
+    let s = start_with(|c| {
+        c.max_drive_sessions = 4;
+        c.drive_idle_timeout = Duration::from_secs(2);
+    })
+    .await;
+    let mut sessions = Vec::new();
+    for _ in 0..4 {
+        sessions.push(idle_drive(&s.grpc).await.expect("admitted"));
+    }
+    let e = idle_drive(&s.grpc).await.expect_err("the fifth is refused");
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+    assert!(e.message().contains("--max-drive-sessions"), "{e:?}");
+    let (code, ready) = get(&format!("{}/readyz", s.http)).await;
+    assert_eq!(code, 503, "{ready}");
+    // Other work is not starved meanwhile.
+    let id = csv_dataset(&s.http, blobs_csv(300, 2)).await;
+    let (code, _) = post(
+        &format!("{}/v1/clusterings", s.http),
+        json!({"dataset_id": id, "algorithm": "agglomerative", "k": 3}),
+    )
+    .await;
+    assert_eq!(code, 201);
+    // The idle cells are dropped after the timeout: each stream ends with an error.
+    for (_tx, mut stream) in sessions {
+        let mut ended = false;
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while Instant::now() < deadline {
+            match tokio::time::timeout(Duration::from_secs(20), stream.message()).await {
+                Ok(Ok(Some(_))) => continue,
+                Ok(Ok(None)) | Ok(Err(_)) => {
+                    ended = true;
+                    break;
+                }
+                Err(_) => break,
+            }
+        }
+        assert!(ended, "an idle session ends");
+    }
+    let mut ready_again = false;
+    for _ in 0..50 {
+        if get(&format!("{}/readyz", s.http)).await.0 == 200 {
+            ready_again = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert!(ready_again);
+    s.shutdown().await;
+}
+
+/// Finding 5: a gRPC upload stream of 24 x 30 MiB reached 800 MB before being refused; only
+/// each message was capped. The stream's total is the core's rule.
+#[tokio::test]
+async fn an_upload_stream_is_capped_in_total_not_only_per_message() {
+    use ursa::grpc::pb::image_set_service_client::ImageSetServiceClient;
+    use ursa::grpc::pb::{ImageUpload, UploadHeader, UploadImagesRequest, upload_images_request};
+    let s = start_with(|c| c.max_body_bytes = 1 << 20).await;
+    let mut client = ImageSetServiceClient::connect(s.grpc.clone())
+        .await
+        .unwrap();
+    let png = common::png(image::RgbImage::from_pixel(8, 8, image::Rgb([1, 2, 3])));
+    let mut messages = vec![UploadImagesRequest {
+        part: Some(upload_images_request::Part::Header(UploadHeader::default())),
+    }];
+    // Five messages of 300 KB each: every one under the 1 MiB limit, 1.5 MB together.
+    for i in 0..5 {
+        let mut data = png.clone();
+        data.resize(300_000, 0);
+        messages.push(UploadImagesRequest {
+            part: Some(upload_images_request::Part::Image(ImageUpload {
+                file_name: format!("{i}.png"),
+                data,
+                metadata: None,
+            })),
+        });
+    }
+    let e = client
+        .upload_images(tokio_stream::iter(messages))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+    s.shutdown().await;
+}
+
+/// Finding 5 (pictures): a 16-bit PNG is decoded under a memory limit.
+#[tokio::test]
+async fn pictures_are_decoded_within_a_memory_limit() {
+    let t = common::core().await;
+    // 2,000 x 1,500 RGB at 16 bits: 18 MB decoded, over a 4 MB limit.
+    let img =
+        image::ImageBuffer::<image::Rgb<u16>, _>::from_pixel(2000, 1500, image::Rgb([9, 9, 9]));
+    let mut bytes = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut bytes, image::ImageFormat::Png).unwrap();
+    let limits = ursa::service::ImageLimits {
+        max_bytes: 1 << 26,
+        max_pixels: 1 << 26,
+        max_upload_bytes: 1 << 26,
+        max_decoded_bytes: 4 << 20,
+    };
+    let files = vec![ursa::service::UploadedImage {
+        file_name: "deep.png".into(),
+        bytes: bytes.into_inner(),
+    }];
+    let Err(e) = ursa::service::images::check_images("s", files, None, limits) else {
+        panic!("a picture over the decode limit is refused");
+    };
+    assert!(e.to_string().contains("limit"), "{e}");
+    drop(t);
+}
+
+/// Finding 6: 100 slow-header clients and 3,000 idle connections were all still open after
+/// 44 s. Headers must arrive within the client timeout, and connections are limited.
+#[tokio::test]
+async fn slow_and_idle_connections_are_closed_and_connections_are_limited() {
+    let s = start_with(|c| {
+        c.client_timeout = Duration::from_secs(1);
+        c.max_connections = 8;
+    })
+    .await;
+    let addr = s.addr();
+    let closed_within = |mut conn: std::net::TcpStream, limit: Duration| {
+        conn.set_read_timeout(Some(limit)).unwrap();
+        let mut buf = [0u8; 256];
+        let t = Instant::now();
+        loop {
+            match conn.read(&mut buf) {
+                Ok(0) => return Some(t.elapsed()),
+                Ok(_) => continue,
+                Err(_) => return None,
+            }
+        }
+    };
+    let (slow, idle) = tokio::task::spawn_blocking({
+        let addr = addr.clone();
+        move || {
+            let mut slow = std::net::TcpStream::connect(&addr).unwrap();
+            slow.write_all(b"GET /healthz HTTP/1.1\r\nHost: x").unwrap();
+            let idle = std::net::TcpStream::connect(&addr).unwrap();
+            (
+                closed_within(slow, Duration::from_secs(10)),
+                closed_within(idle, Duration::from_secs(10)),
+            )
+        }
+    })
+    .await
+    .unwrap();
+    assert!(slow.is_some(), "a slow-header client is disconnected");
+    assert!(idle.is_some(), "an idle connection is closed");
+    // Eight idle connections take every slot; the ninth is closed on arrival.
+    let full = tokio::task::spawn_blocking(move || {
+        let held: Vec<_> = (0..8)
+            .map(|_| std::net::TcpStream::connect(&addr).unwrap())
+            .collect();
+        std::thread::sleep(Duration::from_millis(200));
+        let extra = std::net::TcpStream::connect(&addr).unwrap();
+        let closed = closed_within(extra, Duration::from_millis(900));
+        drop(held);
+        closed
+    })
+    .await
+    .unwrap();
+    assert!(
+        full.is_some(),
+        "a connection past the limit is closed at once"
+    );
+    // Served normally again once they are gone.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert_eq!(get(&format!("{}/healthz", s.http)).await.0, 200);
+    s.shutdown().await;
+}
+
+/// Finding 7: camera poses with a robot ran inverse kinematics on the async executor, so
+/// /healthz waited behind them (4.2 s with 4 requests).
+#[tokio::test]
+async fn camera_poses_do_not_stall_other_requests() {
+    let s = start_with(|_| {}).await;
+    let candidates: Vec<Value> = (0..1000)
+        .map(|i| json!({"theta_deg": (i % 36) as f64 * 10.0, "phi_deg": 5.0 + (i / 36) as f64 * 3.0}))
+        .collect();
+    let body = json!({
+        "center_m": [0.6, 0.0, 0.2], "size_m": [0.1, 0.1, 0.1],
+        "intrinsics": {"fx": 500, "fy": 500, "cx": 320, "cy": 240, "width": 640, "height": 480},
+        "candidates": candidates, "robot": "iiwa14"
+    });
+    let url = format!("{}/v1/camera-poses", s.http);
+    let poses = (0..4).map(|_| post(&url, body.clone()));
+    let health = async {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let t = Instant::now();
+        let code = get(&format!("{}/healthz", s.http)).await.0;
+        (code, t.elapsed())
+    };
+    let (results, (code, waited)) = tokio::join!(futures::future::join_all(poses), health);
+    assert!(results.iter().all(|(c, _)| *c == 200));
+    assert_eq!(code, 200);
+    // Liveness, not speed: far below the 4.2 s it waited behind them on the executor.
+    assert!(waited < Duration::from_millis(1500), "{waited:?}");
+    s.shutdown().await;
+}
+
+/// Finding 8: values near 1e308 gave a panic (500) in agglomerative clustering and
+/// `inertia: null` in K-means. Every algorithm refuses them the same way.
+#[tokio::test]
+async fn overflowing_values_are_refused_by_every_algorithm() {
+    let s = start_with(|_| {}).await;
+    let id = csv_dataset(
+        &s.http,
+        "a,b\n1e308,-1e308\n-1e308,1e308\n1,2\n3,4\n".into(),
+    )
+    .await;
+    for (algorithm, params) in [
+        ("kmeans", json!({})),
+        ("gr-kmeans", json!({})),
+        ("cv-kmeans", json!({})),
+        ("agglomerative", json!({"linkage": "ward"})),
+        (
+            "agglomerative",
+            json!({"linkage": "single", "standardize": true}),
+        ),
+    ] {
+        let (code, err) = post(
+            &format!("{}/v1/clusterings", s.http),
+            json!({"dataset_id": id, "algorithm": algorithm, "k": 2, "params": params}),
+        )
+        .await;
+        assert_eq!(code, 400, "{algorithm}: {err}");
+        assert_eq!(err["error"]["field"], "features", "{algorithm}");
+    }
+    // Large but representable values cluster, in single precision too.
+    let id = csv_dataset(
+        &s.http,
+        "a,b\n1e50,0\n1.1e50,0\n-1e50,0\n-1.1e50,0\n".into(),
+    )
+    .await;
+    let (code, run) = post(
+        &format!("{}/v1/clusterings", s.http),
+        json!({"dataset_id": id, "algorithm": "kmeans", "k": 2, "params": {"seed": 1}}),
+    )
+    .await;
+    assert_eq!(code, 201, "{run}");
+    assert!(run["inertia"].as_f64().unwrap().is_finite());
+    let a = run["assignments"].as_array().unwrap();
+    assert_eq!(a[0], a[1]);
+    assert_ne!(a[0], a[2]);
+    s.shutdown().await;
+}
+
+/// Findings 9 and 12: view angles and texts are checked for both faces by the core.
+#[tokio::test]
+async fn metadata_is_checked_the_same_way_for_both_faces() {
+    use ursa::grpc::pb::image_set_service_client::ImageSetServiceClient;
+    use ursa::grpc::pb::{
+        Angles, ImageMetadata, ImageUpload, UploadHeader, UploadImagesRequest, View,
+        upload_images_request, view,
+    };
+    let s = start_with(|_| {}).await;
+    let png = common::png(image::RgbImage::from_pixel(8, 8, image::Rgb([1, 2, 3])));
+    let mut client = ImageSetServiceClient::connect(s.grpc.clone())
+        .await
+        .unwrap();
+    for bad in [f64::NAN, f64::INFINITY, 500.0] {
+        let messages = vec![
+            UploadImagesRequest {
+                part: Some(upload_images_request::Part::Header(UploadHeader::default())),
+            },
+            UploadImagesRequest {
+                part: Some(upload_images_request::Part::Image(ImageUpload {
+                    file_name: "a.png".into(),
+                    data: png.clone(),
+                    metadata: Some(ImageMetadata {
+                        view: Some(View {
+                            view: Some(view::View::Angles(Angles {
+                                theta_deg: 10.0,
+                                phi_deg: bad,
+                                object_azimuth_deg: None,
+                            })),
+                        }),
+                        ..Default::default()
+                    }),
+                })),
+            },
+        ];
+        let e = client
+            .upload_images(tokio_stream::iter(messages))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{bad}: {e:?}");
+        assert!(e.message().contains("metadata[0].view.phi_deg"), "{e:?}");
+    }
+    let upload = |metadata: String| {
+        let form = reqwest::multipart::Form::new()
+            .part(
+                "image",
+                reqwest::multipart::Part::bytes(png.clone()).file_name("a.png"),
+            )
+            .text("metadata", metadata);
+        reqwest::Client::new()
+            .post(format!("{}/v1/image-sets", s.http))
+            .multipart(form)
+            .send()
+    };
+    let r = upload(r#"[{"view": {"theta_deg": 10, "phi_deg": 500}}]"#.into())
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 400);
+    let err: Value = r.json().await.unwrap();
+    assert_eq!(err["error"]["field"], "metadata[0].view.phi_deg");
+    let long = "x".repeat(100_000);
+    let r = upload(format!(r#"[{{"label": "{long}"}}]"#)).await.unwrap();
+    assert_eq!(r.status().as_u16(), 400);
+    let err: Value = r.json().await.unwrap();
+    assert_eq!(err["error"]["field"], "metadata[0].label");
+    // Nothing was stored.
+    let (_, sets) = get(&format!("{}/v1/image-sets", s.http)).await;
+    assert_eq!(sets["image_sets"].as_array().unwrap().len(), 0);
+    s.shutdown().await;
+}
+
+fn jpeg(w: u32, h: u32) -> Vec<u8> {
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([(x % 256) as u8, (y % 256) as u8, 7])
+    });
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Jpeg).unwrap();
+    out.into_inner()
+}
+
+/// Finding 10: the first half of a 640 x 480 JPEG was stored.
+#[tokio::test]
+async fn truncated_jpegs_are_refused() {
+    let t = common::core().await;
+    let whole = jpeg(640, 480);
+    assert!(ursa::service::images::jpeg_structure(&whole).is_ok());
+    for cut in [whole.len() / 2, whole.len() - 2, 700] {
+        let files = vec![ursa::service::UploadedImage {
+            file_name: "half.jpg".into(),
+            bytes: whole[..cut].to_vec(),
+        }];
+        let e = t
+            .ursa
+            .create_image_set(None, files, None)
+            .await
+            .unwrap_err();
+        assert!(e.to_string().contains("truncated"), "{cut}: {e}");
+    }
+    let ok = vec![ursa::service::UploadedImage {
+        file_name: "whole.jpg".into(),
+        bytes: whole,
+    }];
+    assert_eq!(
+        t.ursa
+            .create_image_set(None, ok, None)
+            .await
+            .unwrap()
+            .n_images,
+        1
+    );
+}
+
+/// Finding 11: SIGTERM waited for an SSE watcher to go away (30 s). Watch streams end with a
+/// final `shutdown` event.
+#[tokio::test]
+async fn shutdown_closes_event_streams_with_a_final_event() {
+    // A long learning job: its watcher would wait for it to end.
+    let s = start_with(|c| c.job_workers = 1).await;
+    let (code, job) = post(
+        &format!("{}/v1/trajectory-jobs", s.http),
+        json!({"robot": "iiwa14", "task": {"kind": "positioning", "target_mm": [500, 500, 500]},
+               "samples": 2000, "max_iterations": 1000, "params": {"tolerance_mm": 1e-9, "horizon": 10}}),
+    )
+    .await;
+    assert_eq!(code, 202, "{job}");
+    let url = format!("{}/v1/jobs/{}/events", s.http, job["id"].as_str().unwrap());
+    let watcher =
+        tokio::spawn(async move { reqwest::get(url).await.unwrap().text().await.unwrap() });
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let took = s.shutdown().await;
+    assert!(took < Duration::from_secs(10), "{took:?}");
+    let text = tokio::time::timeout(Duration::from_secs(5), watcher)
+        .await
+        .expect("the stream ended")
+        .unwrap();
+    assert!(text.contains("event: shutdown"), "{text}");
+}
+
+/// Finding 12: the smaller ones.
+#[tokio::test]
+async fn smaller_findings() {
+    let s = start_with(|c| c.max_body_bytes = 1 << 20).await;
+    // An evaluation job of 1e12 repeats is refused naming the field.
+    let (code, err) = post(
+        &format!("{}/v1/jobs", s.http),
+        json!({"kind": "evaluation", "params": {"image_set_id": "x", "repeats": 1_000_000_000_000u64}}),
+    )
+    .await;
+    assert_eq!(code, 400, "{err}");
+    assert_eq!(err["error"]["field"], "params.repeats");
+    // Image bytes are served with nosniff.
+    let png = common::png(image::RgbImage::from_pixel(8, 8, image::Rgb([1, 2, 3])));
+    let form = reqwest::multipart::Form::new().part(
+        "image",
+        reqwest::multipart::Part::bytes(png).file_name("a.png"),
+    );
+    let set: Value = reqwest::Client::new()
+        .post(format!("{}/v1/image-sets", s.http))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let id = set["id"].as_str().unwrap();
+    let (_, full) = get(&format!("{}/v1/image-sets/{id}", s.http)).await;
+    let image_id = full["images"][0]["id"].as_str().unwrap();
+    let r = reqwest::get(format!("{}/v1/image-sets/{id}/images/{image_id}", s.http))
+        .await
+        .unwrap();
+    assert_eq!(r.headers()["x-content-type-options"], "nosniff");
+    // gRPC CreateDataset with both a CSV and features is ambiguous, not a CSV.
+    use ursa::grpc::pb::dataset_service_client::DatasetServiceClient;
+    use ursa::grpc::pb::{CreateDatasetRequest, Row};
+    let mut datasets = DatasetServiceClient::connect(s.grpc.clone()).await.unwrap();
+    let e = datasets
+        .create_dataset(CreateDatasetRequest {
+            csv: b"x\n1\n2\n".to_vec(),
+            features: vec![Row { values: vec![1.0] }],
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(e.message().starts_with("csv"), "{e:?}");
+    // A message over the limit is RESOURCE_EXHAUSTED (tonic says OUT_OF_RANGE), and the
+    // trajectory service has the configured limit, not tonic's 4 MiB.
+    let e = datasets
+        .create_dataset(CreateDatasetRequest {
+            features: (0..100_000)
+                .map(|i| Row {
+                    values: vec![i as f64, 1.0],
+                })
+                .collect(),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+    use ursa::grpc::pb::StartTrajectoryRequest;
+    use ursa::grpc::pb::trajectory_service_client::TrajectoryServiceClient;
+    let mut trajectories = TrajectoryServiceClient::connect(s.grpc.clone())
+        .await
+        .unwrap();
+    let e = trajectories
+        .start_trajectory(StartTrajectoryRequest {
+            request_json: " ".repeat(2 << 20),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+    s.shutdown().await;
+}
