@@ -3,6 +3,7 @@
 //! `ward`), fed the exact same matrix through a temporary file.
 
 pub mod extraction;
+pub mod load;
 pub mod trajectory;
 pub mod view_scores;
 

@@ -139,6 +139,9 @@ pub enum BenchCommand {
     /// batched numpy on the same problems.
     #[command(name = "view-scores")]
     ViewScores(crate::bench::view_scores::ViewScoresBench),
+    /// The server under load: well-behaved clients and SSE watchers, calm and beside a
+    /// hostile mix (loopback only, bounded in time).
+    Load(crate::bench::load::LoadBench),
 }
 
 /// Runs the parsed command line.
@@ -175,6 +178,7 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
             tokio::task::spawn_blocking(move || crate::bench::trajectory::run_trajectory(&b))
                 .await?
         }
+        Command::Bench(BenchCommand::Load(b)) => crate::bench::load::run_load(&b).await,
         Command::Bench(BenchCommand::Clustering(b)) => {
             let mut extra = Vec::new();
             if let Some(model) = &b.coil_100_model {

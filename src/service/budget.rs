@@ -25,6 +25,15 @@ pub const DEADLINE_HINT: &str =
 /// deadline even at this rate on every core is refused before it starts.
 const OPTIMISTIC_FLOPS_PER_CORE: f64 = 50e9;
 
+/// Work estimated to take longer than this at the optimistic rate is heavy: it may not
+/// hold every compute slot at once.
+pub const HEAVY_SECONDS: f64 = 0.2;
+
+/// Seconds `cost` takes at [`OPTIMISTIC_FLOPS_PER_CORE`] on every core: a lower bound.
+pub fn optimistic_seconds(cost: Cost) -> f64 {
+    cost.flops / (OPTIMISTIC_FLOPS_PER_CORE * rayon::current_num_threads().max(1) as f64)
+}
+
 /// The budgets of one request.
 #[derive(Debug, Clone, Copy)]
 pub struct Budget {
@@ -105,8 +114,7 @@ impl Budget {
             });
         }
         if let Some(deadline) = deadline {
-            let cores = rayon::current_num_threads().max(1) as f64;
-            let seconds = cost.flops / (OPTIMISTIC_FLOPS_PER_CORE * cores);
+            let seconds = optimistic_seconds(cost);
             if seconds > deadline.total.as_secs_f64() {
                 return Err(UrsaError::ResourceExhausted {
                     what: what.to_string(),

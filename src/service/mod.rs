@@ -48,6 +48,12 @@ use crate::store::{RunFilter, Store};
 pub const DEFAULT_PAGE_SIZE: usize = 50;
 pub const MAX_PAGE_SIZE: usize = 500;
 
+/// A turn on the compute slots, given back when dropped.
+pub(crate) struct ComputePermit<'a> {
+    _heavy: Option<tokio::sync::SemaphorePermit<'a>>,
+    _slot: tokio::sync::SemaphorePermit<'a>,
+}
+
 /// Requests waiting for a compute slot beyond which the process reports itself not ready.
 pub const MAX_COMPUTE_WAITING: usize = 32;
 
@@ -73,6 +79,8 @@ pub struct Ursa {
     /// Clusterings running at once. Each one already uses every core (rayon), so more would
     /// only add memory (a copy of the data and a distance matrix each), not throughput.
     compute: Arc<tokio::sync::Semaphore>,
+    /// The share of the compute slots heavy work may hold: all but one (at least one).
+    heavy: Arc<tokio::sync::Semaphore>,
     /// Requests waiting for a compute slot now (readiness reports saturation).
     compute_waiting: Arc<std::sync::atomic::AtomicUsize>,
     /// Turns true when the process begins to shut down: watch streams end with a final
@@ -203,6 +211,9 @@ impl Ursa {
             limits,
             job_wake: Arc::new(tokio::sync::Notify::new()),
             compute,
+            heavy: Arc::new(tokio::sync::Semaphore::new(
+                limits.max_concurrent_jobs.saturating_sub(1).max(1),
+            )),
             compute_waiting: Default::default(),
             stopping: Arc::new(tokio::sync::watch::channel(false).0),
             drive_sessions: cell::drive_semaphore(limits.drive),
@@ -226,13 +237,40 @@ impl Ursa {
         &self.job_wake
     }
 
-    /// Waits for a turn on the compute slots (clustering, feature extraction).
-    async fn compute_permit(&self) -> Result<tokio::sync::SemaphorePermit<'_>, UrsaError> {
+    /// Waits for a turn on the compute slots for work of unknown cost (feature extraction,
+    /// view selection): counted as heavy.
+    async fn compute_permit(&self) -> Result<ComputePermit<'_>, UrsaError> {
+        self.compute_slot(true).await
+    }
+
+    /// Waits for a compute slot for work of `cost`. Heavy work (more than
+    /// [`budget::HEAVY_SECONDS`] even at the optimistic rate) may hold all slots but one,
+    /// so that small requests always find one: two requests of 30 s each held both slots,
+    /// and every small clustering behind them waited for its deadline.
+    async fn compute_permit_for(
+        &self,
+        cost: crate::work::Cost,
+    ) -> Result<ComputePermit<'_>, UrsaError> {
+        self.compute_slot(budget::optimistic_seconds(cost) > budget::HEAVY_SECONDS)
+            .await
+    }
+
+    async fn compute_slot(&self, heavy: bool) -> Result<ComputePermit<'_>, UrsaError> {
         use std::sync::atomic::Ordering;
+        let closed = |_| UrsaError::Unavailable("shutting down".into());
         self.compute_waiting.fetch_add(1, Ordering::Relaxed);
-        let permit = self.compute.acquire().await;
+        // The heavy share first, then a slot: a heavy request waiting for its share does not
+        // hold a slot meanwhile.
+        let heavy_share = match heavy {
+            true => Some(self.heavy.acquire().await),
+            false => None,
+        };
+        let slot = self.compute.acquire().await;
         self.compute_waiting.fetch_sub(1, Ordering::Relaxed);
-        permit.map_err(|_| UrsaError::Unavailable("shutting down".into()))
+        Ok(ComputePermit {
+            _heavy: heavy_share.transpose().map_err(closed)?,
+            _slot: slot.map_err(closed)?,
+        })
     }
 
     /// Ready when the store answers and the process is not saturated: every Drive session
@@ -413,7 +451,9 @@ impl Ursa {
             self.admit_clustering(&algorithm, input.n, input.dim, ctx)?;
         }
         let load_ms = elapsed_ms(started) - input.extract_ms.unwrap_or(0.0);
-        let _permit = self.compute_permit().await?;
+        let _permit = self
+            .compute_permit_for(algorithm.cost(input.n, input.dim))
+            .await?;
 
         let labels = input.labels.take();
         let stop = ctx.interrupt();

@@ -223,7 +223,9 @@ impl Ursa {
             views.push((f.n, f.dim, f.data));
         }
         let features_ms = elapsed_ms(started);
-        let _permit = self.compute_permit().await?;
+        let _permit = self
+            .compute_permit_for(sort_cost(plan.method, n_objects, &dims, plan.draws))
+            .await?;
         let t = Instant::now();
         let (method, bins, draws, seed) = (plan.method, plan.bins, plan.draws, plan.seed);
         let stop = ctx.interrupt();
