@@ -1,7 +1,7 @@
 # The two set-up commands of the README are `make run` and `make test`; both install what they
 # need on a fresh machine with a Rust toolchain and Python 3.
 
-.PHONY: run test lint bench eval fixtures python-deps models
+.PHONY: run test lint bench eval fixtures python-deps models fuzz
 
 PYTHON ?= python3
 PIP := $(PYTHON) -m pip install --quiet --disable-pip-version-check
@@ -46,3 +46,18 @@ eval:
 
 fixtures: python-deps
 	python3 scripts/make_fixtures.py
+
+# libFuzzer over the parsers that take user bytes (fuzz/fuzz_targets), FUZZ_SECONDS each
+# (default 60). Needs the nightly toolchain (sanitizer flags) and installs cargo-fuzz from
+# crates.io if missing. New inputs go to var/fuzz/, the committed seeds in fuzz/corpus stay
+# as they are; a crash stops the run and leaves its input in fuzz/artifacts/.
+FUZZ_SECONDS ?= 60
+FUZZ_TARGETS := csv_dataset json_requests image_upload protobuf_requests
+fuzz:
+	command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked
+	cd fuzz && for t in $(FUZZ_TARGETS); do \
+		mkdir -p ../var/fuzz/$$t && \
+		cargo +nightly fuzz run $$t ../var/fuzz/$$t corpus/$$t -- \
+			-max_total_time=$(FUZZ_SECONDS) -rss_limit_mb=2048 -max_len=65536 -print_final_stats=1 \
+			|| exit 1; \
+	done
