@@ -92,19 +92,58 @@ async fn mutated_requests_never_panic_or_answer_500() {
     assert_eq!(code, 201);
     let id = d["id"].as_str().unwrap().to_string();
     let templates: Vec<(&str, Value)> = vec![
-        ("/v1/datasets", json!({"name": "n", "features": [[1, 2], [3, 4]], "labels": ["a", "b"], "feature_names": ["x", "y"], "object_ids": ["o1", "o2"]})),
-        ("/v1/clusterings", json!({"dataset_id": id, "algorithm": "kmeans", "k": 3, "params": {"n_init": 2, "max_iter": 50, "tol": 1e-4, "seed": 1, "precision": "double"}})),
-        ("/v1/clusterings", json!({"dataset_id": id, "algorithm": "gr-kmeans", "k": 3, "params": {"exponent": 2, "seed": 1}})),
-        ("/v1/clusterings", json!({"dataset_id": id, "algorithm": "agglomerative", "k": 2, "params": {"linkage": "average", "standardize": true}})),
-        ("/v1/jobs", json!({"kind": "clustering", "params": {"dataset_id": id, "algorithm": "kmeans", "k": 2}})),
-        ("/v1/jobs", json!({"kind": "evaluation", "params": {"image_set_id": "s", "problems": 10, "draws": 10, "repeats": 2}})),
-        ("/v1/jobs", json!({"kind": "view-scores", "params": {"image_set_id": "s", "pipeline": {"model": "m", "algorithm": "ward"}}})),
-        ("/v1/trajectory-jobs", json!({"robot": "iiwa14", "task": {"kind": "positioning", "target_mm": [500, 500, 500], "start_deg": [0, 0, 0, 0, 0, 0, 0]}, "samples": 40, "max_iterations": 5, "seed": 1, "params": {"sigma_ini": 1, "v": 0.1, "alpha": 1e-7, "epsilon_ini": 1000, "horizon": 2, "tolerance_mm": 0.1, "reuse_batches": 1}, "noise": {"motion_deg": 0.01, "sensor_mm": 0.1}})),
-        ("/v1/trajectory-jobs", json!({"robot": "ur10", "task": {"kind": "laser-pointer", "setup_seed": 3, "target_offset_mm": [300, -200], "pixel_mm": 2}})),
-        ("/v1/trajectory-sweeps", json!({"request": {"robot": "irb140", "task": {"kind": "positioning", "target_mm": [400, 100, 300]}}, "grid": {"sigma_ini": [1, 10], "v": [0.1], "epsilon_ini": [100], "alpha": [1e-7], "seeds": 1}})),
-        ("/v1/sorting-sessions", json!({"image_set_id": "s", "bins": 3, "method": "mvec-pictures", "draws": 10, "seed": 1})),
-        ("/v1/camera-poses", json!({"center_m": [0.6, 0, 0.2], "size_m": [0.1, 0.1, 0.1], "intrinsics": {"fx": 500, "fy": 500, "cx": 320, "cy": 240, "width": 640, "height": 480}, "candidates": [{"theta_deg": 10, "phi_deg": 30}, {"theta_deg": 200, "phi_deg": 60}]})),
-        ("/v1/view-scores", json!({"scorer": "none", "center_m": [0, 0, 0], "theta_deg": 0, "phi_deg": 30})),
+        (
+            "/v1/datasets",
+            json!({"name": "n", "features": [[1, 2], [3, 4]], "labels": ["a", "b"], "feature_names": ["x", "y"], "object_ids": ["o1", "o2"]}),
+        ),
+        (
+            "/v1/clusterings",
+            json!({"dataset_id": id, "algorithm": "kmeans", "k": 3, "params": {"n_init": 2, "max_iter": 50, "tol": 1e-4, "seed": 1, "precision": "double"}}),
+        ),
+        (
+            "/v1/clusterings",
+            json!({"dataset_id": id, "algorithm": "gr-kmeans", "k": 3, "params": {"exponent": 2, "seed": 1}}),
+        ),
+        (
+            "/v1/clusterings",
+            json!({"dataset_id": id, "algorithm": "agglomerative", "k": 2, "params": {"linkage": "average", "standardize": true}}),
+        ),
+        (
+            "/v1/jobs",
+            json!({"kind": "clustering", "params": {"dataset_id": id, "algorithm": "kmeans", "k": 2}}),
+        ),
+        (
+            "/v1/jobs",
+            json!({"kind": "evaluation", "params": {"image_set_id": "s", "problems": 10, "draws": 10, "repeats": 2}}),
+        ),
+        (
+            "/v1/jobs",
+            json!({"kind": "view-scores", "params": {"image_set_id": "s", "pipeline": {"model": "m", "algorithm": "ward"}}}),
+        ),
+        (
+            "/v1/trajectory-jobs",
+            json!({"robot": "iiwa14", "task": {"kind": "positioning", "target_mm": [500, 500, 500], "start_deg": [0, 0, 0, 0, 0, 0, 0]}, "samples": 40, "max_iterations": 5, "seed": 1, "params": {"sigma_ini": 1, "v": 0.1, "alpha": 1e-7, "epsilon_ini": 1000, "horizon": 2, "tolerance_mm": 0.1, "reuse_batches": 1}, "noise": {"motion_deg": 0.01, "sensor_mm": 0.1}}),
+        ),
+        (
+            "/v1/trajectory-jobs",
+            json!({"robot": "ur10", "task": {"kind": "laser-pointer", "setup_seed": 3, "target_offset_mm": [300, -200], "pixel_mm": 2}}),
+        ),
+        (
+            "/v1/trajectory-sweeps",
+            json!({"request": {"robot": "irb140", "task": {"kind": "positioning", "target_mm": [400, 100, 300]}}, "grid": {"sigma_ini": [1, 10], "v": [0.1], "epsilon_ini": [100], "alpha": [1e-7], "seeds": 1}}),
+        ),
+        (
+            "/v1/sorting-sessions",
+            json!({"image_set_id": "s", "bins": 3, "method": "mvec-pictures", "draws": 10, "seed": 1}),
+        ),
+        (
+            "/v1/camera-poses",
+            json!({"center_m": [0.6, 0, 0.2], "size_m": [0.1, 0.1, 0.1], "intrinsics": {"fx": 500, "fy": 500, "cx": 320, "cy": 240, "width": 640, "height": 480}, "candidates": [{"theta_deg": 10, "phi_deg": 30}, {"theta_deg": 200, "phi_deg": 60}]}),
+        ),
+        (
+            "/v1/view-scores",
+            json!({"scorer": "none", "center_m": [0, 0, 0], "theta_deg": 0, "phi_deg": 30}),
+        ),
     ];
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(16);
     let mut answered = std::collections::BTreeMap::<u16, usize>::new();
@@ -128,7 +167,8 @@ async fn mutated_requests_never_panic_or_answer_500() {
     let (code, _) = post(
         &app,
         "/v1/clusterings",
-        json!({"dataset_id": id, "algorithm": "kmeans", "k": 3, "params": {"n_init": 1}}).to_string(),
+        json!({"dataset_id": id, "algorithm": "kmeans", "k": 3, "params": {"n_init": 1}})
+            .to_string(),
     )
     .await;
     assert_eq!(code, 201);
