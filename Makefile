@@ -51,13 +51,18 @@ fixtures: python-deps
 # (default 60). Needs the nightly toolchain (sanitizer flags) and installs cargo-fuzz from
 # crates.io if missing. New inputs go to var/fuzz/, the committed seeds in fuzz/corpus stay
 # as they are; a crash stops the run and leaves its input in fuzz/artifacts/.
+# FUZZ_SANITIZER: `none` by default. The parsers are safe Rust, and what the targets look for
+# (panics, aborts, allocations past -rss_limit_mb, hangs past -timeout) libFuzzer sees
+# without AddressSanitizer, whose instrumentation of every dependency made the build take
+# 57 minutes on 2 cores; `make fuzz FUZZ_SANITIZER=address` for that build.
 FUZZ_SECONDS ?= 60
+FUZZ_SANITIZER ?= none
 FUZZ_TARGETS := csv_dataset json_requests image_upload protobuf_requests
 fuzz:
 	command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked
 	cd fuzz && for t in $(FUZZ_TARGETS); do \
 		mkdir -p ../var/fuzz/$$t && \
-		cargo +nightly fuzz run $$t ../var/fuzz/$$t corpus/$$t -- \
-			-max_total_time=$(FUZZ_SECONDS) -rss_limit_mb=2048 -max_len=65536 -print_final_stats=1 \
+		cargo +nightly fuzz run --sanitizer $(FUZZ_SANITIZER) $$t ../var/fuzz/$$t corpus/$$t -- \
+			-max_total_time=$(FUZZ_SECONDS) -rss_limit_mb=2048 -timeout=10 -max_len=65536 -print_final_stats=1 \
 			|| exit 1; \
 	done

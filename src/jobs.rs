@@ -142,6 +142,8 @@ impl Worker {
                 }
             }
         };
+        // The work's buffers are dropped by now: give their pages back.
+        crate::service::budget::return_freed_memory();
         // The heartbeat writes what the work logged last, then stops: the final status event
         // comes after every logged event.
         let _ = done.send(());

@@ -92,7 +92,7 @@ pub struct ServeConfig {
     /// A Drive session ends when its cell does not answer within this time.
     #[arg(long, env = "URSA_DRIVE_IDLE_TIMEOUT", default_value = "60s", value_parser = humantime::parse_duration)]
     pub drive_idle_timeout: std::time::Duration,
-    /// Open HTTP connections at once; more are closed on arrival.
+    /// Open connections at once, on each of the two listeners; more are closed on arrival.
     #[arg(long, env = "URSA_MAX_CONNECTIONS", default_value_t = 1024)]
     pub max_connections: usize,
     /// How long a client may take to send a request's headers, and to send each part of
@@ -191,7 +191,7 @@ pub struct Server {
 /// How the listeners treat slow and idle clients.
 #[derive(Debug, Clone, Copy)]
 pub struct ConnectionLimits {
-    /// Open HTTP connections at once.
+    /// Open connections at once, on each listener.
     pub max_connections: usize,
     /// Longest wait for a request's headers, and for each part of its body.
     pub client_timeout: Duration,
@@ -273,6 +273,116 @@ pub async fn serve_http(
     tokio::select! {
         _ = graceful.shutdown() => {}
         _ = tokio::time::sleep(DRAIN) => tracing::warn!("HTTP connections still open after {DRAIN:?}; closing them"),
+    }
+}
+
+/// The gRPC listener's connections, each holding one of `max` slots until it closes;
+/// connections past the limit are closed on arrival (tonic's server has no such limit).
+fn counted_connections(
+    listener: TcpListener,
+    max: usize,
+    first_byte_within: Duration,
+) -> impl tokio_stream::Stream<Item = std::io::Result<Counted>> {
+    let slots = Arc::new(tokio::sync::Semaphore::new(max.max(1)));
+    TcpListenerStream::new(listener).filter_map(move |conn| {
+        let stream = match conn {
+            Ok(stream) => stream,
+            Err(e) => return Some(Err(e)),
+        };
+        let Ok(slot) = slots.clone().try_acquire_owned() else {
+            tracing::warn!(
+                limit = max,
+                "gRPC connection limit reached; closing a new connection"
+            );
+            return None;
+        };
+        // No Nagle delay: a Drive session is a ping-pong of small messages, one round trip
+        // per robot command (40 ms each with Nagle and delayed ACKs).
+        let _ = stream.set_nodelay(true);
+        Some(Ok(Counted {
+            stream,
+            _slot: slot,
+            first_byte: Some(Box::pin(tokio::time::sleep(first_byte_within))),
+        }))
+    })
+}
+
+/// A TCP connection that gives its slot back when it is dropped, and fails when its client
+/// sends nothing within the client timeout (so that silent connections cannot keep every slot:
+/// HTTP/2 pings only start once the client has spoken).
+struct Counted {
+    stream: tokio::net::TcpStream,
+    _slot: tokio::sync::OwnedSemaphorePermit,
+    /// Until the first byte arrives: when the client must have sent it.
+    first_byte: Option<std::pin::Pin<Box<tokio::time::Sleep>>>,
+}
+
+impl tonic::transport::server::Connected for Counted {
+    type ConnectInfo = tonic::transport::server::TcpConnectInfo;
+
+    fn connect_info(&self) -> Self::ConnectInfo {
+        self.stream.connect_info()
+    }
+}
+
+impl tokio::io::AsyncRead for Counted {
+    fn poll_read(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        buf: &mut tokio::io::ReadBuf<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        let this = self.get_mut();
+        let before = buf.filled().len();
+        let read = std::pin::Pin::new(&mut this.stream).poll_read(cx, buf);
+        if let Some(deadline) = &mut this.first_byte {
+            if buf.filled().len() > before {
+                this.first_byte = None;
+            } else if read.is_pending()
+                && std::future::Future::poll(deadline.as_mut(), cx).is_ready()
+            {
+                return std::task::Poll::Ready(Err(std::io::Error::new(
+                    std::io::ErrorKind::TimedOut,
+                    "the client sent nothing within the client timeout",
+                )));
+            }
+        }
+        read
+    }
+}
+
+impl tokio::io::AsyncWrite for Counted {
+    fn poll_write(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        buf: &[u8],
+    ) -> std::task::Poll<std::io::Result<usize>> {
+        std::pin::Pin::new(&mut self.get_mut().stream).poll_write(cx, buf)
+    }
+
+    fn poll_write_vectored(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        bufs: &[std::io::IoSlice<'_>],
+    ) -> std::task::Poll<std::io::Result<usize>> {
+        std::pin::Pin::new(&mut self.get_mut().stream).poll_write_vectored(cx, bufs)
+    }
+
+    fn is_write_vectored(&self) -> bool {
+        self.stream.is_write_vectored()
+    }
+
+    fn poll_flush(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::pin::Pin::new(&mut self.get_mut().stream).poll_flush(cx)
+    }
+
+    fn poll_shutdown(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::pin::Pin::new(&mut self.get_mut().stream).poll_shutdown(cx)
     }
 }
 
@@ -383,10 +493,14 @@ impl Server {
         health_reporter
             .set_serving::<ViewServiceServer<GrpcApi>>()
             .await;
-        let reflection = tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(grpc::pb::FILE_DESCRIPTOR_SET)
-            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-            .build_v1()?;
+        // Both reflection protocols: grpcurl speaks v1, Python's grpcio-reflection v1alpha.
+        let reflection_builder = || {
+            tonic_reflection::server::Builder::configure()
+                .register_encoded_file_descriptor_set(grpc::pb::FILE_DESCRIPTOR_SET)
+                .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        };
+        let reflection = reflection_builder().build_v1()?;
+        let reflection_v1alpha = reflection_builder().build_v1alpha()?;
         let grpc::Services {
             datasets,
             clusterings,
@@ -408,6 +522,7 @@ impl Server {
             ))
             .add_service(health)
             .add_service(reflection)
+            .add_service(reflection_v1alpha)
             .add_service(datasets)
             .add_service(clusterings)
             .add_service(image_sets)
@@ -419,12 +534,11 @@ impl Server {
             .serve_with_incoming_shutdown(
                 // No Nagle delay: a Drive session is a ping-pong of small messages, one
                 // round trip per robot command (40 ms each with Nagle and delayed ACKs).
-                TcpListenerStream::new(self.grpc).map(|conn| {
-                    conn.and_then(|c| {
-                        c.set_nodelay(true)?;
-                        Ok(c)
-                    })
-                }),
+                counted_connections(
+                    self.grpc,
+                    self.connections.max_connections,
+                    self.connections.client_timeout,
+                ),
                 stopped(stop_rx.clone()),
             );
 

@@ -9,33 +9,22 @@ use ursa::grpc::pb::dataset_service_client::DatasetServiceClient;
 use ursa::grpc::pb::{
     ClusteringParams, CreateClusteringRequest, CreateDatasetRequest, GetClusteringRequest, Row,
 };
-use ursa::server::Server;
 
-async fn start() -> (
-    String,
-    String,
-    tokio::sync::oneshot::Sender<()>,
-    tokio::task::JoinHandle<anyhow::Result<()>>,
-    tempfile::TempDir,
-) {
+async fn start() -> common::Running {
     let dir = tempfile::tempdir().unwrap();
     let mut config = common::serve_config(&dir.path().join("data"));
     config.max_body_bytes = 1 << 20;
     config.max_image_bytes = 1 << 20;
     config.job_lease_secs = 30;
-    let server = Server::bind(&config).await.unwrap();
-    let grpc = format!("http://{}", server.grpc.local_addr().unwrap());
-    let http = format!("http://{}", server.http.local_addr().unwrap());
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let handle = tokio::spawn(server.run(async move {
-        let _ = rx.await;
-    }));
-    (grpc, http, tx, handle, dir)
+    let mut running = common::start_server(&config).await;
+    running.dir = Some(dir);
+    running
 }
 
 #[tokio::test]
 async fn grpc_round_trip_health_and_errors() {
-    let (grpc, http, stop, handle, _dir) = start().await;
+    let s = start().await;
+    let (grpc, http) = (s.grpc.clone(), s.http.clone());
     let mut datasets = DatasetServiceClient::connect(grpc.clone()).await.unwrap();
     let mut clusterings = ClusteringServiceClient::connect(grpc.clone())
         .await
@@ -172,9 +161,43 @@ async fn grpc_round_trip_health_and_errors() {
             "{expected} missing from {names:?}"
         );
     }
+    // The v1alpha protocol too: Python's stock reflection client (grpcio-reflection) speaks it.
+    {
+        use tonic_reflection::pb::v1alpha::ServerReflectionRequest;
+        use tonic_reflection::pb::v1alpha::server_reflection_client::ServerReflectionClient;
+        use tonic_reflection::pb::v1alpha::server_reflection_request::MessageRequest;
+        use tonic_reflection::pb::v1alpha::server_reflection_response::MessageResponse;
+        let channel = tonic::transport::Endpoint::from_shared(s.grpc.clone())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let mut reflection = ServerReflectionClient::new(channel);
+        let request = ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(MessageRequest::ListServices(String::new())),
+        };
+        let answer = reflection
+            .server_reflection_info(tokio_stream::iter([request]))
+            .await
+            .unwrap()
+            .into_inner()
+            .message()
+            .await
+            .unwrap()
+            .unwrap();
+        let Some(MessageResponse::ListServicesResponse(list)) = answer.message_response else {
+            panic!("no v1alpha service list")
+        };
+        assert!(
+            list.service
+                .iter()
+                .any(|s| s.name == "ursa.v1.TrajectoryService"),
+            "{list:?}"
+        );
+    }
 
-    stop.send(()).unwrap();
-    handle.await.unwrap().unwrap();
+    s.shutdown().await;
 }
 
 fn tiny_png(shade: u8) -> Vec<u8> {
@@ -193,7 +216,8 @@ async fn grpc_streaming_image_upload() {
         View, view,
     };
 
-    let (grpc, _http, stop, handle, _dir) = start().await;
+    let s = start().await;
+    let grpc = s.grpc.clone();
     let mut client = ImageSetServiceClient::connect(grpc).await.unwrap();
     let header = |image_set_id: &str| UploadImagesRequest {
         part: Some(Part::Header(UploadHeader {
@@ -277,13 +301,13 @@ async fn grpc_streaming_image_upload() {
         .into_inner();
     assert_eq!(full.images.len(), 3, "the failed upload stored nothing");
 
-    stop.send(()).unwrap();
-    handle.await.unwrap().unwrap();
+    s.shutdown().await;
 }
 
 #[tokio::test]
 async fn grpc_lists_the_model_registry() {
-    let (grpc, _http, stop, handle, _dir) = start().await;
+    let s = start().await;
+    let grpc = s.grpc.clone();
     let mut models = ursa::grpc::pb::model_service_client::ModelServiceClient::connect(grpc)
         .await
         .unwrap();
@@ -294,7 +318,7 @@ async fn grpc_lists_the_model_registry() {
         .into_inner()
         .models;
     if listed.is_empty() {
-        eprintln!("skipping the model checks: var/models is not provisioned (make models)");
+        common::skip("the model checks: var/models is not provisioned (make models)");
     } else {
         let lite0 = listed
             .iter()
@@ -311,15 +335,15 @@ async fn grpc_lists_the_model_registry() {
         .await
         .unwrap_err();
     assert_eq!(missing.code(), Code::NotFound);
-    stop.send(()).unwrap();
-    handle.await.unwrap().unwrap();
+    s.shutdown().await;
 }
 
 #[tokio::test]
 async fn grpc_trajectory_learning_streams_its_iterations() {
     use ursa::grpc::pb::trajectory_service_client::TrajectoryServiceClient;
     use ursa::grpc::pb::{GetJobRequest, StartTrajectoryRequest, WatchJobRequest};
-    let (grpc, _http, stop, handle, _dir) = start().await;
+    let s = start().await;
+    let grpc = s.grpc.clone();
     let mut client = TrajectoryServiceClient::connect(grpc).await.unwrap();
     let body = serde_json::json!({"robot": "irb140", "task": {"kind": "positioning", "target_mm": [400, 100, 300]}, "seed": 1});
     let job = client
@@ -360,8 +384,7 @@ async fn grpc_trajectory_learning_streams_its_iterations() {
         .unwrap_err();
     assert_eq!(bad.code(), Code::InvalidArgument);
     assert!(bad.message().starts_with("robot"), "{}", bad.message());
-    stop.send(()).unwrap();
-    handle.await.unwrap().unwrap();
+    s.shutdown().await;
 }
 
 /// A cell drives the learner over the bidirectional `Drive` stream: here the "cell" is the
@@ -369,15 +392,18 @@ async fn grpc_trajectory_learning_streams_its_iterations() {
 #[tokio::test]
 async fn a_cell_drives_the_learner_over_a_bidirectional_stream() {
     use ursa::grpc::pb::trajectory_service_client::TrajectoryServiceClient;
-    use ursa::grpc::pb::{CellMessage, CellState, cell_message, drive_message};
+    use ursa::grpc::pb::{CellMessage, CellState, LearnerSettings, cell_message, drive_message};
     use ursa::robot::{Arm, Backend, PositioningSim, SimSettings};
-    let (grpc, _http, stop, handle, _dir) = start().await;
+    let s = start().await;
+    let grpc = s.grpc.clone();
     let mut client = TrajectoryServiceClient::connect(grpc).await.unwrap();
     let (tx, rx) = tokio::sync::mpsc::channel::<CellMessage>(4);
     tx.send(CellMessage {
-        message: Some(cell_message::Message::StartJson(
-            r#"{"seed": 3, "samples": 40}"#.into(),
-        )),
+        message: Some(cell_message::Message::Start(LearnerSettings {
+            seed: Some(3),
+            samples: Some(40),
+            ..Default::default()
+        })),
     })
     .await
     .unwrap();
@@ -413,9 +439,12 @@ async fn a_cell_drives_the_learner_over_a_bidirectional_stream() {
                 .await
                 .unwrap();
             }
-            drive_message::Message::IterationJson(_) => iterations += 1,
-            drive_message::Message::OutcomeJson(j) => {
-                outcome = Some(serde_json::from_str::<serde_json::Value>(&j).unwrap());
+            drive_message::Message::Iteration(it) => {
+                assert_eq!(it.iteration, iterations as u64);
+                iterations += 1;
+            }
+            drive_message::Message::Outcome(o) => {
+                outcome = Some(o);
                 // The session is over: the cell closes its side.
                 break;
             }
@@ -427,13 +456,18 @@ async fn a_cell_drives_the_learner_over_a_bidirectional_stream() {
         "nothing after the outcome"
     );
     let outcome = outcome.expect("an outcome at the end");
-    assert_eq!(outcome["converged"], true, "{outcome}");
-    assert_eq!(outcome["iterations"].as_array().unwrap().len(), iterations);
+    assert!(outcome.converged, "{outcome:?}");
+    assert!(outcome.final_distance_mm.is_finite(), "{outcome:?}");
+    assert_eq!(outcome.iterations.len(), iterations);
+    assert_eq!(outcome.final_command_deg.len(), 6);
     assert!(commands > 40 * iterations, "{commands} commands");
     // A stream that does not start with the settings is refused.
     let (tx, rx) = tokio::sync::mpsc::channel::<CellMessage>(1);
     tx.send(CellMessage {
-        message: Some(cell_message::Message::StartJson(r#"{"samples": 1}"#.into())),
+        message: Some(cell_message::Message::Start(LearnerSettings {
+            samples: Some(1),
+            ..Default::default()
+        })),
     })
     .await
     .unwrap();
@@ -443,8 +477,7 @@ async fn a_cell_drives_the_learner_over_a_bidirectional_stream() {
         .unwrap_err();
     assert_eq!(bad.code(), Code::InvalidArgument);
     assert!(bad.message().starts_with("samples"), "{}", bad.message());
-    stop.send(()).unwrap();
-    handle.await.unwrap().unwrap();
+    s.shutdown().await;
 }
 
 #[tokio::test]
@@ -453,7 +486,8 @@ async fn view_service_lists_scorers_and_refuses_bad_poses() {
     use ursa::grpc::pb::{
         CameraAngles, ListViewScorersRequest, ScoreViewsRequest, score_views_request,
     };
-    let (grpc, _http, stop, handle, _dir) = start().await;
+    let s = start().await;
+    let grpc = s.grpc.clone();
     let mut views = ViewServiceClient::connect(grpc).await.unwrap();
     let listed = views
         .list_scorers(ListViewScorersRequest {})
@@ -486,6 +520,5 @@ async fn view_service_lists_scorers_and_refuses_bad_poses() {
         views.score(no_reference).await.unwrap_err().code(),
         Code::InvalidArgument
     );
-    stop.send(()).unwrap();
-    handle.await.unwrap().unwrap();
+    s.shutdown().await;
 }

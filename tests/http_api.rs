@@ -87,6 +87,10 @@ async fn health_and_readiness() {
     let (s, body) = get(&app, "/nope").await;
     assert_eq!(s, StatusCode::NOT_FOUND);
     assert_eq!(body["error"]["code"], "not_found");
+    // Every error of every route is the documented body, a wrong method's too.
+    let (s, body) = call(&app, "PUT", "/v1/datasets", "text/csv", "a\n1\n").await;
+    assert_eq!(s, StatusCode::METHOD_NOT_ALLOWED);
+    assert_eq!(body["error"]["code"], "method_not_allowed", "{body}");
 }
 
 #[tokio::test]

@@ -7,15 +7,11 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use serde_json::{Value, json};
 use ursa::model::RunStatus;
-use ursa::server::{ServeConfig, Server};
+use ursa::server::ServeConfig;
 use ursa::store::JobStore;
 use ursa::store::sqlite::SqliteStore;
 
-struct Running {
-    http: String,
-    stop: tokio::sync::oneshot::Sender<()>,
-    handle: tokio::task::JoinHandle<anyhow::Result<()>>,
-}
+use common::Running;
 
 fn config(dir: &std::path::Path) -> ServeConfig {
     let mut c = common::serve_config(dir);
@@ -24,20 +20,7 @@ fn config(dir: &std::path::Path) -> ServeConfig {
 }
 
 async fn start(dir: &std::path::Path) -> Running {
-    let server = Server::bind(&config(dir)).await.unwrap();
-    let http = format!("http://{}", server.http.local_addr().unwrap());
-    let (stop, rx) = tokio::sync::oneshot::channel::<()>();
-    let handle = tokio::spawn(server.run(async move {
-        let _ = rx.await;
-    }));
-    Running { http, stop, handle }
-}
-
-impl Running {
-    async fn shutdown(self) {
-        self.stop.send(()).unwrap();
-        self.handle.await.unwrap().unwrap();
-    }
+    common::start_server(&config(dir)).await
 }
 
 async fn post(url: &str, body: Value) -> (u16, Value) {
@@ -324,6 +307,17 @@ async fn cancelling_a_running_features_job_stops_it_and_keeps_what_was_cached() 
         (64..256).contains(&cached) && cached + extracted == 256,
         "{summary}"
     );
+    // Its progress goes on from what was cached and never falls (issue 16, finding 12).
+    let progress: Vec<f64> = events
+        .iter()
+        .filter(|e| e.1 == "progress")
+        .map(|e| e.2["data"]["progress"].as_f64().unwrap())
+        .collect();
+    assert!(
+        progress[0] > cached as f64 / 256.0 - 1e-9,
+        "{progress:?} {cached}"
+    );
+    assert!(progress.windows(2).all(|w| w[0] <= w[1]), "{progress:?}");
     s.shutdown().await;
 }
 

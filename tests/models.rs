@@ -2,6 +2,8 @@
 //! conversion (weights layout, batch-norm folding, SAME padding) and the preprocessing are
 //! right. Runs when `make models` has provisioned `var/` and `../shared/datasets` is present.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use ursa::features::ModelRegistry;
@@ -14,13 +16,13 @@ fn root() -> PathBuf {
 /// The registry of the provisioned models, or None (with a message) when not provisioned.
 fn provisioned() -> Option<ModelRegistry> {
     let Some(lib) = find_library(&root().join("var/onnxruntime")) else {
-        eprintln!("skipped: ONNX Runtime not provisioned in var/onnxruntime (run `make models`)");
+        common::skip("ONNX Runtime not provisioned in var/onnxruntime (run `make models`)");
         return None;
     };
     let runtime = OnnxRuntime::load(&lib).expect("the provisioned library loads");
     let registry = ModelRegistry::open(&root().join("var/models"), Ok(runtime), 2);
     if registry.list().len() < 3 {
-        eprintln!("skipped: models not provisioned in var/models (run `make models`)");
+        common::skip("models not provisioned in var/models (run `make models`)");
         return None;
     }
     Some(registry)
@@ -40,7 +42,7 @@ fn each_default_model_puts_an_expected_class_in_its_top5() {
     };
     let samples = root().join("../shared/datasets/imagenet-samples");
     if !samples.is_dir() {
-        eprintln!("skipped: {} is absent", samples.display());
+        common::skip(&format!("{} is absent", samples.display()));
         return;
     }
     // From that folder's README: acceptable ImageNet classes of each photograph.

@@ -8,55 +8,20 @@ use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
 use ursa::model::{Job, RunStatus};
-use ursa::server::{ServeConfig, Server};
+use ursa::server::ServeConfig;
 use ursa::store::JobStore;
 use ursa::store::sqlite::SqliteStore;
 
-struct Running {
-    http: String,
-    grpc: String,
-    stop: tokio::sync::oneshot::Sender<()>,
-    handle: tokio::task::JoinHandle<anyhow::Result<()>>,
-    _dir: tempfile::TempDir,
-}
+use common::Running;
 
 async fn start_with(tune: impl FnOnce(&mut ServeConfig)) -> Running {
     let dir = tempfile::tempdir().unwrap();
     let mut config = common::serve_config(dir.path());
     config.max_request_memory = Some(1 << 30);
     tune(&mut config);
-    let server = Server::bind(&config).await.unwrap();
-    let http = format!("http://{}", server.http.local_addr().unwrap());
-    let grpc = format!("http://{}", server.grpc.local_addr().unwrap());
-    let (stop, rx) = tokio::sync::oneshot::channel::<()>();
-    let handle = tokio::spawn(server.run(async move {
-        let _ = rx.await;
-    }));
-    Running {
-        http,
-        grpc,
-        stop,
-        handle,
-        _dir: dir,
-    }
-}
-
-impl Running {
-    /// Stops the server and returns how long its shutdown took.
-    async fn shutdown(self) -> Duration {
-        let t = Instant::now();
-        self.stop.send(()).unwrap();
-        tokio::time::timeout(Duration::from_secs(30), self.handle)
-            .await
-            .expect("the server stops")
-            .unwrap()
-            .unwrap();
-        t.elapsed()
-    }
-
-    fn addr(&self) -> String {
-        self.http.trim_start_matches("http://").to_string()
-    }
+    let mut running = common::start_server(&config).await;
+    running.dir = Some(dir);
+    running
 }
 
 async fn post(url: &str, body: Value) -> (u16, Value) {
@@ -219,6 +184,47 @@ async fn a_poison_job_ends_failed_after_its_attempts_and_each_lost_attempt_is_vi
     store.close().await;
 }
 
+/// Finding 12: a trajectory job re-run after a crash showed both attempts' iterations
+/// interleaved (0, 1, 2, 0, 1, ...). Its view shows the current attempt's only.
+#[tokio::test]
+async fn a_resumed_trajectory_job_shows_only_its_current_attempt() {
+    let c = common::core().await;
+    let j = common::queued_job("t", "trajectory", json!({"task": "positioning"}));
+    c.store.insert_job(&j).await.unwrap();
+    let iteration =
+        |i: u32| json!({"iteration": {"iteration": i, "distance": 1.0 / (i + 1) as f64}});
+    c.store
+        .claim_job("dies", now_ms(), now_ms() - 1, 3)
+        .await
+        .unwrap()
+        .unwrap();
+    for i in 0..3 {
+        assert!(c.store.job_log("t", "dies", &iteration(i)).await.unwrap());
+    }
+    c.store
+        .claim_job("resumes", now_ms(), now_ms() + 60_000, 3)
+        .await
+        .unwrap()
+        .unwrap();
+    for i in 0..2 {
+        assert!(
+            c.store
+                .job_log("t", "resumes", &iteration(i))
+                .await
+                .unwrap()
+        );
+    }
+    let view = c.ursa.get_trajectory_job("t").await.unwrap();
+    let shown: Vec<u64> = view["iterations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["iteration"].as_u64().unwrap())
+        .collect();
+    assert_eq!(shown, [0, 1], "{view}");
+    assert_eq!(view["attempts"], 2);
+}
+
 /// Finding 3: two long K-means requests held both compute slots past 40 s and only kill -9
 /// freed the CPU. A synchronous request stops at its deadline and frees its slot.
 #[tokio::test]
@@ -301,7 +307,7 @@ async fn idle_drive(
         .unwrap();
     let (tx, rx) = tokio::sync::mpsc::channel(4);
     tx.send(CellMessage {
-        message: Some(cell_message::Message::StartJson("{}".into())),
+        message: Some(cell_message::Message::Start(Default::default())),
     })
     .await
     .unwrap();
@@ -414,15 +420,40 @@ async fn pictures_are_decoded_within_a_memory_limit() {
         max_upload_bytes: 1 << 26,
         max_decoded_bytes: 4 << 20,
     };
+    let png16 = bytes.into_inner();
     let files = vec![ursa::service::UploadedImage {
         file_name: "deep.png".into(),
-        bytes: bytes.into_inner(),
+        bytes: png16.clone(),
     }];
     let Err(e) = ursa::service::images::check_images("s", files, None, limits) else {
         panic!("a picture over the decode limit is refused");
     };
     assert!(e.to_string().contains("limit"), "{e}");
     drop(t);
+    // The server's decodes share its request memory budget: with 16 MiB, the decodes
+    // running at once (one per thread) may not hold 18 MB each, whatever the per-picture
+    // limit says.
+    let s = start_with(|c| c.max_request_memory = Some(16 << 20)).await;
+    let form = reqwest::multipart::Form::new().part(
+        "image",
+        reqwest::multipart::Part::bytes(png16).file_name("deep.png"),
+    );
+    let r = reqwest::Client::new()
+        .post(format!("{}/v1/image-sets", s.http))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 400);
+    let err: Value = r.json().await.unwrap();
+    assert!(
+        err["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("needs more than the limit"),
+        "{err}"
+    );
+    s.shutdown().await;
 }
 
 /// Finding 6: 100 slow-header clients and 3,000 idle connections were all still open after
@@ -447,15 +478,18 @@ async fn slow_and_idle_connections_are_closed_and_connections_are_limited() {
             }
         }
     };
-    let (slow, idle) = tokio::task::spawn_blocking({
-        let addr = addr.clone();
+    let grpc_addr = s.grpc.trim_start_matches("http://").to_string();
+    let (slow, idle, idle_grpc) = tokio::task::spawn_blocking({
+        let (addr, grpc_addr) = (addr.clone(), grpc_addr.clone());
         move || {
             let mut slow = std::net::TcpStream::connect(&addr).unwrap();
             slow.write_all(b"GET /healthz HTTP/1.1\r\nHost: x").unwrap();
             let idle = std::net::TcpStream::connect(&addr).unwrap();
+            let idle_grpc = std::net::TcpStream::connect(&grpc_addr).unwrap();
             (
                 closed_within(slow, Duration::from_secs(10)),
                 closed_within(idle, Duration::from_secs(10)),
+                closed_within(idle_grpc, Duration::from_secs(10)),
             )
         }
     })
@@ -463,23 +497,27 @@ async fn slow_and_idle_connections_are_closed_and_connections_are_limited() {
     .unwrap();
     assert!(slow.is_some(), "a slow-header client is disconnected");
     assert!(idle.is_some(), "an idle connection is closed");
-    // Eight idle connections take every slot; the ninth is closed on arrival.
-    let full = tokio::task::spawn_blocking(move || {
-        let held: Vec<_> = (0..8)
-            .map(|_| std::net::TcpStream::connect(&addr).unwrap())
-            .collect();
-        std::thread::sleep(Duration::from_millis(200));
-        let extra = std::net::TcpStream::connect(&addr).unwrap();
-        let closed = closed_within(extra, Duration::from_millis(900));
-        drop(held);
-        closed
-    })
-    .await
-    .unwrap();
-    assert!(
-        full.is_some(),
-        "a connection past the limit is closed at once"
-    );
+    assert!(idle_grpc.is_some(), "a silent gRPC connection is closed");
+    // Eight idle connections take every slot; the ninth is closed on arrival, on either
+    // listener.
+    for addr in [addr, grpc_addr] {
+        let full = tokio::task::spawn_blocking(move || {
+            let held: Vec<_> = (0..8)
+                .map(|_| std::net::TcpStream::connect(&addr).unwrap())
+                .collect();
+            std::thread::sleep(Duration::from_millis(200));
+            let extra = std::net::TcpStream::connect(&addr).unwrap();
+            let closed = closed_within(extra, Duration::from_millis(900));
+            drop(held);
+            closed
+        })
+        .await
+        .unwrap();
+        assert!(
+            full.is_some(),
+            "a connection past the limit is closed at once"
+        );
+    }
     // Served normally again once they are gone.
     tokio::time::sleep(Duration::from_millis(300)).await;
     assert_eq!(get(&format!("{}/healthz", s.http)).await.0, 200);
@@ -633,6 +671,56 @@ async fn metadata_is_checked_the_same_way_for_both_faces() {
     s.shutdown().await;
 }
 
+/// Finding 9, the class: a row damaged in the database (by an older version, a manual edit, a
+/// disk fault) never makes its set unreadable, and the store refuses to write what it could not
+/// read back.
+#[tokio::test]
+async fn a_damaged_stored_row_never_makes_a_read_fail() {
+    let s = start_with(|_| {}).await;
+    let png = common::png(image::RgbImage::from_pixel(8, 8, image::Rgb([1, 2, 3])));
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "image",
+            reqwest::multipart::Part::bytes(png.clone()).file_name("a.png"),
+        )
+        .part(
+            "image",
+            reqwest::multipart::Part::bytes(png).file_name("b.png"),
+        )
+        .text(
+            "metadata",
+            r#"[{"view": {"theta_deg": 10, "phi_deg": 20}}, {"view": {"theta_deg": 30, "phi_deg": 40}}]"#,
+        );
+    let set: Value = reqwest::Client::new()
+        .post(format!("{}/v1/image-sets", s.http))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let id = set["id"].as_str().unwrap();
+    // What a NaN became in an older version: `null` where a number must be.
+    let db = s.data_dir().join("ursa.db");
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", db.display()))
+        .await
+        .unwrap();
+    sqlx::query("UPDATE images SET view = '{\"theta_deg\": null, \"phi_deg\": 20}' WHERE file_name = 'a.png'")
+        .execute(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
+    let (code, full) = get(&format!("{}/v1/image-sets/{id}", s.http)).await;
+    assert_eq!(code, 200, "{full}");
+    let images = full["images"].as_array().unwrap();
+    assert!(images[0]["view"].is_null(), "{full}");
+    assert_eq!(images[1]["view"]["phi_deg"], 40.0, "{full}");
+    let (code, _) = get(&format!("{}/v1/image-sets", s.http)).await;
+    assert_eq!(code, 200);
+    s.shutdown().await;
+}
+
 fn jpeg(w: u32, h: u32) -> Vec<u8> {
     let img = image::RgbImage::from_fn(w, h, |x, y| {
         image::Rgb([(x % 256) as u8, (y % 256) as u8, 7])
@@ -734,6 +822,36 @@ async fn smaller_findings() {
         .await
         .unwrap();
     assert_eq!(r.headers()["x-content-type-options"], "nosniff");
+    // A long query string is refused with the usual error body up to 64 KiB, where hyper
+    // answers a bare 414 itself; the server is unharmed either way.
+    let r = reqwest::get(format!(
+        "{}/v1/datasets?name={}",
+        s.http,
+        "q".repeat(20_000)
+    ))
+    .await
+    .unwrap();
+    assert_eq!(r.status().as_u16(), 414);
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "uri_too_long", "{body}");
+    // Past 64 KiB no HTTP client library builds the request; a raw one gets hyper's 414.
+    let addr = s.addr();
+    let status_line = tokio::task::spawn_blocking(move || {
+        let mut conn = std::net::TcpStream::connect(&addr).unwrap();
+        let target = format!("/v1/datasets?name={}", "q".repeat(100_000));
+        let _ = conn.write_all(format!("GET {target} HTTP/1.1\r\nHost: x\r\n\r\n").as_bytes());
+        let mut answer = Vec::new();
+        let _ = conn.read_to_end(&mut answer);
+        String::from_utf8_lossy(&answer)
+            .lines()
+            .next()
+            .unwrap_or("")
+            .to_string()
+    })
+    .await
+    .unwrap();
+    assert!(status_line.starts_with("HTTP/1.1 414"), "{status_line}");
+    assert_eq!(get(&format!("{}/healthz", s.http)).await.0, 200);
     // gRPC CreateDataset with both a CSV and features is ambiguous, not a CSV.
     use ursa::grpc::pb::dataset_service_client::DatasetServiceClient;
     use ursa::grpc::pb::{CreateDatasetRequest, Row};

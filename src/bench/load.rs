@@ -287,7 +287,7 @@ async fn hostile(
                 let (tx, rx) = tokio::sync::mpsc::channel(1);
                 let _ = tx
                     .send(CellMessage {
-                        message: Some(cell_message::Message::StartJson("{}".into())),
+                        message: Some(cell_message::Message::Start(Default::default())),
                     })
                     .await;
                 if let Ok(r) = client

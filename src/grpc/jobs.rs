@@ -8,9 +8,10 @@ use tonic::{Request, Response, Status};
 use super::{GrpcApi, non_empty, pb, status};
 use crate::model::{Job, JobEvent, RunStatus};
 use crate::service::cell::{CellCommand, DriveEvent};
-use crate::service::trajectories::LearnerSettings;
+use crate::service::trajectories::{LearnerSettings, TrajectoryParams};
 use crate::service::{UrsaError, page_request};
 use crate::store::JobFilter;
+use crate::trajopt::{IterationReport, LearnOutcome};
 use pb::job_service_server::JobService;
 
 fn job_to_pb(j: Job) -> pb::Job {
@@ -212,13 +213,12 @@ impl pb::trajectory_service_server::TrajectoryService for GrpcApi {
     ) -> Result<Response<Self::DriveStream>, Status> {
         let mut incoming = request.into_inner();
         let settings = match incoming.message().await?.and_then(|m| m.message) {
-            Some(pb::cell_message::Message::StartJson(json)) => {
-                serde_json::from_str::<LearnerSettings>(&json)
-                    .map_err(|e| status(UrsaError::invalid("start_json", e.to_string())))?
+            Some(pb::cell_message::Message::Start(settings)) => {
+                settings_from_pb(settings).map_err(status)?
             }
             _ => {
                 return Err(status(UrsaError::invalid(
-                    "start_json",
+                    "start",
                     "the stream must begin with the learner's settings",
                 )));
             }
@@ -260,14 +260,14 @@ impl pb::trajectory_service_server::TrajectoryService for GrpcApi {
                     }
                     event = events.recv() => match event {
                         Some(DriveEvent::Iteration(it)) => Ok(pb::DriveMessage {
-                            message: Some(pb::drive_message::Message::IterationJson(
-                                serde_json::json!(it).to_string(),
+                            message: Some(pb::drive_message::Message::Iteration(
+                                iteration_to_pb(it),
                             )),
                         }),
                         Some(DriveEvent::Finished(result)) => {
                             let last = result.map_err(status).map(|out| pb::DriveMessage {
-                                message: Some(pb::drive_message::Message::OutcomeJson(
-                                    serde_json::json!(out).to_string(),
+                                message: Some(pb::drive_message::Message::Outcome(
+                                    outcome_to_pb(out),
                                 )),
                             });
                             let _ = out_tx.send(last).await;
@@ -284,5 +284,110 @@ impl pb::trajectory_service_server::TrajectoryService for GrpcApi {
         Ok(Response::new(Box::pin(
             tokio_stream::wrappers::ReceiverStream::new(out_rx),
         )))
+    }
+}
+
+/// The learner's settings of a `Drive` session; enum values this version does not know are
+/// refused naming their field.
+fn settings_from_pb(s: pb::LearnerSettings) -> Result<LearnerSettings, UrsaError> {
+    let pb::LearnerSettings {
+        cost_model,
+        update,
+        samples,
+        max_iterations,
+        seed,
+        params,
+    } = s;
+    let cost_model = match pb::CostModel::try_from(cost_model) {
+        Ok(pb::CostModel::Unspecified) => None,
+        Ok(pb::CostModel::QuadraticRegression) => Some("quadratic-regression"),
+        Ok(pb::CostModel::StateAugmented) => Some("state-augmented"),
+        Err(_) => {
+            return Err(UrsaError::invalid(
+                "start.cost_model",
+                format!("unknown cost model {cost_model}"),
+            ));
+        }
+    };
+    let update = match pb::PolicyUpdate::try_from(update) {
+        Ok(pb::PolicyUpdate::Unspecified) => None,
+        Ok(pb::PolicyUpdate::SecondOrder) => Some("second-order"),
+        Ok(pb::PolicyUpdate::FirstOrder) => Some("first-order"),
+        Err(_) => {
+            return Err(UrsaError::invalid(
+                "start.update",
+                format!("unknown update {update}"),
+            ));
+        }
+    };
+    let pb::LearnerParams {
+        sigma_ini,
+        v,
+        alpha,
+        epsilon_ini,
+        horizon,
+        tolerance_mm,
+        reuse_batches,
+        pooled_cost,
+    } = params.unwrap_or_default();
+    Ok(LearnerSettings {
+        cost_model: cost_model.map(str::to_string),
+        update: update.map(str::to_string),
+        samples,
+        max_iterations,
+        seed,
+        params: TrajectoryParams {
+            sigma_ini,
+            v,
+            alpha,
+            epsilon_ini,
+            horizon,
+            tolerance_mm,
+            reuse_batches,
+            pooled_cost,
+        },
+    })
+}
+
+pub(super) fn iteration_to_pb(it: IterationReport) -> pb::LearningIteration {
+    let IterationReport {
+        iteration,
+        distance_mm,
+        cost,
+        eta,
+        kl,
+        epsilon,
+        samples,
+        accepted,
+    } = it;
+    pb::LearningIteration {
+        iteration: iteration as u64,
+        distance_mm,
+        cost,
+        eta,
+        kl,
+        epsilon,
+        samples: samples as u64,
+        accepted,
+    }
+}
+
+pub(super) fn outcome_to_pb(out: LearnOutcome) -> pb::LearningOutcome {
+    let LearnOutcome {
+        iterations,
+        commands_deg,
+        final_command_deg,
+        final_distance_mm,
+        converged,
+    } = out;
+    pb::LearningOutcome {
+        iterations: iterations.into_iter().map(iteration_to_pb).collect(),
+        commands_deg: commands_deg
+            .into_iter()
+            .map(|deg| pb::JointAngles { deg })
+            .collect(),
+        final_command_deg,
+        final_distance_mm,
+        converged,
     }
 }

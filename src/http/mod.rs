@@ -75,6 +75,15 @@ pub fn router(ursa: Ursa, max_body_bytes: usize) -> Router {
         .route("/v1/models", get(list_models))
         .route("/v1/models/{name}", get(get_model))
         .fallback(|| async { ApiError(UrsaError::not_found("route", "")).into_response() })
+        .method_not_allowed_fallback(|method: axum::http::Method| async move {
+            error_response(
+                StatusCode::METHOD_NOT_ALLOWED,
+                "method_not_allowed",
+                None,
+                format!("{method} is not allowed on this route"),
+            )
+        })
+        .layer(axum::middleware::from_fn(limit_uri))
         .layer(DefaultBodyLimit::max(max_body_bytes))
         .layer(tower_http::trace::TraceLayer::new_for_http())
         .with_state(state)
@@ -144,12 +153,45 @@ impl IntoResponse for ApiError {
                 )
             }
         };
-        let body = json!({"error": {"code": code, "field": field, "message": message}});
-        (status, Json(body)).into_response()
+        error_response(status, code, field, message)
     }
 }
 
+/// The error body every route answers with: `{"error": {code, field?, message}}`.
+fn error_response(
+    status: StatusCode,
+    code: &str,
+    field: Option<String>,
+    message: String,
+) -> Response {
+    let body = json!({"error": {"code": code, "field": field, "message": message}});
+    (status, Json(body)).into_response()
+}
+
 type ApiResult<T> = Result<T, ApiError>;
+
+/// Longest request target (path and query) the API takes. Every route's parameters fit in a
+/// few hundred bytes; data goes in bodies, which have their own limit.
+pub const MAX_URI_BYTES: usize = 8 << 10;
+
+/// Refuses a request target over [`MAX_URI_BYTES`] with 414 and the usual error body. (Past
+/// 64 KiB hyper itself refuses the request line with a bare 414 before any handler runs; that
+/// limit is compiled into hyper and cannot carry a body.)
+async fn limit_uri(req: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    let len = req.uri().path_and_query().map_or(0, |p| p.as_str().len());
+    if len > MAX_URI_BYTES {
+        return error_response(
+            StatusCode::URI_TOO_LONG,
+            "uri_too_long",
+            Some("uri".into()),
+            format!(
+                "the request target has {len} bytes, more than the limit of {MAX_URI_BYTES}; \
+                 send data in the body"
+            ),
+        );
+    }
+    next.run(req).await
+}
 
 /// Reads the body, mapping "too large" to 413 with the configured limit.
 fn body_bytes(state: &HttpState, body: Result<Bytes, BytesRejection>) -> ApiResult<Bytes> {

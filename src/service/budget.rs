@@ -52,6 +52,53 @@ impl Default for Budget {
     }
 }
 
+/// The thread pool of heavy work: as many threads as the global pool, each at nice 10. On
+/// two cores, a 30-second K-means on the global pool took both cores from the small requests
+/// beside it (their p99 went up fourfold); at nice 10 the scheduler gives a runnable thread
+/// of normal priority about nine tenths of a core it shares with one of these, and the heavy
+/// work still has every idle cycle.
+pub fn background_pool() -> &'static rayon::ThreadPool {
+    static POOL: std::sync::OnceLock<rayon::ThreadPool> = std::sync::OnceLock::new();
+    POOL.get_or_init(|| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(rayon::current_num_threads())
+            .thread_name(|i| format!("ursa-heavy-{i}"))
+            .start_handler(|_| lower_thread_priority(BACKGROUND_NICE))
+            .build()
+            .expect("the background pool starts")
+    })
+}
+
+/// Nice value of the background pool's threads.
+pub const BACKGROUND_NICE: i32 = 10;
+
+/// Lowers the calling thread's scheduling priority (Linux: the nice value is per thread).
+fn lower_thread_priority(nice: i32) {
+    #[cfg(target_os = "linux")]
+    // SAFETY: setpriority takes plain integers; `who = 0` is the calling thread.
+    unsafe {
+        if libc::setpriority(libc::PRIO_PROCESS, 0, nice) != 0 {
+            tracing::warn!("cannot lower the priority of a heavy-work thread");
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = nice;
+}
+
+/// Hands the heap pages freed by finished work back to the operating system. glibc's malloc
+/// keeps freed memory of its arenas for reuse and returns it only from the top of the heap, so
+/// a job that peaked at a gigabyte would keep the process at a gigabyte after it ended or was
+/// cancelled; `malloc_trim` releases every free page. Called when a job ends (it takes a few
+/// milliseconds on a large heap, so not after every request).
+pub fn return_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only walks the allocator's own free lists; it has no arguments
+    // that could be invalid and is thread-safe in glibc.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
 /// A quarter of the memory this process may use: the smaller of the machine's (`MemTotal`)
 /// and its cgroup's limit (a container's), 1 GiB when neither can be read.
 pub fn default_request_memory() -> u64 {

@@ -196,7 +196,7 @@ impl Ursa {
                 if ctx.should_stop() {
                     return Err(UrsaError::Cancelled);
                 }
-                let _permit = self.compute_permit().await?;
+                let permit = self.compute_permit().await?;
                 let (name, model_name) = (c.name.clone(), model.clone());
                 let objects = c.objects.clone();
                 let (pc, op, oc) = (
@@ -206,23 +206,23 @@ impl Ursa {
                 );
                 let r2 = r.clone();
                 let stop = ctx.interrupt();
-                let new_rows = tokio::task::spawn_blocking(move || {
-                    evaluate_condition(
-                        &name,
-                        &model_name,
-                        &f.data,
-                        f.n,
-                        f.dim,
-                        &objects,
-                        &pc,
-                        &op,
-                        &oc,
-                        &r2,
-                        &stop,
-                    )
-                })
-                .await
-                .map_err(|e| UrsaError::Internal(format!("evaluation task failed: {e}")))??;
+                let new_rows = permit
+                    .run("evaluation", move || {
+                        evaluate_condition(
+                            &name,
+                            &model_name,
+                            &f.data,
+                            f.n,
+                            f.dim,
+                            &objects,
+                            &pc,
+                            &op,
+                            &oc,
+                            &r2,
+                            &stop,
+                        )
+                    })
+                    .await??;
                 rows.extend(new_rows);
                 let done = ci * models.len() + mi + 1;
                 ctx.report(

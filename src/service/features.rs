@@ -152,7 +152,7 @@ impl Ursa {
         model: &str,
         field: &str,
     ) -> Result<Vec<f32>, UrsaError> {
-        let limits = self.limits.image;
+        let limits = self.decode_limits();
         let checked = tokio::task::spawn_blocking(move || {
             super::images::check_images("", vec![file], None, limits)
         })

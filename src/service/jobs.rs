@@ -454,19 +454,21 @@ impl Ursa {
             JobSpec::Evaluation(request) => Ok(json!(self.evaluate_sorting(&request, ctx).await?)),
             JobSpec::Trajectory(request) => {
                 let ctx = ctx.clone();
-                let _permit = self.compute_permit().await?;
-                tokio::task::spawn_blocking(move || {
-                    super::trajectories::run_trajectory(&request, &ctx)
-                })
-                .await
-                .map_err(|e| UrsaError::Internal(format!("trajectory task failed: {e}")))?
+                let permit = self.compute_permit().await?;
+                permit
+                    .run("trajectory", move || {
+                        super::trajectories::run_trajectory(&request, &ctx)
+                    })
+                    .await?
             }
             JobSpec::TrajectorySweep(request) => {
                 let ctx = ctx.clone();
-                let _permit = self.compute_permit().await?;
-                tokio::task::spawn_blocking(move || super::trajectories::run_sweep(&request, &ctx))
-                    .await
-                    .map_err(|e| UrsaError::Internal(format!("sweep task failed: {e}")))?
+                let permit = self.compute_permit().await?;
+                permit
+                    .run("sweep", move || {
+                        super::trajectories::run_sweep(&request, &ctx)
+                    })
+                    .await?
             }
             JobSpec::ViewScores(request) => self.compute_view_scores(&request, ctx).await,
             JobSpec::ViewScorer(request) => self.train_view_scorer(&request, ctx).await,

@@ -54,6 +54,25 @@ pub(crate) struct ComputePermit<'a> {
     _slot: tokio::sync::SemaphorePermit<'a>,
 }
 
+impl ComputePermit<'_> {
+    /// Runs `f` on the blocking pool under this permit. Heavy work runs its parallel loops
+    /// on the background pool ([`budget::background_pool`], lower OS priority), so that light
+    /// requests take the cores from it whenever they need them instead of queueing behind it.
+    pub(crate) async fn run<R: Send + 'static>(
+        &self,
+        what: &str,
+        f: impl FnOnce() -> R + Send + 'static,
+    ) -> Result<R, UrsaError> {
+        let heavy = self._heavy.is_some();
+        tokio::task::spawn_blocking(move || match heavy {
+            true => budget::background_pool().install(f),
+            false => f(),
+        })
+        .await
+        .map_err(|e| UrsaError::Internal(format!("{what} task failed: {e}")))
+    }
+}
+
 /// Requests waiting for a compute slot beyond which the process reports itself not ready.
 pub const MAX_COMPUTE_WAITING: usize = 32;
 
@@ -451,26 +470,26 @@ impl Ursa {
             self.admit_clustering(&algorithm, input.n, input.dim, ctx)?;
         }
         let load_ms = elapsed_ms(started) - input.extract_ms.unwrap_or(0.0);
-        let _permit = self
+        let permit = self
             .compute_permit_for(algorithm.cost(input.n, input.dim))
             .await?;
 
         let labels = input.labels.take();
         let stop = ctx.interrupt();
-        let (outcome, cluster_ms, scores, metrics_ms) = tokio::task::spawn_blocking(move || {
-            let t = Instant::now();
-            let data = ArrayView2::from_shape((input.n, input.dim), &input.data)
-                .map_err(|e| UrsaError::Internal(format!("feature matrix: {e}")))?;
-            let outcome = cluster_until(&algorithm, data, &stop)?;
-            let cluster_ms = elapsed_ms(t);
-            let t = Instant::now();
-            let scores = labels
-                .as_ref()
-                .map(|l| Scores::compute(&metrics::encode(l), &outcome.labels));
-            Ok::<_, UrsaError>((outcome, cluster_ms, scores, elapsed_ms(t)))
-        })
-        .await
-        .map_err(|e| UrsaError::Internal(format!("clustering task failed: {e}")))??;
+        let (outcome, cluster_ms, scores, metrics_ms) = permit
+            .run("clustering", move || {
+                let t = Instant::now();
+                let data = ArrayView2::from_shape((input.n, input.dim), &input.data)
+                    .map_err(|e| UrsaError::Internal(format!("feature matrix: {e}")))?;
+                let outcome = cluster_until(&algorithm, data, &stop)?;
+                let cluster_ms = elapsed_ms(t);
+                let t = Instant::now();
+                let scores = labels
+                    .as_ref()
+                    .map(|l| Scores::compute(&metrics::encode(l), &outcome.labels));
+                Ok::<_, UrsaError>((outcome, cluster_ms, scores, elapsed_ms(t)))
+            })
+            .await??;
 
         let mut timings_ms = BTreeMap::from([
             ("load".to_string(), load_ms),
@@ -558,6 +577,17 @@ impl Ursa {
         )
     }
 
+    /// The picture limits with each decode's pixel buffer capped so that the decodes running
+    /// at once (one per thread of the compute pool, whatever the number of uploads) stay
+    /// within the request memory budget together.
+    fn decode_limits(&self) -> ImageLimits {
+        let mut limits = self.limits.image;
+        let threads = rayon::current_num_threads().max(1) as u64;
+        let share = self.limits.budget.max_request_memory / threads;
+        limits.max_decoded_bytes = limits.max_decoded_bytes.min(share);
+        limits
+    }
+
     /// Checks every picture, stores the bytes (content-addressed, so a retry after a failure
     /// stores nothing twice), then the records in one transaction.
     async fn checked_images(
@@ -566,7 +596,7 @@ impl Ursa {
         files: Vec<UploadedImage>,
         metadata: Option<Vec<ImageMetadata>>,
     ) -> Result<Vec<ImageRecord>, UrsaError> {
-        let (id, limits) = (set_id.to_string(), self.limits.image);
+        let (id, limits) = (set_id.to_string(), self.decode_limits());
         let checked =
             tokio::task::spawn_blocking(move || images::check_images(&id, files, metadata, limits))
                 .await

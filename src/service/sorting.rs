@@ -223,32 +223,32 @@ impl Ursa {
             views.push((f.n, f.dim, f.data));
         }
         let features_ms = elapsed_ms(started);
-        let _permit = self
+        let permit = self
             .compute_permit_for(sort_cost(plan.method, n_objects, &dims, plan.draws))
             .await?;
         let t = Instant::now();
         let (method, bins, draws, seed) = (plan.method, plan.bins, plan.draws, plan.seed);
         let stop = ctx.interrupt();
-        let (outcome, objects) = tokio::task::spawn_blocking(move || {
-            let matrices = views
-                .iter()
-                .map(|(n, d, data)| ArrayView2::from_shape((*n, *d), data))
-                .collect::<Result<Vec<_>, _>>()
-                .map_err(|e| UrsaError::Internal(format!("feature matrix: {e}")))?;
-            let problem = SortProblem {
-                views: matrices,
-                objects: objects.pictures.clone(),
-                bins,
-                method,
-                draws,
-                seed,
-                linkage: Linkage::Ward,
-                stop,
-            };
-            Ok::<_, UrsaError>((sort_objects(&problem)?, objects))
-        })
-        .await
-        .map_err(|e| UrsaError::Internal(format!("sorting task failed: {e}")))??;
+        let (outcome, objects) = permit
+            .run("sorting", move || {
+                let matrices = views
+                    .iter()
+                    .map(|(n, d, data)| ArrayView2::from_shape((*n, *d), data))
+                    .collect::<Result<Vec<_>, _>>()
+                    .map_err(|e| UrsaError::Internal(format!("feature matrix: {e}")))?;
+                let problem = SortProblem {
+                    views: matrices,
+                    objects: objects.pictures.clone(),
+                    bins,
+                    method,
+                    draws,
+                    seed,
+                    linkage: Linkage::Ward,
+                    stop,
+                };
+                Ok::<_, UrsaError>((sort_objects(&problem)?, objects))
+            })
+            .await??;
         let timings_ms = BTreeMap::from([
             ("features".to_string(), features_ms),
             ("sort".to_string(), elapsed_ms(t)),

@@ -499,11 +499,12 @@ impl Ursa {
                 .map_err(|e| UrsaError::Internal(format!("feature matrix: {e}")))?;
         let features = Arc::new(features);
         let for_distances = features.clone();
-        let _permit = self.compute_permit().await?;
-        let distances =
-            tokio::task::spawn_blocking(move || PairDistances::from_features(for_distances.view()))
-                .await
-                .map_err(|e| UrsaError::Internal(format!("distance task failed: {e}")))?;
+        let permit = self.compute_permit().await?;
+        let distances = permit
+            .run("distance", move || {
+                PairDistances::from_features(for_distances.view())
+            })
+            .await?;
         Ok(ModelData {
             features,
             distances: Arc::new(distances),
@@ -544,19 +545,19 @@ impl Ursa {
                     let (catalog, distances) = (catalog.clone(), distances.clone());
                     let first = g * CHUNKS_PER_CHECKPOINT;
                     let last = ((g + 1) * CHUNKS_PER_CHECKPOINT).min(chunks);
-                    let _permit = self.compute_permit().await?;
-                    let sums = tokio::task::spawn_blocking(move || {
-                        let setup = ScoreSetup {
-                            catalog: &catalog,
-                            distances: &distances,
-                            method,
-                            shape,
-                            seed,
-                        };
-                        score_chunks(&setup, first..last, CHUNK_PROBLEMS, problems)
-                    })
-                    .await
-                    .map_err(|e| UrsaError::Internal(format!("score task failed: {e}")))?;
+                    let permit = self.compute_permit().await?;
+                    let sums = permit
+                        .run("score", move || {
+                            let setup = ScoreSetup {
+                                catalog: &catalog,
+                                distances: &distances,
+                                method,
+                                shape,
+                                seed,
+                            };
+                            score_chunks(&setup, first..last, CHUNK_PROBLEMS, problems)
+                        })
+                        .await?;
                     if !ctx.job_id.is_empty() {
                         let text = serde_json::to_string(&sums)
                             .map_err(|e| UrsaError::Internal(format!("checkpoint: {e}")))?;
@@ -804,83 +805,83 @@ impl Ursa {
             })
             .collect::<Result<_, UrsaError>>()?;
         let req = request.clone();
-        let _permit = self.compute_permit().await?;
-        tokio::task::spawn_blocking(move || {
-            let scenes = training_scenes(&train, &train_scores, &features);
-            let fitted = fit_every_kind(&scenes, &req);
-            let predicted: Vec<Vec<Option<f64>>> = fitted
-                .iter()
-                .map(|scorer| predict_pictures(scorer, &test, &features))
-                .collect();
-            let scorers = json!(fitted.iter().map(scorer_facts).collect::<Vec<_>>());
-            let selectors = [
-                Selector::Fixed,
-                Selector::Random,
-                Selector::Best(&oracle.global),
-                Selector::Best(&oracle.individual),
-                Selector::Best(&predicted[0]),
-                Selector::Best(&predicted[1]),
-                Selector::Best(&predicted[2]),
-            ];
-            let pipes: Vec<Pipeline> = evaluated
-                .iter()
-                .map(|(d, m, _)| Pipeline {
-                    distances: d,
-                    method: *m,
-                })
-                .collect();
-            let out = evaluate_selectors(
-                &test,
-                &req.shape,
-                &selectors,
-                &pipes,
-                req.evaluation_problems,
-                seed,
-            );
-            let mut rows = Vec::new();
-            let mut comparisons = Vec::new();
-            for (si, name) in SELECTORS.iter().enumerate() {
-                for (pi, (_, _, label)) in evaluated.iter().enumerate() {
-                    for (mi, metric) in METRICS.iter().enumerate() {
-                        let e = Estimate::of(&out[si][pi].values[mi]);
-                        rows.push(row(name, label, metric, e));
-                    }
-                }
-            }
-            for (li, kind) in LEARNED.iter().enumerate() {
-                // FIXED and RAND; the later kinds also against the kNN, the simplest, which
-                // the winner rule of `summarize` needs.
-                let baselines = (0..2).chain((li > 0).then_some(4));
-                for bi in baselines {
-                    let baseline = SELECTORS[bi];
+        let permit = self.compute_permit().await?;
+        permit
+            .run("scorer evaluation", move || {
+                let scenes = training_scenes(&train, &train_scores, &features);
+                let fitted = fit_every_kind(&scenes, &req);
+                let predicted: Vec<Vec<Option<f64>>> = fitted
+                    .iter()
+                    .map(|scorer| predict_pictures(scorer, &test, &features))
+                    .collect();
+                let scorers = json!(fitted.iter().map(scorer_facts).collect::<Vec<_>>());
+                let selectors = [
+                    Selector::Fixed,
+                    Selector::Random,
+                    Selector::Best(&oracle.global),
+                    Selector::Best(&oracle.individual),
+                    Selector::Best(&predicted[0]),
+                    Selector::Best(&predicted[1]),
+                    Selector::Best(&predicted[2]),
+                ];
+                let pipes: Vec<Pipeline> = evaluated
+                    .iter()
+                    .map(|(d, m, _)| Pipeline {
+                        distances: d,
+                        method: *m,
+                    })
+                    .collect();
+                let out = evaluate_selectors(
+                    &test,
+                    &req.shape,
+                    &selectors,
+                    &pipes,
+                    req.evaluation_problems,
+                    seed,
+                );
+                let mut rows = Vec::new();
+                let mut comparisons = Vec::new();
+                for (si, name) in SELECTORS.iter().enumerate() {
                     for (pi, (_, _, label)) in evaluated.iter().enumerate() {
                         for (mi, metric) in METRICS.iter().enumerate() {
-                            let d = Estimate::of_difference(
-                                &out[4 + li][pi].values[mi],
-                                &out[bi][pi].values[mi],
-                            );
-                            comparisons.push(Comparison {
-                                scorer: kind.to_string(),
-                                baseline: baseline.to_string(),
-                                pipeline: label.clone(),
-                                metric: metric.to_string(),
-                                difference: d.mean,
-                                ci95: d.ci95,
-                            });
+                            let e = Estimate::of(&out[si][pi].values[mi]);
+                            rows.push(row(name, label, metric, e));
                         }
                     }
                 }
-            }
-            FoldReport {
-                fold,
-                test_categories: test.category_names.clone(),
-                scorers,
-                rows,
-                comparisons,
-            }
-        })
-        .await
-        .map_err(|e| UrsaError::Internal(format!("evaluation task failed: {e}")))
+                for (li, kind) in LEARNED.iter().enumerate() {
+                    // FIXED and RAND; the later kinds also against the kNN, the simplest, which
+                    // the winner rule of `summarize` needs.
+                    let baselines = (0..2).chain((li > 0).then_some(4));
+                    for bi in baselines {
+                        let baseline = SELECTORS[bi];
+                        for (pi, (_, _, label)) in evaluated.iter().enumerate() {
+                            for (mi, metric) in METRICS.iter().enumerate() {
+                                let d = Estimate::of_difference(
+                                    &out[4 + li][pi].values[mi],
+                                    &out[bi][pi].values[mi],
+                                );
+                                comparisons.push(Comparison {
+                                    scorer: kind.to_string(),
+                                    baseline: baseline.to_string(),
+                                    pipeline: label.clone(),
+                                    metric: metric.to_string(),
+                                    difference: d.mean,
+                                    ci95: d.ci95,
+                                });
+                            }
+                        }
+                    }
+                }
+                FoldReport {
+                    fold,
+                    test_categories: test.category_names.clone(),
+                    scorers,
+                    rows,
+                    comparisons,
+                }
+            })
+            .await
     }
 
     pub async fn list_view_scorers(&self) -> Result<Vec<ViewScorerInfo>, UrsaError> {

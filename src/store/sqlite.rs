@@ -111,6 +111,34 @@ fn optional_json<T: serde::de::DeserializeOwned>(
     text.map(|t| json(&t, what)).transpose()
 }
 
+/// The JSON text of `value`, refused unless it reads back as a `T`: JSON has no NaN or
+/// infinity (serde writes them as `null`), so a value that would be stored but could never be
+/// read again fails here, before the transaction commits, instead of failing every later read.
+pub(super) fn stored_json<T: serde::Serialize + serde::de::DeserializeOwned>(
+    value: &T,
+    what: &str,
+) -> Result<String, StoreError> {
+    let text = serde_json::to_string(value)
+        .map_err(|e| StoreError::Corrupt(format!("{what} cannot be stored: {e}")))?;
+    serde_json::from_str::<T>(&text)
+        .map_err(|e| StoreError::Corrupt(format!("{what} would not read back once stored: {e}")))?;
+    Ok(text)
+}
+
+/// An optional part of a row (a picture's view angles) read leniently: a value that no longer
+/// decodes is dropped with a warning, so that one damaged row never makes its whole set
+/// unreadable.
+fn lenient_json<T: serde::de::DeserializeOwned>(text: Option<String>, what: &str) -> Option<T> {
+    let text = text?;
+    match serde_json::from_str(&text) {
+        Ok(v) => Some(v),
+        Err(e) => {
+            tracing::warn!("{what}: stored value {text:?} does not decode ({e}); read as absent");
+            None
+        }
+    }
+}
+
 fn meta_from_row(row: &SqliteRow) -> Result<DatasetMeta, StoreError> {
     Ok(DatasetMeta {
         id: row.try_get("id")?,
@@ -160,7 +188,7 @@ fn image_from_row(row: &SqliteRow) -> Result<ImageRecord, StoreError> {
         bytes: row.try_get::<i64, _>("bytes")? as usize,
         metadata: ImageMetadata {
             object_id: row.try_get("object_id")?,
-            view: optional_json(row.try_get("view")?, "view")?,
+            view: lenient_json(row.try_get("view")?, "view of an image"),
             scene: row.try_get("scene")?,
             condition: row.try_get("condition")?,
             label: row.try_get("label")?,
@@ -193,7 +221,8 @@ async fn insert_images(
             .metadata
             .view
             .as_ref()
-            .map(|v| serde_json::to_string(v).expect("view serialises"));
+            .map(|v| stored_json(v, &format!("view of {}", im.file_name)))
+            .transpose()?;
         sqlx::query(
             "INSERT INTO images (id, image_set_id, position, file_name, sha256, format, width, height, bytes,
                                  object_id, view, scene, condition, label)
@@ -310,8 +339,7 @@ impl Store for SqliteStore {
 
     async fn insert_run(&self, run: &ClusteringRun) -> Result<(), StoreError> {
         let params = serde_json::to_string(&run.params).expect("json value serialises");
-        let result = serde_json::to_string(run)
-            .map_err(|e| StoreError::Corrupt(format!("run {}: {e}", run.id)))?;
+        let result = stored_json(run, &format!("run {}", run.id))?;
         sqlx::query(
             "INSERT INTO runs (id, dataset_id, image_set_id, algorithm, k, status, params, result, created_at)
              VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -595,8 +623,7 @@ impl Store for SqliteStore {
     }
 
     async fn insert_sorting_session(&self, s: &SortingSession) -> Result<(), StoreError> {
-        let result = serde_json::to_string(s)
-            .map_err(|e| StoreError::Corrupt(format!("sorting session {}: {e}", s.id)))?;
+        let result = stored_json(s, &format!("sorting session {}", s.id))?;
         sqlx::query(
             "INSERT INTO sorting_sessions (id, image_set_id, method, params, result, created_at)
              VALUES (?, ?, ?, ?, ?, ?)",
@@ -641,5 +668,22 @@ impl Store for SqliteStore {
             .map(|(seq, t)| Ok((seq, json(&t, "sorting session")?)))
             .collect::<Result<Vec<_>, StoreError>>()?;
         Ok(into_page(rows, page.limit))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::model::View;
+
+    #[test]
+    fn a_value_that_would_not_read_back_is_refused_before_it_is_stored() {
+        let nan = View::Angles {
+            theta_deg: f64::NAN,
+            phi_deg: 1.0,
+            object_azimuth_deg: None,
+        };
+        let e = super::stored_json(&nan, "view of a.png").unwrap_err();
+        assert!(e.to_string().contains("would not read back"), "{e}");
+        assert_eq!(super::stored_json(&View::Index(3), "view").unwrap(), "3");
     }
 }

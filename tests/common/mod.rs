@@ -18,18 +18,30 @@ pub struct TestCore {
     pub blob_dir: std::path::PathBuf,
 }
 
+/// Set (to anything but `0`) by `.ci/run`: a test that needs `../shared` or the provisioned
+/// models fails instead of skipping, so CI cannot pass by running nothing.
+pub const REQUIRE_FIXTURES: &str = "URSA_REQUIRE_FIXTURES";
+
+/// Says why a test does not run: a failure under [`REQUIRE_FIXTURES`], a skip otherwise.
+pub fn skip(why: &str) {
+    if std::env::var(REQUIRE_FIXTURES).is_ok_and(|v| v != "0") {
+        panic!("{why}, and {REQUIRE_FIXTURES} is set: this test must run");
+    }
+    eprintln!("skipping: {why}");
+}
+
 /// The models provisioned by `make models` in the repository's `var/`, or None (and a
-/// message) when they are not there.
+/// message, or a failure under [`REQUIRE_FIXTURES`]) when they are not there.
 pub fn provisioned_models() -> Option<Arc<ModelRegistry>> {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
     let Some(lib) = find_library(&root.join("var/onnxruntime")) else {
-        eprintln!("skipping: ONNX Runtime is not provisioned in var/onnxruntime (make models)");
+        skip("ONNX Runtime is not provisioned in var/onnxruntime (make models)");
         return None;
     };
     let runtime = OnnxRuntime::load(&lib).expect("the provisioned ONNX Runtime loads");
     let registry = ModelRegistry::open(&root.join("var/models"), Ok(runtime), 2);
     if registry.info("efficientnet-lite0").is_err() {
-        eprintln!("skipping: models are not provisioned in var/models (make models)");
+        skip("models are not provisioned in var/models (make models)");
         return None;
     }
     Some(Arc::new(registry))
@@ -114,10 +126,10 @@ pub fn shared_dataset(rel: &str) -> Option<std::path::PathBuf> {
     if p.exists() {
         Some(p)
     } else {
-        eprintln!(
-            "skipping: {} is absent (the shared datasets are not on this machine)",
+        skip(&format!(
+            "{} is absent (the shared datasets are not on this machine)",
             p.display()
-        );
+        ));
         None
     }
 }
@@ -169,4 +181,56 @@ pub fn objects(per_kind: usize, seed: u64) -> (Vec<UploadedImage>, Vec<String>) 
         }
     }
     (files, labels)
+}
+
+/// A server started by a test on free loopback ports; `shutdown` stops it as SIGTERM would.
+pub struct Running {
+    pub http: String,
+    pub grpc: String,
+    /// The data directory, when the server owns a temporary one.
+    pub dir: Option<tempfile::TempDir>,
+    stop: tokio::sync::oneshot::Sender<()>,
+    handle: tokio::task::JoinHandle<anyhow::Result<()>>,
+}
+
+/// Binds and runs `ursa serve` with `config` in this test's runtime.
+pub async fn start_server(config: &ursa::server::ServeConfig) -> Running {
+    let server = ursa::server::Server::bind(config).await.unwrap();
+    let http = format!("http://{}", server.http.local_addr().unwrap());
+    let grpc = format!("http://{}", server.grpc.local_addr().unwrap());
+    let (stop, rx) = tokio::sync::oneshot::channel::<()>();
+    let handle = tokio::spawn(server.run(async move {
+        let _ = rx.await;
+    }));
+    Running {
+        http,
+        grpc,
+        dir: None,
+        stop,
+        handle,
+    }
+}
+
+impl Running {
+    /// Stops the server (graceful shutdown) and returns how long that took.
+    pub async fn shutdown(self) -> std::time::Duration {
+        let t = std::time::Instant::now();
+        self.stop.send(()).unwrap();
+        tokio::time::timeout(std::time::Duration::from_secs(30), self.handle)
+            .await
+            .expect("the server stops within 30 s")
+            .unwrap()
+            .unwrap();
+        t.elapsed()
+    }
+
+    /// `host:port` of the HTTP listener.
+    pub fn addr(&self) -> String {
+        self.http.trim_start_matches("http://").to_string()
+    }
+
+    /// The data directory of a server that owns a temporary one.
+    pub fn data_dir(&self) -> &std::path::Path {
+        self.dir.as_ref().expect("a temporary data dir").path()
+    }
 }
