@@ -39,6 +39,17 @@ async fn get(url: &str) -> (u16, Value) {
     (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
 }
 
+/// Posts a multipart upload of a new image set: status and body.
+async fn upload_set(http: &str, form: reqwest::multipart::Form) -> (u16, Value) {
+    let r = reqwest::Client::new()
+        .post(format!("{http}/v1/image-sets"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    (r.status().as_u16(), r.json().await.unwrap_or(Value::Null))
+}
+
 async fn csv_dataset(http: &str, csv: String) -> String {
     let r = reqwest::Client::new()
         .post(format!("{http}/v1/datasets?name=t"))
@@ -438,14 +449,8 @@ async fn pictures_are_decoded_within_a_memory_limit() {
         "image",
         reqwest::multipart::Part::bytes(png16).file_name("deep.png"),
     );
-    let r = reqwest::Client::new()
-        .post(format!("{}/v1/image-sets", s.http))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status().as_u16(), 400);
-    let err: Value = r.json().await.unwrap();
+    let (code, err) = upload_set(&s.http, form).await;
+    assert_eq!(code, 400);
     assert!(
         err["error"]["message"]
             .as_str()
@@ -649,21 +654,14 @@ async fn metadata_is_checked_the_same_way_for_both_faces() {
                 reqwest::multipart::Part::bytes(png.clone()).file_name("a.png"),
             )
             .text("metadata", metadata);
-        reqwest::Client::new()
-            .post(format!("{}/v1/image-sets", s.http))
-            .multipart(form)
-            .send()
+        upload_set(&s.http, form)
     };
-    let r = upload(r#"[{"view": {"theta_deg": 10, "phi_deg": 500}}]"#.into())
-        .await
-        .unwrap();
-    assert_eq!(r.status().as_u16(), 400);
-    let err: Value = r.json().await.unwrap();
+    let (code, err) = upload(r#"[{"view": {"theta_deg": 10, "phi_deg": 500}}]"#.into()).await;
+    assert_eq!(code, 400);
     assert_eq!(err["error"]["field"], "metadata[0].view.phi_deg");
     let long = "x".repeat(100_000);
-    let r = upload(format!(r#"[{{"label": "{long}"}}]"#)).await.unwrap();
-    assert_eq!(r.status().as_u16(), 400);
-    let err: Value = r.json().await.unwrap();
+    let (code, err) = upload(format!(r#"[{{"label": "{long}"}}]"#)).await;
+    assert_eq!(code, 400);
     assert_eq!(err["error"]["field"], "metadata[0].label");
     // Nothing was stored.
     let (_, sets) = get(&format!("{}/v1/image-sets", s.http)).await;
@@ -691,15 +689,7 @@ async fn a_damaged_stored_row_never_makes_a_read_fail() {
             "metadata",
             r#"[{"view": {"theta_deg": 10, "phi_deg": 20}}, {"view": {"theta_deg": 30, "phi_deg": 40}}]"#,
         );
-    let set: Value = reqwest::Client::new()
-        .post(format!("{}/v1/image-sets", s.http))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let (_, set) = upload_set(&s.http, form).await;
     let id = set["id"].as_str().unwrap();
     // What a NaN became in an older version: `null` where a number must be.
     let db = s.data_dir().join("ursa.db");
@@ -806,15 +796,7 @@ async fn smaller_findings() {
         "image",
         reqwest::multipart::Part::bytes(png).file_name("a.png"),
     );
-    let set: Value = reqwest::Client::new()
-        .post(format!("{}/v1/image-sets", s.http))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let (_, set) = upload_set(&s.http, form).await;
     let id = set["id"].as_str().unwrap();
     let (_, full) = get(&format!("{}/v1/image-sets/{id}", s.http)).await;
     let image_id = full["images"][0]["id"].as_str().unwrap();
