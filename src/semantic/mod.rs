@@ -22,6 +22,7 @@ pub mod scorers;
 pub mod scores;
 pub mod selection;
 pub mod small;
+pub mod validation;
 
 use std::collections::HashMap;
 
