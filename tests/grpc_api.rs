@@ -341,18 +341,41 @@ async fn grpc_lists_the_model_registry() {
 #[tokio::test]
 async fn grpc_trajectory_learning_streams_its_iterations() {
     use ursa::grpc::pb::trajectory_service_client::TrajectoryServiceClient;
-    use ursa::grpc::pb::{GetJobRequest, StartTrajectoryRequest, WatchJobRequest};
+    use ursa::grpc::pb::{
+        GetJobRequest, JobStatus, LearnerSettings, PositioningTask, Robot, StartTrajectoryRequest,
+        TrajectoryRequest, WatchJobRequest, trajectory_request,
+    };
     let s = start().await;
     let grpc = s.grpc.clone();
     let mut client = TrajectoryServiceClient::connect(grpc).await.unwrap();
-    let body = serde_json::json!({"robot": "irb140", "task": {"kind": "positioning", "target_mm": [400, 100, 300]}, "seed": 1});
+    let request = |robot: Robot| StartTrajectoryRequest {
+        request: Some(TrajectoryRequest {
+            robot: robot.into(),
+            task: Some(trajectory_request::Task::Positioning(PositioningTask {
+                target_mm: vec![400.0, 100.0, 300.0],
+                start_deg: vec![],
+            })),
+            learner: Some(LearnerSettings {
+                seed: Some(1),
+                ..Default::default()
+            }),
+            noise: None,
+        }),
+    };
     let job = client
-        .start_trajectory(StartTrajectoryRequest {
-            request_json: body.to_string(),
-        })
+        .start_trajectory(request(Robot::Irb140))
         .await
         .unwrap()
         .into_inner();
+    // One snapshot: a queued job shows no iteration.
+    if job.status == JobStatus::Queued as i32 {
+        assert!(job.iterations.is_empty(), "{job:?}");
+    }
+    assert_eq!(
+        job.request.as_ref().unwrap().robot,
+        Robot::Irb140 as i32,
+        "the request as stored"
+    );
     let mut events = client
         .watch_trajectory(WatchJobRequest {
             id: job.id.clone(),
@@ -370,16 +393,14 @@ async fn grpc_trajectory_learning_streams_its_iterations() {
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(done.state, "finished");
-    let view: serde_json::Value = serde_json::from_str(&done.view_json).unwrap();
-    assert_eq!(view["converged"], true, "{view}");
-    assert_eq!(view["iterations"].as_array().unwrap().len(), logged);
+    assert_eq!(done.status, JobStatus::Finished as i32, "{done:?}");
+    let outcome = done.outcome.as_ref().expect("a finished job's outcome");
+    assert!(outcome.converged, "{done:?}");
+    assert_eq!(outcome.final_command_deg.len(), 6);
+    assert_eq!(done.iterations.len(), logged);
+    assert_eq!(done.seed, Some(1));
     let bad = client
-        .start_trajectory(StartTrajectoryRequest {
-            request_json:
-                r#"{"robot": "wall-e", "task": {"kind": "positioning", "target_mm": [1, 2, 3]}}"#
-                    .into(),
-        })
+        .start_trajectory(request(Robot::Unspecified))
         .await
         .unwrap_err();
     assert_eq!(bad.code(), Code::InvalidArgument);

@@ -381,7 +381,7 @@ async fn a_trajectory_job_learns_a_positioning_and_logs_every_iteration() {
         .map(|e| &e.2["data"]["iteration"])
         .collect();
     let view = get(&format!("{url}/{id}")).await;
-    assert_eq!(view["state"], "finished", "{view}");
+    assert_eq!(view["status"], "finished", "{view}");
     assert_eq!(view["converged"], true, "{view}");
     let iterations = view["iterations"].as_array().unwrap();
     assert_eq!(iterations.len(), logged.len(), "one event per iteration");
@@ -392,6 +392,11 @@ async fn a_trajectory_job_learns_a_positioning_and_logs_every_iteration() {
             .iter()
             .all(|it| it["distance_mm"].is_number() && it["eta"].is_number())
     );
+    // The routes of another kind do not show it (gRPC's WatchTrajectory agrees).
+    let r = reqwest::get(format!("{}/v1/trajectory-sweeps/{id}/events", s.http))
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 404);
     // The generic listing shows it too.
     let all = get(&format!("{}/v1/jobs?kind=trajectory", s.http)).await;
     assert_eq!(all["jobs"].as_array().unwrap().len(), 1);
@@ -478,7 +483,7 @@ async fn a_laser_pointer_job_and_a_sweep_run_as_jobs() {
     let events = sse(&format!("{url}/{id}/events"), None).await;
     assert_eq!(events.iter().filter(|e| e.1 == "log").count(), 2);
     let view = get(&format!("{url}/{id}")).await;
-    assert_eq!(view["state"], "finished", "{view}");
+    assert_eq!(view["status"], "finished", "{view}");
     assert!(view["request"]["request"]["seed"].is_number(), "{view}");
     let rows = view["rows"].as_array().unwrap();
     assert_eq!(rows.len(), 2);

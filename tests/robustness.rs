@@ -200,10 +200,14 @@ async fn a_poison_job_ends_failed_after_its_attempts_and_each_lost_attempt_is_vi
 #[tokio::test]
 async fn a_resumed_trajectory_job_shows_only_its_current_attempt() {
     let c = common::core().await;
-    let j = common::queued_job("t", "trajectory", json!({"task": "positioning"}));
+    let request =
+        json!({"robot": "ur10", "task": {"kind": "positioning", "target_mm": [-800, -300, 300]}});
+    let j = common::queued_job("t", "trajectory", request);
     c.store.insert_job(&j).await.unwrap();
-    let iteration =
-        |i: u32| json!({"iteration": {"iteration": i, "distance": 1.0 / (i + 1) as f64}});
+    let iteration = |i: u32| {
+        json!({"iteration": {"iteration": i, "distance_mm": 1.0 / (i + 1) as f64, "cost": 1.0,
+            "eta": 1.0, "kl": 0.1, "epsilon": 1000.0, "samples": 40 * (i + 1), "accepted": true}})
+    };
     c.store
         .claim_job("dies", now_ms(), now_ms() - 1, 3)
         .await
@@ -226,14 +230,9 @@ async fn a_resumed_trajectory_job_shows_only_its_current_attempt() {
         );
     }
     let view = c.ursa.get_trajectory_job("t").await.unwrap();
-    let shown: Vec<u64> = view["iterations"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["iteration"].as_u64().unwrap())
-        .collect();
-    assert_eq!(shown, [0, 1], "{view}");
-    assert_eq!(view["attempts"], 2);
+    let shown: Vec<usize> = view.iterations.iter().map(|e| e.iteration).collect();
+    assert_eq!(shown, [0, 1], "{view:?}");
+    assert_eq!(view.attempts, 2);
 }
 
 /// Finding 3: two long K-means requests held both compute slots past 40 s and only kill -9
@@ -862,14 +861,22 @@ async fn smaller_findings() {
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
-    use ursa::grpc::pb::StartTrajectoryRequest;
     use ursa::grpc::pb::trajectory_service_client::TrajectoryServiceClient;
+    use ursa::grpc::pb::{
+        PositioningTask, StartTrajectoryRequest, TrajectoryRequest, trajectory_request,
+    };
     let mut trajectories = TrajectoryServiceClient::connect(s.grpc.clone())
         .await
         .unwrap();
     let e = trajectories
         .start_trajectory(StartTrajectoryRequest {
-            request_json: " ".repeat(2 << 20),
+            request: Some(TrajectoryRequest {
+                task: Some(trajectory_request::Task::Positioning(PositioningTask {
+                    target_mm: vec![],
+                    start_deg: vec![0.0; 300_000],
+                })),
+                ..Default::default()
+            }),
         })
         .await
         .unwrap_err();

@@ -48,9 +48,10 @@ fuzz_target!(|data: &[u8]| {
         }
         2 => {
             if let Ok(m) = pb::StartTrajectoryRequest::decode(bytes)
-                && let Ok(v) = serde_json::from_str::<serde_json::Value>(&m.request_json)
+                && let Ok(r) =
+                    ursa::grpc::trajectory_request_from_pb(m.request.unwrap_or_default())
             {
-                let _ = JobSpec::parse("trajectory", &v);
+                let _ = JobSpec::parse("trajectory", &serde_json::json!(r));
             }
         }
         _ => {

@@ -16,6 +16,9 @@ pub mod images;
 mod jobs;
 mod models;
 mod sorting;
+mod trajectories;
+
+pub use trajectories::request_from_pb as trajectory_request_from_pb;
 mod views;
 
 use tonic::{Request, Response, Status};

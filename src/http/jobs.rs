@@ -101,10 +101,21 @@ pub(super) struct EventsQuery {
 }
 
 pub(super) async fn job_events(
+    state: State<Arc<HttpState>>,
+    id: Path<String>,
+    headers: HeaderMap,
+    q: Result<Query<EventsQuery>, QueryRejection>,
+) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
+    events_of(state, id, headers, q, None).await
+}
+
+/// The events of a job over SSE; with `kind`, only of a job of that kind.
+pub(super) async fn events_of(
     State(s): State<Arc<HttpState>>,
     Path(id): Path<String>,
     headers: HeaderMap,
     q: Result<Query<EventsQuery>, QueryRejection>,
+    kind: Option<&'static str>,
 ) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
     let q = query(q)?;
     let after = match headers.get("last-event-id") {
@@ -115,7 +126,7 @@ pub(super) async fn job_events(
             .ok_or_else(|| UrsaError::invalid("Last-Event-ID", "must be an event id"))?,
         None => q.after.unwrap_or(0),
     };
-    let events = s.ursa.watch_job(&id, after).await?;
+    let events = s.ursa.watch_job(&id, kind, after).await?;
     let stream = events.map(|item| {
         Ok(match item {
             Ok(e) => Event::default()

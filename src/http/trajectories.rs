@@ -12,7 +12,7 @@ use serde_json::json;
 
 use super::{ApiResult, HttpState, body_bytes, parse_json};
 use crate::service::TrajectoryRequest;
-use crate::service::trajectories::SweepRequest;
+use crate::service::trajectories::{SweepRequest, TrajectoryJobView};
 
 pub(super) fn routes() -> Router<Arc<HttpState>> {
     Router::new()
@@ -26,7 +26,9 @@ pub(super) fn routes() -> Router<Arc<HttpState>> {
         )
         .route(
             "/v1/trajectory-jobs/{id}/events",
-            get(super::jobs::job_events),
+            get(|state, id, headers, q| async move {
+                super::jobs::events_of(state, id, headers, q, Some("trajectory")).await
+            }),
         )
         .route(
             "/v1/trajectory-sweeps",
@@ -38,7 +40,9 @@ pub(super) fn routes() -> Router<Arc<HttpState>> {
         )
         .route(
             "/v1/trajectory-sweeps/{id}/events",
-            get(super::jobs::job_events),
+            get(|state, id, headers, q| async move {
+                super::jobs::events_of(state, id, headers, q, Some("trajectory-sweep")).await
+            }),
         )
 }
 
@@ -53,7 +57,7 @@ async fn create_sweep_job(
         .await?;
     Ok((
         StatusCode::ACCEPTED,
-        Json(json!({"id": job.id, "state": job.status})),
+        Json(json!({"id": job.id, "status": job.status})),
     ))
 }
 
@@ -68,9 +72,7 @@ async fn cancel_sweep_job(
     State(s): State<Arc<HttpState>>,
     Path(id): Path<String>,
 ) -> ApiResult<Json<serde_json::Value>> {
-    s.ursa.get_sweep_job(&id).await?;
-    s.ursa.cancel_job(&id).await?;
-    Ok(Json(s.ursa.get_sweep_job(&id).await?))
+    Ok(Json(s.ursa.cancel_sweep_job(&id).await?))
 }
 
 async fn create_trajectory_job(
@@ -81,22 +83,20 @@ async fn create_trajectory_job(
     let job = s.ursa.create_job("trajectory", json!(request)).await?;
     Ok((
         StatusCode::ACCEPTED,
-        Json(json!({"id": job.id, "state": job.status})),
+        Json(json!({"id": job.id, "status": job.status})),
     ))
 }
 
 async fn get_trajectory_job(
     State(s): State<Arc<HttpState>>,
     Path(id): Path<String>,
-) -> ApiResult<Json<serde_json::Value>> {
+) -> ApiResult<Json<TrajectoryJobView>> {
     Ok(Json(s.ursa.get_trajectory_job(&id).await?))
 }
 
 async fn cancel_trajectory_job(
     State(s): State<Arc<HttpState>>,
     Path(id): Path<String>,
-) -> ApiResult<Json<serde_json::Value>> {
-    s.ursa.get_trajectory_job(&id).await?;
-    s.ursa.cancel_job(&id).await?;
-    Ok(Json(s.ursa.get_trajectory_job(&id).await?))
+) -> ApiResult<Json<TrajectoryJobView>> {
+    Ok(Json(s.ursa.cancel_trajectory_job(&id).await?))
 }

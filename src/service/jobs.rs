@@ -348,13 +348,20 @@ impl Ursa {
     }
 
     /// Events of a job after `after_seq`, then new ones as they happen; the stream ends after
-    /// the job's final status event. Both SSE and gRPC watchers use it.
+    /// the job's final status event. Both SSE and gRPC watchers use it. With `kind`, a job of
+    /// another kind is not found (the trajectory routes stream trajectory jobs only).
     pub async fn watch_job(
         &self,
         id: &str,
+        kind: Option<&'static str>,
         after_seq: u64,
     ) -> Result<impl Stream<Item = Result<JobEvent, UrsaError>> + Send + use<>, UrsaError> {
-        self.get_job(id).await?;
+        let job = self.get_job(id).await?;
+        if let Some(kind) = kind
+            && job.kind != kind
+        {
+            return Err(UrsaError::not_found(kind, id));
+        }
         struct State {
             ursa: Ursa,
             id: String,

@@ -6,9 +6,10 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::{JobContext, UrsaError};
+use crate::model::RunStatus;
 use crate::robot::{Arm, Backend, LaserPointerSim, LaserSetup, PositioningSim, SimSettings};
 use crate::trajopt::sweep::{Grid, SweepRow, sweep};
-use crate::trajopt::{CostModel, LearnParams, Update, learn};
+use crate::trajopt::{CostModel, IterationReport, LearnParams, Update, learn};
 
 /// The body of `POST /v1/trajectory-jobs`.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -401,6 +402,36 @@ pub fn run_trajectory(
     }))
 }
 
+/// A trajectory job as `GET /v1/trajectory-jobs/{id}` and gRPC `GetTrajectory` show it.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrajectoryJobView {
+    pub id: String,
+    pub status: RunStatus,
+    pub progress: f64,
+    pub attempts: u32,
+    pub request: TrajectoryRequest,
+    /// The current attempt's iterations (all of them once finished).
+    pub iterations: Vec<IterationReport>,
+    /// What learning ended with, once the job finished.
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    pub outcome: Option<TrajectoryOutcome>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    pub created_at: String,
+}
+
+/// The end of a finished trajectory job, as its result stores it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrajectoryOutcome {
+    /// The seed the job learned with (pinned at creation).
+    pub seed: u64,
+    /// The mean controller's commands along the horizon, degrees.
+    pub commands_deg: Vec<Vec<f64>>,
+    pub final_command_deg: Vec<f64>,
+    pub final_distance_mm: f64,
+    pub converged: bool,
+}
+
 /// The body of `POST /v1/trajectory-sweeps`: a trajectory request whose four
 /// hyperparameters are replaced by every combination of the grid (Table 7.1 by default).
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -475,22 +506,58 @@ pub fn run_sweep(request: &SweepRequest, ctx: &JobContext) -> Result<serde_json:
 }
 
 impl super::Ursa {
-    /// A trajectory job as `GET /v1/trajectory-jobs/{id}` shows it: its state, the
-    /// iterations done so far (from the event log while it runs), and the final command.
-    pub async fn get_trajectory_job(&self, id: &str) -> Result<serde_json::Value, UrsaError> {
-        self.learning_job_view(
-            id,
-            "trajectory",
-            ("iteration", "iterations"),
-            &[
-                "commands_deg",
-                "final_command_deg",
-                "final_distance_mm",
-                "converged",
-                "seed",
-            ],
-        )
-        .await
+    /// A trajectory job as both faces show it: its status, the iterations of its current
+    /// attempt so far (from the event log while it runs), and the outcome once finished.
+    pub async fn get_trajectory_job(&self, id: &str) -> Result<TrajectoryJobView, UrsaError> {
+        let (job, entries) = self
+            .learning_job_snapshot(id, "trajectory", "iteration")
+            .await?;
+        let corrupt = |what: &str, e: serde_json::Error| {
+            UrsaError::Internal(format!("trajectory job {id}: stored {what}: {e}"))
+        };
+        let request: TrajectoryRequest =
+            serde_json::from_value(job.params.clone()).map_err(|e| corrupt("request", e))?;
+        let (iterations, outcome) = match &job.result {
+            Some(r) => (
+                serde_json::from_value(r["iterations"].clone())
+                    .map_err(|e| corrupt("iterations", e))?,
+                Some(serde_json::from_value(r.clone()).map_err(|e| corrupt("result", e))?),
+            ),
+            None => (
+                entries
+                    .into_iter()
+                    .map(serde_json::from_value)
+                    .collect::<Result<_, _>>()
+                    .map_err(|e| corrupt("iteration", e))?,
+                None,
+            ),
+        };
+        Ok(TrajectoryJobView {
+            id: job.id,
+            status: job.status,
+            progress: job.progress,
+            attempts: job.attempts,
+            request,
+            iterations,
+            outcome,
+            error: job.error,
+            created_at: job.created_at,
+        })
+    }
+
+    /// Cancels a trajectory job (queued: at once; running: at its next iteration) and
+    /// returns its view; a job of another kind is not found.
+    pub async fn cancel_trajectory_job(&self, id: &str) -> Result<TrajectoryJobView, UrsaError> {
+        self.get_trajectory_job(id).await?;
+        self.cancel_job(id).await?;
+        self.get_trajectory_job(id).await
+    }
+
+    /// [`Ursa::cancel_trajectory_job`] for sweeps.
+    pub async fn cancel_sweep_job(&self, id: &str) -> Result<serde_json::Value, UrsaError> {
+        self.get_sweep_job(id).await?;
+        self.cancel_job(id).await?;
+        self.get_sweep_job(id).await
     }
 
     /// A sweep as `GET /v1/trajectory-sweeps/{id}` shows it: the rows finished so far.
@@ -513,30 +580,14 @@ impl super::Ursa {
         (event, list): (&str, &str),
         result_keys: &[&str],
     ) -> Result<serde_json::Value, UrsaError> {
-        let job = self.get_job(id).await?;
-        if job.kind != kind {
-            return Err(UrsaError::not_found(kind, id));
-        }
-        let entries: Vec<serde_json::Value> = match &job.result {
+        let (job, entries) = self.learning_job_snapshot(id, kind, event).await?;
+        let entries = match &job.result {
             Some(r) => r[list].as_array().cloned().unwrap_or_default(),
-            None => {
-                // Only the current attempt's entries: an attempt after a crash starts its
-                // learning again, and its iterations would interleave with the lost ones.
-                let events = self.store.job_events(id, 0, 100_000).await?;
-                let start = events
-                    .iter()
-                    .rposition(|e| e.kind == "status" && e.data["status"] == "running")
-                    .map_or(0, |i| i + 1);
-                events[start..]
-                    .iter()
-                    .filter(|e| e.kind == "log")
-                    .filter_map(|e| e.data.get(event).cloned())
-                    .collect()
-            }
+            None => entries,
         };
         let mut view = json!({
             "id": job.id,
-            "state": job.status,
+            "status": job.status,
             "progress": job.progress,
             "attempts": job.attempts,
             "request": job.params,
@@ -552,5 +603,45 @@ impl super::Ursa {
             view["error"] = json!(e);
         }
         Ok(view)
+    }
+
+    /// One consistent snapshot of a learning job of `kind`: the job, and while it runs the
+    /// `event` entries its current attempt logged. The log is read first and the job after;
+    /// when the job's status is not the log's last (a worker claimed or ended it between the
+    /// two reads) both are read again, so a queued job never shows an iteration and a job
+    /// never shows another attempt's.
+    async fn learning_job_snapshot(
+        &self,
+        id: &str,
+        kind: &'static str,
+        event: &str,
+    ) -> Result<(crate::model::Job, Vec<serde_json::Value>), UrsaError> {
+        let mut tries = 0;
+        loop {
+            tries += 1;
+            let events = self.store.job_events(id, 0, 100_000).await?;
+            let job = self.get_job(id).await?;
+            if job.kind != kind {
+                return Err(UrsaError::not_found(kind, id));
+            }
+            if job.result.is_some() || job.status != RunStatus::Running {
+                return Ok((job, Vec::new()));
+            }
+            let last_status = events.iter().rev().find(|e| e.kind == "status");
+            let agrees = last_status.is_some_and(|e| e.data["status"] == job.status.as_str());
+            if !agrees && tries < 3 {
+                continue;
+            }
+            let start = events
+                .iter()
+                .rposition(|e| e.kind == "status" && e.data["status"] == "running")
+                .map_or(events.len(), |i| i + 1);
+            let entries = events[start..]
+                .iter()
+                .filter(|e| e.kind == "log")
+                .filter_map(|e| e.data.get(event).cloned())
+                .collect();
+            return Ok((job, entries));
+        }
     }
 }

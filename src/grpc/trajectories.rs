@@ -1,0 +1,474 @@
+//! gRPC face of trajectory learning: typed jobs on the simulator (`StartTrajectory`, ...)
+//! and `Drive`, the bidirectional stream through which a real cell is the backend.
+
+use std::pin::Pin;
+
+use futures::{Stream, StreamExt};
+use tonic::{Request, Response, Status};
+
+use super::jobs::{EventStream, event_to_pb};
+use super::{GrpcApi, pb, status};
+use crate::model::RunStatus;
+use crate::service::UrsaError;
+use crate::service::cell::{CellCommand, DriveEvent};
+use crate::service::trajectories::{
+    LearnerSettings, Noise, Task, TrajectoryJobView, TrajectoryOutcome, TrajectoryParams,
+    TrajectoryRequest,
+};
+use crate::trajopt::{IterationReport, LearnOutcome};
+
+#[tonic::async_trait]
+impl pb::trajectory_service_server::TrajectoryService for GrpcApi {
+    async fn start_trajectory(
+        &self,
+        request: Request<pb::StartTrajectoryRequest>,
+    ) -> Result<Response<pb::TrajectoryJob>, Status> {
+        let pb::StartTrajectoryRequest { request } = request.into_inner();
+        let request = request_from_pb(request.unwrap_or_default()).map_err(status)?;
+        let job = self
+            .ursa
+            .create_job("trajectory", serde_json::json!(request))
+            .await
+            .map_err(status)?;
+        let view = self
+            .ursa
+            .get_trajectory_job(&job.id)
+            .await
+            .map_err(status)?;
+        Ok(Response::new(view_to_pb(view)))
+    }
+
+    async fn get_trajectory(
+        &self,
+        request: Request<pb::GetJobRequest>,
+    ) -> Result<Response<pb::TrajectoryJob>, Status> {
+        let pb::GetJobRequest { id } = request.into_inner();
+        let view = self.ursa.get_trajectory_job(&id).await.map_err(status)?;
+        Ok(Response::new(view_to_pb(view)))
+    }
+
+    async fn cancel_trajectory(
+        &self,
+        request: Request<pb::CancelJobRequest>,
+    ) -> Result<Response<pb::TrajectoryJob>, Status> {
+        let pb::CancelJobRequest { id } = request.into_inner();
+        let view = self.ursa.cancel_trajectory_job(&id).await.map_err(status)?;
+        Ok(Response::new(view_to_pb(view)))
+    }
+
+    type WatchTrajectoryStream = EventStream;
+
+    async fn watch_trajectory(
+        &self,
+        request: Request<pb::WatchJobRequest>,
+    ) -> Result<Response<Self::WatchTrajectoryStream>, Status> {
+        let pb::WatchJobRequest { id, after_seq } = request.into_inner();
+        let events = self
+            .ursa
+            .watch_job(&id, Some("trajectory"), after_seq)
+            .await
+            .map_err(status)?;
+        Ok(Response::new(Box::pin(
+            events.map(|e| e.map(event_to_pb).map_err(status)),
+        )))
+    }
+
+    type DriveStream = Pin<Box<dyn Stream<Item = Result<pb::DriveMessage, Status>> + Send>>;
+
+    async fn drive(
+        &self,
+        request: Request<tonic::Streaming<pb::CellMessage>>,
+    ) -> Result<Response<Self::DriveStream>, Status> {
+        let mut incoming = request.into_inner();
+        let settings = match incoming.message().await?.and_then(|m| m.message) {
+            Some(pb::cell_message::Message::Start(settings)) => {
+                settings_from_pb(settings).map_err(status)?
+            }
+            _ => {
+                return Err(status(UrsaError::invalid(
+                    "start",
+                    "the stream must begin with the learner's settings",
+                )));
+            }
+        };
+        let crate::service::cell::DriveSession {
+            mut commands,
+            reports,
+            mut events,
+        } = self.ursa.start_drive(settings).map_err(status)?;
+        let (out_tx, out_rx) = tokio::sync::mpsc::channel(16);
+        // The cell's answers in to the learner; a closed stream ends the learning.
+        tokio::spawn(async move {
+            while let Ok(Some(m)) = incoming.message().await {
+                if let Some(pb::cell_message::Message::State(s)) = m.message
+                    && reports.send((s.joints_deg, s.reading)).await.is_err()
+                {
+                    break;
+                }
+            }
+        });
+        // The learner's commands and reports out to the cell, until its outcome.
+        tokio::spawn(async move {
+            loop {
+                let message = tokio::select! {
+                    Some(c) = commands.recv() => {
+                        let command = match c {
+                            CellCommand::Reset => pb::CellCommand {
+                                reset: true,
+                                command_deg: Vec::new(),
+                            },
+                            CellCommand::Step(u) => pb::CellCommand {
+                                reset: false,
+                                command_deg: u,
+                            },
+                        };
+                        Ok(pb::DriveMessage {
+                            message: Some(pb::drive_message::Message::Command(command)),
+                        })
+                    }
+                    event = events.recv() => match event {
+                        Some(DriveEvent::Iteration(it)) => Ok(pb::DriveMessage {
+                            message: Some(pb::drive_message::Message::Iteration(
+                                iteration_to_pb(it),
+                            )),
+                        }),
+                        Some(DriveEvent::Finished(result)) => {
+                            let last = result.map_err(status).map(|out| pb::DriveMessage {
+                                message: Some(pb::drive_message::Message::Outcome(
+                                    outcome_to_pb(out),
+                                )),
+                            });
+                            let _ = out_tx.send(last).await;
+                            break;
+                        }
+                        None => break,
+                    },
+                };
+                if out_tx.send(message).await.is_err() {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(out_rx),
+        )))
+    }
+}
+
+/// The learner's settings of a `Drive` session; enum values this version does not know are
+/// refused naming their field.
+fn settings_from_pb(s: pb::LearnerSettings) -> Result<LearnerSettings, UrsaError> {
+    let pb::LearnerSettings {
+        cost_model,
+        update,
+        samples,
+        max_iterations,
+        seed,
+        params,
+    } = s;
+    let cost_model = match pb::CostModel::try_from(cost_model) {
+        Ok(pb::CostModel::Unspecified) => None,
+        Ok(pb::CostModel::QuadraticRegression) => Some("quadratic-regression"),
+        Ok(pb::CostModel::StateAugmented) => Some("state-augmented"),
+        Err(_) => {
+            return Err(UrsaError::invalid(
+                "start.cost_model",
+                format!("unknown cost model {cost_model}"),
+            ));
+        }
+    };
+    let update = match pb::PolicyUpdate::try_from(update) {
+        Ok(pb::PolicyUpdate::Unspecified) => None,
+        Ok(pb::PolicyUpdate::SecondOrder) => Some("second-order"),
+        Ok(pb::PolicyUpdate::FirstOrder) => Some("first-order"),
+        Err(_) => {
+            return Err(UrsaError::invalid(
+                "start.update",
+                format!("unknown update {update}"),
+            ));
+        }
+    };
+    let pb::LearnerParams {
+        sigma_ini,
+        v,
+        alpha,
+        epsilon_ini,
+        horizon,
+        tolerance_mm,
+        reuse_batches,
+        pooled_cost,
+    } = params.unwrap_or_default();
+    Ok(LearnerSettings {
+        cost_model: cost_model.map(str::to_string),
+        update: update.map(str::to_string),
+        samples,
+        max_iterations,
+        seed,
+        params: TrajectoryParams {
+            sigma_ini,
+            v,
+            alpha,
+            epsilon_ini,
+            horizon,
+            tolerance_mm,
+            reuse_batches,
+            pooled_cost,
+        },
+    })
+}
+
+fn iteration_to_pb(it: IterationReport) -> pb::LearningIteration {
+    let IterationReport {
+        iteration,
+        distance_mm,
+        cost,
+        eta,
+        kl,
+        epsilon,
+        samples,
+        accepted,
+    } = it;
+    pb::LearningIteration {
+        iteration: iteration as u64,
+        distance_mm,
+        cost,
+        eta,
+        kl,
+        epsilon,
+        samples: samples as u64,
+        accepted,
+    }
+}
+
+fn outcome_to_pb(out: LearnOutcome) -> pb::LearningOutcome {
+    let LearnOutcome {
+        iterations,
+        commands_deg,
+        final_command_deg,
+        final_distance_mm,
+        converged,
+    } = out;
+    pb::LearningOutcome {
+        iterations: iterations.into_iter().map(iteration_to_pb).collect(),
+        commands_deg: commands_deg
+            .into_iter()
+            .map(|deg| pb::JointAngles { deg })
+            .collect(),
+        final_command_deg,
+        final_distance_mm,
+        converged,
+    }
+}
+
+fn status_to_pb(s: RunStatus) -> pb::JobStatus {
+    match s {
+        RunStatus::Queued => pb::JobStatus::Queued,
+        RunStatus::Running => pb::JobStatus::Running,
+        RunStatus::Finished => pb::JobStatus::Finished,
+        RunStatus::Failed => pb::JobStatus::Failed,
+        RunStatus::Cancelled => pb::JobStatus::Cancelled,
+        RunStatus::Interrupted => pb::JobStatus::Interrupted,
+    }
+}
+
+fn view_to_pb(v: TrajectoryJobView) -> pb::TrajectoryJob {
+    let TrajectoryJobView {
+        id,
+        status,
+        progress,
+        attempts,
+        request,
+        iterations,
+        outcome,
+        error,
+        created_at,
+    } = v;
+    let iterations: Vec<pb::LearningIteration> =
+        iterations.into_iter().map(iteration_to_pb).collect();
+    let seed = outcome.as_ref().map(|o| o.seed);
+    let outcome = outcome.map(
+        |TrajectoryOutcome {
+             seed: _,
+             commands_deg,
+             final_command_deg,
+             final_distance_mm,
+             converged,
+         }| pb::LearningOutcome {
+            iterations: iterations.clone(),
+            commands_deg: commands_deg
+                .into_iter()
+                .map(|deg| pb::JointAngles { deg })
+                .collect(),
+            final_command_deg,
+            final_distance_mm,
+            converged,
+        },
+    );
+    pb::TrajectoryJob {
+        id,
+        status: status_to_pb(status).into(),
+        progress,
+        attempts,
+        request: Some(request_to_pb(request)),
+        iterations,
+        outcome,
+        seed,
+        error: error.unwrap_or_default(),
+        created_at,
+    }
+}
+
+/// A typed trajectory request as the core takes it; enum values this version does not know
+/// and lists of the wrong length are refused naming the field (as the HTTP body names it).
+pub fn request_from_pb(r: pb::TrajectoryRequest) -> Result<TrajectoryRequest, UrsaError> {
+    let pb::TrajectoryRequest {
+        robot,
+        task,
+        learner,
+        noise,
+    } = r;
+    let robot = match pb::Robot::try_from(robot) {
+        Ok(pb::Robot::Iiwa14) => "iiwa14",
+        Ok(pb::Robot::Ur10) => "ur10",
+        Ok(pb::Robot::Irb140) => "irb140",
+        Ok(pb::Robot::Unspecified) | Err(_) => {
+            return Err(UrsaError::invalid(
+                "robot",
+                format!("unknown robot {robot}: one of ROBOT_IIWA14, ROBOT_UR10, ROBOT_IRB140"),
+            ));
+        }
+    };
+    let start = |deg: Vec<f64>| (!deg.is_empty()).then_some(deg);
+    let task =
+        match task {
+            Some(pb::trajectory_request::Task::Positioning(p)) => Task::Positioning {
+                target_mm: p.target_mm.as_slice().try_into().map_err(|_| {
+                    UrsaError::invalid("task.target_mm", "must be three numbers (mm)")
+                })?,
+                start_deg: start(p.start_deg),
+            },
+            Some(pb::trajectory_request::Task::LaserPointer(l)) => Task::LaserPointer {
+                setup_seed: l.setup_seed,
+                target_offset_mm: match l.target_offset_mm.as_slice() {
+                    [] => None,
+                    [h, v] => Some([*h, *v]),
+                    _ => {
+                        return Err(UrsaError::invalid(
+                            "task.target_offset_mm",
+                            "must be two numbers (mm) when given",
+                        ));
+                    }
+                },
+                pixel_mm: l.pixel_mm,
+                start_deg: start(l.start_deg),
+            },
+            None => return Err(UrsaError::invalid("task", "needs a task")),
+        };
+    let LearnerSettings {
+        cost_model,
+        update,
+        samples,
+        max_iterations,
+        seed,
+        params,
+    } = settings_from_pb(learner.unwrap_or_default())?;
+    Ok(TrajectoryRequest {
+        robot: robot.into(),
+        task,
+        cost_model,
+        update,
+        samples,
+        max_iterations,
+        seed,
+        params,
+        noise: noise.map(|n| Noise {
+            motion_deg: n.motion_deg,
+            sensor_mm: n.sensor_mm,
+        }),
+    })
+}
+
+fn request_to_pb(r: TrajectoryRequest) -> pb::TrajectoryRequest {
+    let TrajectoryRequest {
+        robot,
+        task,
+        cost_model,
+        update,
+        samples,
+        max_iterations,
+        seed,
+        params,
+        noise,
+    } = r;
+    let robot = match robot.as_str() {
+        "iiwa14" => pb::Robot::Iiwa14,
+        "ur10" => pb::Robot::Ur10,
+        "irb140" => pb::Robot::Irb140,
+        _ => pb::Robot::Unspecified,
+    };
+    let task = match task {
+        Task::Positioning {
+            target_mm,
+            start_deg,
+        } => pb::trajectory_request::Task::Positioning(pb::PositioningTask {
+            target_mm: target_mm.to_vec(),
+            start_deg: start_deg.unwrap_or_default(),
+        }),
+        Task::LaserPointer {
+            setup_seed,
+            target_offset_mm,
+            pixel_mm,
+            start_deg,
+        } => pb::trajectory_request::Task::LaserPointer(pb::LaserPointerTask {
+            setup_seed,
+            target_offset_mm: target_offset_mm.map(|o| o.to_vec()).unwrap_or_default(),
+            pixel_mm,
+            start_deg: start_deg.unwrap_or_default(),
+        }),
+    };
+    let cost_model = match cost_model.as_deref() {
+        Some("quadratic-regression") => pb::CostModel::QuadraticRegression,
+        Some("state-augmented") => pb::CostModel::StateAugmented,
+        _ => pb::CostModel::Unspecified,
+    };
+    let update = match update.as_deref() {
+        Some("second-order") => pb::PolicyUpdate::SecondOrder,
+        Some("first-order") => pb::PolicyUpdate::FirstOrder,
+        _ => pb::PolicyUpdate::Unspecified,
+    };
+    let TrajectoryParams {
+        sigma_ini,
+        v,
+        alpha,
+        epsilon_ini,
+        horizon,
+        tolerance_mm,
+        reuse_batches,
+        pooled_cost,
+    } = params;
+    pb::TrajectoryRequest {
+        robot: robot.into(),
+        task: Some(task),
+        learner: Some(pb::LearnerSettings {
+            cost_model: cost_model.into(),
+            update: update.into(),
+            samples,
+            max_iterations,
+            seed,
+            params: Some(pb::LearnerParams {
+                sigma_ini,
+                v,
+                alpha,
+                epsilon_ini,
+                horizon,
+                tolerance_mm,
+                reuse_batches,
+                pooled_cost,
+            }),
+        }),
+        noise: noise.map(|n| pb::SimulatorNoise {
+            motion_deg: n.motion_deg,
+            sensor_mm: n.sensor_mm,
+        }),
+    }
+}
