@@ -324,8 +324,10 @@ async fn grpc_lists_the_model_registry() {
             .iter()
             .find(|m| m.name == "efficientnet-lite0")
             .expect("lite0 provisioned with the others");
-        let config: serde_json::Value = serde_json::from_str(&lite0.config_json).unwrap();
-        assert_eq!(config["input"]["width"], 224);
+        let input = lite0.config.as_ref().unwrap().input.as_ref().unwrap();
+        assert_eq!(input.width, 224);
+        assert_eq!(input.mean.len(), 3);
+        assert_eq!(input.layout, ursa::grpc::pb::TensorLayout::Nchw as i32);
         assert_eq!(lite0.sha256.len(), 64);
     }
     let missing = models

@@ -4,6 +4,9 @@ use tonic::{Request, Response, Status};
 
 use super::{GrpcApi, pb, status};
 use crate::features::ModelInfo;
+use crate::features::config::{
+    ChannelOrder, Filter, InputSpec, Layout, ModelConfig, OutputSpec, ResizeSpec,
+};
 use pb::model_service_server::ModelService;
 
 fn model_to_pb(m: ModelInfo) -> pb::Model {
@@ -21,11 +24,67 @@ fn model_to_pb(m: ModelInfo) -> pb::Model {
         description,
         status,
         error: error.unwrap_or_default(),
-        config_json: config
-            .map(|c| serde_json::to_string(&c).expect("config serialises"))
-            .unwrap_or_default(),
+        config: config.map(config_to_pb),
         sha256: sha256.unwrap_or_default(),
         file_bytes,
+    }
+}
+
+fn config_to_pb(c: ModelConfig) -> pb::ModelConfig {
+    let ModelConfig {
+        name: _,
+        description,
+        file,
+        input,
+        outputs,
+        feature_dim,
+        n_classes,
+    } = c;
+    let InputSpec {
+        name,
+        layout,
+        width,
+        height,
+        channel_order,
+        mean,
+        std,
+        resize: ResizeSpec {
+            crop_fraction,
+            filter,
+        },
+    } = input;
+    let OutputSpec { features, logits } = outputs;
+    let layout = match layout {
+        Layout::Nchw => pb::TensorLayout::Nchw,
+        Layout::Nhwc => pb::TensorLayout::Nhwc,
+    };
+    let channel_order = match channel_order {
+        ChannelOrder::Rgb => pb::ChannelOrder::Rgb,
+        ChannelOrder::Bgr => pb::ChannelOrder::Bgr,
+    };
+    let filter = match filter {
+        Filter::Nearest => pb::ResizeFilter::Nearest,
+        Filter::Bilinear => pb::ResizeFilter::Bilinear,
+        Filter::CatmullRom => pb::ResizeFilter::CatmullRom,
+        Filter::Lanczos3 => pb::ResizeFilter::Lanczos3,
+    };
+    pb::ModelConfig {
+        description,
+        file,
+        input: Some(pb::ModelInput {
+            name,
+            layout: layout.into(),
+            width,
+            height,
+            channel_order: channel_order.into(),
+            mean: mean.to_vec(),
+            std: std.to_vec(),
+            crop_fraction,
+            filter: filter.into(),
+        }),
+        outputs: Some(pb::ModelOutputs { features, logits }),
+        feature_dim: feature_dim.map(|d| d as u64),
+        n_classes: n_classes.map(|n| n as u64),
     }
 }
 
