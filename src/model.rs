@@ -69,6 +69,47 @@ impl RunStatus {
     }
 }
 
+/// The parameters a run or sorting session used, defaults and seed resolved: exactly what
+/// ran. Which are set depends on the algorithm (K-means and its variants: `n_init`,
+/// `max_iter`, `tol`, `seed`, `precision`, and `standardize` or `exponent`; agglomerative:
+/// `linkage`, `standardize`; MVEC: `views`, `models`, `draws`, `seed`, `consensus`,
+/// `partitions`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ResolvedParams {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub n_init: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_iter: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tol: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    /// K-means distance precision: single or double.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub precision: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub standardize: Option<bool>,
+    /// Gap-Ratio weights' exponent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exponent: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub linkage: Option<String>,
+    /// MVEC: what the views are (models, pictures, all).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub views: Option<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub models: Vec<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub draws: Option<u64>,
+    /// MVEC: how the partitions are combined.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub consensus: Option<String>,
+    /// MVEC: partitions in the ensemble.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub partitions: Option<usize>,
+}
+
 /// A persisted clustering run: parameters (defaults and seed resolved), result and timings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ClusteringRun {
@@ -85,7 +126,7 @@ pub struct ClusteringRun {
     pub k: usize,
     pub status: RunStatus,
     /// The resolved parameters, exactly what ran.
-    pub params: serde_json::Value,
+    pub params: ResolvedParams,
     pub assignments: Vec<usize>,
     /// Present when the dataset has labels.
     #[serde(skip_serializing_if = "Option::is_none", default)]
@@ -278,7 +319,7 @@ pub struct SortingSession {
     pub method: String,
     pub n_bins: usize,
     /// The resolved parameters (models, draws, seed), exactly what ran.
-    pub params: serde_json::Value,
+    pub params: ResolvedParams,
     pub objects: Vec<ObjectDecision>,
     pub bins: Vec<BinSummary>,
     /// Against the objects' labels, when every object has one.

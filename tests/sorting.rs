@@ -182,6 +182,6 @@ async fn objects_go_to_bins_with_confidence_medoids_and_metrics() {
         .await
         .unwrap();
     assert_eq!(run.assignments.len(), 27);
-    assert_eq!(run.params["partitions"], 2);
+    assert_eq!(run.params.partitions, Some(2));
     assert!(run.metrics.unwrap().nmi > 0.9);
 }

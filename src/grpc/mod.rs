@@ -24,7 +24,7 @@ mod views;
 use tonic::{Request, Response, Status};
 
 use crate::metrics::Scores;
-use crate::model::{ClusteringRun, DatasetMeta, FeatureSummary};
+use crate::model::{ClusteringRun, DatasetMeta, FeatureSummary, ResolvedParams};
 use crate::service::{
     ClusterParams, ClusterRequest, FeatureRequest, NewDataset, Ursa, UrsaError, page_request,
     parse_csv,
@@ -241,8 +241,42 @@ fn run_to_pb(r: ClusteringRun) -> pb::Clustering {
         inertia,
         n_iter: n_iter.map(|n| n as u32),
         timings_ms: timings_ms.into_iter().collect(),
-        params_json: params.to_string(),
+        params: Some(resolved_to_pb(params)),
         created_at,
+    }
+}
+
+/// The resolved parameters of a run or a sorting session.
+pub(super) fn resolved_to_pb(p: ResolvedParams) -> pb::ResolvedParams {
+    let ResolvedParams {
+        n_init,
+        max_iter,
+        tol,
+        seed,
+        precision,
+        standardize,
+        exponent,
+        linkage,
+        views,
+        models,
+        draws,
+        consensus,
+        partitions,
+    } = p;
+    pb::ResolvedParams {
+        n_init: n_init.map(|n| n as u64),
+        max_iter: max_iter.map(|n| n as u64),
+        tol,
+        seed,
+        precision,
+        standardize,
+        exponent,
+        linkage,
+        views,
+        models,
+        draws,
+        consensus,
+        partitions: partitions.map(|n| n as u64),
     }
 }
 

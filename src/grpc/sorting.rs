@@ -27,7 +27,7 @@ fn session_to_pb(s: SortingSession) -> pb::SortingSession {
         image_set_id,
         method,
         n_bins: n_bins as u32,
-        params_json: params.to_string(),
+        params: Some(super::resolved_to_pb(params)),
         objects: objects
             .into_iter()
             .map(

@@ -2,13 +2,13 @@
 //! into a [`cluster::spec::Algorithm`](crate::cluster::spec::Algorithm).
 
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
 use super::UrsaError;
 use crate::cluster::agglomerative::Linkage;
 use crate::cluster::kmeans::{KMeansParams, Precision};
 use crate::cluster::spec::Algorithm;
 use crate::cluster::weights::WeightKind;
+use crate::model::ResolvedParams;
 
 /// The body of `POST /v1/clusterings`.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -193,7 +193,7 @@ impl ClusterRequest {
 
     /// The algorithm to run on a dataset of `n_items`, and the resolved parameters to persist
     /// (every default filled in, the seed included).
-    pub fn resolve(&self, n_items: usize) -> Result<(Algorithm, serde_json::Value), UrsaError> {
+    pub fn resolve(&self, n_items: usize) -> Result<(Algorithm, ResolvedParams), UrsaError> {
         self.check_shape()?;
         let k = self.k as usize;
         if k > n_items {
@@ -233,7 +233,14 @@ impl ClusterRequest {
                 seed: p.seed.unwrap_or_else(fresh_seed),
             })
         };
-        let kmeans_json = |kp: &KMeansParams| json!({"n_init": kp.n_init, "max_iter": kp.max_iter, "tol": kp.tol, "seed": kp.seed, "precision": kp.precision.name()});
+        let kmeans_resolved = |kp: &KMeansParams| ResolvedParams {
+            n_init: Some(kp.n_init),
+            max_iter: Some(kp.max_iter),
+            tol: Some(kp.tol),
+            seed: Some(kp.seed),
+            precision: Some(kp.precision.name().to_string()),
+            ..Default::default()
+        };
         let algorithm = self.algorithm.as_str();
         match algorithm {
             "kmeans" => {
@@ -251,8 +258,10 @@ impl ClusterRequest {
                 )?;
                 let params = kmeans_params()?;
                 let standardize = p.standardize.unwrap_or(false);
-                let mut resolved = kmeans_json(&params);
-                resolved["standardize"] = json!(standardize);
+                let resolved = ResolvedParams {
+                    standardize: Some(standardize),
+                    ..kmeans_resolved(&params)
+                };
                 Ok((
                     Algorithm::KMeans {
                         params,
@@ -280,8 +289,10 @@ impl ClusterRequest {
                 } else {
                     WeightKind::CoefficientOfVariation
                 };
-                let mut resolved = kmeans_json(&params);
-                resolved["exponent"] = json!(exponent);
+                let resolved = ResolvedParams {
+                    exponent: Some(exponent),
+                    ..kmeans_resolved(&params)
+                };
                 Ok((
                     Algorithm::WeightedKMeans {
                         params,
@@ -303,7 +314,11 @@ impl ClusterRequest {
                     )
                 })?;
                 let standardize = p.standardize.unwrap_or(false);
-                let resolved = json!({"linkage": linkage.name(), "standardize": standardize});
+                let resolved = ResolvedParams {
+                    linkage: Some(linkage.name().to_string()),
+                    standardize: Some(standardize),
+                    ..Default::default()
+                };
                 Ok((
                     Algorithm::Agglomerative {
                         k,
@@ -337,7 +352,7 @@ mod tests {
         }
     }
 
-    fn field(r: Result<(Algorithm, serde_json::Value), UrsaError>) -> String {
+    fn field(r: Result<(Algorithm, ResolvedParams), UrsaError>) -> String {
         match r.unwrap_err() {
             UrsaError::InvalidArgument { field, .. } => field,
             e => panic!("{e}"),
@@ -350,9 +365,9 @@ mod tests {
             .resolve(10)
             .unwrap();
         assert_eq!(algo.name(), "gr-kmeans");
-        assert_eq!(resolved["n_init"], 10);
-        assert_eq!(resolved["exponent"], 1.0);
-        assert!(resolved["seed"].is_u64());
+        assert_eq!(resolved.n_init, Some(10));
+        assert_eq!(resolved.exponent, Some(1.0));
+        assert!(resolved.seed.is_some());
     }
 
     #[test]

@@ -7,14 +7,13 @@ use std::time::Instant;
 
 use ndarray::ArrayView2;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
 use super::{ClusterRequest, JobContext, Ursa, UrsaError, elapsed_ms};
 use crate::cluster::agglomerative::Linkage;
 use crate::metrics::{self, Scores};
 use crate::model::{
     BinSummary, ClusteringRun, FeatureSummary, ImageRecord, ObjectDecision, Page, PageRequest,
-    RunStatus, SortingSession, new_id, now_rfc3339,
+    ResolvedParams, RunStatus, SortingSession, new_id, now_rfc3339,
 };
 use crate::sorting::{
     AMBIGUOUS_BELOW, SortMethod, SortOutcome, SortProblem, sort_cost, sort_objects,
@@ -395,14 +394,19 @@ impl Ursa {
             algorithm: "mvec".into(),
             k: plan.bins,
             status: RunStatus::Finished,
-            params: json!({
-                "views": p.views.as_deref().unwrap_or("models"),
-                "models": plan.models,
-                "draws": if method == SortMethod::MvecModels { 1 } else { plan.draws },
-                "seed": plan.seed,
-                "consensus": "average linkage on 1 - co-association",
-                "partitions": sorted.outcome.partitions,
-            }),
+            params: ResolvedParams {
+                views: Some(p.views.as_deref().unwrap_or("models").to_string()),
+                models: plan.models.clone(),
+                draws: Some(if method == SortMethod::MvecModels {
+                    1
+                } else {
+                    plan.draws
+                }),
+                seed: Some(plan.seed),
+                consensus: Some("average linkage on 1 - co-association".into()),
+                partitions: Some(sorted.outcome.partitions as usize),
+                ..Default::default()
+            },
             assignments,
             metrics,
             weights: None,
@@ -466,7 +470,12 @@ fn session_from(image_set_id: String, plan: &Plan, s: Sorted, started: Instant) 
         image_set_id,
         method: plan.method.name().into(),
         n_bins: plan.bins,
-        params: json!({"models": plan.models, "draws": plan.draws, "seed": plan.seed}),
+        params: ResolvedParams {
+            models: plan.models.clone(),
+            draws: Some(plan.draws),
+            seed: Some(plan.seed),
+            ..Default::default()
+        },
         objects: decisions,
         bins,
         metrics,

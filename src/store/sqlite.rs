@@ -338,7 +338,7 @@ impl Store for SqliteStore {
     }
 
     async fn insert_run(&self, run: &ClusteringRun) -> Result<(), StoreError> {
-        let params = serde_json::to_string(&run.params).expect("json value serialises");
+        let params = stored_json(&run.params, &format!("parameters of run {}", run.id))?;
         let result = stored_json(run, &format!("run {}", run.id))?;
         sqlx::query(
             "INSERT INTO runs (id, dataset_id, image_set_id, algorithm, k, status, params, result, created_at)
@@ -631,7 +631,10 @@ impl Store for SqliteStore {
         .bind(&s.id)
         .bind(&s.image_set_id)
         .bind(&s.method)
-        .bind(s.params.to_string())
+        .bind(stored_json(
+            &s.params,
+            &format!("parameters of session {}", s.id),
+        )?)
         .bind(result)
         .bind(&s.created_at)
         .execute(&self.writer)
