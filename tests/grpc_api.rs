@@ -545,3 +545,76 @@ async fn view_service_lists_scorers_and_refuses_bad_poses() {
     );
     s.shutdown().await;
 }
+
+/// The generic job service: typed kinds and statuses, a clustering job watched to its end.
+#[tokio::test]
+async fn jobs_have_typed_kinds_and_statuses() {
+    use ursa::grpc::pb::job_service_client::JobServiceClient;
+    use ursa::grpc::pb::{
+        CreateJobRequest, GetJobRequest, JobKind, JobStatus, ListJobsRequest, WatchJobRequest,
+    };
+    let s = start().await;
+    let mut datasets = DatasetServiceClient::connect(s.grpc.clone()).await.unwrap();
+    let ds = datasets
+        .create_dataset(CreateDatasetRequest {
+            name: "csv".into(),
+            csv: b"x,y\n0,0\n0,1\n10,10\n10,11\n".to_vec(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut jobs = JobServiceClient::connect(s.grpc.clone()).await.unwrap();
+    let job = jobs
+        .create_job(CreateJobRequest {
+            kind: JobKind::Clustering.into(),
+            params_json: serde_json::json!({"dataset_id": ds.id, "algorithm": "kmeans", "k": 2})
+                .to_string(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(job.kind, JobKind::Clustering as i32);
+    let mut events = jobs
+        .watch_job(WatchJobRequest {
+            id: job.id.clone(),
+            after_seq: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    while events.message().await.unwrap().is_some() {}
+    let done = jobs
+        .get_job(GetJobRequest { id: job.id.clone() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(done.status, JobStatus::Finished as i32, "{done:?}");
+    let listed = |status: JobStatus, kind: JobKind| ListJobsRequest {
+        status: status.into(),
+        kind: kind.into(),
+        ..Default::default()
+    };
+    let finished = jobs
+        .list_jobs(listed(JobStatus::Finished, JobKind::Unspecified))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(finished.jobs.len(), 1);
+    let trajectories = jobs
+        .list_jobs(listed(JobStatus::Unspecified, JobKind::Trajectory))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(trajectories.jobs.is_empty());
+    let e = jobs
+        .create_job(CreateJobRequest {
+            kind: JobKind::Unspecified.into(),
+            params_json: "{}".into(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().starts_with("kind"), "{e:?}");
+    s.shutdown().await;
+}

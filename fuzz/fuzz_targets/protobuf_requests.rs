@@ -7,7 +7,7 @@ use libfuzzer_sys::fuzz_target;
 use prost::Message;
 use ursa::grpc::pb;
 use ursa::service::images::{ImageLimits, check_images};
-use ursa::service::jobs::JobSpec;
+use ursa::service::jobs::{JOB_KINDS, JobSpec};
 use ursa::service::{DatasetLimits, NewDataset, UploadedImage};
 
 fuzz_target!(|data: &[u8]| {
@@ -55,10 +55,12 @@ fuzz_target!(|data: &[u8]| {
             }
         }
         _ => {
+            // JobKind numbers the kinds from 1 in the order of JOB_KINDS.
             if let Ok(m) = pb::CreateJobRequest::decode(bytes)
+                && let Some(kind) = JOB_KINDS.get((m.kind as usize).wrapping_sub(1))
                 && let Ok(v) = serde_json::from_str::<serde_json::Value>(&m.params_json)
             {
-                let _ = JobSpec::parse(&m.kind, &v);
+                let _ = JobSpec::parse(kind, &v);
             }
         }
     }

@@ -6,9 +6,8 @@ use std::pin::Pin;
 use futures::{Stream, StreamExt};
 use tonic::{Request, Response, Status};
 
-use super::jobs::{EventStream, event_to_pb};
+use super::jobs::{EventStream, event_to_pb, status_to_pb};
 use super::{GrpcApi, pb, status};
-use crate::model::RunStatus;
 use crate::service::UrsaError;
 use crate::service::cell::{CellCommand, DriveEvent};
 use crate::service::trajectories::{
@@ -257,17 +256,6 @@ fn outcome_to_pb(out: LearnOutcome) -> pb::LearningOutcome {
         final_command_deg,
         final_distance_mm,
         converged,
-    }
-}
-
-fn status_to_pb(s: RunStatus) -> pb::JobStatus {
-    match s {
-        RunStatus::Queued => pb::JobStatus::Queued,
-        RunStatus::Running => pb::JobStatus::Running,
-        RunStatus::Finished => pb::JobStatus::Finished,
-        RunStatus::Failed => pb::JobStatus::Failed,
-        RunStatus::Cancelled => pb::JobStatus::Cancelled,
-        RunStatus::Interrupted => pb::JobStatus::Interrupted,
     }
 }
 
