@@ -40,6 +40,7 @@ use pb::trajectory_service_server::TrajectoryServiceServer;
 use pb::view_service_server::ViewServiceServer;
 
 /// Maps a core error to a gRPC status, exhaustively.
+#[deny(clippy::wildcard_enum_match_arm)]
 pub fn status(e: UrsaError) -> Status {
     match e {
         UrsaError::InvalidArgument { .. } => Status::invalid_argument(e.to_string()),

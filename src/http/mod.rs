@@ -99,6 +99,7 @@ impl From<UrsaError> for ApiError {
 }
 
 impl IntoResponse for ApiError {
+    #[deny(clippy::wildcard_enum_match_arm)]
     fn into_response(self) -> Response {
         let (status, code, field, message) = match &self.0 {
             UrsaError::InvalidArgument { field, message } => (
