@@ -8,9 +8,9 @@ use ndarray::ArrayView2;
 use rayon::prelude::*;
 
 use crate::cluster::ClusterError;
+use crate::cluster::dispatch::{Algorithm, cluster};
 use crate::cluster::ensemble::one_picture_per_object;
 use crate::cluster::kmeans::KMeansParams;
-use crate::cluster::spec::{Algorithm, cluster};
 use crate::cluster::weights::WeightKind;
 use crate::metrics;
 

@@ -184,7 +184,7 @@ pub struct Server {
     pub ursa: Ursa,
     pub store: Arc<SqliteStore>,
     pub max_body_bytes: usize,
-    pub workers: crate::jobs::WorkerConfig,
+    pub workers: crate::worker::WorkerConfig,
     pub connections: ConnectionLimits,
 }
 
@@ -439,7 +439,7 @@ impl Server {
             ursa,
             store,
             max_body_bytes: config.max_body_bytes,
-            workers: crate::jobs::WorkerConfig {
+            workers: crate::worker::WorkerConfig {
                 workers: config.job_workers,
                 lease: std::time::Duration::from_secs(config.job_lease_secs.max(1)),
                 max_attempts: config.job_max_attempts.max(1),
@@ -542,7 +542,8 @@ impl Server {
                 stopped(stop_rx.clone()),
             );
 
-        let workers = crate::jobs::spawn_workers(self.ursa.clone(), self.workers, stop_rx.clone());
+        let workers =
+            crate::worker::spawn_workers(self.ursa.clone(), self.workers, stop_rx.clone());
         let stopping = self.ursa.clone();
         tokio::spawn(async move {
             shutdown.await;

@@ -34,7 +34,7 @@ const FORBIDDEN: &[&str] = &[
     "crate::http",
     "crate::grpc",
     "crate::server",
-    "crate::jobs",
+    "crate::worker",
     "crate::cli",
     "crate::bench",
     "crate::features",

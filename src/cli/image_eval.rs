@@ -380,7 +380,7 @@ pub(crate) async fn run_job_here(
 ) -> anyhow::Result<serde_json::Value> {
     let job = ursa.create_job(kind, params).await?;
     let (stop, shutdown) = tokio::sync::watch::channel(false);
-    let workers = crate::jobs::spawn_workers(ursa.clone(), Default::default(), shutdown);
+    let workers = crate::worker::spawn_workers(ursa.clone(), Default::default(), shutdown);
     let mut events = Box::pin(ursa.watch_job(&job.id, None, 0).await?);
     while let Some(e) = futures::StreamExt::next(&mut events).await {
         let e = e?;

@@ -14,9 +14,9 @@
 
 pub mod agglomerative;
 pub mod dense;
+pub mod dispatch;
 pub mod ensemble;
 pub mod kmeans;
-pub mod spec;
 pub mod weights;
 
 use thiserror::Error;

@@ -1,12 +1,12 @@
 //! Clustering requests: parameters with their defaults, checked against the dataset and turned
-//! into a [`cluster::spec::Algorithm`](crate::cluster::spec::Algorithm).
+//! into a [`cluster::dispatch::Algorithm`](crate::cluster::dispatch::Algorithm).
 
 use serde::{Deserialize, Serialize};
 
 use super::UrsaError;
 use crate::cluster::agglomerative::Linkage;
+use crate::cluster::dispatch::Algorithm;
 use crate::cluster::kmeans::{KMeansParams, Precision};
-use crate::cluster::spec::Algorithm;
 use crate::cluster::weights::WeightKind;
 use crate::model::ResolvedParams;
 

@@ -18,8 +18,8 @@ use serde::{Deserialize, Serialize};
 
 use super::{JobContext, Ursa, UrsaError, elapsed_ms};
 use crate::cluster::agglomerative::Linkage;
+use crate::cluster::dispatch::Algorithm;
 use crate::cluster::kmeans::KMeansParams;
-use crate::cluster::spec::Algorithm;
 use crate::eval::sampled_problems;
 use crate::metrics;
 use crate::model::ImageRecord;

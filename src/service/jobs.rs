@@ -1,6 +1,6 @@
 //! Background jobs in the core: what kinds exist and how their parameters are checked, the
 //! operations of the API (create, get, list, cancel, watch), and how a claimed job is
-//! executed. The worker loop that claims jobs is in [`crate::jobs`].
+//! executed. The worker loop that claims jobs is in [`crate::worker`].
 //!
 //! Kinds:
 //! - `features`: `{"image_set_id", "model"}`: extract (and cache) the features of a set.

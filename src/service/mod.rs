@@ -34,7 +34,7 @@ pub use jobs::{JobContext, JobSpec};
 pub use sorting::SortRequest;
 pub use trajectories::TrajectoryRequest;
 
-use crate::cluster::spec::{Algorithm, cluster_until};
+use crate::cluster::dispatch::{Algorithm, cluster_until};
 use crate::features::ModelRegistry;
 use crate::metrics::{self, Scores};
 use crate::model::{
@@ -246,7 +246,7 @@ impl Ursa {
         self
     }
 
-    /// The store, for the job workers ([`crate::jobs`]).
+    /// The store, for the job workers ([`crate::worker`]).
     pub(crate) fn store(&self) -> &Arc<dyn Store> {
         &self.store
     }
