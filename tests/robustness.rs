@@ -353,21 +353,28 @@ async fn idle_drive_sessions_are_limited_timed_out_and_reported_by_readiness() {
     )
     .await;
     assert_eq!(code, 201);
-    // The idle cells are dropped after the timeout: each stream ends with an error.
+    // The idle cells are dropped after the timeout: each stream ends with DEADLINE_EXCEEDED
+    // saying why (a typed backend error, no longer INVALID_ARGUMENT on a field `cell`).
     for (_tx, mut stream) in sessions {
-        let mut ended = false;
+        let mut ended = None;
         let deadline = Instant::now() + Duration::from_secs(20);
         while Instant::now() < deadline {
             match tokio::time::timeout(Duration::from_secs(20), stream.message()).await {
                 Ok(Ok(Some(_))) => continue,
-                Ok(Ok(None)) | Ok(Err(_)) => {
-                    ended = true;
+                Ok(Ok(None)) => break,
+                Ok(Err(status)) => {
+                    ended = Some(status);
                     break;
                 }
                 Err(_) => break,
             }
         }
-        assert!(ended, "an idle session ends");
+        let status = ended.expect("an idle session ends with an error");
+        assert_eq!(status.code(), tonic::Code::DeadlineExceeded, "{status:?}");
+        assert!(
+            status.message().contains("--drive-idle-timeout"),
+            "{status:?}"
+        );
     }
     let mut ready_again = false;
     for _ in 0..50 {

@@ -51,6 +51,7 @@ pub fn status(e: UrsaError) -> Status {
         UrsaError::DeadlineExceeded { .. } => Status::deadline_exceeded(e.to_string()),
         UrsaError::Unavailable(_) => Status::unavailable(e.to_string()),
         UrsaError::Cancelled => Status::cancelled(e.to_string()),
+        UrsaError::Aborted(_) => Status::aborted(e.to_string()),
         UrsaError::Internal(detail) => {
             tracing::error!(%detail, "internal error");
             Status::internal("internal error, see the server log")

@@ -138,6 +138,12 @@ impl IntoResponse for ApiError {
                 self.0.to_string(),
             ),
             UrsaError::Cancelled => (StatusCode::CONFLICT, "cancelled", None, self.0.to_string()),
+            UrsaError::Aborted(_) => (
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "aborted",
+                None,
+                self.0.to_string(),
+            ),
             UrsaError::Unavailable(_) => (
                 StatusCode::SERVICE_UNAVAILABLE,
                 "unavailable",

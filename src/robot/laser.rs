@@ -12,7 +12,7 @@
 use nalgebra::{Rotation3, Unit, Vector3};
 use rand::{Rng, SeedableRng};
 
-use super::{Arm, ArmMotion, Backend, SimSettings};
+use super::{Arm, ArmMotion, Backend, BackendError, SimSettings};
 
 /// The hidden geometry of one laser-pointer set-up (robot base frame, mm).
 #[derive(Debug, Clone, PartialEq)]
@@ -133,11 +133,11 @@ impl LaserPointerSim {
 }
 
 impl Backend for LaserPointerSim {
-    fn reset(&mut self) -> Result<Vec<f64>, String> {
+    fn reset(&mut self) -> Result<Vec<f64>, BackendError> {
         Ok(self.motion.reset())
     }
 
-    fn step(&mut self, u: &[f64]) -> Result<(Vec<f64>, f64), String> {
+    fn step(&mut self, u: &[f64]) -> Result<(Vec<f64>, f64), BackendError> {
         let next = self.motion.step(u);
         let noise = self.motion.sensor_noise();
         let reading = self.setup.reading_mm(&self.motion.arm, &next, noise);

@@ -156,10 +156,24 @@ impl Arm {
 /// Errors are the backend's (a cell that went away): they end the learning.
 pub trait Backend: Send {
     /// Puts the robot at its start state and returns it (joint angles, degrees).
-    fn reset(&mut self) -> Result<Vec<f64>, String>;
+    fn reset(&mut self) -> Result<Vec<f64>, BackendError>;
     /// Sends a command (target joint angles, degrees); returns the next state and the sensor
     /// reading (a distance to the target, mm).
-    fn step(&mut self, u: &[f64]) -> Result<(Vec<f64>, f64), String>;
+    fn step(&mut self, u: &[f64]) -> Result<(Vec<f64>, f64), BackendError>;
+}
+
+/// Why a backend could not carry out a command (the simulators never fail; a real cell can).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum BackendError {
+    /// The cell closed its side.
+    #[error("the cell went away")]
+    Gone,
+    /// The cell did not answer within its time.
+    #[error("the cell did not answer within {seconds} s")]
+    Silent { seconds: u64 },
+    /// The cell's answer cannot be used (non-finite values, a changing number of joints).
+    #[error("{0}")]
+    BadAnswer(String),
 }
 
 /// Noise and motion settings of the simulator.
@@ -263,11 +277,11 @@ impl PositioningSim {
 }
 
 impl Backend for PositioningSim {
-    fn reset(&mut self) -> Result<Vec<f64>, String> {
+    fn reset(&mut self) -> Result<Vec<f64>, BackendError> {
         Ok(self.motion.reset())
     }
 
-    fn step(&mut self, u: &[f64]) -> Result<(Vec<f64>, f64), String> {
+    fn step(&mut self, u: &[f64]) -> Result<(Vec<f64>, f64), BackendError> {
         let next = self.motion.step(u);
         let d = (self.motion.arm.position_mm(&next) - self.target_mm).norm();
         let reading = (d + self.motion.sensor_noise()).max(0.0);

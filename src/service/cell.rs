@@ -15,7 +15,7 @@ use tokio::sync::mpsc;
 
 use super::trajectories::{LearnerSettings, learn_with_backend};
 use super::{Ursa, UrsaError};
-use crate::robot::Backend;
+use crate::robot::{Backend, BackendError};
 use crate::trajopt::{IterationReport, LearnOutcome};
 
 /// What a Drive session reports to its client besides the commands.
@@ -151,35 +151,43 @@ impl ChannelBackend {
     }
 
     /// Sends a command and waits for the answer (blocking: not on an async thread).
-    fn exchange(&mut self, command: CellCommand) -> Result<CellReport, String> {
-        let gone = || "the cell went away".to_string();
+    fn exchange(&mut self, command: CellCommand) -> Result<CellReport, BackendError> {
         let (joints, reading) = match &self.idle {
             None => {
-                self.commands.blocking_send(command).map_err(|_| gone())?;
-                self.reports.blocking_recv().ok_or_else(gone)?
+                self.commands
+                    .blocking_send(command)
+                    .map_err(|_| BackendError::Gone)?;
+                self.reports.blocking_recv().ok_or(BackendError::Gone)?
             }
             Some((handle, idle)) => {
                 let idle = *idle;
-                let late = || format!("the cell did not answer within {} s", idle.as_secs());
+                let late = |_| BackendError::Silent {
+                    seconds: idle.as_secs(),
+                };
                 let (commands, reports) = (&self.commands, &mut self.reports);
                 handle.block_on(async {
                     tokio::time::timeout(idle, commands.send(command))
                         .await
-                        .map_err(|_| late())?
-                        .map_err(|_| gone())?;
+                        .map_err(late)?
+                        .map_err(|_| BackendError::Gone)?;
                     tokio::time::timeout(idle, reports.recv())
                         .await
-                        .map_err(|_| late())?
-                        .ok_or_else(gone)
+                        .map_err(late)?
+                        .ok_or(BackendError::Gone)
                 })?
             }
         };
         if joints.is_empty() || joints.iter().any(|q| !q.is_finite()) || !reading.is_finite() {
-            return Err("the cell sent non-finite or empty values".into());
+            return Err(BackendError::BadAnswer(
+                "the cell sent non-finite or empty values".into(),
+            ));
         }
         match self.joints {
             Some(n) if n != joints.len() => {
-                return Err(format!("the cell sent {} joints after {n}", joints.len()));
+                return Err(BackendError::BadAnswer(format!(
+                    "the cell sent {} joints after {n}",
+                    joints.len()
+                )));
             }
             _ => self.joints = Some(joints.len()),
         }
@@ -188,11 +196,11 @@ impl ChannelBackend {
 }
 
 impl Backend for ChannelBackend {
-    fn reset(&mut self) -> Result<Vec<f64>, String> {
+    fn reset(&mut self) -> Result<Vec<f64>, BackendError> {
         Ok(self.exchange(CellCommand::Reset)?.0)
     }
 
-    fn step(&mut self, u: &[f64]) -> Result<(Vec<f64>, f64), String> {
+    fn step(&mut self, u: &[f64]) -> Result<(Vec<f64>, f64), BackendError> {
         self.exchange(CellCommand::Step(u.to_vec()))
     }
 }

@@ -32,6 +32,10 @@ pub enum UrsaError {
     /// The work was cancelled before it finished.
     #[error("cancelled")]
     Cancelled,
+    /// The work could not go on with the data it met (trajectory learning whose fitted
+    /// models admit no update): nothing is wrong with the request or the server.
+    #[error("the work stopped: {0}")]
+    Aborted(String),
     /// A dependency (the database) is not usable right now.
     #[error("unavailable: {0}")]
     Unavailable(String),
@@ -84,6 +88,25 @@ impl From<StoreError> for UrsaError {
                 UrsaError::Unavailable(e.to_string())
             }
             other => UrsaError::Internal(other.to_string()),
+        }
+    }
+}
+
+/// Why trajectory learning stopped, in the terms of a request or a `Drive` session.
+impl From<crate::trajopt::LearnError> for UrsaError {
+    fn from(e: crate::trajopt::LearnError) -> Self {
+        use crate::robot::BackendError;
+        use crate::trajopt::LearnError;
+        match e {
+            LearnError::Settings => UrsaError::invalid("params", e.to_string()),
+            // The cell closed its stream: its client is gone.
+            LearnError::Backend(BackendError::Gone) => UrsaError::Cancelled,
+            LearnError::Backend(BackendError::Silent { seconds }) => UrsaError::DeadlineExceeded {
+                seconds: seconds as f64,
+                hint: "the cell must answer each command within --drive-idle-timeout".into(),
+            },
+            LearnError::Backend(BackendError::BadAnswer(why)) => UrsaError::invalid("state", why),
+            LearnError::Numerical(why) => UrsaError::Aborted(format!("learning stopped: {why}")),
         }
     }
 }

@@ -365,8 +365,7 @@ pub fn learn_with_backend(
         .seed
         .unwrap_or_else(|| rand::random::<u32>() as u64);
     let params = settings.learn_params(seed, LearnParams::default().tolerance_mm)?;
-    learn(backend, &params, on_iteration)
-        .map_err(|e| UrsaError::invalid("cell", format!("learning stopped: {e}")))
+    learn(backend, &params, on_iteration).map_err(UrsaError::from)
 }
 
 /// Runs a planned learning job on the simulator (blocking; call from the blocking pool),
@@ -386,7 +385,7 @@ pub fn run_trajectory(
         );
         !ctx.should_stop()
     })
-    .map_err(|e| UrsaError::Internal(format!("trajectory learning: {e}")))?;
+    .map_err(UrsaError::from)?;
     if ctx.should_stop() && !out.converged {
         return Err(UrsaError::Cancelled);
     }

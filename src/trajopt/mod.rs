@@ -39,7 +39,7 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use crate::robot::Backend;
+use crate::robot::{Backend, BackendError};
 use fit::Quadratic;
 use lqr::{Controller, Gain, Model};
 
@@ -182,6 +182,20 @@ pub struct LearnOutcome {
     pub converged: bool,
 }
 
+/// Why learning stopped before its end.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LearnError {
+    #[error("the horizon must be at least 1 and the samples at least 2")]
+    Settings,
+    /// The backend could not carry out a command.
+    #[error(transparent)]
+    Backend(#[from] BackendError),
+    /// The models fitted to an iteration's samples admit no update (too few distinct
+    /// samples, or a degenerate cell): the data's fault, not a bug.
+    #[error("{0}")]
+    Numerical(&'static str),
+}
+
 /// The cost of eq. 7.35.
 pub fn cost(d_mm: f64, v: f64, alpha: f64) -> f64 {
     d_mm * d_mm + v * (d_mm * d_mm + alpha).ln()
@@ -226,7 +240,7 @@ impl Setting<'_> {
         backend: &mut dyn Backend,
         controller: &Controller,
         mut rng: Option<&mut rand_chacha::ChaCha8Rng>,
-    ) -> Result<Rollout, String> {
+    ) -> Result<Rollout, LearnError> {
         let x0 = backend.reset()?;
         let mut s = self.state(&x0, self.start_reading);
         let mut out = Rollout {
@@ -241,7 +255,9 @@ impl Setting<'_> {
                     .sigma
                     .clone()
                     .cholesky()
-                    .ok_or("a covariance is not positive definite")?
+                    .ok_or(LearnError::Numerical(
+                        "a covariance is not positive definite",
+                    ))?
                     .l();
                 let e = DVector::from_fn(u.len(), |_, _| StandardNormal.sample(&mut *rng));
                 u += l * e;
@@ -347,9 +363,9 @@ pub fn learn(
     backend: &mut dyn Backend,
     p: &LearnParams,
     on_iteration: &mut dyn FnMut(&IterationReport) -> bool,
-) -> Result<LearnOutcome, String> {
+) -> Result<LearnOutcome, LearnError> {
     if p.horizon == 0 || p.samples < 2 {
-        return Err("the horizon must be at least 1 and the samples at least 2".into());
+        return Err(LearnError::Settings);
     }
     let x0 = backend.reset()?;
     let m = x0.len();
@@ -416,11 +432,12 @@ pub fn learn(
         }
         let model = setting
             .fit(&data)
-            .ok_or("the cost regression is singular")?;
+            .ok_or(LearnError::Numerical("the cost regression is singular"))?;
         let (next, eta, kl) = match p.update {
             Update::SecondOrder => {
-                let (c, eta, kl) = lqr::second_order_update(&model, base, epsilon)
-                    .ok_or("no multiplier makes the update positive definite")?;
+                let (c, eta, kl) = lqr::second_order_update(&model, base, epsilon).ok_or(
+                    LearnError::Numerical("no multiplier makes the update positive definite"),
+                )?;
                 let clipped = c
                     .into_iter()
                     .map(|g| Gain {
