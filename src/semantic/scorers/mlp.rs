@@ -255,6 +255,30 @@ impl MlpScorer {
         t: i32,
         rng: &mut ChaCha8Rng,
     ) -> f64 {
+        let Some((sse, [(gw1, gb1), (gw2, gb2), (gw3, gb3)])) =
+            self.gradients(refs, scenes, batch, rng)
+        else {
+            return 0.0;
+        };
+        let p = self.params;
+        adam[0].step(&mut self.w1, &gw1, &gb1, &p, t);
+        adam[1].step(&mut self.w2, &gw2, &gb2, &p, t);
+        adam[2].step(&mut self.w3, &gw3, &gb3, &p, t);
+        sse
+    }
+
+    /// The batch's summed squared error and the gradients of its mean (the MSE) with
+    /// respect to each layer's weights and bias, dropout drawn from `rng`; None for a batch
+    /// without views. The backward pass is written by hand (see the module's doc); the
+    /// finite-difference test below checks it.
+    #[allow(clippy::type_complexity)]
+    fn gradients(
+        &self,
+        refs: &Array2<f32>,
+        scenes: &[TrainingScene],
+        batch: &[usize],
+        rng: &mut ChaCha8Rng,
+    ) -> Option<(f64, [(Array2<f32>, Array1<f32>); 3])> {
         let h1n = self.params.hidden_features;
         // Pair r belongs to the batch's scene owner[r].
         let mut owner = Vec::new();
@@ -269,7 +293,7 @@ impl MlpScorer {
         }
         let b = owner.len();
         if b == 0 {
-            return 0.0;
+            return None;
         }
         let x = refs.select(Axis(0), batch);
         let mut a1 = self.w1.forward(&x);
@@ -322,11 +346,7 @@ impl MlpScorer {
         });
         let gw1 = x.t().dot(&g1);
         let gb1 = g1.sum_axis(Axis(0));
-        let p = self.params;
-        adam[0].step(&mut self.w1, &gw1, &gb1, &p, t);
-        adam[1].step(&mut self.w2, &gw2, &gb2, &p, t);
-        adam[2].step(&mut self.w3, &gw3, &gb3, &p, t);
-        sse
+        Some((sse, [(gw1, gb1), (gw2, gb2), (gw3, gb3)]))
     }
 
     pub fn predict(&self, reference: &[f32], candidates: &[(f64, f64)]) -> Vec<f64> {
@@ -348,5 +368,82 @@ impl MlpScorer {
         relu(&mut a2);
         let z3 = self.w3.forward(&a2);
         z3.column(0).iter().map(|&v| sigmoid(v) as f64).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The hand-written backward pass against central differences of the loss over a few
+    /// weights of every layer (dropout off, so the loss is a function of the weights).
+    #[test]
+    fn gradients_match_finite_differences() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let dim = 6;
+        let scenes: Vec<TrainingScene> = (0..4)
+            .map(|i| TrainingScene {
+                category: i % 2,
+                reference: (0..dim).map(|_| rng.random_range(-1.0..1.0)).collect(),
+                views: (0..5)
+                    .map(|v| (v as f64 * 40.0, 10.0 * i as f64, rng.random_range(0.1..0.9)))
+                    .collect(),
+                raw: vec![0.5; 5],
+            })
+            .collect();
+        let params = MlpParams {
+            dropout: 0.0,
+            ..MlpParams::default()
+        };
+        let refs = Array2::from_shape_fn((scenes.len(), dim), |(i, j)| scenes[i].reference[j]);
+        let mut net = MlpScorer {
+            params,
+            mean: vec![0.0; dim],
+            scale: vec![1.0; dim],
+            w1: Layer::init(dim, params.hidden_features, &mut rng),
+            w2: Layer::init(
+                params.hidden_features + ANGLE_INPUTS,
+                params.hidden_joint,
+                &mut rng,
+            ),
+            w3: Layer::init(params.hidden_joint, 1, &mut rng),
+            train_mse: f64::NAN,
+        };
+        let batch = [0, 1, 2, 3];
+        let pairs: usize = scenes.iter().map(|s| s.views.len()).sum();
+        let (_, grads) = net
+            .gradients(&refs, &scenes, &batch, &mut rng)
+            .expect("views");
+        let loss = |net: &MlpScorer, rng: &mut ChaCha8Rng| {
+            net.gradients(&refs, &scenes, &batch, rng).unwrap().0 / pairs as f64
+        };
+        fn layer(net: &mut MlpScorer, which: usize) -> &mut Layer {
+            match which {
+                0 => &mut net.w1,
+                1 => &mut net.w2,
+                _ => &mut net.w3,
+            }
+        }
+        let eps = 1e-2f32;
+        let mut checked = 0;
+        for (which, (gw, _)) in grads.iter().enumerate() {
+            for i in [0usize, 7, 13] {
+                let k = i % layer(&mut net, which).weights.len();
+                let analytic = gw.as_standard_layout().as_slice().unwrap()[k] as f64;
+                layer(&mut net, which).weights[k] += eps;
+                let up = loss(&net, &mut rng);
+                layer(&mut net, which).weights[k] -= 2.0 * eps;
+                let down = loss(&net, &mut rng);
+                layer(&mut net, which).weights[k] += eps;
+                let numeric = (up - down) / (2.0 * eps as f64);
+                let scale = analytic.abs().max(numeric.abs()).max(1e-4);
+                assert!(
+                    (analytic - numeric).abs() / scale < 0.05,
+                    "layer {which} weight {k}: analytic {analytic}, numeric {numeric}"
+                );
+                checked += 1;
+            }
+        }
+        assert_eq!(checked, 9);
     }
 }
