@@ -608,6 +608,15 @@ async fn jobs_have_typed_kinds_and_statuses() {
         .into_inner();
     assert!(trajectories.jobs.is_empty());
     let e = jobs
+        .list_jobs(ListJobsRequest {
+            page_size: 501,
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().starts_with("page_size"), "{e:?}");
+    let e = jobs
         .create_job(CreateJobRequest {
             kind: JobKind::Unspecified.into(),
             params_json: "{}".into(),

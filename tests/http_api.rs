@@ -132,7 +132,7 @@ async fn upload_cluster_and_list() {
         assert_eq!(s, StatusCode::OK);
         assert_eq!(again, run, "stored run equals the answer");
     }
-    let (_, gr) = get(&app, "/v1/clusterings?limit=1").await;
+    let (_, gr) = get(&app, "/v1/clusterings?page_size=1").await;
     assert_eq!(gr["clusterings"].as_array().unwrap().len(), 1);
     let token = gr["next_page_token"]
         .as_str()
@@ -140,7 +140,7 @@ async fn upload_cluster_and_list() {
         .to_string();
     let (_, rest) = get(
         &app,
-        &format!("/v1/clusterings?limit=10&page_token={token}&dataset_id={id}"),
+        &format!("/v1/clusterings?page_size=10&page_token={token}&dataset_id={id}"),
     )
     .await;
     assert_eq!(rest["clusterings"].as_array().unwrap().len(), 3);
@@ -326,7 +326,14 @@ async fn bad_input_is_rejected_and_nothing_is_stored() {
     )
     .await;
     assert_eq!(s, StatusCode::NOT_FOUND);
-    let (s, e) = get(&app, "/v1/clusterings?limit=many").await;
+    // Both faces call it page_size (gRPC's ListJobs test checks the same field).
+    let (s, e) = get(&app, "/v1/clusterings?page_size=501").await;
+    assert_eq!(
+        (s, e["error"]["field"].as_str()),
+        (StatusCode::BAD_REQUEST, Some("page_size")),
+        "{e}"
+    );
+    let (s, e) = get(&app, "/v1/clusterings?page_size=many").await;
     assert_eq!(
         (s, e["error"]["field"].as_str()),
         (StatusCode::BAD_REQUEST, Some("query")),

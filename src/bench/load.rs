@@ -125,8 +125,8 @@ async fn client(base: String, seed: u64, until: Instant, tally: Arc<Mutex<Tally>
             let id = &pool[rng.random_range(0..pool.len())];
             let url = match rng.random_range(0..3) {
                 0 => format!("{base}/v1/datasets/{id}"),
-                1 => format!("{base}/v1/clusterings?dataset_id={id}&limit=10"),
-                _ => format!("{base}/v1/datasets?limit=20"),
+                1 => format!("{base}/v1/clusterings?dataset_id={id}&page_size=10"),
+                _ => format!("{base}/v1/datasets?page_size=20"),
             };
             timed(&mut reads, http.get(url), 200).await;
         } else if roll < 0.75 {

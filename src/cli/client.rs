@@ -183,7 +183,7 @@ pub async fn runs(server: &str, json_out: bool, cmd: RunsCommand) -> anyhow::Res
         RunsCommand::List { dataset, limit } => {
             let mut req = http
                 .get(format!("{server}/v1/clusterings"))
-                .query(&[("limit", limit.to_string())]);
+                .query(&[("page_size", limit.to_string())]);
             if let Some(d) = dataset {
                 req = req.query(&[("dataset_id", d)]);
             }

@@ -51,7 +51,7 @@ async fn create_job(
 
 #[derive(Debug, Deserialize)]
 struct JobQuery {
-    limit: Option<usize>,
+    page_size: Option<usize>,
     page_token: Option<String>,
     status: Option<String>,
     kind: Option<String>,
@@ -70,7 +70,7 @@ async fn list_jobs(
                 .ok_or_else(|| UrsaError::invalid("status", format!("unknown status '{name}'")))
         })
         .transpose()?;
-    let page = page_request(q.limit, q.page_token.as_deref())?;
+    let page = page_request(q.page_size, q.page_token.as_deref())?;
     let filter = JobFilter {
         status,
         kind: q.kind,

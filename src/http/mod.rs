@@ -275,7 +275,7 @@ async fn create_dataset(
 
 #[derive(Debug, Deserialize)]
 struct ListQuery {
-    limit: Option<usize>,
+    page_size: Option<usize>,
     page_token: Option<String>,
     dataset_id: Option<String>,
     image_set_id: Option<String>,
@@ -288,7 +288,7 @@ async fn list_datasets(
     let q = query(q)?;
     let page = s
         .ursa
-        .list_datasets(page_request(q.limit, q.page_token.as_deref())?)
+        .list_datasets(page_request(q.page_size, q.page_token.as_deref())?)
         .await?;
     Ok(Json(
         json!({"datasets": page.items, "next_page_token": page.next_page_token}),
@@ -355,7 +355,7 @@ async fn list_clusterings(
     q: Result<Query<ListQuery>, QueryRejection>,
 ) -> ApiResult<Json<serde_json::Value>> {
     let q = query(q)?;
-    let page = page_request(q.limit, q.page_token.as_deref())?;
+    let page = page_request(q.page_size, q.page_token.as_deref())?;
     let page = s
         .ursa
         .list_clusterings(
@@ -464,7 +464,7 @@ async fn list_image_sets(
     let q = query(q)?;
     let page = s
         .ursa
-        .list_image_sets(page_request(q.limit, q.page_token.as_deref())?)
+        .list_image_sets(page_request(q.page_size, q.page_token.as_deref())?)
         .await?;
     Ok(Json(
         json!({"image_sets": page.items, "next_page_token": page.next_page_token}),

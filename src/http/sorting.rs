@@ -34,7 +34,7 @@ async fn create_session(
 
 #[derive(Debug, Deserialize)]
 struct SessionQuery {
-    limit: Option<usize>,
+    page_size: Option<usize>,
     page_token: Option<String>,
     image_set_id: Option<String>,
 }
@@ -44,7 +44,7 @@ async fn list_sessions(
     q: Result<Query<SessionQuery>, QueryRejection>,
 ) -> ApiResult<Json<serde_json::Value>> {
     let q = query(q)?;
-    let page = page_request(q.limit, q.page_token.as_deref())?;
+    let page = page_request(q.page_size, q.page_token.as_deref())?;
     let page = s
         .ursa
         .list_sorting_sessions(q.image_set_id.as_deref(), page)

@@ -188,7 +188,7 @@ pub fn page_request(limit: Option<usize>, token: Option<&str>) -> Result<PageReq
         None | Some(0) => DEFAULT_PAGE_SIZE,
         Some(l) if l > MAX_PAGE_SIZE => {
             return Err(UrsaError::invalid(
-                "limit",
+                "page_size",
                 format!("must be at most {MAX_PAGE_SIZE}"),
             ));
         }
