@@ -48,7 +48,7 @@ fn score_request(candidates: Vec<(f64, f64)>) -> ViewScoreRequest {
     ViewScoreRequest {
         scorer: "toy".into(),
         reference_image_id: Some("no-such-image".into()),
-        reference_image_base64: None,
+        reference_image: None,
         candidates: candidates
             .into_iter()
             .map(|(theta_deg, phi_deg)| Candidate { theta_deg, phi_deg })
@@ -111,18 +111,18 @@ async fn bad_scoring_and_training_requests_are_rejected_naming_the_field() {
     );
     // Both references, neither, bad base64, bytes that are no picture.
     let mut r = score_request(vec![(0.0, 10.0)]);
-    r.reference_image_base64 = Some("aGVsbG8=".into());
+    r.reference_image = Some("aGVsbG8=".into());
     assert_eq!(
         field_of(t.ursa.score_views(r.clone()).await.unwrap_err()),
         "reference_image_id"
     );
     r.reference_image_id = None;
-    r.reference_image_base64 = Some("%%%".into());
+    r.reference_image = Some("%%%".into());
     assert_eq!(
         field_of(t.ursa.score_views(r.clone()).await.unwrap_err()),
-        "reference_image_base64"
+        "reference_image"
     );
-    r.reference_image_base64 = None;
+    r.reference_image = None;
     assert_eq!(
         field_of(t.ursa.score_views(r).await.unwrap_err()),
         "reference_image_id"
@@ -457,7 +457,7 @@ async fn a_trained_scorer_prefers_the_poses_that_show_the_object() {
         .score_views(ViewScoreRequest {
             scorer: "objects".into(),
             reference_image_id: Some(warm_reference.id.clone()),
-            reference_image_base64: None,
+            reference_image: None,
             candidates: candidates.clone(),
         })
         .await
@@ -485,7 +485,7 @@ async fn a_trained_scorer_prefers_the_poses_that_show_the_object() {
         .score_views(ViewScoreRequest {
             scorer: "objects".into(),
             reference_image_id: None,
-            reference_image_base64: Some(base64::engine::general_purpose::STANDARD.encode(&bytes)),
+            reference_image: Some(base64::engine::general_purpose::STANDARD.encode(&bytes)),
             candidates,
         })
         .await

@@ -3,7 +3,6 @@
 use tonic::{Request, Response, Status};
 
 use super::{GrpcApi, pb, status};
-use crate::service::UrsaError;
 use crate::service::view_selection::Reference;
 use crate::service::views::Candidate;
 use pb::view_service_server::ViewService;
@@ -19,21 +18,13 @@ impl ViewService for GrpcApi {
             reference,
             candidates,
         } = request.into_inner();
-        let reference = match reference {
-            Some(pb::score_views_request::Reference::ReferenceImageId(id)) => {
-                Reference::ImageId(id)
-            }
-            Some(pb::score_views_request::Reference::ReferenceImage(bytes)) => Reference::Bytes {
-                bytes,
-                field: "reference_image",
-            },
-            None => {
-                return Err(status(UrsaError::invalid(
-                    "reference",
-                    "give reference_image_id or reference_image",
-                )));
-            }
+        use pb::score_views_request::Reference as Given;
+        let (image_id, image) = match reference {
+            Some(Given::ReferenceImageId(id)) => (Some(id), None),
+            Some(Given::ReferenceImage(bytes)) => (None, Some(bytes)),
+            None => (None, None),
         };
+        let reference = Reference::one_of(image_id, image).map_err(status)?;
         let candidates: Vec<Candidate> = candidates
             .into_iter()
             .map(|c| Candidate {

@@ -546,14 +546,14 @@ impl Ursa {
                     .await?;
                 f.data.iter().map(|&v| v as f32).collect::<Vec<f32>>()
             }
-            Reference::Bytes { bytes, field } => {
+            Reference::Bytes(bytes) => {
                 self.features_of_upload(
                     UploadedImage {
                         file_name: "reference".into(),
                         bytes,
                     },
                     &info.model,
-                    field,
+                    "reference_image",
                 )
                 .await?
             }

@@ -261,8 +261,10 @@ pub struct ViewScoreRequest {
     pub scorer: String,
     #[serde(default)]
     pub reference_image_id: Option<String>,
+    /// The encoded picture (PNG, JPEG) in base64, as protobuf's JSON mapping writes bytes:
+    /// the same name as gRPC's `reference_image`.
     #[serde(default)]
-    pub reference_image_base64: Option<String>,
+    pub reference_image: Option<String>,
     pub candidates: Vec<Candidate>,
 }
 
@@ -271,31 +273,37 @@ pub struct ViewScoreRequest {
 pub enum Reference {
     /// A stored picture of any set.
     ImageId(String),
-    /// Encoded bytes; `field` names them in errors.
-    Bytes { bytes: Vec<u8>, field: &'static str },
+    /// Encoded bytes (`reference_image` in errors).
+    Bytes(Vec<u8>),
+}
+
+impl Reference {
+    /// Exactly one of a stored picture and encoded bytes: the rule of both faces.
+    pub fn one_of(image_id: Option<String>, image: Option<Vec<u8>>) -> Result<Self, UrsaError> {
+        match (image_id, image) {
+            (Some(id), None) => Ok(Reference::ImageId(id)),
+            (None, Some(bytes)) => Ok(Reference::Bytes(bytes)),
+            _ => Err(UrsaError::invalid(
+                "reference_image_id",
+                "give exactly one of reference_image_id and reference_image",
+            )),
+        }
+    }
 }
 
 impl ViewScoreRequest {
-    /// Exactly one of the two reference fields, decoded.
+    /// The reference, its base64 decoded.
     pub fn reference(&self) -> Result<Reference, UrsaError> {
-        match (&self.reference_image_id, &self.reference_image_base64) {
-            (Some(id), None) => Ok(Reference::ImageId(id.clone())),
-            (None, Some(b64)) => {
-                let bytes = base64::engine::general_purpose::STANDARD
+        let bytes = self
+            .reference_image
+            .as_deref()
+            .map(|b64| {
+                base64::engine::general_purpose::STANDARD
                     .decode(b64.trim())
-                    .map_err(|e| {
-                        UrsaError::invalid("reference_image_base64", format!("not base64: {e}"))
-                    })?;
-                Ok(Reference::Bytes {
-                    bytes,
-                    field: "reference_image_base64",
-                })
-            }
-            _ => Err(UrsaError::invalid(
-                "reference_image_id",
-                "give exactly one of reference_image_id and reference_image_base64",
-            )),
-        }
+                    .map_err(|e| UrsaError::invalid("reference_image", format!("not base64: {e}")))
+            })
+            .transpose()?;
+        Reference::one_of(self.reference_image_id.clone(), bytes)
     }
 }
 
