@@ -175,7 +175,27 @@ async fn upload_list_get_append_and_delete() {
         (StatusCode::OK, Some(4)),
         "{more}"
     );
+    // Adding pictures cannot rename the set (the core's rule, gRPC's UploadImages too).
+    let (s, e, _) = send(
+        &app,
+        "POST",
+        &format!("/v1/image-sets/{id}/images"),
+        multipart(vec![
+            Part::Text("name", "renamed".into()),
+            Part::File("image", "d.png", png(3)),
+        ]),
+    )
+    .await;
+    assert_eq!(
+        (s, e["error"]["field"].as_str()),
+        (StatusCode::BAD_REQUEST, Some("name"))
+    );
     let (_, full, _) = send(&app, "GET", &format!("/v1/image-sets/{id}"), vec![]).await;
+    assert_eq!(
+        full["images"].as_array().unwrap().len(),
+        4,
+        "nothing was added"
+    );
     assert_eq!(full["images"][3]["position"], 3);
     assert_eq!(full["images"][3]["file_name"], "c.png");
 

@@ -213,7 +213,7 @@ pub(crate) async fn ensure_set(ursa: &Ursa, name: &str, items: &[Item]) -> anyho
                     .await?
                     .id
             }
-            Some(id) => ursa.add_images(id, files, Some(metadata)).await?.id,
+            Some(id) => ursa.add_images(id, None, files, Some(metadata)).await?.id,
         });
     }
     tracing::info!(

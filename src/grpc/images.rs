@@ -162,19 +162,14 @@ impl ImageSetService for GrpcApi {
         }
         let pb::UploadHeader { image_set_id, name } =
             header.ok_or_else(|| status(UrsaError::invalid("header", "is required first")))?;
+        let name = (!name.is_empty()).then_some(name);
         let meta = if image_set_id.is_empty() {
-            let name = if name.is_empty() { None } else { Some(name) };
             self.ursa
                 .create_image_set(name, files, Some(metadata))
                 .await
-        } else if !name.is_empty() {
-            Err(UrsaError::invalid(
-                "name",
-                "cannot be changed when adding images",
-            ))
         } else {
             self.ursa
-                .add_images(&image_set_id, files, Some(metadata))
+                .add_images(&image_set_id, name, files, Some(metadata))
                 .await
         }
         .map_err(status)?;

@@ -450,10 +450,7 @@ async fn add_images(
         files,
         metadata,
     } = read_image_upload(&s, form).await?;
-    if name.is_some() {
-        return Err(UrsaError::invalid("name", "cannot be changed when adding images").into());
-    }
-    let meta = s.ursa.add_images(&id, files, metadata).await?;
+    let meta = s.ursa.add_images(&id, name, files, metadata).await?;
     Ok(Json(serde_json::to_value(meta).expect("meta serialises")))
 }
 

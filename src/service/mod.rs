@@ -633,9 +633,16 @@ impl Ursa {
     pub async fn add_images(
         &self,
         set_id: &str,
+        name: Option<String>,
         files: Vec<UploadedImage>,
         metadata: Option<Vec<ImageMetadata>>,
     ) -> Result<ImageSetMeta, UrsaError> {
+        if name.is_some() {
+            return Err(UrsaError::invalid(
+                "name",
+                "cannot be changed when adding images",
+            ));
+        }
         self.get_image_set_meta(set_id).await?;
         let records = self.checked_images(set_id, files, metadata).await?;
         self.store
