@@ -9,6 +9,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "proto/ursa/v1/clustering.proto",
         "proto/ursa/v1/images.proto",
         "proto/ursa/v1/models.proto",
+        "proto/ursa/v1/learning.proto",
+        "proto/ursa/v1/job_kinds.proto",
         "proto/ursa/v1/jobs.proto",
         "proto/ursa/v1/sorting.proto",
         "proto/ursa/v1/views.proto",

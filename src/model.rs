@@ -69,6 +69,62 @@ impl RunStatus {
     }
 }
 
+/// What a background job does; the one table of the kinds' names (the parameters and the
+/// execution of each kind are [`crate::service::jobs::JobSpec`]'s).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum JobKind {
+    Features,
+    Clustering,
+    Sorting,
+    Evaluation,
+    Trajectory,
+    TrajectorySweep,
+    ViewScores,
+    ViewScorer,
+}
+
+impl JobKind {
+    pub const ALL: [JobKind; 8] = [
+        JobKind::Features,
+        JobKind::Clustering,
+        JobKind::Sorting,
+        JobKind::Evaluation,
+        JobKind::Trajectory,
+        JobKind::TrajectorySweep,
+        JobKind::ViewScores,
+        JobKind::ViewScorer,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobKind::Features => "features",
+            JobKind::Clustering => "clustering",
+            JobKind::Sorting => "sorting",
+            JobKind::Evaluation => "evaluation",
+            JobKind::Trajectory => "trajectory",
+            JobKind::TrajectorySweep => "trajectory-sweep",
+            JobKind::ViewScores => "view-scores",
+            JobKind::ViewScorer => "view-scorer",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<JobKind> {
+        JobKind::ALL.into_iter().find(|k| k.as_str() == s)
+    }
+
+    /// The names, for error messages: `features, clustering, ...`.
+    pub fn names() -> String {
+        JobKind::ALL.map(JobKind::as_str).join(", ")
+    }
+}
+
+impl std::fmt::Display for JobKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// The parameters a run or sorting session used, defaults and seed resolved: exactly what
 /// ran. Which are set depends on the algorithm (K-means and its variants: `n_init`,
 /// `max_iter`, `tol`, `seed`, `precision`, and `standardize` or `exponent`; agglomerative:
@@ -254,8 +310,7 @@ pub struct ImageSet {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Job {
     pub id: String,
-    /// What it does: `features`, `clustering` (see `service::jobs`).
-    pub kind: String,
+    pub kind: JobKind,
     pub status: RunStatus,
     /// The request, write-once.
     pub params: serde_json::Value,

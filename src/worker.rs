@@ -130,7 +130,10 @@ impl Worker {
             channels,
         ));
         let outcome = {
-            let work = self.ursa.execute_job(&job, &ctx);
+            let work = async {
+                let result = self.ursa.execute_job(&job, &ctx).await?;
+                result.to_json()
+            };
             tokio::pin!(work);
             tokio::select! {
                 r = &mut work => Outcome::Done(r),

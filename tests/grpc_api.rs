@@ -45,7 +45,7 @@ async fn grpc_round_trip_health_and_errors() {
     let run = clusterings
         .create_clustering(CreateClusteringRequest {
             dataset_id: ds.id.clone(),
-            algorithm: "gr-kmeans".into(),
+            algorithm: ursa::grpc::pb::ClusteringAlgorithm::GrKmeans.into(),
             k: 2,
             params: Some(ClusteringParams {
                 seed: Some(3),
@@ -97,7 +97,7 @@ async fn grpc_round_trip_health_and_errors() {
     let bad = clusterings
         .create_clustering(CreateClusteringRequest {
             dataset_id: ds.id.clone(),
-            algorithm: "kmeans".into(),
+            algorithm: ursa::grpc::pb::ClusteringAlgorithm::Kmeans.into(),
             k: 9,
             params: None,
             ..Default::default()
@@ -388,7 +388,7 @@ async fn grpc_trajectory_learning_streams_its_iterations() {
         .into_inner();
     let mut logged = 0;
     while let Some(e) = events.message().await.unwrap() {
-        logged += (e.kind == "log") as usize;
+        logged += matches!(e.data, Some(ursa::grpc::pb::job_event::Data::Iteration(_))) as usize;
     }
     let done = client
         .get_trajectory(GetJobRequest { id: job.id })
@@ -549,9 +549,13 @@ async fn view_service_lists_scorers_and_refuses_bad_poses() {
 /// The generic job service: typed kinds and statuses, a clustering job watched to its end.
 #[tokio::test]
 async fn jobs_have_typed_kinds_and_statuses() {
+    use ursa::grpc::pb::job_event::Data;
+    use ursa::grpc::pb::job_params::Kind;
+    use ursa::grpc::pb::job_result::Kind as ResultKind;
     use ursa::grpc::pb::job_service_client::JobServiceClient;
     use ursa::grpc::pb::{
-        CreateJobRequest, GetJobRequest, JobKind, JobStatus, ListJobsRequest, WatchJobRequest,
+        ClusteringAlgorithm, CreateClusteringRequest, CreateJobRequest, GetJobRequest, JobKind,
+        JobParams, JobStatus, ListJobsRequest, WatchJobRequest,
     };
     let s = start().await;
     let mut datasets = DatasetServiceClient::connect(s.grpc.clone()).await.unwrap();
@@ -565,16 +569,29 @@ async fn jobs_have_typed_kinds_and_statuses() {
         .unwrap()
         .into_inner();
     let mut jobs = JobServiceClient::connect(s.grpc.clone()).await.unwrap();
-    let job = jobs
-        .create_job(CreateJobRequest {
-            kind: JobKind::Clustering.into(),
-            params_json: serde_json::json!({"dataset_id": ds.id, "algorithm": "kmeans", "k": 2})
-                .to_string(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let clustering = |k: u32| CreateJobRequest {
+        params: Some(JobParams {
+            kind: Some(Kind::Clustering(CreateClusteringRequest {
+                dataset_id: ds.id.clone(),
+                algorithm: ClusteringAlgorithm::Kmeans.into(),
+                k,
+                ..Default::default()
+            })),
+        }),
+    };
+    let job = jobs.create_job(clustering(2)).await.unwrap().into_inner();
     assert_eq!(job.kind, JobKind::Clustering as i32);
+    // The parameters come back typed, defaults and all.
+    let Some(Kind::Clustering(shown)) = job.params.and_then(|p| p.kind) else {
+        panic!("clustering parameters");
+    };
+    assert_eq!(
+        (shown.k, shown.algorithm),
+        (2, ClusteringAlgorithm::Kmeans as i32)
+    );
+    let e = jobs.create_job(clustering(0)).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().starts_with("params.clustering.k"), "{e:?}");
     let mut events = jobs
         .watch_job(WatchJobRequest {
             id: job.id.clone(),
@@ -583,7 +600,24 @@ async fn jobs_have_typed_kinds_and_statuses() {
         .await
         .unwrap()
         .into_inner();
-    while events.message().await.unwrap().is_some() {}
+    let mut seen = Vec::new();
+    while let Some(e) = events.message().await.unwrap() {
+        seen.push(e.data.expect("every event says what it is"));
+    }
+    // Typed events: the running status with its attempt, the final one with the result.
+    assert!(
+        seen.iter()
+            .any(|d| matches!(d, Data::Status(s) if s.status == JobStatus::Running as i32 && s.attempt == Some(1))),
+        "{seen:?}"
+    );
+    let Some(Data::Status(last)) = seen.last() else {
+        panic!("{seen:?}")
+    };
+    let made = match last.result.as_ref().and_then(|r| r.kind.as_ref()) {
+        Some(ResultKind::Clustering(c)) => c.clustering_id.clone(),
+        other => panic!("{other:?}"),
+    };
+    assert!(!made.is_empty());
     let done = jobs
         .get_job(GetJobRequest { id: job.id.clone() })
         .await
@@ -617,13 +651,10 @@ async fn jobs_have_typed_kinds_and_statuses() {
     assert_eq!(e.code(), Code::InvalidArgument);
     assert!(e.message().starts_with("page_size"), "{e:?}");
     let e = jobs
-        .create_job(CreateJobRequest {
-            kind: JobKind::Unspecified.into(),
-            params_json: "{}".into(),
-        })
+        .create_job(CreateJobRequest { params: None })
         .await
         .unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument);
-    assert!(e.message().starts_with("kind"), "{e:?}");
+    assert!(e.message().starts_with("params"), "{e:?}");
     s.shutdown().await;
 }

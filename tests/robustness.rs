@@ -273,7 +273,7 @@ async fn long_synchronous_work_stops_at_its_deadline_and_frees_the_slot() {
         .unwrap();
     let mut request = tonic::Request::new(CreateClusteringRequest {
         dataset_id: id.clone(),
-        algorithm: "kmeans".into(),
+        algorithm: ursa::grpc::pb::ClusteringAlgorithm::Kmeans.into(),
         k: 1000,
         ..Default::default()
     });

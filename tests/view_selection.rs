@@ -366,11 +366,10 @@ async fn a_trained_scorer_prefers_the_poses_that_show_the_object() {
         .compute_view_scores(&scores_request, &ctx)
         .await
         .unwrap();
-    let s: Vec<f64> = scores["pictures"]
-        .as_array()
-        .unwrap()
+    let s: Vec<f64> = scores
+        .pictures
         .iter()
-        .map(|p| p["individual"].as_f64().unwrap())
+        .map(|p| p.individual.unwrap())
         .collect();
     let mean = |family: &str, views: std::ops::Range<usize>| {
         let v: Vec<f64> = (0..s.len())
@@ -379,7 +378,7 @@ async fn a_trained_scorer_prefers_the_poses_that_show_the_object() {
             .collect();
         v.iter().sum::<f64>() / v.len() as f64
     };
-    assert!(mean("warm", 0..3) > mean("warm", 5..8) + 0.05, "{scores}");
+    assert!(mean("warm", 0..3) > mean("warm", 5..8) + 0.05, "{scores:?}");
     assert!(mean("cool", 5..8) > mean("cool", 0..3) + 0.05);
 
     // A scorer through a job, cross-validated over 4 folds of categories, then stored.
@@ -435,7 +434,10 @@ async fn a_trained_scorer_prefers_the_poses_that_show_the_object() {
     let request = serde_json::from_value(done.params.clone()).unwrap();
     let (ctx, _channels) = ursa::service::JobContext::new(&job.id);
     let again = t.ursa.train_view_scorer(&request, &ctx).await.unwrap();
-    assert_eq!(again["report"], result["report"]);
+    assert_eq!(
+        serde_json::to_value(&again.report).unwrap(),
+        result["report"]
+    );
     let listed = t.ursa.get_view_scorer("objects").await.unwrap();
     assert_eq!(listed.kind, winner);
     assert!(listed.summary["evaluation"]["summary"].is_array());

@@ -92,6 +92,20 @@ pub struct Outcome {
     pub n_iter: Option<usize>,
 }
 
+/// The largest exponent of the feature weights: beyond it `w^p` over- or underflows for
+/// ordinary weights.
+pub const MAX_EXPONENT: f64 = 100.0;
+
+/// The exponent of weighted K-means: finite, in (0, [`MAX_EXPONENT`]]. The one rule, which
+/// requests are checked against before any work.
+pub fn check_exponent(exponent: f64) -> Result<(), ClusterError> {
+    if exponent.is_finite() && exponent > 0.0 && exponent <= MAX_EXPONENT {
+        Ok(())
+    } else {
+        Err(ClusterError::param("exponent", "in (0, 100]", exponent))
+    }
+}
+
 /// Runs `algorithm` on the rows of `data`.
 pub fn cluster(algorithm: &Algorithm, data: ArrayView2<f64>) -> Result<Outcome, ClusterError> {
     cluster_until(algorithm, data, &Stop::never())
@@ -121,9 +135,7 @@ pub fn cluster_until(
             kind,
             exponent,
         } => {
-            if !(exponent.is_finite() && *exponent > 0.0) {
-                return Err(ClusterError::param("exponent", "finite and > 0", exponent));
-            }
+            check_exponent(*exponent)?;
             let weights = feature_weights(data, *kind);
             let mapped = weighted_feature_map(data, &weights, *exponent);
             Ok(kmeans_outcome(

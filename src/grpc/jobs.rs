@@ -5,13 +5,19 @@ use std::pin::Pin;
 use futures::{Stream, StreamExt};
 use tonic::{Request, Response, Status};
 
+use super::job_kinds::{
+    event_to_pb, kind_from_pb, kind_of, kind_to_pb, result_to_pb, spec_from_pb, spec_to_pb,
+};
 use super::{GrpcApi, pb, status};
-use crate::model::{Job, JobEvent, RunStatus};
+use crate::model::{Job, JobKind, RunStatus};
+use crate::service::job_records::JobResult;
+use crate::service::jobs::JobSpec;
 use crate::service::{UrsaError, page_request};
 use crate::store::JobFilter;
 use pb::job_service_server::JobService;
 
-fn job_to_pb(j: Job) -> pb::Job {
+/// A job with its typed parameters and result (both read back from the store's JSON).
+fn job_to_pb(j: Job) -> Result<pb::Job, UrsaError> {
     let Job {
         id,
         kind,
@@ -27,12 +33,17 @@ fn job_to_pb(j: Job) -> pb::Job {
         started_at,
         finished_at,
     } = j;
-    pb::Job {
+    let params = spec_to_pb(JobSpec::from_json(kind, &params)?);
+    let result = result
+        .map(|r| JobResult::from_json(kind, &r))
+        .transpose()?
+        .map(result_to_pb);
+    Ok(pb::Job {
         id,
-        kind: kind_to_pb(&kind).into(),
+        kind: kind_to_pb(kind).into(),
         status: status_to_pb(status).into(),
-        params_json: params.to_string(),
-        result_json: result.map(|r| r.to_string()).unwrap_or_default(),
+        params: Some(pb::JobParams { kind: Some(params) }),
+        result,
         error: error.unwrap_or_default(),
         progress,
         message,
@@ -41,22 +52,20 @@ fn job_to_pb(j: Job) -> pb::Job {
         created_at,
         started_at: started_at.unwrap_or_default(),
         finished_at: finished_at.unwrap_or_default(),
-    }
+    })
 }
 
-pub(super) fn event_to_pb(e: JobEvent) -> pb::JobEvent {
-    let JobEvent {
-        seq,
-        at,
-        kind,
-        data,
-    } = e;
-    pb::JobEvent {
-        seq,
-        at,
-        kind,
-        data_json: data.to_string(),
-    }
+/// The typed events of job `id` of `kind` after `after_seq`, until it ends.
+pub(super) async fn watch(
+    ursa: &crate::service::Ursa,
+    id: &str,
+    kind: Option<JobKind>,
+    after_seq: u64,
+) -> Result<EventStream, Status> {
+    let job_kind = ursa.get_job(id).await.map_err(status)?.kind;
+    let events = ursa.watch_job(id, kind, after_seq).await.map_err(status)?;
+    let stream = events.map(move |e| e.and_then(|e| event_to_pb(job_kind, e)).map_err(status));
+    Ok(Box::pin(stream))
 }
 
 pub(super) type EventStream =
@@ -68,18 +77,21 @@ impl JobService for GrpcApi {
         &self,
         request: Request<pb::CreateJobRequest>,
     ) -> Result<Response<pb::Job>, Status> {
-        let pb::CreateJobRequest { kind, params_json } = request.into_inner();
-        let kind = kind_from_pb(kind)
-            .ok_or_else(|| UrsaError::invalid("kind", format!("unknown job kind {kind}")))
-            .map_err(status)?;
-        let params = if params_json.trim().is_empty() {
-            serde_json::Value::Object(Default::default())
-        } else {
-            serde_json::from_str(&params_json)
-                .map_err(|e| status(UrsaError::invalid("params_json", e.to_string())))?
+        let pb::CreateJobRequest { params } = request.into_inner();
+        let Some(params) = params.and_then(|p| p.kind) else {
+            return Err(status(UrsaError::invalid(
+                "params",
+                format!(
+                    "needs the parameters of one job kind ({})",
+                    JobKind::names()
+                ),
+            )));
         };
-        let job = self.ursa.create_job(kind, params).await.map_err(status)?;
-        Ok(Response::new(job_to_pb(job)))
+        let (_, prefix) = kind_of(&params);
+        let job = async { self.ursa.submit_job(spec_from_pb(params)?).await }
+            .await
+            .map_err(|e| status(e.prefixed(prefix)))?;
+        Ok(Response::new(job_to_pb(job).map_err(status)?))
     }
 
     async fn get_job(
@@ -88,7 +100,7 @@ impl JobService for GrpcApi {
     ) -> Result<Response<pb::Job>, Status> {
         let pb::GetJobRequest { id } = request.into_inner();
         let job = self.ursa.get_job(&id).await.map_err(status)?;
-        Ok(Response::new(job_to_pb(job)))
+        Ok(Response::new(job_to_pb(job).map_err(status)?))
     }
 
     async fn list_jobs(
@@ -112,8 +124,7 @@ impl JobService for GrpcApi {
             }
         };
         let kind = match pb::JobKind::try_from(kind) {
-            Ok(pb::JobKind::Unspecified) => None,
-            Ok(_) => kind_from_pb(kind),
+            Ok(known) => kind_from_pb(known),
             Err(_) => {
                 return Err(status(UrsaError::invalid(
                     "kind",
@@ -124,11 +135,16 @@ impl JobService for GrpcApi {
         let page = page_request(Some(page_size as usize), Some(&page_token)).map_err(status)?;
         let filter = JobFilter {
             status: wanted,
-            kind: kind.map(str::to_string),
+            kind,
         };
         let page = self.ursa.list_jobs(filter, page).await.map_err(status)?;
         Ok(Response::new(pb::ListJobsResponse {
-            jobs: page.items.into_iter().map(job_to_pb).collect(),
+            jobs: page
+                .items
+                .into_iter()
+                .map(job_to_pb)
+                .collect::<Result<_, _>>()
+                .map_err(status)?,
             next_page_token: page.next_page_token.unwrap_or_default(),
         }))
     }
@@ -139,7 +155,7 @@ impl JobService for GrpcApi {
     ) -> Result<Response<pb::Job>, Status> {
         let pb::CancelJobRequest { id } = request.into_inner();
         let job = self.ursa.cancel_job(&id).await.map_err(status)?;
-        Ok(Response::new(job_to_pb(job)))
+        Ok(Response::new(job_to_pb(job).map_err(status)?))
     }
 
     type WatchJobStream = EventStream;
@@ -149,42 +165,10 @@ impl JobService for GrpcApi {
         request: Request<pb::WatchJobRequest>,
     ) -> Result<Response<Self::WatchJobStream>, Status> {
         let pb::WatchJobRequest { id, after_seq } = request.into_inner();
-        let events = self
-            .ursa
-            .watch_job(&id, None, after_seq)
-            .await
-            .map_err(status)?;
-        let stream = events.map(|e| e.map(event_to_pb).map_err(status));
-        Ok(Response::new(Box::pin(stream)))
+        Ok(Response::new(
+            watch(&self.ursa, &id, None, after_seq).await?,
+        ))
     }
-}
-
-/// The job kinds of the proto and their names in the core, in one table (a test checks it
-/// against [`JOB_KINDS`]).
-const KINDS: [(pb::JobKind, &str); 8] = [
-    (pb::JobKind::Features, "features"),
-    (pb::JobKind::Clustering, "clustering"),
-    (pb::JobKind::Sorting, "sorting"),
-    (pb::JobKind::Evaluation, "evaluation"),
-    (pb::JobKind::Trajectory, "trajectory"),
-    (pb::JobKind::TrajectorySweep, "trajectory-sweep"),
-    (pb::JobKind::ViewScores, "view-scores"),
-    (pb::JobKind::ViewScorer, "view-scorer"),
-];
-
-fn kind_to_pb(kind: &str) -> pb::JobKind {
-    KINDS
-        .iter()
-        .find(|(_, name)| *name == kind)
-        .map_or(pb::JobKind::Unspecified, |(k, _)| *k)
-}
-
-/// The core's name of a proto job kind; None for unspecified or unknown values.
-fn kind_from_pb(kind: i32) -> Option<&'static str> {
-    KINDS
-        .iter()
-        .find(|(k, _)| *k as i32 == kind)
-        .map(|(_, name)| *name)
 }
 
 pub(super) fn status_to_pb(s: RunStatus) -> pb::JobStatus {
@@ -207,22 +191,5 @@ fn status_from_pb(s: pb::JobStatus) -> RunStatus {
         pb::JobStatus::Failed => RunStatus::Failed,
         pb::JobStatus::Cancelled => RunStatus::Cancelled,
         pb::JobStatus::Interrupted => RunStatus::Interrupted,
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::service::jobs::JOB_KINDS;
-
-    #[test]
-    fn every_core_job_kind_has_its_proto_kind_and_back() {
-        for name in JOB_KINDS {
-            let kind = kind_to_pb(name);
-            assert_ne!(kind, pb::JobKind::Unspecified, "{name}");
-            assert_eq!(kind_from_pb(kind as i32), Some(name));
-        }
-        assert_eq!(kind_from_pb(0), None);
-        assert_eq!(kind_from_pb(99), None);
     }
 }

@@ -12,7 +12,9 @@ pub mod pb {
         include_bytes!(concat!(env!("OUT_DIR"), "/ursa_descriptor.bin"));
 }
 
+mod clustering;
 pub mod images;
+mod job_kinds;
 mod jobs;
 mod models;
 mod sorting;
@@ -20,17 +22,14 @@ mod trajectories;
 
 pub use trajectories::request_from_pb as trajectory_request_from_pb;
 mod views;
+mod vocabulary;
 
 use tonic::{Request, Response, Status};
 
 use crate::metrics::Scores;
-use crate::model::{ClusteringRun, DatasetMeta, FeatureSummary, ResolvedParams};
-use crate::service::{
-    ClusterParams, ClusterRequest, FeatureRequest, NewDataset, Ursa, UrsaError, page_request,
-    parse_csv,
-};
-use crate::store::RunFilter;
-use pb::clustering_service_server::{ClusteringService, ClusteringServiceServer};
+use crate::model::{DatasetMeta, FeatureSummary};
+use crate::service::{NewDataset, Ursa, UrsaError, page_request, parse_csv};
+use pb::clustering_service_server::ClusteringServiceServer;
 use pb::dataset_service_server::{DatasetService, DatasetServiceServer};
 use pb::image_set_service_server::ImageSetServiceServer;
 use pb::job_service_server::JobServiceServer;
@@ -206,82 +205,6 @@ pub(crate) fn metrics_to_pb(s: Scores) -> pb::Metrics {
     }
 }
 
-fn run_to_pb(r: ClusteringRun) -> pb::Clustering {
-    let ClusteringRun {
-        id,
-        dataset_id,
-        image_set_id,
-        features,
-        algorithm,
-        k,
-        status: _,
-        params,
-        assignments,
-        metrics,
-        weights,
-        centroids,
-        inertia,
-        n_iter,
-        timings_ms,
-        created_at,
-    } = r;
-    pb::Clustering {
-        id,
-        dataset_id: dataset_id.unwrap_or_default(),
-        image_set_id: image_set_id.unwrap_or_default(),
-        features: features.map(feature_summary_to_pb),
-        algorithm,
-        k: k as u32,
-        assignments: assignments.into_iter().map(|a| a as u32).collect(),
-        metrics: metrics.map(metrics_to_pb),
-        weights: weights.unwrap_or_default(),
-        centroids: centroids
-            .unwrap_or_default()
-            .into_iter()
-            .map(|values| pb::Row { values })
-            .collect(),
-        inertia,
-        n_iter: n_iter.map(|n| n as u32),
-        timings_ms: timings_ms.into_iter().collect(),
-        params: Some(resolved_to_pb(params)),
-        created_at,
-    }
-}
-
-/// The resolved parameters of a run or a sorting session.
-pub(super) fn resolved_to_pb(p: ResolvedParams) -> pb::ResolvedParams {
-    let ResolvedParams {
-        n_init,
-        max_iter,
-        tol,
-        seed,
-        precision,
-        standardize,
-        exponent,
-        linkage,
-        views,
-        models,
-        draws,
-        consensus,
-        partitions,
-    } = p;
-    pb::ResolvedParams {
-        n_init: n_init.map(|n| n as u64),
-        max_iter: max_iter.map(|n| n as u64),
-        tol,
-        seed,
-        precision,
-        standardize,
-        exponent,
-        linkage,
-        views,
-        models,
-        draws,
-        consensus,
-        partitions: partitions.map(|n| n as u64),
-    }
-}
-
 #[tonic::async_trait]
 impl DatasetService for GrpcApi {
     async fn create_dataset(
@@ -375,103 +298,5 @@ impl DatasetService for GrpcApi {
         let pb::DeleteDatasetRequest { id } = request.into_inner();
         self.ursa.delete_dataset(&id).await.map_err(status)?;
         Ok(Response::new(pb::DeleteDatasetResponse {}))
-    }
-}
-
-#[tonic::async_trait]
-impl ClusteringService for GrpcApi {
-    async fn create_clustering(
-        &self,
-        request: Request<pb::CreateClusteringRequest>,
-    ) -> Result<Response<pb::Clustering>, Status> {
-        let deadline = client_deadline(&request);
-        let pb::CreateClusteringRequest {
-            dataset_id,
-            algorithm,
-            k,
-            params,
-            image_set_id,
-            features,
-        } = request.into_inner();
-        let params = params
-            .map(|p| {
-                let pb::ClusteringParams {
-                    n_init,
-                    max_iter,
-                    tol,
-                    seed,
-                    exponent,
-                    linkage,
-                    standardize,
-                    precision,
-                    views,
-                    draws,
-                } = p;
-                ClusterParams {
-                    n_init: n_init.map(u64::from),
-                    max_iter: max_iter.map(u64::from),
-                    tol,
-                    seed,
-                    exponent,
-                    linkage,
-                    standardize,
-                    precision,
-                    views,
-                    draws,
-                }
-            })
-            .unwrap_or_default();
-        let request = ClusterRequest {
-            dataset_id: non_empty(dataset_id),
-            image_set_id: non_empty(image_set_id),
-            features: features.map(|pb::FeatureRequest { model, models }| FeatureRequest {
-                model: non_empty(model),
-                models,
-            }),
-            algorithm,
-            k: i64::from(k),
-            params,
-        };
-        let run = self
-            .ursa
-            .create_clustering_within(request, deadline)
-            .await
-            .map_err(status)?;
-        Ok(Response::new(run_to_pb(run)))
-    }
-
-    async fn get_clustering(
-        &self,
-        request: Request<pb::GetClusteringRequest>,
-    ) -> Result<Response<pb::Clustering>, Status> {
-        let pb::GetClusteringRequest { id } = request.into_inner();
-        let run = self.ursa.get_clustering(&id).await.map_err(status)?;
-        Ok(Response::new(run_to_pb(run)))
-    }
-
-    async fn list_clusterings(
-        &self,
-        request: Request<pb::ListClusteringsRequest>,
-    ) -> Result<Response<pb::ListClusteringsResponse>, Status> {
-        let pb::ListClusteringsRequest {
-            dataset_id,
-            image_set_id,
-            page_size,
-            page_token,
-        } = request.into_inner();
-        let page = page_request(Some(page_size as usize), Some(&page_token)).map_err(status)?;
-        let filter = RunFilter {
-            dataset_id: non_empty(dataset_id),
-            image_set_id: non_empty(image_set_id),
-        };
-        let page = self
-            .ursa
-            .list_clusterings(filter, page)
-            .await
-            .map_err(status)?;
-        Ok(Response::new(pb::ListClusteringsResponse {
-            clusterings: page.items.into_iter().map(run_to_pb).collect(),
-            next_page_token: page.next_page_token.unwrap_or_default(),
-        }))
     }
 }

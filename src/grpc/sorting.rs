@@ -2,10 +2,51 @@
 
 use tonic::{Request, Response, Status};
 
+use super::vocabulary::SORT_METHOD;
 use super::{GrpcApi, feature_summary_to_pb, metrics_to_pb, non_empty, pb, status};
 use crate::model::{BinSummary, ObjectDecision, SortingSession};
-use crate::service::{SortRequest, page_request};
+use crate::service::{SortRequest, UrsaError, page_request};
 use pb::sorting_service_server::SortingService;
+
+/// A sort request as the core takes it; a method this version does not know is refused.
+pub(super) fn request_from_pb(r: pb::SortRequest) -> Result<SortRequest, UrsaError> {
+    let pb::SortRequest {
+        image_set_id,
+        bins,
+        method,
+        models,
+        draws,
+        seed,
+    } = r;
+    Ok(SortRequest {
+        image_set_id,
+        bins: i64::from(bins),
+        method: SORT_METHOD.name(method, "method")?.map(str::to_string),
+        models: non_empty(models),
+        draws,
+        seed,
+    })
+}
+
+/// [`request_from_pb`] back (a stored job's parameters).
+pub(super) fn request_to_pb(r: SortRequest) -> pb::SortRequest {
+    let SortRequest {
+        image_set_id,
+        bins,
+        method,
+        models,
+        draws,
+        seed,
+    } = r;
+    pb::SortRequest {
+        image_set_id,
+        bins: u32::try_from(bins).unwrap_or(0),
+        method: SORT_METHOD.value(method.as_deref()),
+        models: models.unwrap_or_default(),
+        draws,
+        seed,
+    }
+}
 
 fn session_to_pb(s: SortingSession) -> pb::SortingSession {
     let SortingSession {
@@ -25,9 +66,9 @@ fn session_to_pb(s: SortingSession) -> pb::SortingSession {
     pb::SortingSession {
         id,
         image_set_id,
-        method,
+        method: SORT_METHOD.value(Some(&method)),
         n_bins: n_bins as u32,
-        params: Some(super::resolved_to_pb(params)),
+        params: Some(super::clustering::resolved_to_pb(params)),
         objects: objects
             .into_iter()
             .map(
@@ -77,22 +118,7 @@ impl SortingService for GrpcApi {
         request: Request<pb::SortRequest>,
     ) -> Result<Response<pb::SortingSession>, Status> {
         let deadline = super::client_deadline(&request);
-        let pb::SortRequest {
-            image_set_id,
-            bins,
-            method,
-            models,
-            draws,
-            seed,
-        } = request.into_inner();
-        let request = SortRequest {
-            image_set_id,
-            bins: i64::from(bins),
-            method: non_empty(method),
-            models: non_empty(models),
-            draws,
-            seed,
-        };
+        let request = request_from_pb(request.into_inner()).map_err(status)?;
         let session = self
             .ursa
             .create_sorting_session_within(request, deadline)

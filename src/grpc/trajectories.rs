@@ -3,13 +3,16 @@
 
 use std::pin::Pin;
 
-use futures::{Stream, StreamExt};
+use futures::Stream;
 use tonic::{Request, Response, Status};
 
-use super::jobs::{EventStream, event_to_pb, status_to_pb};
-use super::{GrpcApi, pb, status};
+use super::jobs::{EventStream, status_to_pb};
+use super::vocabulary::{COST_MODEL, POLICY_UPDATE, ROBOT};
+use super::{GrpcApi, non_empty, pb, status};
+use crate::model::JobKind;
 use crate::service::UrsaError;
 use crate::service::cell::{CellCommand, DriveEvent};
+use crate::service::jobs::JobSpec;
 use crate::service::trajectories::{
     LearnerSettings, Noise, Task, TrajectoryJobView, TrajectoryOutcome, TrajectoryParams,
     TrajectoryRequest,
@@ -26,7 +29,7 @@ impl pb::trajectory_service_server::TrajectoryService for GrpcApi {
         let request = request_from_pb(request.unwrap_or_default()).map_err(status)?;
         let job = self
             .ursa
-            .create_job("trajectory", serde_json::json!(request))
+            .submit_job(JobSpec::Trajectory(request))
             .await
             .map_err(status)?;
         let view = self
@@ -62,14 +65,8 @@ impl pb::trajectory_service_server::TrajectoryService for GrpcApi {
         request: Request<pb::WatchJobRequest>,
     ) -> Result<Response<Self::WatchTrajectoryStream>, Status> {
         let pb::WatchJobRequest { id, after_seq } = request.into_inner();
-        let events = self
-            .ursa
-            .watch_job(&id, Some("trajectory"), after_seq)
-            .await
-            .map_err(status)?;
-        Ok(Response::new(Box::pin(
-            events.map(|e| e.map(event_to_pb).map_err(status)),
-        )))
+        let events = super::jobs::watch(&self.ursa, &id, Some(JobKind::Trajectory), after_seq);
+        Ok(Response::new(events.await?))
     }
 
     type DriveStream = Pin<Box<dyn Stream<Item = Result<pb::DriveMessage, Status>> + Send>>;
@@ -165,28 +162,8 @@ fn settings_from_pb(s: pb::LearnerSettings) -> Result<LearnerSettings, UrsaError
         seed,
         params,
     } = s;
-    let cost_model = match pb::CostModel::try_from(cost_model) {
-        Ok(pb::CostModel::Unspecified) => None,
-        Ok(pb::CostModel::QuadraticRegression) => Some("quadratic-regression"),
-        Ok(pb::CostModel::StateAugmented) => Some("state-augmented"),
-        Err(_) => {
-            return Err(UrsaError::invalid(
-                "start.cost_model",
-                format!("unknown cost model {cost_model}"),
-            ));
-        }
-    };
-    let update = match pb::PolicyUpdate::try_from(update) {
-        Ok(pb::PolicyUpdate::Unspecified) => None,
-        Ok(pb::PolicyUpdate::SecondOrder) => Some("second-order"),
-        Ok(pb::PolicyUpdate::FirstOrder) => Some("first-order"),
-        Err(_) => {
-            return Err(UrsaError::invalid(
-                "start.update",
-                format!("unknown update {update}"),
-            ));
-        }
-    };
+    let cost_model = COST_MODEL.name(cost_model, "start.cost_model")?;
+    let update = POLICY_UPDATE.name(update, "start.update")?;
     let pb::LearnerParams {
         sigma_ini,
         v,
@@ -216,7 +193,7 @@ fn settings_from_pb(s: pb::LearnerSettings) -> Result<LearnerSettings, UrsaError
     })
 }
 
-fn iteration_to_pb(it: IterationReport) -> pb::LearningIteration {
+pub(super) fn iteration_to_pb(it: IterationReport) -> pb::LearningIteration {
     let IterationReport {
         iteration,
         distance_mm,
@@ -239,6 +216,7 @@ fn iteration_to_pb(it: IterationReport) -> pb::LearningIteration {
     }
 }
 
+/// The end of a `Drive` session's learning, as a job's outcome shows it.
 fn outcome_to_pb(out: LearnOutcome) -> pb::LearningOutcome {
     let LearnOutcome {
         iterations,
@@ -247,16 +225,16 @@ fn outcome_to_pb(out: LearnOutcome) -> pb::LearningOutcome {
         final_distance_mm,
         converged,
     } = out;
-    pb::LearningOutcome {
-        iterations: iterations.into_iter().map(iteration_to_pb).collect(),
-        commands_deg: commands_deg
-            .into_iter()
-            .map(|deg| pb::JointAngles { deg })
-            .collect(),
-        final_command_deg,
-        final_distance_mm,
-        converged,
-    }
+    outcome_of_job_to_pb(
+        iterations.into_iter().map(iteration_to_pb).collect(),
+        TrajectoryOutcome {
+            seed: 0,
+            commands_deg,
+            final_command_deg,
+            final_distance_mm,
+            converged,
+        },
+    )
 }
 
 fn view_to_pb(v: TrajectoryJobView) -> pb::TrajectoryJob {
@@ -274,24 +252,7 @@ fn view_to_pb(v: TrajectoryJobView) -> pb::TrajectoryJob {
     let iterations: Vec<pb::LearningIteration> =
         iterations.into_iter().map(iteration_to_pb).collect();
     let seed = outcome.as_ref().map(|o| o.seed);
-    let outcome = outcome.map(
-        |TrajectoryOutcome {
-             seed: _,
-             commands_deg,
-             final_command_deg,
-             final_distance_mm,
-             converged,
-         }| pb::LearningOutcome {
-            iterations: iterations.clone(),
-            commands_deg: commands_deg
-                .into_iter()
-                .map(|deg| pb::JointAngles { deg })
-                .collect(),
-            final_command_deg,
-            final_distance_mm,
-            converged,
-        },
-    );
+    let outcome = outcome.map(|o| outcome_of_job_to_pb(iterations.clone(), o));
     pb::TrajectoryJob {
         id,
         status: status_to_pb(status).into(),
@@ -306,6 +267,30 @@ fn view_to_pb(v: TrajectoryJobView) -> pb::TrajectoryJob {
     }
 }
 
+/// A finished job's outcome with its iterations.
+pub(super) fn outcome_of_job_to_pb(
+    iterations: Vec<pb::LearningIteration>,
+    o: TrajectoryOutcome,
+) -> pb::LearningOutcome {
+    let TrajectoryOutcome {
+        seed: _,
+        commands_deg,
+        final_command_deg,
+        final_distance_mm,
+        converged,
+    } = o;
+    pb::LearningOutcome {
+        iterations,
+        commands_deg: commands_deg
+            .into_iter()
+            .map(|deg| pb::JointAngles { deg })
+            .collect(),
+        final_command_deg,
+        final_distance_mm,
+        converged,
+    }
+}
+
 /// A typed trajectory request as the core takes it; enum values this version does not know
 /// and lists of the wrong length are refused naming the field (as the HTTP body names it).
 pub fn request_from_pb(r: pb::TrajectoryRequest) -> Result<TrajectoryRequest, UrsaError> {
@@ -315,43 +300,21 @@ pub fn request_from_pb(r: pb::TrajectoryRequest) -> Result<TrajectoryRequest, Ur
         learner,
         noise,
     } = r;
-    let robot = match pb::Robot::try_from(robot) {
-        Ok(pb::Robot::Iiwa14) => "iiwa14",
-        Ok(pb::Robot::Ur10) => "ur10",
-        Ok(pb::Robot::Irb140) => "irb140",
-        Ok(pb::Robot::Unspecified) | Err(_) => {
-            return Err(UrsaError::invalid(
-                "robot",
-                format!("unknown robot {robot}: one of ROBOT_IIWA14, ROBOT_UR10, ROBOT_IRB140"),
-            ));
-        }
-    };
+    let robot = ROBOT.required(robot, "robot")?;
     let start = |deg: Vec<f64>| (!deg.is_empty()).then_some(deg);
-    let task =
-        match task {
-            Some(pb::trajectory_request::Task::Positioning(p)) => Task::Positioning {
-                target_mm: p.target_mm.as_slice().try_into().map_err(|_| {
-                    UrsaError::invalid("task.target_mm", "must be three numbers (mm)")
-                })?,
-                start_deg: start(p.start_deg),
-            },
-            Some(pb::trajectory_request::Task::LaserPointer(l)) => Task::LaserPointer {
-                setup_seed: l.setup_seed,
-                target_offset_mm: match l.target_offset_mm.as_slice() {
-                    [] => None,
-                    [h, v] => Some([*h, *v]),
-                    _ => {
-                        return Err(UrsaError::invalid(
-                            "task.target_offset_mm",
-                            "must be two numbers (mm) when given",
-                        ));
-                    }
-                },
-                pixel_mm: l.pixel_mm,
-                start_deg: start(l.start_deg),
-            },
-            None => return Err(UrsaError::invalid("task", "needs a task")),
-        };
+    let task = match task {
+        Some(pb::trajectory_request::Task::Positioning(p)) => Task::Positioning {
+            target_mm: p.target_mm,
+            start_deg: start(p.start_deg),
+        },
+        Some(pb::trajectory_request::Task::LaserPointer(l)) => Task::LaserPointer {
+            setup_seed: l.setup_seed,
+            target_offset_mm: non_empty(l.target_offset_mm),
+            pixel_mm: l.pixel_mm,
+            start_deg: start(l.start_deg),
+        },
+        None => return Err(UrsaError::invalid("task", "needs a task")),
+    };
     let LearnerSettings {
         cost_model,
         update,
@@ -376,7 +339,8 @@ pub fn request_from_pb(r: pb::TrajectoryRequest) -> Result<TrajectoryRequest, Ur
     })
 }
 
-fn request_to_pb(r: TrajectoryRequest) -> pb::TrajectoryRequest {
+/// [`request_from_pb`] back (a stored job's request).
+pub(super) fn request_to_pb(r: TrajectoryRequest) -> pb::TrajectoryRequest {
     let TrajectoryRequest {
         robot,
         task,
@@ -388,18 +352,13 @@ fn request_to_pb(r: TrajectoryRequest) -> pb::TrajectoryRequest {
         params,
         noise,
     } = r;
-    let robot = match robot.as_str() {
-        "iiwa14" => pb::Robot::Iiwa14,
-        "ur10" => pb::Robot::Ur10,
-        "irb140" => pb::Robot::Irb140,
-        _ => pb::Robot::Unspecified,
-    };
+    let robot = ROBOT.value(Some(&robot));
     let task = match task {
         Task::Positioning {
             target_mm,
             start_deg,
         } => pb::trajectory_request::Task::Positioning(pb::PositioningTask {
-            target_mm: target_mm.to_vec(),
+            target_mm,
             start_deg: start_deg.unwrap_or_default(),
         }),
         Task::LaserPointer {
@@ -409,21 +368,13 @@ fn request_to_pb(r: TrajectoryRequest) -> pb::TrajectoryRequest {
             start_deg,
         } => pb::trajectory_request::Task::LaserPointer(pb::LaserPointerTask {
             setup_seed,
-            target_offset_mm: target_offset_mm.map(|o| o.to_vec()).unwrap_or_default(),
+            target_offset_mm: target_offset_mm.unwrap_or_default(),
             pixel_mm,
             start_deg: start_deg.unwrap_or_default(),
         }),
     };
-    let cost_model = match cost_model.as_deref() {
-        Some("quadratic-regression") => pb::CostModel::QuadraticRegression,
-        Some("state-augmented") => pb::CostModel::StateAugmented,
-        _ => pb::CostModel::Unspecified,
-    };
-    let update = match update.as_deref() {
-        Some("second-order") => pb::PolicyUpdate::SecondOrder,
-        Some("first-order") => pb::PolicyUpdate::FirstOrder,
-        _ => pb::PolicyUpdate::Unspecified,
-    };
+    let cost_model = COST_MODEL.value(cost_model.as_deref());
+    let update = POLICY_UPDATE.value(update.as_deref());
     let TrajectoryParams {
         sigma_ini,
         v,
@@ -435,11 +386,11 @@ fn request_to_pb(r: TrajectoryRequest) -> pb::TrajectoryRequest {
         pooled_cost,
     } = params;
     pb::TrajectoryRequest {
-        robot: robot.into(),
+        robot,
         task: Some(task),
         learner: Some(pb::LearnerSettings {
-            cost_model: cost_model.into(),
-            update: update.into(),
+            cost_model,
+            update,
             samples,
             max_iterations,
             seed,

@@ -64,13 +64,7 @@ impl ViewService for GrpcApi {
             .await
             .map_err(status)?
             .into_iter()
-            .map(|s| pb::ViewScorer {
-                name: s.name,
-                kind: s.kind,
-                model: s.model,
-                summary_json: s.summary.to_string(),
-                created_at: s.created_at,
-            })
+            .map(super::job_kinds::view_scorer_info_to_pb)
             .collect();
         Ok(Response::new(pb::ListViewScorersResponse { scorers }))
     }

@@ -20,7 +20,7 @@ use serde::Deserialize;
 use serde_json::json;
 
 use super::{ApiResult, HttpState, body_bytes, parse_json, query};
-use crate::model::RunStatus;
+use crate::model::{JobKind, RunStatus};
 use crate::service::{UrsaError, page_request};
 use crate::store::JobFilter;
 
@@ -71,10 +71,22 @@ async fn list_jobs(
         })
         .transpose()?;
     let page = page_request(q.page_size, q.page_token.as_deref())?;
-    let filter = JobFilter {
-        status,
-        kind: q.kind,
-    };
+    let kind = q
+        .kind
+        .as_deref()
+        .map(|name| {
+            JobKind::parse(name).ok_or_else(|| {
+                UrsaError::invalid(
+                    "kind",
+                    format!(
+                        "unknown job kind '{name}', expected one of {}",
+                        JobKind::names()
+                    ),
+                )
+            })
+        })
+        .transpose()?;
+    let filter = JobFilter { status, kind };
     let page = s.ursa.list_jobs(filter, page).await?;
     Ok(Json(
         json!({"jobs": page.items, "next_page_token": page.next_page_token}),
@@ -115,7 +127,7 @@ pub(super) async fn events_of(
     Path(id): Path<String>,
     headers: HeaderMap,
     q: Result<Query<EventsQuery>, QueryRejection>,
-    kind: Option<&'static str>,
+    kind: Option<JobKind>,
 ) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
     let q = query(q)?;
     let after = match headers.get("last-event-id") {

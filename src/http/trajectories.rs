@@ -11,7 +11,9 @@ use axum::{Json, Router};
 use serde_json::json;
 
 use super::{ApiResult, HttpState, body_bytes, parse_json};
+use crate::model::JobKind;
 use crate::service::TrajectoryRequest;
+use crate::service::jobs::JobSpec;
 use crate::service::trajectories::{SweepRequest, TrajectoryJobView};
 
 pub(super) fn routes() -> Router<Arc<HttpState>> {
@@ -27,7 +29,7 @@ pub(super) fn routes() -> Router<Arc<HttpState>> {
         .route(
             "/v1/trajectory-jobs/{id}/events",
             get(|state, id, headers, q| async move {
-                super::jobs::events_of(state, id, headers, q, Some("trajectory")).await
+                super::jobs::events_of(state, id, headers, q, Some(JobKind::Trajectory)).await
             }),
         )
         .route(
@@ -41,7 +43,7 @@ pub(super) fn routes() -> Router<Arc<HttpState>> {
         .route(
             "/v1/trajectory-sweeps/{id}/events",
             get(|state, id, headers, q| async move {
-                super::jobs::events_of(state, id, headers, q, Some("trajectory-sweep")).await
+                super::jobs::events_of(state, id, headers, q, Some(JobKind::TrajectorySweep)).await
             }),
         )
 }
@@ -51,10 +53,7 @@ async fn create_sweep_job(
     body: Result<Bytes, BytesRejection>,
 ) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
     let request: SweepRequest = parse_json(&body_bytes(&s, body)?)?;
-    let job = s
-        .ursa
-        .create_job("trajectory-sweep", json!(request))
-        .await?;
+    let job = s.ursa.submit_job(JobSpec::TrajectorySweep(request)).await?;
     Ok((
         StatusCode::ACCEPTED,
         Json(json!({"id": job.id, "status": job.status})),
@@ -80,7 +79,7 @@ async fn create_trajectory_job(
     body: Result<Bytes, BytesRejection>,
 ) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
     let request: TrajectoryRequest = parse_json(&body_bytes(&s, body)?)?;
-    let job = s.ursa.create_job("trajectory", json!(request)).await?;
+    let job = s.ursa.submit_job(JobSpec::Trajectory(request)).await?;
     Ok((
         StatusCode::ACCEPTED,
         Json(json!({"id": job.id, "status": job.status})),

@@ -12,6 +12,7 @@ use axum::{Json, Router};
 use serde_json::json;
 
 use super::{ApiResult, HttpState, body_bytes, parse_json};
+use crate::service::jobs::JobSpec;
 use crate::service::view_selection::{ViewScoreAnswer, ViewScoreRequest, ViewScorerRequest};
 
 pub(super) fn routes() -> Router<Arc<HttpState>> {
@@ -30,7 +31,7 @@ async fn create_view_scorer(
     body: Result<Bytes, BytesRejection>,
 ) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
     let request: ViewScorerRequest = parse_json(&body_bytes(&s, body)?)?;
-    let job = s.ursa.create_job("view-scorer", json!(request)).await?;
+    let job = s.ursa.submit_job(JobSpec::ViewScorer(request)).await?;
     Ok((StatusCode::ACCEPTED, Json(json!(job))))
 }
 

@@ -88,12 +88,6 @@ pub struct ClusterParams {
 /// The algorithm names accepted in requests.
 pub const ALGORITHMS: [&str; 5] = ["kmeans", "gr-kmeans", "cv-kmeans", "agglomerative", "mvec"];
 
-/// Seeds drawn for requests without one stay below 2^32 so that JSON clients that read numbers
-/// as doubles get them back exactly.
-fn fresh_seed() -> u64 {
-    rand::random::<u32>() as u64
-}
-
 fn positive(value: Option<u64>, default: usize, field: &str) -> Result<usize, UrsaError> {
     match value {
         None => Ok(default),
@@ -230,7 +224,7 @@ impl ClusterRequest {
                     "params.max_iter",
                 )?,
                 tol,
-                seed: p.seed.unwrap_or_else(fresh_seed),
+                seed: p.seed.unwrap_or_else(super::fresh_seed),
             })
         };
         let kmeans_resolved = |kp: &KMeansParams| ResolvedParams {
@@ -278,12 +272,7 @@ impl ClusterRequest {
                 )?;
                 let params = kmeans_params()?;
                 let exponent = p.exponent.unwrap_or(1.0);
-                if !(exponent.is_finite() && exponent > 0.0 && exponent <= 100.0) {
-                    return Err(UrsaError::invalid(
-                        "params.exponent",
-                        "must be a number in (0, 100]",
-                    ));
-                }
+                crate::cluster::dispatch::check_exponent(exponent)?;
                 let kind = if algorithm == "gr-kmeans" {
                     WeightKind::GapRatio
                 } else {

@@ -25,7 +25,7 @@ use crate::metrics;
 use crate::model::ImageRecord;
 use crate::sorting::{SortMethod, SortProblem, sort_objects};
 
-#[derive(Debug, Clone, Deserialize, Serialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct EvaluationRequest {
     pub image_set_id: String,
@@ -47,6 +47,18 @@ pub const MAX_PROBLEMS: u64 = 1_000_000;
 pub const MAX_REPEATS: u64 = 1_000;
 
 impl EvaluationRequest {
+    /// Every parameter at its default.
+    pub fn new(image_set_id: String) -> EvaluationRequest {
+        EvaluationRequest {
+            image_set_id,
+            models: None,
+            problems: default_problems(),
+            draws: default_draws(),
+            repeats: default_repeats(),
+            seed: 0,
+        }
+    }
+
     /// Checks the counts, naming the field.
     pub fn check(&self) -> Result<(), UrsaError> {
         if !(1..=MAX_PROBLEMS).contains(&self.problems) {

@@ -22,37 +22,28 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use futures::Stream;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::evaluation::EvaluationRequest;
+use super::job_records::{ClusteringResult, FeaturesResult, JobResult, SortingResult};
 use super::trajectories::SweepRequest;
 use super::view_selection::{ViewScorerRequest, ViewScoresRequest};
 use super::{ClusterRequest, SortRequest, TrajectoryRequest, Ursa, UrsaError, parse_json};
-use crate::model::{Job, JobEvent, Page, PageRequest, RunStatus, new_id, now_rfc3339};
+use crate::model::{Job, JobEvent, JobKind, Page, PageRequest, RunStatus, new_id, now_rfc3339};
 use crate::store::JobFilter;
 
-/// The job kinds accepted by `POST /v1/jobs`.
-pub const JOB_KINDS: [&str; 8] = [
-    "features",
-    "clustering",
-    "sorting",
-    "evaluation",
-    "trajectory",
-    "trajectory-sweep",
-    "view-scores",
-    "view-scorer",
-];
-
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FeaturesJob {
     pub image_set_id: String,
     pub model: String,
 }
 
-/// A job's parameters, checked.
-#[derive(Debug, Clone)]
+/// A job's parameters, one variant per [`JobKind`] (as mini-redis's `Command`): it owns the
+/// parsing and checks of its parameters, its admission and, in [`Ursa::execute_job`], its
+/// execution. Both faces build one and hand it to [`Ursa::submit_job`].
+#[derive(Debug, Clone, PartialEq)]
 pub enum JobSpec {
     Features(FeaturesJob),
     Clustering(ClusterRequest),
@@ -65,76 +56,83 @@ pub enum JobSpec {
 }
 
 impl JobSpec {
-    /// Parses `params` for `kind`; errors name the field (`kind`, `params.model`, ...).
-    pub fn parse(kind: &str, params: &serde_json::Value) -> Result<JobSpec, UrsaError> {
-        let bytes = params.to_string();
-        match kind {
-            "features" => Ok(JobSpec::Features(parse_json(
-                bytes.as_bytes(),
-                "params",
-                "params.",
-            )?)),
-            "clustering" => {
-                let r: ClusterRequest = parse_json(bytes.as_bytes(), "params", "params.")?;
-                r.check_shape().map_err(|e| e.prefixed("params."))?;
-                Ok(JobSpec::Clustering(r))
-            }
-            "sorting" => Ok(JobSpec::Sorting(parse_json(
-                bytes.as_bytes(),
-                "params",
-                "params.",
-            )?)),
-            "evaluation" => {
-                let r: EvaluationRequest = parse_json(bytes.as_bytes(), "params", "params.")?;
-                r.check().map_err(|e| e.prefixed("params."))?;
-                Ok(JobSpec::Evaluation(r))
-            }
-            "trajectory" => {
-                // Trajectory requests are posted whole to /v1/trajectory-jobs: no prefix.
-                let r: TrajectoryRequest = parse_json(bytes.as_bytes(), "body", "")?;
-                r.plan()?;
-                Ok(JobSpec::Trajectory(r))
-            }
-            "trajectory-sweep" => {
-                let r: SweepRequest = parse_json(bytes.as_bytes(), "body", "")?;
-                r.check()?;
-                Ok(JobSpec::TrajectorySweep(r))
-            }
-            "view-scores" => {
-                let r: ViewScoresRequest = parse_json(bytes.as_bytes(), "params", "params.")?;
-                r.check().map_err(|e| e.prefixed("params."))?;
-                Ok(JobSpec::ViewScores(r))
-            }
-            "view-scorer" => {
-                let r: ViewScorerRequest = parse_json(bytes.as_bytes(), "params", "params.")?;
-                r.check().map_err(|e| e.prefixed("params."))?;
-                Ok(JobSpec::ViewScorer(r))
-            }
-            other => Err(UrsaError::invalid(
-                "kind",
-                format!(
-                    "unknown job kind '{other}', expected one of {}",
-                    JOB_KINDS.join(", ")
-                ),
-            )),
+    pub fn kind(&self) -> JobKind {
+        match self {
+            JobSpec::Features(_) => JobKind::Features,
+            JobSpec::Clustering(_) => JobKind::Clustering,
+            JobSpec::Sorting(_) => JobKind::Sorting,
+            JobSpec::Evaluation(_) => JobKind::Evaluation,
+            JobSpec::Trajectory(_) => JobKind::Trajectory,
+            JobSpec::TrajectorySweep(_) => JobKind::TrajectorySweep,
+            JobSpec::ViewScores(_) => JobKind::ViewScores,
+            JobSpec::ViewScorer(_) => JobKind::ViewScorer,
         }
     }
-}
 
-/// A trajectory or view-selection request without a seed gets one now, stored with the job,
-/// so that a job rerun after a restart computes exactly what it would have computed.
-fn pin_seed(kind: &str, mut params: serde_json::Value) -> serde_json::Value {
-    let request = match kind {
-        "trajectory" | "view-scores" | "view-scorer" => Some(&mut params),
-        "trajectory-sweep" => params.get_mut("request"),
-        _ => None,
-    };
-    if let Some(serde_json::Value::Object(r)) = request
-        && r.get("seed").is_none_or(|s| s.is_null())
-    {
-        r.insert("seed".into(), json!(rand::random::<u32>()));
+    /// Reads the JSON parameters of `kind` (the `params` of `POST /v1/jobs`, and what the
+    /// store holds), unchecked; errors name the field under `params`.
+    pub fn from_json(kind: JobKind, params: &serde_json::Value) -> Result<JobSpec, UrsaError> {
+        let bytes = params.to_string();
+        let b = bytes.as_bytes();
+        let (root, prefix) = ("params", "params.");
+        Ok(match kind {
+            JobKind::Features => JobSpec::Features(parse_json(b, root, prefix)?),
+            JobKind::Clustering => JobSpec::Clustering(parse_json(b, root, prefix)?),
+            JobKind::Sorting => JobSpec::Sorting(parse_json(b, root, prefix)?),
+            JobKind::Evaluation => JobSpec::Evaluation(parse_json(b, root, prefix)?),
+            JobKind::Trajectory => JobSpec::Trajectory(parse_json(b, root, prefix)?),
+            JobKind::TrajectorySweep => JobSpec::TrajectorySweep(parse_json(b, root, prefix)?),
+            JobKind::ViewScores => JobSpec::ViewScores(parse_json(b, root, prefix)?),
+            JobKind::ViewScorer => JobSpec::ViewScorer(parse_json(b, root, prefix)?),
+        })
     }
-    params
+
+    /// The parameters as the store keeps them (and [`JobSpec::from_json`] reads them back).
+    pub fn to_json(&self) -> Result<serde_json::Value, UrsaError> {
+        let value = match self {
+            JobSpec::Features(r) => serde_json::to_value(r),
+            JobSpec::Clustering(r) => serde_json::to_value(r),
+            JobSpec::Sorting(r) => serde_json::to_value(r),
+            JobSpec::Evaluation(r) => serde_json::to_value(r),
+            JobSpec::Trajectory(r) => serde_json::to_value(r),
+            JobSpec::TrajectorySweep(r) => serde_json::to_value(r),
+            JobSpec::ViewScores(r) => serde_json::to_value(r),
+            JobSpec::ViewScorer(r) => serde_json::to_value(r),
+        };
+        value.map_err(|e| UrsaError::Internal(format!("job parameters: {e}")))
+    }
+
+    /// The checks that need nothing but the parameters; errors name the field from the
+    /// parameters' root.
+    pub fn check(&self) -> Result<(), UrsaError> {
+        match self {
+            JobSpec::Features(_) | JobSpec::Sorting(_) => Ok(()),
+            JobSpec::Clustering(r) => r.check_shape(),
+            JobSpec::Evaluation(r) => r.check(),
+            JobSpec::Trajectory(r) => r.plan().map(drop),
+            JobSpec::TrajectorySweep(r) => r.check().map(drop),
+            JobSpec::ViewScores(r) => r.check(),
+            JobSpec::ViewScorer(r) => r.check(),
+        }
+    }
+
+    /// A request that draws random numbers and has no seed gets one now, stored with the
+    /// job, so that a job rerun after a restart computes exactly what it would have.
+    fn pin_seed(&mut self) {
+        let seed = match self {
+            JobSpec::Trajectory(r) => &mut r.seed,
+            JobSpec::TrajectorySweep(r) => &mut r.request.seed,
+            JobSpec::ViewScores(r) => &mut r.seed,
+            JobSpec::ViewScorer(r) => &mut r.seed,
+            JobSpec::Features(_)
+            | JobSpec::Clustering(_)
+            | JobSpec::Sorting(_)
+            | JobSpec::Evaluation(_) => return,
+        };
+        if seed.is_none() {
+            *seed = Some(super::fresh_seed());
+        }
+    }
 }
 
 /// What running work sees of its job: where to report progress and whether to stop.
@@ -236,15 +234,63 @@ impl JobContext {
 const WATCH_POLL: Duration = Duration::from_millis(200);
 
 impl Ursa {
+    /// `POST /v1/jobs` and gRPC `CreateJob` with JSON parameters: `kind` by name, errors
+    /// named under `params`.
     pub async fn create_job(
         &self,
         kind: &str,
         params: serde_json::Value,
     ) -> Result<Job, UrsaError> {
-        match JobSpec::parse(kind, &params)? {
+        let kind = JobKind::parse(kind).ok_or_else(|| {
+            UrsaError::invalid(
+                "kind",
+                format!(
+                    "unknown job kind '{kind}', expected one of {}",
+                    JobKind::names()
+                ),
+            )
+        })?;
+        let spec = JobSpec::from_json(kind, &params)?;
+        self.submit_job(spec)
+            .await
+            .map_err(|e| e.prefixed("params."))
+    }
+
+    /// Queues a job: checks its parameters, admits it (what it names exists, it fits the
+    /// budget), pins its seed and stores it. Errors name the field from the parameters'
+    /// root (`model`, `grid.seeds`). The one way a job is created.
+    pub async fn submit_job(&self, mut spec: JobSpec) -> Result<Job, UrsaError> {
+        spec.check()?;
+        self.admit_job(&spec).await?;
+        spec.pin_seed();
+        let job = Job {
+            id: new_id(),
+            kind: spec.kind(),
+            status: RunStatus::Queued,
+            params: spec.to_json()?,
+            result: None,
+            error: None,
+            progress: 0.0,
+            message: String::new(),
+            cancel_requested: false,
+            attempts: 0,
+            created_at: now_rfc3339(),
+            started_at: None,
+            finished_at: None,
+        };
+        self.store.insert_job(&job).await?;
+        self.job_wake.notify_one();
+        tracing::info!(id = %job.id, kind = %job.kind, "job queued");
+        Ok(job)
+    }
+
+    /// What a job names exists, and its memory fits the budget: refused now, not failed
+    /// later.
+    async fn admit_job(&self, spec: &JobSpec) -> Result<(), UrsaError> {
+        match spec {
             JobSpec::Features(f) => {
                 self.get_image_set_meta(&f.image_set_id).await?;
-                self.known_model(&f.model, "params.model")?;
+                self.known_model(&f.model, "model")?;
             }
             JobSpec::Sorting(r) => {
                 self.get_image_set_meta(&r.image_set_id).await?;
@@ -254,25 +300,21 @@ impl Ursa {
             }
             JobSpec::ViewScores(r) => {
                 self.get_image_set_meta(&r.image_set_id).await?;
-                self.known_model(&r.pipeline.model, "params.pipeline.model")?;
+                self.known_model(&r.pipeline.model, "pipeline.model")?;
             }
             JobSpec::ViewScorer(r) => {
                 self.get_image_set_meta(&r.image_set_id).await?;
-                self.known_model(&r.pipeline.model, "params.pipeline.model")?;
+                self.known_model(&r.pipeline.model, "pipeline.model")?;
                 for (i, p) in r.evaluation_pipelines.iter().enumerate() {
-                    self.known_model(&p.model, &format!("params.evaluation_pipelines[{i}].model"))?;
+                    self.known_model(&p.model, &format!("evaluation_pipelines[{i}].model"))?;
                 }
             }
             JobSpec::Clustering(r) => {
-                // A job has no deadline, but it has the memory budget: refused now, not
-                // failed later. (Image sets are checked when their features are known.)
+                // A job has no deadline, but it has the memory budget. (Image sets are
+                // checked when their features are known.)
                 if let Some(id) = r.dataset_id.as_deref() {
-                    let meta = self
-                        .get_dataset_meta(id)
-                        .await
-                        .map_err(|e| e.prefixed("params."))?;
-                    let (algorithm, _) =
-                        r.resolve(meta.n_items).map_err(|e| e.prefixed("params."))?;
+                    let meta = self.get_dataset_meta(id).await?;
+                    let (algorithm, _) = r.resolve(meta.n_items)?;
                     self.admit_clustering(
                         &algorithm,
                         meta.n_items,
@@ -290,26 +332,7 @@ impl Ursa {
                 self.admit_learning(&plan, rayon::current_num_threads())?;
             }
         }
-        let params = pin_seed(kind, params);
-        let job = Job {
-            id: new_id(),
-            kind: kind.to_string(),
-            status: RunStatus::Queued,
-            params,
-            result: None,
-            error: None,
-            progress: 0.0,
-            message: String::new(),
-            cancel_requested: false,
-            attempts: 0,
-            created_at: now_rfc3339(),
-            started_at: None,
-            finished_at: None,
-        };
-        self.store.insert_job(&job).await?;
-        self.job_wake.notify_one();
-        tracing::info!(id = %job.id, kind, "job queued");
-        Ok(job)
+        Ok(())
     }
 
     /// Rejects a model name the registry does not know, naming `field`.
@@ -353,14 +376,14 @@ impl Ursa {
     pub async fn watch_job(
         &self,
         id: &str,
-        kind: Option<&'static str>,
+        kind: Option<JobKind>,
         after_seq: u64,
     ) -> Result<impl Stream<Item = Result<JobEvent, UrsaError>> + Send + use<>, UrsaError> {
         let job = self.get_job(id).await?;
         if let Some(kind) = kind
             && job.kind != kind
         {
-            return Err(UrsaError::not_found(kind, id));
+            return Err(UrsaError::not_found(kind.as_str(), id));
         }
         struct State {
             ursa: Ursa,
@@ -432,54 +455,63 @@ impl Ursa {
     }
 
     /// Runs a claimed job to its result. Errors are the job's failure message.
-    pub async fn execute_job(
-        &self,
-        job: &Job,
-        ctx: &JobContext,
-    ) -> Result<serde_json::Value, UrsaError> {
-        match JobSpec::parse(&job.kind, &job.params)? {
+    pub async fn execute_job(&self, job: &Job, ctx: &JobContext) -> Result<JobResult, UrsaError> {
+        Ok(match JobSpec::from_json(job.kind, &job.params)? {
             JobSpec::Features(f) => {
                 let images = self.get_image_set(&f.image_set_id).await?.images;
                 let out = self.features_with_progress(&images, &f.model, ctx).await?;
-                Ok(json!({
-                    "image_set_id": f.image_set_id,
-                    "model": f.model,
-                    "features": out.summary,
-                }))
+                JobResult::Features(FeaturesResult {
+                    image_set_id: f.image_set_id,
+                    model: f.model,
+                    features: out.summary,
+                })
             }
             JobSpec::Clustering(request) => {
                 ctx.report(0.0, "clustering");
                 let run = self.create_clustering_with(request, ctx).await?;
-                Ok(
-                    json!({"clustering_id": run.id, "metrics": run.metrics, "features": run.features}),
-                )
+                JobResult::Clustering(ClusteringResult {
+                    clustering_id: run.id,
+                    metrics: run.metrics,
+                    features: run.features,
+                })
             }
             JobSpec::Sorting(request) => {
                 let session = self.create_sorting_session_with(request, ctx).await?;
-                Ok(json!({"sorting_session_id": session.id, "metrics": session.metrics}))
+                JobResult::Sorting(SortingResult {
+                    sorting_session_id: session.id,
+                    metrics: session.metrics,
+                })
             }
-            JobSpec::Evaluation(request) => Ok(json!(self.evaluate_sorting(&request, ctx).await?)),
+            JobSpec::Evaluation(request) => {
+                JobResult::Evaluation(self.evaluate_sorting(&request, ctx).await?)
+            }
             JobSpec::Trajectory(request) => {
                 let ctx = ctx.clone();
                 let permit = self.compute_permit().await?;
-                permit
+                let result = permit
                     .run("trajectory", move || {
                         super::trajectories::run_trajectory(&request, &ctx)
                     })
-                    .await?
+                    .await??;
+                JobResult::Trajectory(Box::new(result))
             }
             JobSpec::TrajectorySweep(request) => {
                 let ctx = ctx.clone();
                 let permit = self.compute_permit().await?;
-                permit
+                let result = permit
                     .run("sweep", move || {
                         super::trajectories::run_sweep(&request, &ctx)
                     })
-                    .await?
+                    .await??;
+                JobResult::TrajectorySweep(result)
             }
-            JobSpec::ViewScores(request) => self.compute_view_scores(&request, ctx).await,
-            JobSpec::ViewScorer(request) => self.train_view_scorer(&request, ctx).await,
-        }
+            JobSpec::ViewScores(request) => {
+                JobResult::ViewScores(self.compute_view_scores(&request, ctx).await?)
+            }
+            JobSpec::ViewScorer(request) => {
+                JobResult::ViewScorer(Box::new(self.train_view_scorer(&request, ctx).await?))
+            }
+        })
     }
 }
 
@@ -489,7 +521,12 @@ mod tests {
 
     #[test]
     fn parameters_are_checked_per_kind_and_errors_name_the_field() {
-        let field = |kind: &str, params: serde_json::Value| match JobSpec::parse(kind, &params) {
+        let parse = |kind: &str, params: &serde_json::Value| {
+            let kind = JobKind::parse(kind).ok_or_else(|| UrsaError::invalid("kind", "?"))?;
+            let spec = JobSpec::from_json(kind, params)?;
+            spec.check().map_err(|e| e.prefixed("params."))
+        };
+        let field = |kind: &str, params: serde_json::Value| match parse(kind, &params) {
             Err(UrsaError::InvalidArgument { field, .. }) => field,
             Err(e) => panic!("{e}"),
             Ok(_) => "ok".into(),

@@ -13,6 +13,7 @@ pub mod error;
 pub mod evaluation;
 pub mod features;
 pub mod images;
+pub mod job_records;
 pub mod jobs;
 pub mod sorting;
 pub mod trajectories;
@@ -153,6 +154,12 @@ pub fn parse_json<T: serde::de::DeserializeOwned>(
         };
         UrsaError::invalid(field, e.into_inner().to_string())
     })
+}
+
+/// A seed for a request without one. Drawn below 2^32 so that JSON clients that read
+/// numbers as doubles get it back exactly.
+pub fn fresh_seed() -> u64 {
+    u64::from(rand::random::<u32>())
 }
 
 /// The core's limits.
@@ -377,13 +384,7 @@ impl Ursa {
             }
             Source::ImageSet { id, ref models } => {
                 let model = models[0];
-                let images = self.get_image_set(id).await?.images;
-                if images.is_empty() {
-                    return Err(UrsaError::invalid(
-                        "image_set_id",
-                        "the image set has no images",
-                    ));
-                }
+                let images = self.pictures_of(id).await?;
                 let f = self.features_with_progress(&images, model, ctx).await?;
                 Ok(ClusteringInput {
                     n: f.n,
@@ -663,6 +664,19 @@ impl Ursa {
         let meta = self.get_image_set_meta(id).await?;
         let images = self.store.list_images(id).await?;
         Ok(ImageSet { meta, images })
+    }
+
+    /// The pictures of a set that work needs pictures of: an empty set is refused, naming
+    /// `image_set_id`.
+    pub(crate) async fn pictures_of(&self, id: &str) -> Result<Vec<ImageRecord>, UrsaError> {
+        let images = self.get_image_set(id).await?.images;
+        if images.is_empty() {
+            return Err(UrsaError::invalid(
+                "image_set_id",
+                "the image set has no images",
+            ));
+        }
+        Ok(images)
     }
 
     pub async fn list_image_sets(

@@ -174,7 +174,7 @@ impl Ursa {
             models,
             bins: r.bins as usize,
             draws,
-            seed: r.seed.unwrap_or_else(|| rand::random::<u32>() as u64),
+            seed: r.seed.unwrap_or_else(super::fresh_seed),
         })
     }
 
@@ -287,13 +287,7 @@ impl Ursa {
     ) -> Result<SortingSession, UrsaError> {
         let started = Instant::now();
         let plan = self.plan(&r)?;
-        let images = self.get_image_set(&r.image_set_id).await?.images;
-        if images.is_empty() {
-            return Err(UrsaError::invalid(
-                "image_set_id",
-                "the image set has no images",
-            ));
-        }
+        let images = self.pictures_of(&r.image_set_id).await?;
         let objects = group_by_object(&images)?;
         let sorted = self.sort_set(images, objects, &plan, ctx).await?;
         let session = session_from(r.image_set_id, &plan, sorted, started);
@@ -362,15 +356,9 @@ impl Ursa {
             models,
             bins: request.k as usize,
             draws,
-            seed: p.seed.unwrap_or_else(|| rand::random::<u32>() as u64),
+            seed: p.seed.unwrap_or_else(super::fresh_seed),
         };
-        let images = self.get_image_set(&set_id).await?.images;
-        if images.is_empty() {
-            return Err(UrsaError::invalid(
-                "image_set_id",
-                "the image set has no images",
-            ));
-        }
+        let images = self.pictures_of(&set_id).await?;
         let objects = match method {
             SortMethod::MvecModels => each_picture(&images),
             _ => group_by_object(&images)?,

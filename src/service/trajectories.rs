@@ -5,11 +5,25 @@
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
+use super::job_records::{SweepResult, TrajectoryResult};
 use super::{JobContext, UrsaError};
-use crate::model::RunStatus;
+use crate::model::{JobKind, RunStatus};
 use crate::robot::{Arm, Backend, LaserPointerSim, LaserSetup, PositioningSim, SimSettings};
 use crate::trajopt::sweep::{Grid, SweepRow, sweep};
 use crate::trajopt::{CostModel, IterationReport, LearnParams, Update, learn};
+
+/// The simulated arm of that name; another name is refused, naming `robot`.
+pub fn arm_named(name: &str) -> Result<Arm, UrsaError> {
+    Arm::by_name(name).ok_or_else(|| {
+        UrsaError::invalid(
+            "robot",
+            format!(
+                "unknown robot '{name}', expected one of {}",
+                Arm::NAMES.join(", ")
+            ),
+        )
+    })
+}
 
 /// The body of `POST /v1/trajectory-jobs`.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -40,8 +54,11 @@ pub struct TrajectoryRequest {
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
 pub enum Task {
+    // Lists rather than arrays, so that a list of the wrong length is refused by `plan`,
+    // naming `task.target_mm`, the same on both faces (serde names only `task` inside an
+    // internally tagged enum).
     Positioning {
-        target_mm: [f64; 3],
+        target_mm: Vec<f64>,
         /// Start joint angles, degrees (default all 0).
         #[serde(default)]
         start_deg: Option<Vec<f64>>,
@@ -53,7 +70,7 @@ pub enum Task {
         #[serde(default)]
         setup_seed: Option<u64>,
         #[serde(default)]
-        target_offset_mm: Option<[f64; 2]>,
+        target_offset_mm: Option<Vec<f64>>,
         #[serde(default)]
         pixel_mm: Option<f64>,
         #[serde(default)]
@@ -134,7 +151,13 @@ fn check_start(arm: &Arm, start_deg: Option<Vec<f64>>) -> Result<Vec<f64>, UrsaE
     Ok(start_deg)
 }
 
-fn check_target(arm: &Arm, target_mm: [f64; 3]) -> Result<[f64; 3], UrsaError> {
+fn check_target(arm: &Arm, target_mm: &[f64]) -> Result<[f64; 3], UrsaError> {
+    let Ok(target_mm) = <[f64; 3]>::try_from(target_mm) else {
+        return Err(UrsaError::invalid(
+            "task.target_mm",
+            "must be three numbers (mm)",
+        ));
+    };
     if target_mm.iter().any(|v| !v.is_finite()) {
         return Err(UrsaError::invalid(
             "task.target_mm",
@@ -284,24 +307,15 @@ impl TrajectoryRequest {
     }
 
     pub fn plan(&self) -> Result<TrajectoryPlan, UrsaError> {
-        let arm = Arm::by_name(&self.robot).ok_or_else(|| {
-            UrsaError::invalid(
-                "robot",
-                format!(
-                    "unknown robot '{}', expected one of {}",
-                    self.robot,
-                    Arm::NAMES.join(", ")
-                ),
-            )
-        })?;
-        let seed = self.seed.unwrap_or_else(|| rand::random::<u32>() as u64);
+        let arm = arm_named(&self.robot)?;
+        let seed = self.seed.unwrap_or_else(super::fresh_seed);
         let (goal, start_deg, default_tolerance) = match &self.task {
             Task::Positioning {
                 target_mm,
                 start_deg,
             } => (
                 Goal::Positioning {
-                    target_mm: check_target(&arm, *target_mm)?,
+                    target_mm: check_target(&arm, target_mm)?,
                 },
                 check_start(&arm, start_deg.clone())?,
                 LearnParams::default().tolerance_mm,
@@ -314,7 +328,16 @@ impl TrajectoryRequest {
             } => {
                 let start = check_start(&arm, start_deg.clone())?;
                 let pixel = within(pixel_mm.unwrap_or(2.0), 0.0, 100.0, "task.pixel_mm")?;
-                let offset = target_offset_mm.unwrap_or([300.0, -200.0]);
+                let offset = match target_offset_mm.as_deref() {
+                    None => [300.0, -200.0],
+                    Some(&[h, v]) => [h, v],
+                    Some(_) => {
+                        return Err(UrsaError::invalid(
+                            "task.target_offset_mm",
+                            "must be two numbers (mm) when given",
+                        ));
+                    }
+                };
                 if offset.iter().any(|v| !v.is_finite() || v.abs() > 2000.0) {
                     return Err(UrsaError::invalid(
                         "task.target_offset_mm",
@@ -361,9 +384,7 @@ pub fn learn_with_backend(
     backend: &mut dyn Backend,
     on_iteration: &mut dyn FnMut(&crate::trajopt::IterationReport) -> bool,
 ) -> Result<crate::trajopt::LearnOutcome, UrsaError> {
-    let seed = settings
-        .seed
-        .unwrap_or_else(|| rand::random::<u32>() as u64);
+    let seed = settings.seed.unwrap_or_else(super::fresh_seed);
     let params = settings.learn_params(seed, LearnParams::default().tolerance_mm)?;
     learn(backend, &params, on_iteration).map_err(UrsaError::from)
 }
@@ -373,7 +394,7 @@ pub fn learn_with_backend(
 pub fn run_trajectory(
     request: &TrajectoryRequest,
     ctx: &JobContext,
-) -> Result<serde_json::Value, UrsaError> {
+) -> Result<TrajectoryResult, UrsaError> {
     let plan = request.plan()?;
     let mut sim = plan.backend();
     let max = plan.learn.max_iterations as f64;
@@ -389,16 +410,18 @@ pub fn run_trajectory(
     if ctx.should_stop() && !out.converged {
         return Err(UrsaError::Cancelled);
     }
-    Ok(json!({
-        "robot": plan.arm.name,
-        "seed": plan.learn.seed,
-        "params": plan.learn,
-        "iterations": out.iterations,
-        "commands_deg": out.commands_deg,
-        "final_command_deg": out.final_command_deg,
-        "final_distance_mm": out.final_distance_mm,
-        "converged": out.converged,
-    }))
+    Ok(TrajectoryResult {
+        robot: plan.arm.name.to_string(),
+        params: plan.learn,
+        iterations: out.iterations,
+        outcome: TrajectoryOutcome {
+            seed: plan.learn.seed,
+            commands_deg: out.commands_deg,
+            final_command_deg: out.final_command_deg,
+            final_distance_mm: out.final_distance_mm,
+            converged: out.converged,
+        },
+    })
 }
 
 /// A trajectory job as `GET /v1/trajectory-jobs/{id}` and gRPC `GetTrajectory` show it.
@@ -471,7 +494,7 @@ impl SweepRequest {
 }
 
 /// Runs a sweep (blocking), one log event per finished combination.
-pub fn run_sweep(request: &SweepRequest, ctx: &JobContext) -> Result<serde_json::Value, UrsaError> {
+pub fn run_sweep(request: &SweepRequest, ctx: &JobContext) -> Result<SweepResult, UrsaError> {
     let plan = request.check()?;
     let total = request.grid.combinations(&plan.learn).len();
     let finished = std::sync::atomic::AtomicUsize::new(0);
@@ -494,14 +517,14 @@ pub fn run_sweep(request: &SweepRequest, ctx: &JobContext) -> Result<serde_json:
             UrsaError::Internal(format!("sweep: {e}"))
         }
     })?;
-    Ok(json!({
-        "robot": plan.arm.name,
-        "seed": plan.learn.seed,
-        "params": plan.learn,
-        "grid": request.grid,
-        "rows": rows,
-        "wall_s": started.elapsed().as_secs_f64(),
-    }))
+    Ok(SweepResult {
+        robot: plan.arm.name.to_string(),
+        seed: plan.learn.seed,
+        params: plan.learn,
+        grid: request.grid.clone(),
+        rows,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
 }
 
 impl super::Ursa {
@@ -509,7 +532,7 @@ impl super::Ursa {
     /// attempt so far (from the event log while it runs), and the outcome once finished.
     pub async fn get_trajectory_job(&self, id: &str) -> Result<TrajectoryJobView, UrsaError> {
         let (job, entries) = self
-            .learning_job_snapshot(id, "trajectory", "iteration")
+            .learning_job_snapshot(id, JobKind::Trajectory, "iteration")
             .await?;
         let corrupt = |what: &str, e: serde_json::Error| {
             UrsaError::Internal(format!("trajectory job {id}: stored {what}: {e}"))
@@ -517,11 +540,10 @@ impl super::Ursa {
         let request: TrajectoryRequest =
             serde_json::from_value(job.params.clone()).map_err(|e| corrupt("request", e))?;
         let (iterations, outcome) = match &job.result {
-            Some(r) => (
-                serde_json::from_value(r["iterations"].clone())
-                    .map_err(|e| corrupt("iterations", e))?,
-                Some(serde_json::from_value(r.clone()).map_err(|e| corrupt("result", e))?),
-            ),
+            Some(r) => {
+                let r = TrajectoryResult::deserialize(r).map_err(|e| corrupt("result", e))?;
+                (r.iterations, Some(r.outcome))
+            }
             None => (
                 entries
                     .into_iter()
@@ -563,7 +585,7 @@ impl super::Ursa {
     pub async fn get_sweep_job(&self, id: &str) -> Result<serde_json::Value, UrsaError> {
         self.learning_job_view(
             id,
-            "trajectory-sweep",
+            JobKind::TrajectorySweep,
             ("row", "rows"),
             &["grid", "seed", "wall_s"],
         )
@@ -575,7 +597,7 @@ impl super::Ursa {
     async fn learning_job_view(
         &self,
         id: &str,
-        kind: &'static str,
+        kind: JobKind,
         (event, list): (&str, &str),
         result_keys: &[&str],
     ) -> Result<serde_json::Value, UrsaError> {
@@ -612,7 +634,7 @@ impl super::Ursa {
     async fn learning_job_snapshot(
         &self,
         id: &str,
-        kind: &'static str,
+        kind: JobKind,
         event: &str,
     ) -> Result<(crate::model::Job, Vec<serde_json::Value>), UrsaError> {
         let mut tries = 0;
@@ -621,7 +643,7 @@ impl super::Ursa {
             let events = self.store.job_events(id, 0, 100_000).await?;
             let job = self.get_job(id).await?;
             if job.kind != kind {
-                return Err(UrsaError::not_found(kind, id));
+                return Err(UrsaError::not_found(kind.as_str(), id));
             }
             if job.result.is_some() || job.status != RunStatus::Running {
                 return Ok((job, Vec::new()));

@@ -6,7 +6,7 @@ use super::UrsaError;
 use nalgebra::Matrix4;
 use rayon::prelude::*;
 
-use crate::robot::{Arm, inverse_kinematics};
+use crate::robot::inverse_kinematics;
 use crate::views::{CameraPose, Intrinsics, camera_pose, radius};
 
 /// Most candidate poses in one request.
@@ -33,6 +33,31 @@ pub struct CameraPosesRequest {
 pub struct Candidate {
     pub theta_deg: f64,
     pub phi_deg: f64,
+}
+
+/// Candidates on the upper half-sphere, finite, not too many.
+pub fn check_candidates(candidates: &[Candidate]) -> Result<(), UrsaError> {
+    if candidates.is_empty() || candidates.len() > MAX_CANDIDATES {
+        return Err(UrsaError::invalid(
+            "candidates",
+            format!("must hold 1 to {MAX_CANDIDATES} poses"),
+        ));
+    }
+    for (i, c) in candidates.iter().enumerate() {
+        if !c.theta_deg.is_finite() || c.theta_deg.abs() > 720.0 {
+            return Err(UrsaError::invalid(
+                format!("candidates[{i}].theta_deg"),
+                "must be a finite angle in [-720, 720] degrees",
+            ));
+        }
+        if !(c.phi_deg.is_finite() && (0.0..=90.0).contains(&c.phi_deg)) {
+            return Err(UrsaError::invalid(
+                format!("candidates[{i}].phi_deg"),
+                "must be in [0, 90] degrees (the upper half-sphere)",
+            ));
+        }
+    }
+    Ok(())
 }
 
 impl super::Ursa {
@@ -91,37 +116,10 @@ impl CameraPosesRequest {
                 "cx and cy must be finite",
             ));
         }
-        if self.candidates.is_empty() || self.candidates.len() > MAX_CANDIDATES {
-            return Err(UrsaError::invalid(
-                "candidates",
-                format!("must hold 1 to {MAX_CANDIDATES} poses"),
-            ));
-        }
-        for (i, c) in self.candidates.iter().enumerate() {
-            if !c.theta_deg.is_finite() {
-                return Err(UrsaError::invalid(
-                    format!("candidates[{i}].theta_deg"),
-                    "must be finite",
-                ));
-            }
-            if !(c.phi_deg.is_finite() && (0.0..=90.0).contains(&c.phi_deg)) {
-                return Err(UrsaError::invalid(
-                    format!("candidates[{i}].phi_deg"),
-                    "must be 0 to 90 degrees (the upper half-sphere)",
-                ));
-            }
-        }
+        check_candidates(&self.candidates)?;
         let arm = match &self.robot {
             None => None,
-            Some(name) => Some(Arm::by_name(name).ok_or_else(|| {
-                UrsaError::invalid(
-                    "robot",
-                    format!(
-                        "unknown robot '{name}', expected one of {}",
-                        Arm::NAMES.join(", ")
-                    ),
-                )
-            })?),
+            Some(name) => Some(super::trajectories::arm_named(name)?),
         };
         if arm.is_some() && self.candidates.len() > MAX_REACHABILITY_CANDIDATES {
             return Err(UrsaError::invalid(

@@ -16,7 +16,7 @@ use std::collections::HashMap;
 use async_trait::async_trait;
 
 use crate::model::{
-    ClusteringRun, Dataset, DatasetMeta, ImageRecord, ImageSetMeta, Job, JobEvent, Page,
+    ClusteringRun, Dataset, DatasetMeta, ImageRecord, ImageSetMeta, Job, JobEvent, JobKind, Page,
     PageRequest, RunStatus, SortingSession, ViewScorerInfo,
 };
 
@@ -50,7 +50,7 @@ pub struct LeaseState {
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct JobFilter {
     pub status: Option<RunStatus>,
-    pub kind: Option<String>,
+    pub kind: Option<JobKind>,
 }
 
 /// Persistence of background jobs and their event logs. Every write that changes a job's

@@ -11,15 +11,17 @@ use sqlx::{Row, Sqlite, Transaction};
 
 use super::sqlite::{SqliteStore, into_page, json};
 use super::{JobFilter, JobStore, LeaseState, StoreError};
-use crate::model::{Job, JobEvent, Page, PageRequest, RunStatus, now_rfc3339};
+use crate::model::{Job, JobEvent, JobKind, Page, PageRequest, RunStatus, now_rfc3339};
 
 fn job_from_row(row: &SqliteRow) -> Result<Job, StoreError> {
     let status: String = row.try_get("status")?;
     let params: String = row.try_get("params")?;
     let result: Option<String> = row.try_get("result")?;
+    let kind: String = row.try_get("kind")?;
     Ok(Job {
         id: row.try_get("id")?,
-        kind: row.try_get("kind")?,
+        kind: JobKind::parse(&kind)
+            .ok_or_else(|| StoreError::Corrupt(format!("job kind {kind}")))?,
         status: RunStatus::parse(&status)
             .ok_or_else(|| StoreError::Corrupt(format!("job status {status}")))?,
         params: json(&params, "job params")?,
@@ -74,7 +76,7 @@ impl JobStore for SqliteStore {
              VALUES (?, ?, ?, ?, 0, '', ?)",
         )
         .bind(&job.id)
-        .bind(&job.kind)
+        .bind(job.kind.as_str())
         .bind(job.status.as_str())
         .bind(job.params.to_string())
         .bind(&job.created_at)
@@ -112,8 +114,8 @@ impl JobStore for SqliteStore {
         .bind(page.after.unwrap_or(i64::MAX))
         .bind(status)
         .bind(status)
-        .bind(&filter.kind)
-        .bind(&filter.kind)
+        .bind(filter.kind.map(JobKind::as_str))
+        .bind(filter.kind.map(JobKind::as_str))
         .bind(page.limit as i64 + 1)
         .fetch_all(&self.reader)
         .await?;

@@ -85,7 +85,7 @@ pub async fn core() -> TestCore {
 pub fn queued_job(id: &str, kind: &str, params: serde_json::Value) -> ursa::model::Job {
     ursa::model::Job {
         id: id.into(),
-        kind: kind.into(),
+        kind: ursa::model::JobKind::parse(kind).expect("a job kind"),
         status: ursa::model::RunStatus::Queued,
         params,
         result: None,

@@ -73,7 +73,7 @@ def main():
     from ursa.v1 import clustering_pb2, clustering_pb2_grpc
     from ursa.v1 import datasets_pb2, datasets_pb2_grpc
     from ursa.v1 import images_pb2, images_pb2_grpc
-    from ursa.v1 import jobs_pb2, jobs_pb2_grpc
+    from ursa.v1 import job_kinds_pb2, jobs_pb2, jobs_pb2_grpc, learning_pb2
     from ursa.v1 import models_pb2, models_pb2_grpc
     from ursa.v1 import sorting_pb2, sorting_pb2_grpc
     from ursa.v1 import views_pb2, views_pb2_grpc
@@ -92,18 +92,55 @@ def main():
     check(ds.n_items == 20 and ds.has_labels, f"dataset {ds}")
     clusterings = clustering_pb2_grpc.ClusteringServiceStub(channel)
     run = clusterings.CreateClustering(
-        clustering_pb2.CreateClusteringRequest(dataset_id=ds.id, algorithm="kmeans", k=2)
+        clustering_pb2.CreateClusteringRequest(
+            dataset_id=ds.id, algorithm=clustering_pb2.CLUSTERING_ALGORITHM_KMEANS, k=2
+        )
     )
     check(run.metrics.nmi > 0.999, f"K-means separates the groups: {run.metrics}")
     check(len(run.assignments) == 20, "one assignment per row")
     try:
         clusterings.CreateClustering(
-            clustering_pb2.CreateClusteringRequest(dataset_id=ds.id, algorithm="kmeans", k=0)
+            clustering_pb2.CreateClusteringRequest(
+                dataset_id=ds.id, algorithm=clustering_pb2.CLUSTERING_ALGORITHM_KMEANS, k=0
+            )
         )
         check(False, "k = 0 is refused")
     except grpc.RpcError as e:
         check(e.code() == grpc.StatusCode.INVALID_ARGUMENT, f"k = 0: {e.code()}")
         check(e.details().startswith("k"), f"the error names the field: {e.details()}")
+
+    # The same clustering as a background job: typed parameters in, typed events and result
+    # out; a bad parameter is refused naming its field under the kind's message.
+    jobs = jobs_pb2_grpc.JobServiceStub(channel)
+    params = job_kinds_pb2.JobParams(
+        clustering=clustering_pb2.CreateClusteringRequest(
+            dataset_id=ds.id,
+            algorithm=clustering_pb2.CLUSTERING_ALGORITHM_AGGLOMERATIVE,
+            k=2,
+            params=clustering_pb2.ClusteringParams(linkage=clustering_pb2.LINKAGE_AVERAGE),
+        )
+    )
+    queued = jobs.CreateJob(jobs_pb2.CreateJobRequest(params=params))
+    check(queued.kind == jobs_pb2.JOB_KIND_CLUSTERING, f"kind from the oneof: {queued.kind}")
+    events = list(jobs.WatchJob(jobs_pb2.WatchJobRequest(id=queued.id)))
+    last = events[-1]
+    check(last.WhichOneof("data") == "status", f"the stream ends on a status: {last}")
+    check(last.status.status == jobs_pb2.JOB_STATUS_FINISHED, f"finished: {last.status}")
+    made = last.status.result.clustering.clustering_id
+    check(clusterings.GetClustering(clustering_pb2.GetClusteringRequest(id=made)).k == 2, made)
+    shown = jobs.GetJob(jobs_pb2.GetJobRequest(id=queued.id))
+    check(
+        shown.params.clustering.params.linkage == clustering_pb2.LINKAGE_AVERAGE
+        and shown.result.clustering.metrics.nmi > 0.999,
+        f"typed parameters and result: {shown}",
+    )
+    try:
+        params.clustering.k = 0
+        jobs.CreateJob(jobs_pb2.CreateJobRequest(params=params))
+        check(False, "k = 0 is refused")
+    except grpc.RpcError as e:
+        check(e.code() == grpc.StatusCode.INVALID_ARGUMENT, f"k = 0: {e.code()}")
+        check(e.details().startswith("params.clustering.k"), f"names the field: {e.details()}")
 
     # Pictures uploaded by client stream: a header, then one message per picture.
     image_sets = images_pb2_grpc.ImageSetServiceStub(channel)
@@ -141,7 +178,7 @@ def main():
             sorting_pb2.SortRequest(
                 image_set_id=image_set.id,
                 bins=2,
-                method="mvec-pictures",
+                method=sorting_pb2.SORT_METHOD_MVEC_PICTURES,
                 models=["efficientnet-lite0"],
                 seed=3,
             )
@@ -154,15 +191,15 @@ def main():
     trajectories = jobs_pb2_grpc.TrajectoryServiceStub(channel)
     job = trajectories.StartTrajectory(
         jobs_pb2.StartTrajectoryRequest(
-            request=jobs_pb2.TrajectoryRequest(
-                robot=jobs_pb2.ROBOT_IRB140,
-                positioning=jobs_pb2.PositioningTask(target_mm=[400.0, 100.0, 300.0]),
-                learner=jobs_pb2.LearnerSettings(seed=1),
+            request=learning_pb2.TrajectoryRequest(
+                robot=learning_pb2.ROBOT_IRB140,
+                positioning=learning_pb2.PositioningTask(target_mm=[400.0, 100.0, 300.0]),
+                learner=learning_pb2.LearnerSettings(seed=1),
             )
         )
     )
     logged = sum(
-        e.kind == "log"
+        e.WhichOneof("data") == "iteration"
         for e in trajectories.WatchTrajectory(jobs_pb2.WatchJobRequest(id=job.id))
     )
     done = trajectories.GetTrajectory(jobs_pb2.GetJobRequest(id=job.id))
@@ -182,7 +219,9 @@ def main():
 
     answers = queue.Queue()
     answers.put(
-        jobs_pb2.CellMessage(start=jobs_pb2.LearnerSettings(seed=2, samples=30, max_iterations=20))
+        jobs_pb2.CellMessage(
+            start=learning_pb2.LearnerSettings(seed=2, samples=30, max_iterations=20)
+        )
     )
 
     def cell_messages():
@@ -233,7 +272,8 @@ def main():
         check(e.code() == grpc.StatusCode.NOT_FOUND, f"unknown scorer: {e.code()} {e.details()}")
 
     print(
-        f"ok: dataset, clustering (nmi {run.metrics.nmi:.3f}), stream upload, "
+        f"ok: dataset, clustering (nmi {run.metrics.nmi:.3f}), "
+        f"a typed clustering job ({len(events)} events), stream upload, "
         f"{'sorting, ' if args.models else ''}trajectory job ({len(done.iterations)} iterations), "
         f"Drive ({iterations} iterations, {start_distance:.1f} -> "
         f"{outcome.final_distance_mm:.2f} mm), view scores"

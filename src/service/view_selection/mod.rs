@@ -24,8 +24,9 @@ use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
+use super::job_records::{ViewScorerResult, ViewScoresResult};
 use super::jobs::JobContext;
-use super::views::Candidate;
+use super::views::{Candidate, check_candidates};
 use super::{LoadedScorer, UploadedImage, Ursa, UrsaError};
 use crate::model::{ImageRecord, ViewScorerInfo, now_rfc3339};
 use crate::semantic::ViewCatalog;
@@ -161,7 +162,7 @@ impl Ursa {
         &self,
         request: &ViewScoresRequest,
         ctx: &JobContext,
-    ) -> Result<serde_json::Value, UrsaError> {
+    ) -> Result<ViewScoresResult, UrsaError> {
         request.check()?;
         let images = self.get_image_set(&request.image_set_id).await?.images;
         let catalog = Arc::new(catalog_of(&images, ReferenceView::default())?);
@@ -196,15 +197,15 @@ impl Ursa {
                 problems: scores.count[i],
             })
             .collect();
-        Ok(json!({
-            "image_set_id": request.image_set_id,
-            "pipeline": request.pipeline,
-            "problems": sums.problems,
-            "mean_problem_size": sums.pictures as f64 / sums.problems.max(1) as f64,
-            "problems_per_s": sums.problems as f64 / seconds.max(1e-9),
-            "seed": request.seed.unwrap_or(0),
-            "pictures": pictures,
-        }))
+        Ok(ViewScoresResult {
+            image_set_id: request.image_set_id.clone(),
+            pipeline: request.pipeline.clone(),
+            problems: sums.problems,
+            mean_problem_size: sums.pictures as f64 / sums.problems.max(1) as f64,
+            problems_per_s: sums.problems as f64 / seconds.max(1e-9),
+            seed: request.seed.unwrap_or(0),
+            pictures,
+        })
     }
 
     /// The `view-scorer` job: cross-validate the scorer kinds by category, train the chosen
@@ -213,7 +214,7 @@ impl Ursa {
         &self,
         request: &ViewScorerRequest,
         ctx: &JobContext,
-    ) -> Result<serde_json::Value, UrsaError> {
+    ) -> Result<ViewScorerResult, UrsaError> {
         request.check()?;
         let seed = request.seed.unwrap_or(0);
         let images = self.get_image_set(&request.image_set_id).await?.images;
@@ -355,7 +356,10 @@ impl Ursa {
         let text = serde_json::to_string(&scorer)
             .map_err(|e| UrsaError::Internal(format!("scorer: {e}")))?;
         self.store.put_view_scorer(&info, &text).await?;
-        Ok(json!({"scorer": info, "report": report}))
+        Ok(ViewScorerResult {
+            scorer: info,
+            report,
+        })
     }
 
     #[allow(clippy::too_many_arguments)]

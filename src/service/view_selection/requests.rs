@@ -12,7 +12,7 @@ use crate::semantic::small::SmallMethod;
 use crate::semantic::validation::{LEARNED, ScorerParams};
 use crate::semantic::{CatalogError, PictureInfo, ViewCatalog};
 use crate::service::UrsaError;
-use crate::service::views::{Candidate, MAX_CANDIDATES};
+use crate::service::views::Candidate;
 
 fn default_model() -> String {
     "efficientnet-lite0".into()
@@ -128,6 +128,41 @@ pub struct ViewScorerRequest {
     pub ensemble: EnsembleParams,
     #[serde(default)]
     pub seed: Option<u64>,
+}
+
+impl ViewScoresRequest {
+    /// Every parameter at its default.
+    pub fn new(image_set_id: String) -> ViewScoresRequest {
+        ViewScoresRequest {
+            image_set_id,
+            pipeline: PipelineSpec::default(),
+            problems: default_problems(),
+            shape: ProblemShape::default(),
+            seed: None,
+        }
+    }
+}
+
+impl ViewScorerRequest {
+    /// Every parameter at its default.
+    pub fn new(name: String, image_set_id: String) -> ViewScorerRequest {
+        ViewScorerRequest {
+            name,
+            image_set_id,
+            pipeline: PipelineSpec::default(),
+            problems: default_problems(),
+            shape: ProblemShape::default(),
+            reference_view: ReferenceView::default(),
+            folds: default_folds(),
+            evaluation_problems: default_evaluation_problems(),
+            evaluation_pipelines: Vec::new(),
+            scorer: default_scorer(),
+            knn: KnnParams::default(),
+            mlp: MlpParams::default(),
+            ensemble: EnsembleParams::default(),
+            seed: None,
+        }
+    }
 }
 
 fn check_common(
@@ -322,31 +357,6 @@ pub struct ViewScoreAnswer {
     pub kind: String,
     pub model: String,
     pub scores: Vec<ScoredPose>,
-}
-
-/// Candidates on the upper half-sphere, finite, not too many.
-pub fn check_candidates(candidates: &[Candidate]) -> Result<(), UrsaError> {
-    if candidates.is_empty() || candidates.len() > MAX_CANDIDATES {
-        return Err(UrsaError::invalid(
-            "candidates",
-            format!("must hold 1 to {MAX_CANDIDATES} poses"),
-        ));
-    }
-    for (i, c) in candidates.iter().enumerate() {
-        if !c.theta_deg.is_finite() || c.theta_deg.abs() > 720.0 {
-            return Err(UrsaError::invalid(
-                format!("candidates[{i}].theta_deg"),
-                "must be a finite angle in [-720, 720] degrees",
-            ));
-        }
-        if !(c.phi_deg.is_finite() && (0.0..=90.0).contains(&c.phi_deg)) {
-            return Err(UrsaError::invalid(
-                format!("candidates[{i}].phi_deg"),
-                "must be in [0, 90] degrees (the upper half-sphere)",
-            ));
-        }
-    }
-    Ok(())
 }
 
 /// Ranks 1..n by decreasing score (ties: the earlier candidate first).
