@@ -54,7 +54,11 @@ BLOCKS = [
     (1, 3, 1, 6, 192, 320),
 ]
 BN_EPS = 1e-3
-CROP_PADDING = 32  # TF EfficientNet eval: centre crop of size/(size+32) of the shorter side.
+# The whole centred square of each picture. ImageNet evaluation crops size/(size+32) of the
+# shorter side (0.875 for Lite0), but that habit cuts the outer eighth of the picture, and
+# with it parts of the objects to sort: on the tool dataset it cost 0.027 NMI on average
+# against a full-square pipeline (issue 18). A model's config.json may still crop.
+CROP_FRACTION = 1.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -316,7 +320,7 @@ def model_config(name, size, n_classes):
             "channel_order": "rgb",
             "mean": [127.0, 127.0, 127.0],
             "std": [128.0, 128.0, 128.0],
-            "resize": {"crop_fraction": round(size / (size + CROP_PADDING), 6), "filter": "catmull-rom"},
+            "resize": {"crop_fraction": CROP_FRACTION, "filter": "catmull-rom"},
         },
         "outputs": {"features": "features", "logits": "logits"},
         "feature_dim": 1280,
@@ -339,8 +343,19 @@ def main():
     for name in args.models.split(","):
         width, depth, size = MODELS[name]
         folder = os.path.join(args.out, f"efficientnet-{name}")
-        if not args.force and os.path.exists(os.path.join(folder, "config.json")):
-            print(f"efficientnet-{name}: already in {folder}")
+        config_path = os.path.join(folder, "config.json")
+        if not args.force and os.path.exists(os.path.join(folder, "model.onnx")) and os.path.exists(config_path):
+            # The network is kept; its config follows this script (the preprocessing is part
+            # of the feature cache's key, so features of an older config are not reused).
+            with open(config_path) as f:
+                old = json.load(f)
+            new = model_config(name, size, old.get("n_classes", 1000))
+            if old != new:
+                with open(config_path, "w") as f:
+                    json.dump(new, f, indent=2)
+                print(f"efficientnet-{name}: config refreshed in {folder}")
+            else:
+                print(f"efficientnet-{name}: already in {folder}")
             continue
         weights = load_legacy_state_dict(weights_file(name))
         model, n_classes = build_model(f"efficientnet-{name}", weights, size, width, depth)

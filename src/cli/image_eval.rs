@@ -233,6 +233,9 @@ fn thesis_reference(dataset: &str, algorithm: &str) -> &'static str {
         ("coil-100", "kmeans") => "0.957 / 0.926 (ResNet50)",
         ("umist", "agglomerative") => "0.760 / 0.647 (InceptionV3)",
         ("umist", "kmeans") => "~0.66-0.70 NMI",
+        // Table E.4: JULE on one network's features (GDL is its merging rule alone).
+        ("umist", "gdl") => "JULE 0.84-0.95 NMI",
+        ("coil-100", "gdl") => "JULE 0.979-0.996 NMI",
         ("tools-1", "agglomerative") => "0.86 / 0.85 (Xception)",
         ("tools-2", "agglomerative") => "0.90 / 0.90 (Xception)",
         ("tools-3", "agglomerative") => "0.84 / 0.85 (Xception)",
@@ -291,7 +294,7 @@ async fn whole_set(
     };
     let mut rows = Vec::new();
     for model in &a.models {
-        for algorithm in ["kmeans", "agglomerative"] {
+        for algorithm in ["kmeans", "agglomerative", "gdl"] {
             let run = ursa
                 .create_clustering(request(set, model, algorithm, k, a.seed))
                 .await?;
@@ -414,7 +417,11 @@ pub(crate) async fn open_core(
     if let Some(e) = registry.runtime_error() {
         bail!("{e}");
     }
-    Ok(Ursa::new(store, blobs, Limits::default()).with_models(Arc::new(registry)))
+    // A local evaluation is not a client's request: no deadline (a COIL-100 clustering
+    // whose 7,200 pictures still need their features takes minutes), the memory budget kept.
+    let mut limits = Limits::default();
+    limits.budget.request_deadline = std::time::Duration::from_secs(24 * 3600);
+    Ok(Ursa::new(store, blobs, limits).with_models(Arc::new(registry)))
 }
 
 pub async fn images(a: ImageEvalArgs, json: bool) -> anyhow::Result<()> {

@@ -44,11 +44,24 @@ pub struct ModelInfo {
 }
 
 impl ModelInfo {
-    /// Name plus the start of the file digest: features cached under one key came from
-    /// exactly this network.
+    /// Name, the start of the file digest and a digest of the preprocessing (input size,
+    /// crop, resize filter, normalisation, layout): features cached under one key came from
+    /// exactly this network fed exactly this way, so changing a model's `crop_fraction`
+    /// (or anything else of its input) never mixes old and new features.
     pub fn cache_key(&self) -> String {
         let digest = self.sha256.as_deref().unwrap_or("");
-        format!("{}@{}", self.name, &digest[..digest.len().min(16)])
+        let input = self
+            .config
+            .as_ref()
+            .and_then(|c| serde_json::to_string(&c.input).ok())
+            .unwrap_or_default();
+        let preprocessing = sha256_hex(input.as_bytes());
+        format!(
+            "{}@{}/{}",
+            self.name,
+            &digest[..digest.len().min(16)],
+            &preprocessing[..8]
+        )
     }
 }
 
@@ -237,7 +250,17 @@ mod tests {
         assert_eq!(list[1].status, "unavailable");
         assert_eq!(list[1].file_bytes, 15);
         assert!(list[1].cache_key().starts_with("good@"));
-        assert_eq!(list[1].cache_key().len(), "good@".len() + 16);
+        assert_eq!(list[1].cache_key().len(), "good@".len() + 16 + 1 + 8);
+        // Another preprocessing of the same file is another key.
+        let mut cropped = list[1].clone();
+        if let Some(c) = cropped.config.as_mut() {
+            c.input.resize.crop_fraction = 0.875;
+        }
+        assert_ne!(cropped.cache_key(), list[1].cache_key());
+        assert_eq!(
+            cropped.cache_key()[..cropped.cache_key().len() - 8],
+            list[1].cache_key()[..list[1].cache_key().len() - 8]
+        );
         assert!(matches!(
             reg.load("good"),
             Err(FeatureError::RuntimeUnavailable(_))
