@@ -129,7 +129,7 @@ impl std::fmt::Display for JobKind {
 /// ran. Which are set depends on the algorithm (K-means and its variants: `n_init`,
 /// `max_iter`, `tol`, `seed`, `precision`, and `standardize` or `exponent`; agglomerative:
 /// `linkage`, `standardize`; MVEC: `views`, `models`, `draws`, `seed`, `consensus`,
-/// `partitions`).
+/// `partitions`; GDL: `neighbours`).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ResolvedParams {
@@ -164,6 +164,9 @@ pub struct ResolvedParams {
     /// MVEC: partitions in the ensemble.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub partitions: Option<usize>,
+    /// GDL: neighbours of each picture or row in the graph.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub neighbours: Option<usize>,
 }
 
 /// A persisted clustering run: parameters (defaults and seed resolved), result and timings.

@@ -125,3 +125,50 @@ async fn a_real_network_separates_the_objects_and_the_cache_skips_inference() {
         .unwrap();
     assert_eq!(listed.items.len(), 2);
 }
+
+/// Acceptance on real faces (issue 18): UMist, 575 pictures of 20 people, through the
+/// default Lite0 features (whole centred square). The graph's merging rule alone must find
+/// the people far better than ward does: the thesis' JULE level (0.84-0.95 for single
+/// networks), the issue asking >= 0.86 on each model.
+#[tokio::test]
+async fn gdl_finds_the_people_of_umist() {
+    let Some(models) = common::provisioned_models() else {
+        return;
+    };
+    let Some(root) = common::shared_dataset("umist") else {
+        return;
+    };
+    let labels: Vec<String> = std::fs::read_to_string(root.join("true_labels.txt"))
+        .unwrap()
+        .lines()
+        .map(|l| l.trim().to_string())
+        .filter(|l| !l.is_empty())
+        .collect();
+    let files = (0..labels.len())
+        .map(|i| ursa::service::UploadedImage {
+            file_name: format!("{i}.png"),
+            bytes: std::fs::read(root.join("raw").join(format!("{i}.png"))).unwrap(),
+        })
+        .collect();
+    let t = common::core().await;
+    let ursa = t.ursa.clone().with_models(models);
+    let set = ursa
+        .create_image_set(Some("umist".into()), files, Some(metadata(&labels)))
+        .await
+        .unwrap();
+    let nmi = |algorithm: &str| {
+        let ursa = ursa.clone();
+        let r = request(&set.id, "efficientnet-lite0", algorithm, 20);
+        async move {
+            ursa.create_clustering_within(r, Some(std::time::Duration::from_secs(600)))
+                .await
+                .unwrap()
+                .metrics
+                .unwrap()
+                .nmi
+        }
+    };
+    let (gdl, ward) = (nmi("gdl").await, nmi("agglomerative").await);
+    assert!(gdl >= 0.86, "gdl NMI {gdl}");
+    assert!(gdl > ward + 0.1, "gdl {gdl} against ward {ward}");
+}

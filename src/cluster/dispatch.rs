@@ -6,6 +6,7 @@ use ndarray::{Array1, Array2, ArrayView2};
 
 use super::ClusterError;
 use super::agglomerative::{AgglomerativeParams, Linkage};
+use super::gdl::GdlParams;
 use super::kmeans::KMeansParams;
 use super::weights::{WeightKind, feature_weights, standardize, weighted_feature_map};
 use crate::work::{Cost, Stop};
@@ -31,6 +32,8 @@ pub enum Algorithm {
         linkage: Linkage,
         standardize: bool,
     },
+    /// Graph degree linkage on the neighbour graph of the rows (JULE's merging rule).
+    Gdl(GdlParams),
 }
 
 impl Algorithm {
@@ -47,6 +50,7 @@ impl Algorithm {
                 ..
             } => "cv-kmeans",
             Algorithm::Agglomerative { .. } => "agglomerative",
+            Algorithm::Gdl(_) => "gdl",
         }
     }
 
@@ -67,6 +71,7 @@ impl Algorithm {
                 let c = AgglomerativeParams::cost(n, d);
                 if *standardize { c.plus(copy) } else { c }
             }
+            Algorithm::Gdl(p) => GdlParams::cost(n, d, p.neighbours),
         }
     }
 
@@ -74,6 +79,7 @@ impl Algorithm {
         match self {
             Algorithm::KMeans { params, .. } | Algorithm::WeightedKMeans { params, .. } => params.k,
             Algorithm::Agglomerative { k, .. } => *k,
+            Algorithm::Gdl(p) => p.k,
         }
     }
 }
@@ -159,6 +165,16 @@ pub fn cluster_until(
             };
             Ok(Outcome {
                 labels,
+                weights: None,
+                centroids: None,
+                inertia: None,
+                n_iter: None,
+            })
+        }
+        Algorithm::Gdl(p) => {
+            let out = p.fit_until(data, stop)?;
+            Ok(Outcome {
+                labels: out.labels,
                 weights: None,
                 centroids: None,
                 inertia: None,

@@ -16,6 +16,7 @@ pub mod agglomerative;
 pub mod dense;
 pub mod dispatch;
 pub mod ensemble;
+pub mod gdl;
 pub mod kmeans;
 pub mod weights;
 

@@ -34,6 +34,7 @@ pub(super) fn request_from_pb(r: pb::CreateClusteringRequest) -> Result<ClusterR
         precision,
         views,
         draws,
+        neighbours,
     } = params.unwrap_or_default();
     let name = |v: &super::vocabulary::Vocabulary, value: i32, field: &str| {
         v.name(value, field).map(|n| n.map(str::to_string))
@@ -58,6 +59,7 @@ pub(super) fn request_from_pb(r: pb::CreateClusteringRequest) -> Result<ClusterR
             precision: name(&PRECISION, precision, "params.precision")?,
             views: name(&MVEC_VIEWS, views, "params.views")?,
             draws,
+            neighbours,
         },
     })
 }
@@ -83,6 +85,7 @@ pub(super) fn request_to_pb(r: ClusterRequest) -> pb::CreateClusteringRequest {
         precision,
         views,
         draws,
+        neighbours,
     } = params;
     pb::CreateClusteringRequest {
         dataset_id: dataset_id.unwrap_or_default(),
@@ -104,6 +107,7 @@ pub(super) fn request_to_pb(r: ClusterRequest) -> pb::CreateClusteringRequest {
             precision: PRECISION.value(precision.as_deref()),
             views: MVEC_VIEWS.value(views.as_deref()),
             draws,
+            neighbours,
         }),
     }
 }
@@ -166,6 +170,7 @@ pub(super) fn resolved_to_pb(p: ResolvedParams) -> pb::ResolvedParams {
         draws,
         consensus,
         partitions,
+        neighbours,
     } = p;
     pb::ResolvedParams {
         n_init: n_init.map(|n| n as u64),
@@ -181,6 +186,7 @@ pub(super) fn resolved_to_pb(p: ResolvedParams) -> pb::ResolvedParams {
         draws,
         consensus,
         partitions: partitions.map(|n| n as u64),
+        neighbours: neighbours.map(|n| n as u64),
     }
 }
 

@@ -53,6 +53,7 @@ pub(crate) const ALGORITHM: Vocabulary = Vocabulary {
             pb::ClusteringAlgorithm::Agglomerative as i32,
             "agglomerative",
         ),
+        (pb::ClusteringAlgorithm::Gdl as i32, "gdl"),
         (pb::ClusteringAlgorithm::Mvec as i32, "mvec"),
     ],
     defined: |v| pb::ClusteringAlgorithm::try_from(v).is_ok(),

@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 use super::UrsaError;
 use crate::cluster::agglomerative::Linkage;
 use crate::cluster::dispatch::Algorithm;
+use crate::cluster::gdl;
 use crate::cluster::kmeans::{KMeansParams, Precision};
 use crate::cluster::weights::WeightKind;
 use crate::model::ResolvedParams;
@@ -83,10 +84,20 @@ pub struct ClusterParams {
     pub views: Option<String>,
     /// mvec over pictures: random draws of one picture per object (default 1000).
     pub draws: Option<u64>,
+    /// gdl: neighbours of each row in the graph (default 20, at most the rows less one).
+    #[serde(default)]
+    pub neighbours: Option<u64>,
 }
 
 /// The algorithm names accepted in requests.
-pub const ALGORITHMS: [&str; 5] = ["kmeans", "gr-kmeans", "cv-kmeans", "agglomerative", "mvec"];
+pub const ALGORITHMS: [&str; 6] = [
+    "kmeans",
+    "gr-kmeans",
+    "cv-kmeans",
+    "agglomerative",
+    "gdl",
+    "mvec",
+];
 
 fn positive(value: Option<u64>, default: usize, field: &str) -> Result<usize, UrsaError> {
     match value {
@@ -114,6 +125,7 @@ pub(super) fn reject_unused(
         ("precision", params.precision.is_some()),
         ("views", params.views.is_some()),
         ("draws", params.draws.is_some()),
+        ("neighbours", params.neighbours.is_some()),
     ];
     match given
         .iter()
@@ -316,6 +328,31 @@ impl ClusterRequest {
                     },
                     resolved,
                 ))
+            }
+            "gdl" => {
+                reject_unused(p, algorithm, &["neighbours"])?;
+                // The graph needs fewer neighbours than rows: the default shrinks to fit a
+                // small dataset, a given number must fit.
+                let neighbours = match p.neighbours {
+                    None => gdl::DEFAULT_NEIGHBOURS
+                        .min(n_items.saturating_sub(1))
+                        .max(1),
+                    Some(v) if v == 0 || v as usize >= n_items => {
+                        return Err(UrsaError::invalid(
+                            "params.neighbours",
+                            format!(
+                                "must be 1 to {} (the items less one)",
+                                n_items.saturating_sub(1)
+                            ),
+                        ));
+                    }
+                    Some(v) => v as usize,
+                };
+                let resolved = ResolvedParams {
+                    neighbours: Some(neighbours),
+                    ..Default::default()
+                };
+                Ok((Algorithm::Gdl(gdl::GdlParams { k, neighbours }), resolved))
             }
             "mvec" => Err(UrsaError::invalid(
                 "algorithm",
