@@ -70,9 +70,60 @@ pub struct SelectionReport {
 
 /// The learned scorer kinds, in the order of the selectors after the four baselines.
 pub const LEARNED: [&str; 3] = ["knn", "mlp", "ensemble"];
-pub const SELECTORS: [&str; 7] = [
-    "FIXED", "RAND", "OPT_glob", "OPT_ind", "knn", "mlp", "ensemble",
-];
+
+/// The view selectors of an evaluation table, in its order: the four baselines, then one
+/// per learned scorer kind (`Learned(i)` is [`LEARNED`]`[i]`, as [`fit_every_kind`] fits
+/// them). Named, so that rows and comparisons say which selector they are about instead
+/// of an index.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SelectorId {
+    Fixed,
+    Rand,
+    OptGlob,
+    OptInd,
+    Learned(usize),
+}
+
+impl SelectorId {
+    pub const ALL: [SelectorId; 7] = [
+        SelectorId::Fixed,
+        SelectorId::Rand,
+        SelectorId::OptGlob,
+        SelectorId::OptInd,
+        SelectorId::Learned(0),
+        SelectorId::Learned(1),
+        SelectorId::Learned(2),
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            SelectorId::Fixed => "FIXED",
+            SelectorId::Rand => "RAND",
+            SelectorId::OptGlob => "OPT_glob",
+            SelectorId::OptInd => "OPT_ind",
+            SelectorId::Learned(i) => LEARNED[i],
+        }
+    }
+
+    /// Its position in [`SelectorId::ALL`], which is where its results are.
+    pub fn position(self) -> usize {
+        match self {
+            SelectorId::Fixed => 0,
+            SelectorId::Rand => 1,
+            SelectorId::OptGlob => 2,
+            SelectorId::OptInd => 3,
+            SelectorId::Learned(i) => 4 + i,
+        }
+    }
+
+    /// The baselines a learned kind is compared with: FIXED and RAND, and for the later kinds
+    /// also the kNN, the simplest, which the winner rule of [`summarize`] needs.
+    pub fn baselines(learned: usize) -> impl Iterator<Item = SelectorId> {
+        [SelectorId::Fixed, SelectorId::Rand]
+            .into_iter()
+            .chain((learned > 0).then_some(SelectorId::Learned(0)))
+    }
+}
 
 pub fn row(selector: &str, pipeline: &str, metric: &str, e: Estimate) -> SelectorRow {
     SelectorRow {
@@ -289,6 +340,27 @@ pub fn choose_winner(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn selectors_are_named_and_placed_once() {
+        let names: Vec<&str> = SelectorId::ALL.iter().map(|s| s.name()).collect();
+        assert_eq!(
+            names,
+            [
+                "FIXED", "RAND", "OPT_glob", "OPT_ind", "knn", "mlp", "ensemble"
+            ]
+        );
+        for (i, s) in SelectorId::ALL.iter().enumerate() {
+            assert_eq!(s.position(), i);
+        }
+        let of = |l| {
+            SelectorId::baselines(l)
+                .map(SelectorId::name)
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(of(0), ["FIXED", "RAND"]);
+        assert_eq!(of(2), ["FIXED", "RAND", "knn"]);
+    }
 
     fn fm_row(selector: &str, mean: f64) -> SelectorRow {
         SelectorRow {

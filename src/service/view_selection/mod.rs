@@ -36,7 +36,7 @@ use crate::semantic::scores::{ScoreSetup, ScoreSums, ViewScores, score_chunks};
 use crate::semantic::selection::{Estimate, METRICS, Pipeline, Selector, evaluate_selectors};
 use crate::semantic::small::{PairDistances, SmallMethod};
 use crate::semantic::validation::{
-    LEARNED, SELECTORS, fit, fit_every_kind, predict_pictures, row, scorer_facts, summarize,
+    LEARNED, SelectorId, fit, fit_every_kind, predict_pictures, row, scorer_facts, summarize,
     training_scenes,
 };
 use requests::{catalog_of, ranked};
@@ -403,15 +403,13 @@ impl Ursa {
                     .map(|scorer| predict_pictures(scorer, &test, &features))
                     .collect();
                 let scorers = json!(fitted.iter().map(scorer_facts).collect::<Vec<_>>());
-                let selectors = [
-                    Selector::Fixed,
-                    Selector::Random,
-                    Selector::Best(&oracle.global),
-                    Selector::Best(&oracle.individual),
-                    Selector::Best(&predicted[0]),
-                    Selector::Best(&predicted[1]),
-                    Selector::Best(&predicted[2]),
-                ];
+                let selectors = SelectorId::ALL.map(|s| match s {
+                    SelectorId::Fixed => Selector::Fixed,
+                    SelectorId::Rand => Selector::Random,
+                    SelectorId::OptGlob => Selector::Best(&oracle.global),
+                    SelectorId::OptInd => Selector::Best(&oracle.individual),
+                    SelectorId::Learned(i) => Selector::Best(&predicted[i]),
+                });
                 let pipes: Vec<Pipeline> = evaluated
                     .iter()
                     .map(|(d, m, _)| Pipeline {
@@ -429,29 +427,26 @@ impl Ursa {
                 );
                 let mut rows = Vec::new();
                 let mut comparisons = Vec::new();
-                for (si, name) in SELECTORS.iter().enumerate() {
+                for s in SelectorId::ALL {
                     for (pi, (_, _, label)) in evaluated.iter().enumerate() {
                         for (mi, metric) in METRICS.iter().enumerate() {
-                            let e = Estimate::of(&out[si][pi].values[mi]);
-                            rows.push(row(name, label, metric, e));
+                            let e = Estimate::of(&out[s.position()][pi].values[mi]);
+                            rows.push(row(s.name(), label, metric, e));
                         }
                     }
                 }
-                for (li, kind) in LEARNED.iter().enumerate() {
-                    // FIXED and RAND; the later kinds also against the kNN, the simplest, which
-                    // the winner rule of `summarize` needs.
-                    let baselines = (0..2).chain((li > 0).then_some(4));
-                    for bi in baselines {
-                        let baseline = SELECTORS[bi];
+                for li in 0..LEARNED.len() {
+                    let scorer = SelectorId::Learned(li);
+                    for baseline in SelectorId::baselines(li) {
                         for (pi, (_, _, label)) in evaluated.iter().enumerate() {
                             for (mi, metric) in METRICS.iter().enumerate() {
                                 let d = Estimate::of_difference(
-                                    &out[4 + li][pi].values[mi],
-                                    &out[bi][pi].values[mi],
+                                    &out[scorer.position()][pi].values[mi],
+                                    &out[baseline.position()][pi].values[mi],
                                 );
                                 comparisons.push(Comparison {
-                                    scorer: kind.to_string(),
-                                    baseline: baseline.to_string(),
+                                    scorer: scorer.name().to_string(),
+                                    baseline: baseline.name().to_string(),
                                     pipeline: label.clone(),
                                     metric: metric.to_string(),
                                     difference: d.mean,
