@@ -109,6 +109,10 @@ async fn mutated_requests_never_panic_or_answer_500() {
             json!({"dataset_id": id, "algorithm": "agglomerative", "k": 2, "params": {"linkage": "average", "standardize": true}}),
         ),
         (
+            "/v1/clusterings",
+            json!({"dataset_id": id, "algorithm": "gdl", "k": 2, "params": {"neighbours": 3}}),
+        ),
+        (
             "/v1/jobs",
             json!({"kind": "clustering", "params": {"dataset_id": id, "algorithm": "kmeans", "k": 2}}),
         ),
