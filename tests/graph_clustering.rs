@@ -115,3 +115,93 @@ async fn gdl_refuses_what_does_not_fit_naming_the_field() {
         .unwrap_err();
     assert_eq!(field(e), "params.neighbours");
 }
+
+/// Newcomers into learned bins: rows near each group go to that group's cluster, sure of
+/// it; a row halfway is not; bad requests name their field.
+#[tokio::test]
+async fn newcomers_go_to_the_nearest_learned_cluster() {
+    use ursa::service::assign::AssignRequest;
+    let t = common::core().await;
+    let blobs = NewDataset {
+        name: Some("two blobs".into()),
+        features: (0..40)
+            .map(|i| {
+                let g = (i % 2) as f64 * 10.0;
+                vec![
+                    g + (i as f64 * 0.37).sin() * 0.3,
+                    g + (i as f64 * 0.71).cos() * 0.3,
+                ]
+            })
+            .collect(),
+        labels: None,
+        feature_names: None,
+        object_ids: None,
+    };
+    let ds = t.ursa.create_dataset(blobs).await.unwrap();
+    let run = t
+        .ursa
+        .create_clustering(ClusterRequest {
+            k: 2,
+            ..request(&ds.id, "gdl", ClusterParams::default())
+        })
+        .await
+        .unwrap();
+    let rows = vec![vec![0.2, -0.1], vec![9.8, 10.3], vec![5.0, 5.0]];
+    let answer = t
+        .ursa
+        .assign_to_clustering(
+            &run.id,
+            AssignRequest {
+                rows,
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap();
+    let a = &answer.assignments;
+    assert_eq!(a[0].cluster, run.assignments[0]);
+    assert_eq!(a[1].cluster, run.assignments[1]);
+    assert!(a[0].confidence > 0.9 && a[1].confidence > 0.9, "{a:?}");
+    assert!(a[2].confidence < 0.1, "halfway: {:?}", a[2]);
+    assert_eq!((a[0].item.as_str(), a[2].item.as_str()), ("0", "2"));
+    let field = |e: UrsaError| match e {
+        UrsaError::InvalidArgument { field, .. } => field,
+        other => panic!("{other}"),
+    };
+    let assign = |r: AssignRequest| t.ursa.assign_to_clustering(&run.id, r);
+    let e = assign(AssignRequest::default()).await.unwrap_err();
+    assert_eq!(field(e), "image_ids");
+    let e = assign(AssignRequest {
+        rows: vec![vec![1.0, 2.0], vec![1.0]],
+        ..Default::default()
+    })
+    .await
+    .unwrap_err();
+    assert_eq!(field(e), "rows[1]");
+    let e = assign(AssignRequest {
+        rows: vec![vec![1.0, f64::NAN]],
+        ..Default::default()
+    })
+    .await
+    .unwrap_err();
+    assert_eq!(field(e), "rows[0][1]");
+    let e = assign(AssignRequest {
+        image_ids: vec!["x".into()],
+        ..Default::default()
+    })
+    .await
+    .unwrap_err();
+    assert_eq!(field(e), "rows");
+    let e = t
+        .ursa
+        .assign_to_clustering(
+            "nope",
+            AssignRequest {
+                rows: vec![vec![0.0, 0.0]],
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap_err();
+    assert!(matches!(e, UrsaError::NotFound { .. }));
+}

@@ -98,6 +98,26 @@ async fn a_real_network_separates_the_objects_and_the_cache_skips_inference() {
     let nmi = first.metrics.as_ref().unwrap().nmi;
     assert!(nmi > 0.9, "NMI {nmi} on three clearly different objects");
     assert_eq!(first.image_set_id.as_deref(), Some(set.id.as_str()));
+    // The set's own pictures, assigned as newcomers, land in their clusters (the features
+    // come from the cache).
+    let images = ursa.get_image_set(&set.id).await.unwrap().images;
+    let answer = ursa
+        .assign_to_clustering(
+            &first.id,
+            ursa::service::assign::AssignRequest {
+                image_ids: images.iter().map(|i| i.id.clone()).collect(),
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap();
+    let agree = answer
+        .assignments
+        .iter()
+        .zip(&first.assignments)
+        .filter(|(a, c)| a.cluster == **c)
+        .count();
+    assert!(agree >= 17, "{agree} of 18 pictures back in their cluster");
 
     // Same set again, other algorithm: every vector comes from the cache.
     let second = ursa

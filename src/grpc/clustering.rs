@@ -8,6 +8,7 @@ use super::{
     GrpcApi, client_deadline, feature_summary_to_pb, metrics_to_pb, non_empty, pb, status,
 };
 use crate::model::{ClusteringRun, ResolvedParams};
+use crate::service::assign::{AssignAnswer, AssignRequest, Assigned};
 use crate::service::{ClusterParams, ClusterRequest, FeatureRequest, UrsaError, page_request};
 use crate::store::RunFilter;
 use pb::clustering_service_server::ClusteringService;
@@ -238,6 +239,48 @@ impl ClusteringService for GrpcApi {
         Ok(Response::new(pb::ListClusteringsResponse {
             clusterings: page.items.into_iter().map(run_to_pb).collect(),
             next_page_token: page.next_page_token.unwrap_or_default(),
+        }))
+    }
+
+    async fn assign(
+        &self,
+        request: Request<pb::AssignRequest>,
+    ) -> Result<Response<pb::AssignResponse>, Status> {
+        let pb::AssignRequest {
+            clustering_id,
+            image_ids,
+            rows,
+        } = request.into_inner();
+        let request = AssignRequest {
+            image_ids,
+            rows: rows.into_iter().map(|r| r.values).collect(),
+        };
+        let AssignAnswer {
+            clustering_id,
+            assignments,
+        } = self
+            .ursa
+            .assign_to_clustering(&clustering_id, request)
+            .await
+            .map_err(status)?;
+        Ok(Response::new(pb::AssignResponse {
+            clustering_id,
+            assignments: assignments
+                .into_iter()
+                .map(
+                    |Assigned {
+                         item,
+                         cluster,
+                         confidence,
+                         distance,
+                     }| pb::Assignment {
+                        item,
+                        cluster: cluster as u32,
+                        confidence,
+                        distance,
+                    },
+                )
+                .collect(),
         }))
     }
 }

@@ -52,6 +52,10 @@ pub fn router(ursa: Ursa, max_body_bytes: usize) -> Router {
         )
         .route("/v1/clusterings/{id}", get(get_clustering))
         .route(
+            "/v1/clusterings/{id}/assign",
+            axum::routing::post(assign_to_clustering),
+        )
+        .route(
             "/v1/image-sets",
             get(list_image_sets).post(create_image_set),
         )
@@ -519,6 +523,15 @@ async fn get_model(
     Ok(Json(
         serde_json::to_value(s.ursa.get_model(&name)?).expect("model info serialises"),
     ))
+}
+
+async fn assign_to_clustering(
+    State(s): State<Arc<HttpState>>,
+    Path(id): Path<String>,
+    body: Result<Bytes, BytesRejection>,
+) -> ApiResult<Json<crate::service::assign::AssignAnswer>> {
+    let request = parse_json(&body_bytes(&s, body)?)?;
+    Ok(Json(s.ursa.assign_to_clustering(&id, request).await?))
 }
 
 async fn camera_poses(

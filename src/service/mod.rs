@@ -5,6 +5,7 @@
 //! CPU-heavy work (the clustering itself) runs on the blocking pool, never on the async
 //! executor, so that a long clustering does not stall other requests.
 
+pub mod assign;
 pub mod budget;
 pub mod cell;
 pub mod clusterings;
