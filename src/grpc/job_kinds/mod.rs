@@ -2,27 +2,26 @@
 //! core's [`JobSpec`], [`JobResult`] and [`EventData`]. Conversions only: the checks are the
 //! core's (`Ursa::submit_job`), which names the field under the kind's message.
 
-use super::vocabulary::{PIPELINE_ALGORITHM, ROBOT, SCORER_KIND};
-use super::{feature_summary_to_pb, metrics_to_pb, non_empty, pb};
-use crate::model::{JobEvent, JobKind, ViewScorerInfo};
+mod events;
+mod results;
+
+pub(super) use events::event_to_pb;
+pub(super) use results::{result_to_pb, view_scorer_info_to_pb};
+
+use super::vocabulary::{PIPELINE_ALGORITHM, SCORER_KIND};
+use super::{non_empty, pb};
+use crate::model::JobKind;
 use crate::semantic::problems::ProblemShape;
 use crate::semantic::scorers::{EnsembleParams, KnnParams, MlpParams};
 use crate::service::UrsaError;
-use crate::service::evaluation::{EvaluationReport, EvaluationRequest, EvaluationRow};
-use crate::service::job_records::{
-    ClusteringResult, EventData, FeaturesResult, JobResult, SortingResult, StatusChange,
-    SweepResult, TrajectoryResult, ViewScorerResult, ViewScoresResult,
-};
+use crate::service::evaluation::EvaluationRequest;
 use crate::service::jobs::{FeaturesJob, JobSpec};
 use crate::service::trajectories::SweepRequest;
 use crate::service::view_selection::{
-    Comparison, FoldReport, PictureScore, PipelineSpec, ReferenceView, SelectionReport,
-    SelectorRow, ViewScorerRequest, ViewScoresRequest,
+    PipelineSpec, ReferenceView, ViewScorerRequest, ViewScoresRequest,
 };
-use crate::trajopt::sweep::{Grid, SweepRow};
-use crate::trajopt::{CostModel, LearnParams, Update};
+use crate::trajopt::sweep::Grid;
 use pb::job_params::Kind as P;
-use pb::job_result::Kind as R;
 
 /// The case of a job's parameters: its kind, and the prefix of its fields' names in errors.
 pub(super) fn kind_of(p: &P) -> (JobKind, &'static str) {
@@ -177,7 +176,7 @@ fn grid_from_pb(g: pb::SweepGrid) -> Grid {
     }
 }
 
-fn grid_to_pb(g: Grid) -> pb::SweepGrid {
+pub(super) fn grid_to_pb(g: Grid) -> pb::SweepGrid {
     let Grid {
         sigma_ini,
         v,
@@ -207,7 +206,7 @@ fn pipeline_from_pb(p: Option<pb::ViewPipeline>, field: &str) -> Result<Pipeline
     })
 }
 
-fn pipeline_to_pb(p: PipelineSpec) -> pb::ViewPipeline {
+pub(super) fn pipeline_to_pb(p: PipelineSpec) -> pb::ViewPipeline {
     let PipelineSpec { model, algorithm } = p;
     pb::ViewPipeline {
         model,
@@ -458,358 +457,6 @@ fn view_scorer_to_pb(r: ViewScorerRequest) -> pb::ViewScorerRequest {
         }),
         seed,
     }
-}
-
-pub(super) fn result_to_pb(r: JobResult) -> pb::JobResult {
-    let kind = match r {
-        JobResult::Features(FeaturesResult {
-            image_set_id,
-            model,
-            features,
-        }) => R::Features(pb::FeaturesResult {
-            image_set_id,
-            model,
-            features: Some(feature_summary_to_pb(features)),
-        }),
-        JobResult::Clustering(ClusteringResult {
-            clustering_id,
-            metrics,
-            features,
-        }) => R::Clustering(pb::ClusteringResult {
-            clustering_id,
-            metrics: metrics.map(metrics_to_pb),
-            features: features.map(feature_summary_to_pb),
-        }),
-        JobResult::Sorting(SortingResult {
-            sorting_session_id,
-            metrics,
-        }) => R::Sorting(pb::SortingResult {
-            sorting_session_id,
-            metrics: metrics.map(metrics_to_pb),
-        }),
-        JobResult::Evaluation(r) => R::Evaluation(evaluation_report_to_pb(r)),
-        JobResult::Trajectory(r) => {
-            let TrajectoryResult {
-                robot,
-                params,
-                iterations,
-                outcome,
-            } = *r;
-            let seed = outcome.seed;
-            let iterations = iterations
-                .into_iter()
-                .map(super::trajectories::iteration_to_pb)
-                .collect();
-            R::Trajectory(pb::TrajectoryResult {
-                robot: ROBOT.value(Some(&robot)),
-                params: Some(learn_params_to_pb(params)),
-                outcome: Some(super::trajectories::outcome_of_job_to_pb(
-                    iterations, outcome,
-                )),
-                seed,
-            })
-        }
-        JobResult::TrajectorySweep(SweepResult {
-            robot,
-            seed,
-            params,
-            grid,
-            rows,
-            wall_s,
-        }) => R::TrajectorySweep(pb::SweepResult {
-            robot: ROBOT.value(Some(&robot)),
-            seed,
-            params: Some(learn_params_to_pb(params)),
-            grid: Some(grid_to_pb(grid)),
-            rows: rows.into_iter().map(sweep_row_to_pb).collect(),
-            wall_s,
-        }),
-        JobResult::ViewScores(ViewScoresResult {
-            image_set_id,
-            pipeline,
-            problems,
-            mean_problem_size,
-            problems_per_s,
-            seed,
-            pictures,
-        }) => R::ViewScores(pb::ViewScoresResult {
-            image_set_id,
-            pipeline: Some(pipeline_to_pb(pipeline)),
-            problems,
-            mean_problem_size,
-            problems_per_s,
-            seed,
-            pictures: pictures
-                .into_iter()
-                .map(
-                    |PictureScore {
-                         image_id,
-                         individual,
-                         global,
-                         individual_scaled,
-                         global_scaled,
-                         problems,
-                     }| pb::PictureScore {
-                        image_id,
-                        individual,
-                        global,
-                        individual_scaled,
-                        global_scaled,
-                        problems,
-                    },
-                )
-                .collect(),
-        }),
-        JobResult::ViewScorer(r) => {
-            let ViewScorerResult { scorer, report } = *r;
-            R::ViewScorer(pb::ViewScorerResult {
-                scorer: Some(view_scorer_info_to_pb(scorer)),
-                report: Some(selection_report_to_pb(report)),
-            })
-        }
-    };
-    pb::JobResult { kind: Some(kind) }
-}
-
-fn evaluation_report_to_pb(r: EvaluationReport) -> pb::EvaluationReport {
-    let EvaluationReport {
-        rows,
-        n_objects,
-        features_ms,
-    } = r;
-    pb::EvaluationReport {
-        rows: rows
-            .into_iter()
-            .map(
-                |EvaluationRow {
-                     condition,
-                     model,
-                     protocol,
-                     algorithm,
-                     nmi,
-                     purity,
-                     runs,
-                     ms,
-                     ms_per_run,
-                 }| pb::EvaluationRow {
-                    condition,
-                    model,
-                    protocol,
-                    algorithm,
-                    nmi,
-                    purity,
-                    runs,
-                    ms,
-                    ms_per_run,
-                },
-            )
-            .collect(),
-        n_objects: n_objects.into_iter().map(|(k, v)| (k, v as u64)).collect(),
-        features_ms,
-    }
-}
-
-fn learn_params_to_pb(p: LearnParams) -> pb::ResolvedLearnerParams {
-    let LearnParams {
-        samples,
-        max_iterations,
-        horizon,
-        sigma_ini,
-        v,
-        alpha,
-        epsilon_ini,
-        tolerance_mm,
-        ridge,
-        cost_model,
-        update,
-        reuse_batches,
-        pooled_cost,
-        seed,
-    } = p;
-    pb::ResolvedLearnerParams {
-        samples: samples as u64,
-        max_iterations: max_iterations as u64,
-        horizon: horizon as u64,
-        sigma_ini,
-        v,
-        alpha,
-        epsilon_ini,
-        tolerance_mm,
-        ridge,
-        cost_model: match cost_model {
-            CostModel::QuadraticRegression => pb::CostModel::QuadraticRegression,
-            CostModel::StateAugmented => pb::CostModel::StateAugmented,
-        }
-        .into(),
-        update: match update {
-            Update::SecondOrder => pb::PolicyUpdate::SecondOrder,
-            Update::FirstOrder => pb::PolicyUpdate::FirstOrder,
-        }
-        .into(),
-        reuse_batches: reuse_batches as u64,
-        pooled_cost,
-        seed,
-    }
-}
-
-fn sweep_row_to_pb(r: SweepRow) -> pb::SweepRow {
-    let SweepRow {
-        sigma_ini,
-        v,
-        epsilon_ini,
-        alpha,
-        converged,
-        seeds,
-        failed,
-        median_iterations,
-        median_final_mm,
-    } = r;
-    pb::SweepRow {
-        sigma_ini,
-        v,
-        epsilon_ini,
-        alpha,
-        converged,
-        seeds,
-        failed,
-        median_iterations,
-        median_final_mm,
-    }
-}
-
-pub(super) fn view_scorer_info_to_pb(s: ViewScorerInfo) -> pb::ViewScorer {
-    let ViewScorerInfo {
-        name,
-        kind,
-        model,
-        summary,
-        created_at,
-    } = s;
-    pb::ViewScorer {
-        name,
-        kind,
-        model,
-        summary_json: summary.to_string(),
-        created_at,
-    }
-}
-
-fn selector_row_to_pb(r: SelectorRow) -> pb::SelectorRow {
-    let SelectorRow {
-        selector,
-        pipeline,
-        metric,
-        mean,
-        ci95,
-        n,
-    } = r;
-    pb::SelectorRow {
-        selector,
-        pipeline,
-        metric,
-        mean,
-        ci95,
-        n: n as u64,
-    }
-}
-
-fn comparison_to_pb(c: Comparison) -> pb::Comparison {
-    let Comparison {
-        scorer,
-        baseline,
-        pipeline,
-        metric,
-        difference,
-        ci95,
-    } = c;
-    pb::Comparison {
-        scorer,
-        baseline,
-        pipeline,
-        metric,
-        difference,
-        ci95,
-    }
-}
-
-fn selection_report_to_pb(r: SelectionReport) -> pb::SelectionReport {
-    let SelectionReport {
-        folds,
-        summary,
-        comparisons,
-        headroom_recovered,
-        winner,
-    } = r;
-    let rows = |rows: Vec<SelectorRow>| rows.into_iter().map(selector_row_to_pb).collect();
-    pb::SelectionReport {
-        folds: folds
-            .into_iter()
-            .map(
-                |FoldReport {
-                     fold,
-                     test_categories,
-                     scorers,
-                     rows: fold_rows,
-                     comparisons,
-                 }| pb::FoldReport {
-                    fold: fold as u64,
-                    test_categories,
-                    rows: rows(fold_rows),
-                    comparisons: comparisons.into_iter().map(comparison_to_pb).collect(),
-                    scorers_json: scorers.to_string(),
-                },
-            )
-            .collect(),
-        summary: rows(summary),
-        comparisons: comparisons.into_iter().map(comparison_to_pb).collect(),
-        headroom_recovered: rows(headroom_recovered),
-        winner,
-    }
-}
-
-/// An event of a job of `kind`, typed.
-pub(super) fn event_to_pb(kind: JobKind, e: JobEvent) -> Result<pb::JobEvent, UrsaError> {
-    use pb::job_event::Data;
-    let data = match EventData::of(kind, &e)? {
-        EventData::Status {
-            status,
-            change,
-            result,
-        } => {
-            let StatusChange {
-                attempt,
-                worker,
-                previous_attempt,
-                reason,
-                error,
-            } = change;
-            Data::Status(pb::StatusChange {
-                status: super::jobs::status_to_pb(status).into(),
-                attempt,
-                worker: worker.unwrap_or_default(),
-                previous_attempt: previous_attempt.unwrap_or_default(),
-                reason: reason.unwrap_or_default(),
-                error: error.unwrap_or_default(),
-                result: result.map(|r| result_to_pb(*r)),
-            })
-        }
-        EventData::Progress { progress, message } => {
-            Data::Progress(pb::Progress { progress, message })
-        }
-        EventData::Note(note) => Data::Note(note),
-        EventData::Iteration(it) => Data::Iteration(super::trajectories::iteration_to_pb(it)),
-        EventData::SweepRow(row) => Data::SweepRow(sweep_row_to_pb(row)),
-        EventData::ScorerFold { fold, rows } => Data::ScorerFold(pb::ScorerFold {
-            fold: fold as u64,
-            rows: rows.into_iter().map(selector_row_to_pb).collect(),
-        }),
-        EventData::Shutdown(reason) => Data::Shutdown(reason),
-    };
-    Ok(pb::JobEvent {
-        seq: e.seq,
-        at: e.at,
-        data: Some(data),
-    })
 }
 
 #[cfg(test)]
