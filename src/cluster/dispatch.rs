@@ -7,6 +7,7 @@ use ndarray::{Array1, Array2, ArrayView2};
 use super::ClusterError;
 use super::agglomerative::{AgglomerativeParams, Linkage};
 use super::gdl::GdlParams;
+use super::jule::{JuleOutcome, JuleParams};
 use super::kmeans::KMeansParams;
 use super::weights::{WeightKind, feature_weights, standardize, weighted_feature_map};
 use crate::work::{Cost, Stop};
@@ -34,6 +35,8 @@ pub enum Algorithm {
     },
     /// Graph degree linkage on the neighbour graph of the rows (JULE's merging rule).
     Gdl(GdlParams),
+    /// JULE: the merging rule with an MLP's embedding learned between merges.
+    Jule(JuleParams),
 }
 
 impl Algorithm {
@@ -51,6 +54,7 @@ impl Algorithm {
             } => "cv-kmeans",
             Algorithm::Agglomerative { .. } => "agglomerative",
             Algorithm::Gdl(_) => "gdl",
+            Algorithm::Jule(_) => "jule",
         }
     }
 
@@ -72,6 +76,7 @@ impl Algorithm {
                 if *standardize { c.plus(copy) } else { c }
             }
             Algorithm::Gdl(p) => GdlParams::cost(n, d, p.neighbours),
+            Algorithm::Jule(p) => p.cost(n, d),
         }
     }
 
@@ -80,6 +85,7 @@ impl Algorithm {
             Algorithm::KMeans { params, .. } | Algorithm::WeightedKMeans { params, .. } => params.k,
             Algorithm::Agglomerative { k, .. } => *k,
             Algorithm::Gdl(p) => p.k,
+            Algorithm::Jule(p) => p.k,
         }
     }
 }
@@ -96,6 +102,47 @@ pub struct Outcome {
     pub inertia: Option<f64>,
     /// Lloyd iterations of the kept restart (K-means family).
     pub n_iter: Option<usize>,
+    /// How the merging went (gdl and jule).
+    pub merging: Option<MergeReport>,
+    /// JULE's learned embedding and network.
+    pub learned: Option<Box<JuleOutcome>>,
+}
+
+/// What the graph merging of a gdl or jule run did besides its labels.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MergeReport {
+    /// Clusters after the 1-NN initialisation.
+    pub initial_clusters: usize,
+    /// Merges made by nearest centroids because no clusters were linked any more.
+    pub fallback_merges: usize,
+    /// JULE's periods (empty for gdl).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub periods: Vec<super::jule::PeriodReport>,
+}
+
+impl MergeReport {
+    pub fn of_jule(out: &JuleOutcome) -> MergeReport {
+        MergeReport {
+            initial_clusters: out.initial_clusters,
+            fallback_merges: out.fallback_merges,
+            periods: out.history.clone(),
+        }
+    }
+}
+
+impl Outcome {
+    /// The outcome of a JULE run.
+    pub fn of_jule(out: JuleOutcome) -> Outcome {
+        Outcome {
+            labels: out.labels.clone(),
+            weights: None,
+            centroids: None,
+            inertia: None,
+            n_iter: None,
+            merging: Some(MergeReport::of_jule(&out)),
+            learned: Some(Box::new(out)),
+        }
+    }
 }
 
 /// The largest exponent of the feature weights: beyond it `w^p` over- or underflows for
@@ -169,6 +216,8 @@ pub fn cluster_until(
                 centroids: None,
                 inertia: None,
                 n_iter: None,
+                merging: None,
+                learned: None,
             })
         }
         Algorithm::Gdl(p) => {
@@ -179,8 +228,15 @@ pub fn cluster_until(
                 centroids: None,
                 inertia: None,
                 n_iter: None,
+                merging: Some(MergeReport {
+                    initial_clusters: out.initial_clusters,
+                    fallback_merges: out.fallback_merges,
+                    periods: Vec::new(),
+                }),
+                learned: None,
             })
         }
+        Algorithm::Jule(p) => Ok(Outcome::of_jule(p.fit_until(data, stop)?)),
     }
 }
 
@@ -191,5 +247,7 @@ fn kmeans_outcome(fitted: super::kmeans::KMeans, weights: Option<Array1<f64>>) -
         centroids: Some(fitted.centroids),
         inertia: Some(fitted.inertia),
         n_iter: Some(fitted.n_iter),
+        merging: None,
+        learned: None,
     }
 }

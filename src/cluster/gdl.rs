@@ -21,7 +21,7 @@
 //!   remain, the rest is merged by ward linkage on the clusters' centroids, and counted.
 
 use std::cmp::Ordering;
-use std::collections::{BinaryHeap, HashMap};
+use std::collections::{BTreeMap, BinaryHeap, HashMap};
 
 use ndarray::{Array2, ArrayView2, s};
 use rayon::prelude::*;
@@ -181,6 +181,80 @@ fn root(parent: &mut [usize], mut i: usize) -> usize {
     i
 }
 
+/// The edge weights of eq. 4.5, `exp(-d^2 / sigma^2)`, `sigma^2` the mean squared distance
+/// of the graph's edges.
+fn edge_weights(graph: &KnnGraph) -> Vec<f64> {
+    let mean = graph.sq_dist.iter().sum::<f64>() / graph.sq_dist.len().max(1) as f64;
+    let sigma2 = if mean > 0.0 { mean } else { 1.0 };
+    graph.sq_dist.iter().map(|d| (-d / sigma2).exp()).collect()
+}
+
+/// JULE's initial clusters: the components of the 1-NN graph (each row with its nearest
+/// neighbour, clusters sharing rows merged), as a cluster id per row (the component's first
+/// row) and their count.
+pub fn initial_clusters(graph: &KnnGraph) -> (Vec<u32>, usize) {
+    let n = graph.index.len() / graph.neighbours.max(1);
+    let mut parent: Vec<usize> = (0..n).collect();
+    for i in 0..n {
+        let j = graph.of(i).0[0] as usize;
+        let (ri, rj) = (root(&mut parent, i), root(&mut parent, j));
+        if ri != rj {
+            parent[ri.max(rj)] = ri.min(rj);
+        }
+    }
+    let label: Vec<u32> = (0..n).map(|i| root(&mut parent, i) as u32).collect();
+    let count = label
+        .iter()
+        .enumerate()
+        .filter(|&(i, &l)| l as usize == i)
+        .count();
+    (label, count)
+}
+
+/// The affinity (eq. 4.6) of every pair of linked clusters of `labels` on `graph`, as
+/// `(a, b, A(a, b))` with `a < b` by label; pairs not linked are absent (affinity 0).
+pub fn cluster_affinities(graph: &KnnGraph, labels: &[usize]) -> Vec<(usize, usize, f64)> {
+    let n = labels.len();
+    let kk = graph.neighbours;
+    let weight = edge_weights(graph);
+    let mut size: HashMap<usize, f64> = HashMap::new();
+    for &l in labels {
+        *size.entry(l).or_default() += 1.0;
+    }
+    // in_c(j) and out_c(j) for the clusters c linked with j.
+    let mut deg: Vec<BTreeMap<usize, (f64, f64)>> = vec![BTreeMap::new(); n];
+    for i in 0..n {
+        for (e, &j) in graph.of(i).0.iter().enumerate() {
+            let w = weight[i * kk + e];
+            deg[j as usize].entry(labels[i]).or_default().0 += w;
+            deg[i].entry(labels[j as usize]).or_default().1 += w;
+        }
+    }
+    let mut directed: BTreeMap<(usize, usize), f64> = BTreeMap::new();
+    for (j, table) in deg.iter().enumerate() {
+        let d = labels[j];
+        for (&c, &(w_in, w_out)) in table {
+            if c != d && w_in * w_out > 0.0 {
+                *directed.entry((c, d)).or_insert(0.0) += w_in * w_out;
+            }
+        }
+    }
+    let mut pairs: Vec<(usize, usize)> = directed
+        .keys()
+        .map(|&(c, d)| (c.min(d), c.max(d)))
+        .collect();
+    pairs.sort_unstable();
+    pairs.dedup();
+    pairs
+        .into_iter()
+        .map(|(a, b)| {
+            let ab = directed.get(&(a, b)).copied().unwrap_or(0.0);
+            let ba = directed.get(&(b, a)).copied().unwrap_or(0.0);
+            (a, b, ab / size[&a].powi(2) + ba / size[&b].powi(2))
+        })
+        .collect()
+}
+
 impl GdlParams {
     /// Peak memory (a block of distances per thread, the graph in both directions, the
     /// degree tables) and the arithmetic of the neighbour search, which dominates.
@@ -214,19 +288,28 @@ impl GdlParams {
         self.merge(x, &graph, stop)
     }
 
-    /// The merging on a given graph (also JULE's, between its training periods).
+    /// The merging on a given graph, from the 1-NN initial clusters.
     pub fn merge(
         &self,
         x: ArrayView2<f64>,
         graph: &KnnGraph,
         stop: &Stop,
     ) -> Result<GdlOutcome, ClusterError> {
+        self.merge_from(x, graph, None, stop)
+    }
+
+    /// The merging on a given graph from `start` (a label per row) when given, else from the
+    /// 1-NN initial clusters: JULE merges its current clusters on each period's new graph.
+    pub fn merge_from(
+        &self,
+        x: ArrayView2<f64>,
+        graph: &KnnGraph,
+        start: Option<&[usize]>,
+        stop: &Stop,
+    ) -> Result<GdlOutcome, ClusterError> {
         let n = x.nrows();
         let kk = graph.neighbours;
-        // Eq. 4.5: sigma^2 the mean squared distance of the edges.
-        let mean = graph.sq_dist.iter().sum::<f64>() / graph.sq_dist.len().max(1) as f64;
-        let sigma2 = if mean > 0.0 { mean } else { 1.0 };
-        let weight: Vec<f64> = graph.sq_dist.iter().map(|d| (-d / sigma2).exp()).collect();
+        let weight = edge_weights(graph);
         // In-links of each row: (source, weight).
         let mut incoming: Vec<Vec<(u32, f64)>> = vec![Vec::new(); n];
         for i in 0..n {
@@ -234,22 +317,20 @@ impl GdlParams {
                 incoming[j as usize].push((i as u32, weight[i * kk + e]));
             }
         }
-        // Initial clusters: the components of the 1-NN graph.
-        let mut parent: Vec<usize> = (0..n).collect();
-        for i in 0..n {
-            let j = graph.of(i).0[0] as usize;
-            let (ri, rj) = (root(&mut parent, i), root(&mut parent, j));
-            if ri != rj {
-                parent[ri.max(rj)] = ri.min(rj);
+        // A cluster's id is its first row.
+        let (mut label, mut count) = match start {
+            Some(start) => {
+                let mut first: HashMap<usize, u32> = HashMap::new();
+                let label: Vec<u32> = start
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &l)| *first.entry(l).or_insert(i as u32))
+                    .collect();
+                (label, first.len())
             }
-        }
-        let mut label: Vec<u32> = (0..n).map(|i| root(&mut parent, i) as u32).collect();
-        let mut count = label
-            .iter()
-            .enumerate()
-            .filter(|&(i, &l)| l as usize == i)
-            .count();
-        if count < self.k {
+            None => initial_clusters(graph),
+        };
+        if start.is_none() && count < self.k {
             label = (0..n as u32).collect();
             count = n;
         }

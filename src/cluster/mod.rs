@@ -17,7 +17,10 @@ pub mod dense;
 pub mod dispatch;
 pub mod ensemble;
 pub mod gdl;
+pub mod jule;
 pub mod kmeans;
+pub mod mvnet;
+pub mod network;
 pub mod weights;
 
 use thiserror::Error;
@@ -46,6 +49,8 @@ pub enum ClusterError {
     TooLarge { row: usize, col: usize, value: f64 },
     #[error("the distance matrix must be square and symmetric with a zero diagonal: {0}")]
     InvalidDistances(String),
+    #[error("network training failed: {0}")]
+    Training(String),
     #[error("interrupted: {0:?}")]
     Interrupted(crate::work::Interrupted),
 }

@@ -128,6 +128,11 @@ impl From<ClusterError> for UrsaError {
             ClusterError::InvalidK { .. } => "k".to_string(),
             ClusterError::InvalidParam { name, .. } => format!("params.{name}"),
             ClusterError::InvalidDistances(_) => "distances".to_string(),
+            // Network training failing is the server's (a tensor shape it built), not the
+            // client's.
+            ClusterError::Training(why) => {
+                return UrsaError::Internal(format!("network training: {why}"));
+            }
         };
         UrsaError::InvalidArgument {
             field,
