@@ -164,9 +164,46 @@ pub struct ResolvedParams {
     /// MVEC: partitions in the ensemble.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub partitions: Option<usize>,
-    /// GDL: neighbours of each picture or row in the graph.
+    /// GDL, JULE: neighbours of each picture or row in the graph.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub neighbours: Option<usize>,
+    /// JULE's training and merging parameters.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub jule: Option<JuleResolved>,
+}
+
+/// The parameters of a JULE run besides `neighbours` and `seed`, defaults filled in.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JuleResolved {
+    pub eta: f64,
+    pub epochs: usize,
+    pub batch: usize,
+    pub learning_rate: f64,
+    pub gamma: f64,
+    pub margin: f64,
+    pub negatives: String,
+    pub affine_clusters: usize,
+    pub retrain: bool,
+    /// dmvc: mvnet, mvnet-fix or cc.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub variant: Option<String>,
+}
+
+impl JuleResolved {
+    pub fn of(p: &crate::cluster::jule::JuleParams) -> JuleResolved {
+        JuleResolved {
+            eta: p.eta,
+            epochs: p.epochs,
+            batch: p.batch,
+            learning_rate: p.learning_rate,
+            gamma: p.gamma,
+            margin: p.margin,
+            negatives: p.negatives.name().to_string(),
+            affine_clusters: p.affine_clusters,
+            retrain: p.retrain,
+            variant: None,
+        }
+    }
 }
 
 /// A persisted clustering run: parameters (defaults and seed resolved), result and timings.
@@ -198,9 +235,28 @@ pub struct ClusteringRun {
     pub inertia: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub n_iter: Option<usize>,
+    /// How the graph merging went (gdl, jule).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub merging: Option<crate::cluster::dispatch::MergeReport>,
+    /// The network a jule run learned and its embedding of the rows, in the blob store.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub learned: Option<LearnedNetwork>,
     /// Wall time of each phase in milliseconds (`load`, `cluster`, `metrics`, `total`).
     pub timings_ms: BTreeMap<String, f64>,
     pub created_at: String,
+}
+
+/// Where a deep clustering run keeps what it learned: blobs named by their SHA-256.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LearnedNetwork {
+    /// The layer widths of each MLP of the network, input first (one MLP for jule; one
+    /// per model and the output MLP for dmvc's MVnet).
+    pub dims: Vec<Vec<usize>>,
+    /// The weights ([`crate::cluster::network::Snapshot`] as JSON).
+    pub network_sha256: String,
+    /// The embedding of every row, `rows x dim` little-endian f32 in an `.npy` file.
+    pub embedding_sha256: String,
+    pub embedding_dim: usize,
 }
 
 /// The features behind a clustering of an image set.

@@ -55,6 +55,8 @@ fn run(id: &str, dataset_id: Option<&str>, image_set_id: Option<&str>) -> Cluste
         centroids: Some(vec![vec![0.0, 1.0], vec![2.0, 3.0]]),
         inertia: Some(1.5),
         n_iter: Some(3),
+        merging: None,
+        learned: None,
         timings_ms: BTreeMap::from([("total".to_string(), 1.0)]),
         created_at: now_rfc3339(),
     }

@@ -81,7 +81,7 @@ pub(crate) fn read_labels(path: &Path) -> anyhow::Result<Vec<String>> {
 
 /// `folder/i.png` for every line i of `true_labels.txt`; each picture is its own object's
 /// view (COIL: turntable angles, UMist: head poses).
-fn numbered(root: &Path, folder: &str) -> anyhow::Result<Vec<Item>> {
+pub(crate) fn numbered(root: &Path, folder: &str) -> anyhow::Result<Vec<Item>> {
     let labels = read_labels(&root.join("true_labels.txt"))?;
     Ok(labels
         .into_iter()

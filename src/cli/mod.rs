@@ -2,6 +2,7 @@
 //! (evaluation protocols and benchmarks) that need no server.
 
 mod client;
+mod deep_eval;
 mod image_eval;
 mod local;
 mod view_eval;
@@ -125,6 +126,9 @@ pub enum EvalCommand {
     /// Semantic view selection on COIL-100 scenes (thesis Tables 6.2, 6.3).
     #[command(name = "view-selection")]
     ViewSelection(view_eval::ViewEvalArgs),
+    /// Deep clustering on UMist and COIL-100 (thesis Appendix E): JULE vs ward and gdl.
+    #[command(name = "deep-clustering")]
+    DeepClustering(deep_eval::DeepEvalArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -142,6 +146,9 @@ pub enum BenchCommand {
     /// The server under load: well-behaved clients and SSE watchers, calm and beside a
     /// hostile mix (loopback only, bounded in time).
     Load(crate::bench::load::LoadBench),
+    /// The view scorer's MLP: a training step hand-written vs on candle (autodiff).
+    #[command(name = "scorer-training")]
+    ScorerTraining(crate::bench::scorer_training::ScorerTrainingBench),
 }
 
 /// Runs the parsed command line.
@@ -166,9 +173,18 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(EvalCommand::ViewSelection(args)) => {
             view_eval::view_selection(args, json).await
         }
+        Command::Eval(EvalCommand::DeepClustering(args)) => {
+            deep_eval::deep_clustering(args, json).await
+        }
         Command::Bench(BenchCommand::Extraction(b)) => {
             tokio::task::spawn_blocking(move || crate::bench::extraction::run_extraction(&b))
                 .await?
+        }
+        Command::Bench(BenchCommand::ScorerTraining(b)) => {
+            tokio::task::spawn_blocking(move || {
+                crate::bench::scorer_training::run_scorer_training(&b)
+            })
+            .await?
         }
         Command::Bench(BenchCommand::ViewScores(b)) => {
             tokio::task::spawn_blocking(move || crate::bench::view_scores::run_view_scores(&b))

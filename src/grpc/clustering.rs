@@ -3,11 +3,13 @@
 
 use tonic::{Request, Response, Status};
 
-use super::vocabulary::{ALGORITHM, LINKAGE, MVEC_VIEWS, PRECISION};
+use super::vocabulary::{ALGORITHM, DMVC_VARIANT, JULE_NEGATIVES, LINKAGE, MVEC_VIEWS, PRECISION};
 use super::{
     GrpcApi, client_deadline, feature_summary_to_pb, metrics_to_pb, non_empty, pb, status,
 };
-use crate::model::{ClusteringRun, ResolvedParams};
+use crate::cluster::dispatch::MergeReport;
+use crate::cluster::jule::PeriodReport;
+use crate::model::{ClusteringRun, JuleResolved, LearnedNetwork, ResolvedParams};
 use crate::service::assign::{AssignAnswer, AssignRequest, Assigned};
 use crate::service::{ClusterParams, ClusterRequest, FeatureRequest, UrsaError, page_request};
 use crate::store::RunFilter;
@@ -36,6 +38,16 @@ pub(super) fn request_from_pb(r: pb::CreateClusteringRequest) -> Result<ClusterR
         views,
         draws,
         neighbours,
+        eta,
+        epochs,
+        batch,
+        learning_rate,
+        gamma,
+        margin,
+        negatives,
+        affine_clusters,
+        retrain,
+        variant,
     } = params.unwrap_or_default();
     let name = |v: &super::vocabulary::Vocabulary, value: i32, field: &str| {
         v.name(value, field).map(|n| n.map(str::to_string))
@@ -61,6 +73,16 @@ pub(super) fn request_from_pb(r: pb::CreateClusteringRequest) -> Result<ClusterR
             views: name(&MVEC_VIEWS, views, "params.views")?,
             draws,
             neighbours,
+            eta,
+            epochs: epochs.map(u64::from),
+            batch: batch.map(u64::from),
+            learning_rate,
+            gamma,
+            margin,
+            negatives: name(&JULE_NEGATIVES, negatives, "params.negatives")?,
+            affine_clusters: affine_clusters.map(u64::from),
+            retrain,
+            variant: name(&DMVC_VARIANT, variant, "params.variant")?,
         },
     })
 }
@@ -87,7 +109,18 @@ pub(super) fn request_to_pb(r: ClusterRequest) -> pb::CreateClusteringRequest {
         views,
         draws,
         neighbours,
+        eta,
+        epochs,
+        batch,
+        learning_rate,
+        gamma,
+        margin,
+        negatives,
+        affine_clusters,
+        retrain,
+        variant,
     } = params;
+    let small = |v: Option<u64>| v.and_then(|n| u32::try_from(n).ok());
     pb::CreateClusteringRequest {
         dataset_id: dataset_id.unwrap_or_default(),
         image_set_id: image_set_id.unwrap_or_default(),
@@ -109,6 +142,16 @@ pub(super) fn request_to_pb(r: ClusterRequest) -> pb::CreateClusteringRequest {
             views: MVEC_VIEWS.value(views.as_deref()),
             draws,
             neighbours,
+            eta,
+            epochs: small(epochs),
+            batch: small(batch),
+            learning_rate,
+            gamma,
+            margin,
+            negatives: JULE_NEGATIVES.value(negatives.as_deref()),
+            affine_clusters: small(affine_clusters),
+            retrain,
+            variant: DMVC_VARIANT.value(variant.as_deref()),
         }),
     }
 }
@@ -129,6 +172,8 @@ fn run_to_pb(r: ClusteringRun) -> pb::Clustering {
         centroids,
         inertia,
         n_iter,
+        merging,
+        learned,
         timings_ms,
         created_at,
     } = r;
@@ -152,6 +197,63 @@ fn run_to_pb(r: ClusteringRun) -> pb::Clustering {
         timings_ms: timings_ms.into_iter().collect(),
         params: Some(resolved_to_pb(params)),
         created_at,
+        merging: merging.map(merging_to_pb),
+        learned: learned.map(
+            |LearnedNetwork {
+                 dims,
+                 network_sha256,
+                 embedding_sha256,
+                 embedding_dim,
+             }| pb::LearnedNetwork {
+                mlps: dims
+                    .into_iter()
+                    .map(|w| pb::LayerWidths {
+                        widths: w.into_iter().map(|d| d as u32).collect(),
+                    })
+                    .collect(),
+                network_sha256,
+                embedding_sha256,
+                embedding_dim: embedding_dim as u32,
+            },
+        ),
+    }
+}
+
+fn merging_to_pb(m: MergeReport) -> pb::MergeReport {
+    let MergeReport {
+        initial_clusters,
+        fallback_merges,
+        periods,
+    } = m;
+    pb::MergeReport {
+        initial_clusters: initial_clusters as u32,
+        fallback_merges: fallback_merges as u32,
+        periods: periods
+            .into_iter()
+            .map(
+                |PeriodReport {
+                     period,
+                     clusters_before,
+                     clusters_after,
+                     mean_loss,
+                     triplets,
+                     fallback_merges,
+                     train_ms,
+                     graph_ms,
+                     merge_ms,
+                 }| pb::JulePeriod {
+                    period: period as u32,
+                    clusters_before: clusters_before as u32,
+                    clusters_after: clusters_after as u32,
+                    mean_loss,
+                    triplets,
+                    fallback_merges: fallback_merges as u32,
+                    train_ms,
+                    graph_ms,
+                    merge_ms,
+                },
+            )
+            .collect(),
     }
 }
 
@@ -172,6 +274,7 @@ pub(super) fn resolved_to_pb(p: ResolvedParams) -> pb::ResolvedParams {
         consensus,
         partitions,
         neighbours,
+        jule,
     } = p;
     pb::ResolvedParams {
         n_init: n_init.map(|n| n as u64),
@@ -188,6 +291,31 @@ pub(super) fn resolved_to_pb(p: ResolvedParams) -> pb::ResolvedParams {
         consensus,
         partitions: partitions.map(|n| n as u64),
         neighbours: neighbours.map(|n| n as u64),
+        jule: jule.map(
+            |JuleResolved {
+                 eta,
+                 epochs,
+                 batch,
+                 learning_rate,
+                 gamma,
+                 margin,
+                 negatives,
+                 affine_clusters,
+                 retrain,
+                 variant,
+             }| pb::JuleParameters {
+                eta,
+                epochs: epochs as u32,
+                batch: batch as u32,
+                learning_rate,
+                gamma,
+                margin,
+                negatives: JULE_NEGATIVES.value(Some(&negatives)),
+                affine_clusters: affine_clusters as u32,
+                retrain,
+                variant: DMVC_VARIANT.value(variant.as_deref()),
+            },
+        ),
     }
 }
 
@@ -281,6 +409,21 @@ impl ClusteringService for GrpcApi {
                     },
                 )
                 .collect(),
+        }))
+    }
+
+    async fn get_embedding(
+        &self,
+        request: Request<pb::GetClusteringRequest>,
+    ) -> Result<Response<pb::Embedding>, Status> {
+        let pb::GetClusteringRequest { id } = request.into_inner();
+        let (_, values) = self.ursa.clustering_embedding(&id).await.map_err(status)?;
+        let (rows, cols) = values.dim();
+        Ok(Response::new(pb::Embedding {
+            clustering_id: id,
+            rows: rows as u32,
+            cols: cols as u32,
+            values: values.iter().map(|v| *v as f32).collect(),
         }))
     }
 }

@@ -54,9 +54,30 @@ pub(crate) const ALGORITHM: Vocabulary = Vocabulary {
             "agglomerative",
         ),
         (pb::ClusteringAlgorithm::Gdl as i32, "gdl"),
+        (pb::ClusteringAlgorithm::Jule as i32, "jule"),
         (pb::ClusteringAlgorithm::Mvec as i32, "mvec"),
+        (pb::ClusteringAlgorithm::Dmvc as i32, "dmvc"),
     ],
     defined: |v| pb::ClusteringAlgorithm::try_from(v).is_ok(),
+};
+
+pub(crate) const JULE_NEGATIVES: Vocabulary = Vocabulary {
+    what: "negative scheme",
+    values: &[
+        (pb::JuleNegatives::Any as i32, "any"),
+        (pb::JuleNegatives::Affine as i32, "affine"),
+    ],
+    defined: |v| pb::JuleNegatives::try_from(v).is_ok(),
+};
+
+pub(crate) const DMVC_VARIANT: Vocabulary = Vocabulary {
+    what: "dmvc variant",
+    values: &[
+        (pb::DmvcVariant::Mvnet as i32, "mvnet"),
+        (pb::DmvcVariant::MvnetFix as i32, "mvnet-fix"),
+        (pb::DmvcVariant::Cc as i32, "cc"),
+    ],
+    defined: |v| pb::DmvcVariant::try_from(v).is_ok(),
 };
 
 pub(crate) const LINKAGE: Vocabulary = Vocabulary {
@@ -158,8 +179,10 @@ pub(crate) const POLICY_UPDATE: Vocabulary = Vocabulary {
 mod tests {
     use super::*;
 
-    const ALL: [&Vocabulary; 10] = [
+    const ALL: [&Vocabulary; 12] = [
         &ALGORITHM,
+        &DMVC_VARIANT,
+        &JULE_NEGATIVES,
         &LINKAGE,
         &PRECISION,
         &MVEC_VIEWS,
@@ -197,6 +220,14 @@ mod tests {
         assert_eq!(
             names(&SORT_METHOD),
             crate::sorting::SortMethod::NAMES.to_vec()
+        );
+        assert_eq!(
+            names(&JULE_NEGATIVES),
+            crate::cluster::jule::Negatives::NAMES.to_vec()
+        );
+        assert_eq!(
+            names(&DMVC_VARIANT),
+            crate::cluster::mvnet::Variant::NAMES.to_vec()
         );
         for name in names(&LINKAGE) {
             assert!(crate::cluster::agglomerative::Linkage::parse(name).is_some());

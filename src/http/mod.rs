@@ -55,6 +55,7 @@ pub fn router(ursa: Ursa, max_body_bytes: usize) -> Router {
             "/v1/clusterings/{id}/assign",
             axum::routing::post(assign_to_clustering),
         )
+        .route("/v1/clusterings/{id}/embedding", get(clustering_embedding))
         .route(
             "/v1/image-sets",
             get(list_image_sets).post(create_image_set),
@@ -532,6 +533,54 @@ async fn assign_to_clustering(
 ) -> ApiResult<Json<crate::service::assign::AssignAnswer>> {
     let request = parse_json(&body_bytes(&s, body)?)?;
     Ok(Json(s.ursa.assign_to_clustering(&id, request).await?))
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum EmbeddingFormat {
+    #[default]
+    Json,
+    Npy,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct EmbeddingQuery {
+    #[serde(default)]
+    format: EmbeddingFormat,
+}
+
+/// A deep clustering run's embedding: JSON rows, or `?format=npy` for NumPy's `np.load`.
+async fn clustering_embedding(
+    State(s): State<Arc<HttpState>>,
+    Path(id): Path<String>,
+    q: Result<Query<EmbeddingQuery>, QueryRejection>,
+) -> ApiResult<axum::response::Response> {
+    let q = query(q)?;
+    let (npy, values) = s.ursa.clustering_embedding(&id).await?;
+    Ok(match q.format {
+        EmbeddingFormat::Npy => (
+            [
+                (header::CONTENT_TYPE, "application/octet-stream".to_string()),
+                (
+                    header::CONTENT_DISPOSITION,
+                    format!("attachment; filename=\"{id}-embedding.npy\""),
+                ),
+            ],
+            npy,
+        )
+            .into_response(),
+        EmbeddingFormat::Json => {
+            let rows: Vec<Vec<f64>> = values.rows().into_iter().map(|r| r.to_vec()).collect();
+            Json(json!({
+                "clustering_id": id,
+                "rows": values.nrows(),
+                "cols": values.ncols(),
+                "values": rows,
+            }))
+            .into_response()
+        }
+    })
 }
 
 async fn camera_poses(

@@ -5,9 +5,12 @@
 //! centroid of each cluster is the mean of its members' features (those the run clustered:
 //! the set's pictures through the run's model, or the dataset's rows), and a newcomer goes
 //! to the nearest centroid. For K-means on raw features that is K-means' own rule; for
-//! agglomerative and gdl runs it is the nearest-centroid classifier of their partition. The
+//! agglomerative runs it is the nearest-centroid classifier of their partition. The
 //! confidence is `(d2 - d1) / (d2 + d1)` with `d1`, `d2` the distances to the nearest and the
 //! second nearest centroid: 1 for a newcomer on a centroid far from the others, 0 halfway.
+//! Graph runs (gdl, jule), whose clusters need not be convex, assign by the weighted vote of
+//! the newcomer's `neighbours` nearest rows instead (the graph's own rule), a jule run in the
+//! space it learned (its network embeds its rows and the newcomers).
 
 use serde::{Deserialize, Serialize};
 
@@ -33,7 +36,8 @@ pub struct Assigned {
     pub item: String,
     pub cluster: usize,
     pub confidence: f64,
-    /// Euclidean distance to the cluster's centroid.
+    /// Euclidean distance to the cluster's centroid (graph runs: to its nearest row among
+    /// the newcomer's neighbours).
     pub distance: f64,
 }
 
@@ -123,6 +127,37 @@ impl Ursa {
                 return Err(UrsaError::Internal(format!("run {id} clustered nothing")));
             }
         };
+        // A deep clustering run assigns in the space it learned: its rows and the newcomers
+        // both through its network.
+        let (data, dim, newcomers) = match self.learned_network(&run).await? {
+            None => (data, dim, newcomers),
+            Some(net) => {
+                let [dims] = net.dims.as_slice() else {
+                    return Err(UrsaError::invalid(
+                        "clustering",
+                        "a dmvc run has no one feature space to assign in",
+                    ));
+                };
+                let dims = dims.clone();
+                let rows = data.len() / dim.max(1);
+                let (m, out) = (newcomers.len() / dim.max(1), dims.last().copied());
+                let embed = move |values: Vec<f64>, count: usize| -> Result<Vec<f64>, UrsaError> {
+                    let x = ndarray::ArrayView2::from_shape((count, dim), &values)
+                        .map_err(|e| UrsaError::Internal(format!("features: {e}")))?;
+                    Ok(crate::cluster::jule::embed_with(&dims, &net.weights, x)?
+                        .into_raw_vec_and_offset()
+                        .0)
+                };
+                let (data, newcomers) = self
+                    .compute_permit()
+                    .await?
+                    .run("embedding", move || {
+                        Ok::<_, UrsaError>((embed(data, rows)?, embed(newcomers, m)?))
+                    })
+                    .await??;
+                (data, out.unwrap_or(0), newcomers)
+            }
+        };
         if data.len() != run.assignments.len() * dim || run.assignments.is_empty() {
             return Err(UrsaError::Internal(format!(
                 "run {id}: {} assignments for {} values of dimension {dim}",
@@ -136,12 +171,16 @@ impl Ursa {
                 "run {id}: a label beyond k = {k}"
             )));
         }
-        // O(n d + m k d) arithmetic: on the compute pool, not the async executor.
+        // Graph clusterings (gdl, jule) need not be convex: their newcomers follow the
+        // neighbour graph, as their rows did. O(n d + m k d) or O(m n d) arithmetic: on the
+        // compute pool, not the async executor.
+        let neighbours = run.params.neighbours.filter(|_| run.merging.is_some());
         let nearest = self
             .compute_permit()
             .await?
-            .run("assignment", move || {
-                nearest_centroids(&data, &labels, k, dim, &newcomers)
+            .run("assignment", move || match neighbours {
+                Some(kk) => neighbour_vote(&data, &labels, k, dim, &newcomers, kk),
+                None => nearest_centroids(&data, &labels, k, dim, &newcomers),
             })
             .await?;
         let assignments = nearest
@@ -159,6 +198,60 @@ impl Ursa {
             assignments,
         })
     }
+}
+
+/// For each row of `newcomers`: the cluster of highest affinity among its `kk` nearest rows of
+/// `data` (weights `exp(-d^2 / sigma^2)`, `sigma^2` the mean squared distance to those
+/// neighbours, as the graph's eq. 4.5), the distance to the nearest row of that cluster, and
+/// the confidence `(a1 - a2) / (a1 + a2)` of the two best clusters' summed weights.
+fn neighbour_vote(
+    data: &[f64],
+    labels: &[usize],
+    k: usize,
+    dim: usize,
+    newcomers: &[f64],
+    kk: usize,
+) -> Vec<(usize, f64, f64)> {
+    let kk = kk.clamp(1, labels.len().max(1));
+    newcomers
+        .chunks_exact(dim)
+        .map(|x| {
+            let mut near: Vec<(f64, usize)> = data
+                .chunks_exact(dim)
+                .zip(labels)
+                .map(|(row, &c)| {
+                    let sq: f64 = row.iter().zip(x).map(|(a, b)| (a - b) * (a - b)).sum();
+                    (sq, c)
+                })
+                .collect();
+            let by = |p: &(f64, usize), q: &(f64, usize)| p.0.total_cmp(&q.0);
+            if kk < near.len() {
+                near.select_nth_unstable_by(kk, by);
+                near.truncate(kk);
+            }
+            near.sort_unstable_by(by);
+            let sigma2 = near.iter().map(|p| p.0).sum::<f64>() / near.len().max(1) as f64;
+            let sigma2 = if sigma2 > 0.0 { sigma2 } else { 1.0 };
+            let mut votes = vec![0.0; k];
+            for &(sq, c) in &near {
+                votes[c] += (-sq / sigma2).exp();
+            }
+            let mut order: Vec<usize> = (0..k).collect();
+            order.sort_by(|&a, &b| votes[b].total_cmp(&votes[a]).then(a.cmp(&b)));
+            let (best, second) = (votes[order[0]], order.get(1).map_or(0.0, |&c| votes[c]));
+            let cluster = order[0];
+            let distance = near
+                .iter()
+                .find(|p| p.1 == cluster)
+                .map_or(f64::NAN, |p| p.0.sqrt());
+            let confidence = if best + second > 0.0 {
+                (best - second) / (best + second)
+            } else {
+                0.0
+            };
+            (cluster, distance, confidence)
+        })
+        .collect()
 }
 
 /// For each row of `newcomers`: the nearest centroid of the partition `labels` of `data`

@@ -7,9 +7,11 @@ use super::UrsaError;
 use crate::cluster::agglomerative::Linkage;
 use crate::cluster::dispatch::Algorithm;
 use crate::cluster::gdl;
+use crate::cluster::jule::{JuleParams, Negatives};
 use crate::cluster::kmeans::{KMeansParams, Precision};
+use crate::cluster::mvnet::{DmvcParams, Variant};
 use crate::cluster::weights::WeightKind;
-use crate::model::ResolvedParams;
+use crate::model::{JuleResolved, ResolvedParams};
 
 /// The body of `POST /v1/clusterings`.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -84,19 +86,68 @@ pub struct ClusterParams {
     pub views: Option<String>,
     /// mvec over pictures: random draws of one picture per object (default 1000).
     pub draws: Option<u64>,
-    /// gdl: neighbours of each row in the graph (default 20, at most the rows less one).
+    /// gdl, jule: neighbours of each row in the graph (default 20, at most the rows less one).
     #[serde(default)]
     pub neighbours: Option<u64>,
+    /// jule: the unfolding rate in (0, 1) (default 0.9; the thesis uses 0.2 on faces).
+    #[serde(default)]
+    pub eta: Option<f64>,
+    /// jule: training epochs per period (default 20).
+    #[serde(default)]
+    pub epochs: Option<u64>,
+    /// jule: mini-batch size (default 100).
+    #[serde(default)]
+    pub batch: Option<u64>,
+    /// jule: SGD learning rate (default 0.01).
+    #[serde(default)]
+    pub learning_rate: Option<f64>,
+    /// jule: weight of the positive pair in the triplet loss (default 2).
+    #[serde(default)]
+    pub gamma: Option<f64>,
+    /// jule: the triplet loss' margin (default 0.2).
+    #[serde(default)]
+    pub margin: Option<f64>,
+    /// jule: where negatives come from: "any" other cluster (default) or the "affine" ones.
+    #[serde(default)]
+    pub negatives: Option<String>,
+    /// jule: `K_c`, the affine clusters of "affine" negatives (default 5).
+    #[serde(default)]
+    pub affine_clusters: Option<u64>,
+    /// jule: retrain on the final clusters and re-derive them (default false).
+    #[serde(default)]
+    pub retrain: Option<bool>,
+    /// dmvc: "mvnet" (default), "mvnet-fix" (no fine-tuning) or "cc" (concatenate and
+    /// cluster).
+    #[serde(default)]
+    pub variant: Option<String>,
 }
 
 /// The algorithm names accepted in requests.
-pub const ALGORITHMS: [&str; 6] = [
+pub const ALGORITHMS: [&str; 8] = [
     "kmeans",
     "gr-kmeans",
     "cv-kmeans",
     "agglomerative",
     "gdl",
+    "jule",
     "mvec",
+    "dmvc",
+];
+
+/// The algorithms that combine several models' features.
+const MULTI_VIEW: [&str; 2] = ["mvec", "dmvc"];
+
+/// The parameters of jule besides `neighbours` and `seed`.
+const JULE_PARAMS: [&str; 9] = [
+    "eta",
+    "epochs",
+    "batch",
+    "learning_rate",
+    "gamma",
+    "margin",
+    "negatives",
+    "affine_clusters",
+    "retrain",
 ];
 
 fn positive(value: Option<u64>, default: usize, field: &str) -> Result<usize, UrsaError> {
@@ -126,6 +177,16 @@ pub(super) fn reject_unused(
         ("views", params.views.is_some()),
         ("draws", params.draws.is_some()),
         ("neighbours", params.neighbours.is_some()),
+        ("eta", params.eta.is_some()),
+        ("epochs", params.epochs.is_some()),
+        ("batch", params.batch.is_some()),
+        ("learning_rate", params.learning_rate.is_some()),
+        ("gamma", params.gamma.is_some()),
+        ("margin", params.margin.is_some()),
+        ("negatives", params.negatives.is_some()),
+        ("affine_clusters", params.affine_clusters.is_some()),
+        ("retrain", params.retrain.is_some()),
+        ("variant", params.variant.is_some()),
     ];
     match given
         .iter()
@@ -139,7 +200,111 @@ pub(super) fn reject_unused(
     }
 }
 
+/// The graph's neighbours: the default shrinks to fit a small dataset, a given number must
+/// be below the number of items.
+fn graph_neighbours(given: Option<u64>, n_items: usize) -> Result<usize, UrsaError> {
+    match given {
+        None => Ok(gdl::DEFAULT_NEIGHBOURS
+            .min(n_items.saturating_sub(1))
+            .max(1)),
+        Some(v) if v == 0 || v as usize >= n_items => Err(UrsaError::invalid(
+            "params.neighbours",
+            format!(
+                "must be 1 to {} (the items less one)",
+                n_items.saturating_sub(1)
+            ),
+        )),
+        Some(v) => Ok(v as usize),
+    }
+}
+
+/// JULE's parameters with their defaults, checked ([`JuleParams::check`] owns the ranges).
+fn jule_params(p: &ClusterParams, k: usize, n_items: usize) -> Result<JuleParams, UrsaError> {
+    let d = JuleParams::defaults(k, p.seed.unwrap_or_else(super::fresh_seed));
+    let count =
+        |v: Option<u64>, default: usize| v.map_or(default, |v| v.min(u32::MAX as u64) as usize);
+    let negatives = match p.negatives.as_deref() {
+        None => d.negatives,
+        Some(name) => Negatives::parse(name).ok_or_else(|| {
+            UrsaError::invalid(
+                "params.negatives",
+                format!(
+                    "unknown scheme '{name}', expected {}",
+                    Negatives::NAMES.join(" or ")
+                ),
+            )
+        })?,
+    };
+    let params = JuleParams {
+        k,
+        neighbours: graph_neighbours(p.neighbours, n_items)?,
+        eta: p.eta.unwrap_or(d.eta),
+        epochs: count(p.epochs, d.epochs),
+        batch: count(p.batch, d.batch),
+        learning_rate: p.learning_rate.unwrap_or(d.learning_rate),
+        gamma: p.gamma.unwrap_or(d.gamma),
+        margin: p.margin.unwrap_or(d.margin),
+        negatives,
+        affine_clusters: count(p.affine_clusters, d.affine_clusters),
+        retrain: p.retrain.unwrap_or(d.retrain),
+        seed: d.seed,
+    };
+    params.check(n_items)?;
+    Ok(params)
+}
+
 impl ClusterRequest {
+    /// The parameters of a `dmvc` clustering of `n_items` pictures over `models`, and what
+    /// to persist.
+    pub fn resolve_dmvc(
+        &self,
+        n_items: usize,
+        models: &[String],
+    ) -> Result<(DmvcParams, ResolvedParams), UrsaError> {
+        self.check_shape()?;
+        if models.len() < 2 {
+            return Err(UrsaError::invalid(
+                "features.models",
+                "dmvc needs two models or more (one view per model); jule clusters one",
+            ));
+        }
+        let k = self.k as usize;
+        if k > n_items {
+            return Err(UrsaError::invalid(
+                "k",
+                format!("must be at most the number of pictures ({n_items}), got {k}"),
+            ));
+        }
+        let p = &self.params;
+        let mut allowed = vec!["neighbours", "seed", "variant"];
+        allowed.extend(JULE_PARAMS);
+        reject_unused(p, "dmvc", &allowed)?;
+        let variant = match p.variant.as_deref() {
+            None => Variant::MvNet,
+            Some(name) => Variant::parse(name).ok_or_else(|| {
+                UrsaError::invalid(
+                    "params.variant",
+                    format!(
+                        "unknown variant '{name}', expected {}",
+                        Variant::NAMES.join(", ")
+                    ),
+                )
+            })?,
+        };
+        let jule = jule_params(p, k, n_items)?;
+        let resolved = ResolvedParams {
+            neighbours: Some(jule.neighbours),
+            seed: Some(jule.seed),
+            models: models.to_vec(),
+            jule: Some(JuleResolved {
+                variant: Some(variant.name().to_string()),
+                ..JuleResolved::of(&jule)
+            }),
+            ..Default::default()
+        };
+        Ok((DmvcParams { jule, variant }, resolved))
+    }
+
     /// Checks everything that does not need the dataset.
     pub fn check_shape(&self) -> Result<(), UrsaError> {
         self.source()?;
@@ -185,9 +350,14 @@ impl ClusterRequest {
                 None => Ok(Source::Dataset(id)),
             },
             (None, Some(id)) => match self.features.as_ref().map(FeatureRequest::names) {
-                Some(models) if models.len() > 1 && self.algorithm != "mvec" => Err(
-                    UrsaError::invalid("features.models", "only mvec combines several models"),
-                ),
+                Some(models)
+                    if models.len() > 1 && !MULTI_VIEW.contains(&self.algorithm.as_str()) =>
+                {
+                    Err(UrsaError::invalid(
+                        "features.models",
+                        "only mvec and dmvc combine several models",
+                    ))
+                }
                 Some(models) if !models.is_empty() => Ok(Source::ImageSet { id, models }),
                 _ => Err(UrsaError::invalid(
                     "features.model",
@@ -331,32 +501,29 @@ impl ClusterRequest {
             }
             "gdl" => {
                 reject_unused(p, algorithm, &["neighbours"])?;
-                // The graph needs fewer neighbours than rows: the default shrinks to fit a
-                // small dataset, a given number must fit.
-                let neighbours = match p.neighbours {
-                    None => gdl::DEFAULT_NEIGHBOURS
-                        .min(n_items.saturating_sub(1))
-                        .max(1),
-                    Some(v) if v == 0 || v as usize >= n_items => {
-                        return Err(UrsaError::invalid(
-                            "params.neighbours",
-                            format!(
-                                "must be 1 to {} (the items less one)",
-                                n_items.saturating_sub(1)
-                            ),
-                        ));
-                    }
-                    Some(v) => v as usize,
-                };
+                let neighbours = graph_neighbours(p.neighbours, n_items)?;
                 let resolved = ResolvedParams {
                     neighbours: Some(neighbours),
                     ..Default::default()
                 };
                 Ok((Algorithm::Gdl(gdl::GdlParams { k, neighbours }), resolved))
             }
-            "mvec" => Err(UrsaError::invalid(
+            "jule" => {
+                let mut allowed = vec!["neighbours", "seed"];
+                allowed.extend(JULE_PARAMS);
+                reject_unused(p, algorithm, &allowed)?;
+                let params = jule_params(p, k, n_items)?;
+                let resolved = ResolvedParams {
+                    neighbours: Some(params.neighbours),
+                    seed: Some(params.seed),
+                    jule: Some(JuleResolved::of(&params)),
+                    ..Default::default()
+                };
+                Ok((Algorithm::Jule(params), resolved))
+            }
+            "mvec" | "dmvc" => Err(UrsaError::invalid(
                 "algorithm",
-                "mvec clusters image sets: give image_set_id and features.models",
+                format!("{algorithm} clusters image sets: give image_set_id and features.models"),
             )),
             _ => unreachable!("check_shape accepted only known algorithms"),
         }

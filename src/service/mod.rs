@@ -10,6 +10,7 @@ pub mod budget;
 pub mod cell;
 pub mod clusterings;
 pub mod datasets;
+pub mod deep;
 pub mod error;
 pub mod evaluation;
 pub mod features;
@@ -448,6 +449,9 @@ impl Ursa {
         if request.algorithm == "mvec" && request.image_set_id.is_some() {
             return self.mvec_clustering(request, ctx).await;
         }
+        if request.algorithm == "dmvc" && request.image_set_id.is_some() {
+            return self.dmvc_clustering(request, ctx).await;
+        }
         let source = request.source()?;
         // Parameters are checked before any feature extraction, so a typo costs nothing.
         let (n_known, is_image_set) = match source {
@@ -477,21 +481,43 @@ impl Ursa {
             .await?;
 
         let labels = input.labels.take();
-        let stop = ctx.interrupt();
-        let (outcome, cluster_ms, scores, metrics_ms) = permit
-            .run("clustering", move || {
+        let (mut outcome, cluster_ms, scores, metrics_ms) = match &algorithm {
+            Algorithm::Jule(p) => {
                 let t = Instant::now();
-                let data = ArrayView2::from_shape((input.n, input.dim), &input.data)
-                    .map_err(|e| UrsaError::Internal(format!("feature matrix: {e}")))?;
-                let outcome = cluster_until(&algorithm, data, &stop)?;
+                let data = Arc::new(std::mem::take(&mut input.data));
+                let outcome = self
+                    .run_jule(&permit, p.clone(), (input.n, input.dim), data, ctx)
+                    .await?;
                 let cluster_ms = elapsed_ms(t);
                 let t = Instant::now();
                 let scores = labels
                     .as_ref()
                     .map(|l| Scores::compute(&metrics::encode(l), &outcome.labels));
-                Ok::<_, UrsaError>((outcome, cluster_ms, scores, elapsed_ms(t)))
-            })
-            .await??;
+                (outcome, cluster_ms, scores, elapsed_ms(t))
+            }
+            _ => {
+                let stop = ctx.interrupt();
+                let (n, dim, data) = (input.n, input.dim, std::mem::take(&mut input.data));
+                permit
+                    .run("clustering", move || {
+                        let t = Instant::now();
+                        let data = ArrayView2::from_shape((n, dim), &data)
+                            .map_err(|e| UrsaError::Internal(format!("feature matrix: {e}")))?;
+                        let outcome = cluster_until(&algorithm, data, &stop)?;
+                        let cluster_ms = elapsed_ms(t);
+                        let t = Instant::now();
+                        let scores = labels
+                            .as_ref()
+                            .map(|l| Scores::compute(&metrics::encode(l), &outcome.labels));
+                        Ok::<_, UrsaError>((outcome, cluster_ms, scores, elapsed_ms(t)))
+                    })
+                    .await??
+            }
+        };
+        let learned = match outcome.learned.take() {
+            Some(out) => Some(self.keep_learned(&out).await?),
+            None => None,
+        };
 
         let mut timings_ms = BTreeMap::from([
             ("load".to_string(), load_ms),
@@ -523,6 +549,8 @@ impl Ursa {
                 .map(|c| c.rows().into_iter().map(|r| r.to_vec()).collect()),
             inertia: outcome.inertia,
             n_iter: outcome.n_iter,
+            merging: outcome.merging,
+            learned,
             timings_ms,
             created_at: now_rfc3339(),
         };

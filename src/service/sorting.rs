@@ -401,6 +401,8 @@ impl Ursa {
             centroids: None,
             inertia: None,
             n_iter: None,
+            merging: None,
+            learned: None,
             timings_ms,
             created_at: now_rfc3339(),
         };

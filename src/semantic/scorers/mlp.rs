@@ -42,9 +42,9 @@ impl Default for MlpParams {
 /// Harmonics of the angles fed beside the features (the thesis feeds the raw angles; sines
 /// and cosines make 0 and 360 degrees the same pose).
 const ANGLE_HARMONICS: usize = 3;
-const ANGLE_INPUTS: usize = 4 * ANGLE_HARMONICS;
+pub(crate) const ANGLE_INPUTS: usize = 4 * ANGLE_HARMONICS;
 
-fn encode_angles(theta_deg: f64, phi_deg: f64, out: &mut [f32]) {
+pub(crate) fn encode_angles(theta_deg: f64, phi_deg: f64, out: &mut [f32]) {
     let (t, p) = (theta_deg.to_radians(), phi_deg.to_radians());
     for h in 0..ANGLE_HARMONICS {
         let f = (h + 1) as f64;
@@ -178,7 +178,7 @@ fn joint_input(hidden: &Array2<f32>, angles: &[(f64, f64)]) -> Array2<f32> {
 }
 
 /// Scenes per minibatch: `batch` pairs at the scenes' mean number of views, at least one.
-fn scenes_per_batch(batch: usize, pairs: usize, scenes: usize) -> usize {
+pub(crate) fn scenes_per_batch(batch: usize, pairs: usize, scenes: usize) -> usize {
     let views_per_scene = pairs as f64 / scenes.max(1) as f64;
     ((batch as f64 / views_per_scene.max(1.0)).round() as usize).max(1)
 }

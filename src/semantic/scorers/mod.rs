@@ -25,6 +25,7 @@ pub use ensemble::{EnsembleParams, EnsembleScorer};
 pub use knn::{
     BANDWIDTH_CHOICES, KnnParams, KnnScorer, NEIGHBOUR_CHOICES, TEMPERATURE_CHOICES, ValidationRow,
 };
+pub(crate) use mlp::{ANGLE_INPUTS, encode_angles, scenes_per_batch};
 pub use mlp::{Layer, MlpParams, MlpScorer};
 
 use serde::{Deserialize, Serialize};
