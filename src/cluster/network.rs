@@ -242,10 +242,12 @@ mod f32_base64 {
     }
 }
 
-/// Stochastic gradient descent with momentum and weight decay, as torch7's `optim.sgd` that
-/// JULE.torch trains with: `v = mu v + (1 - mu) (g + lambda w)`, `w -= lr v` (torch7 damps the
-/// momentum by `mu` unless told otherwise). candle-nn's own `SGD` has no momentum, so this
-/// implements candle-nn's [`Optimizer`] trait over candle tensors.
+/// Stochastic gradient descent with momentum and weight decay, undamped as PyTorch's `SGD`:
+/// `v = mu v + g + lambda w`, `w -= lr v`. (torch7's `optim.sgd`, which JULE.torch used,
+/// damps the gradient by `1 - mu`, a tenth of the step at `mu` = 0.9: on UMist that training
+/// was too weak for the learned space to beat the merging rule alone; see the README.)
+/// candle-nn's own `SGD` has no momentum, so this implements candle-nn's [`Optimizer`] trait
+/// over candle tensors.
 #[derive(Debug)]
 pub struct MomentumSgd {
     vars: Vec<Var>,
@@ -281,12 +283,21 @@ impl Optimizer for MomentumSgd {
             momentum,
             weight_decay,
         } = self.config;
+        // One pass over plain slices per tensor, instead of seven candle ops that each make
+        // a full pass and an allocation (the README gives the measured difference).
+        let (mu, wd, lr) = (momentum as f32, weight_decay as f32, learning_rate as f32);
         for (var, velocity) in self.vars.iter().zip(&self.velocity) {
             let Some(g) = grads.get(var) else { continue };
-            let g = (g + (var.as_tensor() * weight_decay)?)?;
-            let v = ((velocity.as_tensor() * momentum)? + (g * (1.0 - momentum))?)?;
-            var.set(&(var.as_tensor() - (&v * learning_rate)?)?)?;
-            velocity.set(&v)?;
+            let g = g.flatten_all()?.to_vec1::<f32>()?;
+            let mut w = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+            let mut v = velocity.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+            for ((w, v), g) in w.iter_mut().zip(v.iter_mut()).zip(&g) {
+                *v = mu * *v + g + wd * *w;
+                *w -= lr * *v;
+            }
+            let shape = var.shape().clone();
+            var.set(&Tensor::from_vec(w, shape.clone(), var.device())?)?;
+            velocity.set(&Tensor::from_vec(v, shape, var.device())?)?;
         }
         Ok(())
     }

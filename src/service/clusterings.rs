@@ -101,7 +101,7 @@ pub struct ClusterParams {
     /// jule: SGD learning rate (default 0.01).
     #[serde(default)]
     pub learning_rate: Option<f64>,
-    /// jule: weight of the positive pair in the triplet loss (default 2).
+    /// jule: weight of the positive pair in the triplet loss (default 1).
     #[serde(default)]
     pub gamma: Option<f64>,
     /// jule: the triplet loss' margin (default 0.2).
