@@ -8,9 +8,9 @@
 //! agglomerative runs it is the nearest-centroid classifier of their partition. The
 //! confidence is `(d2 - d1) / (d2 + d1)` with `d1`, `d2` the distances to the nearest and the
 //! second nearest centroid: 1 for a newcomer on a centroid far from the others, 0 halfway.
-//! Graph runs (gdl, jule), whose clusters need not be convex, assign by the weighted vote of
-//! the newcomer's `neighbours` nearest rows instead (the graph's own rule), a jule run in the
-//! space it learned (its network embeds its rows and the newcomers).
+//! Graph runs (gdl, jule), whose clusters need not be convex, use the same rule made local:
+//! the mean distance to each cluster's few nearest members instead of its centroid; a jule
+//! run in the space it learned (its network embeds its rows and the newcomers).
 
 use serde::{Deserialize, Serialize};
 
@@ -36,8 +36,8 @@ pub struct Assigned {
     pub item: String,
     pub cluster: usize,
     pub confidence: f64,
-    /// Euclidean distance to the cluster's centroid (graph runs: to its nearest row among
-    /// the newcomer's neighbours).
+    /// Euclidean distance to the cluster's centroid (graph runs: the mean distance to the
+    /// cluster's nearest members).
     pub distance: f64,
 }
 
@@ -179,7 +179,7 @@ impl Ursa {
             .compute_permit()
             .await?
             .run("assignment", move || match neighbours {
-                Some(kk) => neighbour_vote(&data, &labels, k, dim, &newcomers, kk),
+                Some(kk) => nearest_members(&data, &labels, k, dim, &newcomers, kk),
                 None => nearest_centroids(&data, &labels, k, dim, &newcomers),
             })
             .await?;
@@ -200,11 +200,11 @@ impl Ursa {
     }
 }
 
-/// For each row of `newcomers`: the cluster of highest affinity among its `kk` nearest rows of
-/// `data` (weights `exp(-d^2 / sigma^2)`, `sigma^2` the mean squared distance to those
-/// neighbours, as the graph's eq. 4.5), the distance to the nearest row of that cluster, and
-/// the confidence `(a1 - a2) / (a1 + a2)` of the two best clusters' summed weights.
-fn neighbour_vote(
+/// For each row of `newcomers`: the cluster whose `m` nearest members (`m` a quarter of the
+/// graph's `kk` neighbours, at least one) are nearest on average, that mean distance, and the
+/// confidence `(s2 - s1) / (s2 + s1)` against the second such cluster: the centroid rule made
+/// local, so that clusters need not be convex, and 0 for a newcomer halfway between two.
+fn nearest_members(
     data: &[f64],
     labels: &[usize],
     k: usize,
@@ -212,7 +212,11 @@ fn neighbour_vote(
     newcomers: &[f64],
     kk: usize,
 ) -> Vec<(usize, f64, f64)> {
-    let kk = kk.clamp(1, labels.len().max(1));
+    let m = (kk / 4).max(1);
+    let mut size = vec![0usize; k];
+    for &c in labels {
+        size[c] += 1;
+    }
     newcomers
         .chunks_exact(dim)
         .map(|x| {
@@ -221,35 +225,30 @@ fn neighbour_vote(
                 .zip(labels)
                 .map(|(row, &c)| {
                     let sq: f64 = row.iter().zip(x).map(|(a, b)| (a - b) * (a - b)).sum();
-                    (sq, c)
+                    (sq.sqrt(), c)
                 })
                 .collect();
-            let by = |p: &(f64, usize), q: &(f64, usize)| p.0.total_cmp(&q.0);
-            if kk < near.len() {
-                near.select_nth_unstable_by(kk, by);
-                near.truncate(kk);
+            near.sort_unstable_by(|p, q| p.0.total_cmp(&q.0).then(p.1.cmp(&q.1)));
+            let (mut sum, mut taken) = (vec![0.0; k], vec![0usize; k]);
+            for &(d, c) in &near {
+                if taken[c] < m {
+                    sum[c] += d;
+                    taken[c] += 1;
+                }
             }
-            near.sort_unstable_by(by);
-            let sigma2 = near.iter().map(|p| p.0).sum::<f64>() / near.len().max(1) as f64;
-            let sigma2 = if sigma2 > 0.0 { sigma2 } else { 1.0 };
-            let mut votes = vec![0.0; k];
-            for &(sq, c) in &near {
-                votes[c] += (-sq / sigma2).exp();
-            }
-            let mut order: Vec<usize> = (0..k).collect();
-            order.sort_by(|&a, &b| votes[b].total_cmp(&votes[a]).then(a.cmp(&b)));
-            let (best, second) = (votes[order[0]], order.get(1).map_or(0.0, |&c| votes[c]));
-            let cluster = order[0];
-            let distance = near
-                .iter()
-                .find(|p| p.1 == cluster)
-                .map_or(f64::NAN, |p| p.0.sqrt());
-            let confidence = if best + second > 0.0 {
-                (best - second) / (best + second)
+            let mut mean: Vec<(f64, usize)> = (0..k)
+                .filter(|&c| size[c] > 0)
+                .map(|c| (sum[c] / taken[c] as f64, c))
+                .collect();
+            mean.sort_unstable_by(|p, q| p.0.total_cmp(&q.0).then(p.1.cmp(&q.1)));
+            let (s1, cluster) = mean[0];
+            let s2 = mean.get(1).map_or(s1, |p| p.0);
+            let confidence = if s1 + s2 > 0.0 {
+                (s2 - s1) / (s2 + s1)
             } else {
                 0.0
             };
-            (cluster, distance, confidence)
+            (cluster, s1, confidence)
         })
         .collect()
 }
