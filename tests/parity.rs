@@ -122,6 +122,43 @@ async fn both_faces_refuse_the_same_requests_naming_the_same_field() {
         invalid("k")
     );
     same!(
+        "jule's unfolding rate out of (0, 1)",
+        http(
+            &s.http,
+            "/v1/clusterings",
+            json!({"dataset_id": ds, "algorithm": "jule", "k": 2, "params": {"eta": 1.0}})
+        ),
+        clusterings.create_clustering(clustering(
+            pb::ClusteringAlgorithm::Jule as i32,
+            2,
+            Some(pb::ClusteringParams {
+                eta: Some(1.0),
+                ..Default::default()
+            })
+        )),
+        invalid("params.eta")
+    );
+    same!(
+        "jule with k = 1",
+        http(
+            &s.http,
+            "/v1/clusterings",
+            json!({"dataset_id": ds, "algorithm": "jule", "k": 1})
+        ),
+        clusterings.create_clustering(clustering(pb::ClusteringAlgorithm::Jule as i32, 1, None)),
+        invalid("k")
+    );
+    same!(
+        "dmvc on a dataset",
+        http(
+            &s.http,
+            "/v1/clusterings",
+            json!({"dataset_id": ds, "algorithm": "dmvc", "k": 2})
+        ),
+        clusterings.create_clustering(clustering(pb::ClusteringAlgorithm::Dmvc as i32, 2, None)),
+        invalid("algorithm")
+    );
+    same!(
         "an exponent out of range",
         http(
             &s.http,
@@ -283,7 +320,7 @@ async fn both_faces_refuse_the_same_requests_naming_the_same_field() {
         }),
         invalid("page_size")
     );
-    assert_eq!(checked, 11);
+    assert_eq!(checked, 14);
     // Nothing was stored by any of them: the dataset is still the only thing there.
     let runs: Value = reqwest::get(format!("{}/v1/clusterings", s.http))
         .await

@@ -32,9 +32,21 @@ pub struct DeepEvalArgs {
     /// JULE's training epochs per period (the paper's 20 by default).
     #[arg(long)]
     pub epochs: Option<u64>,
+    /// JULE's other parameters, when not the paper's defaults.
+    #[arg(long)]
+    pub gamma: Option<f64>,
+    #[arg(long)]
+    pub learning_rate: Option<f64>,
+    #[arg(long)]
+    pub margin: Option<f64>,
+    #[arg(long)]
+    pub negatives: Option<String>,
     /// DMVC variants over all the models: mvnet, mvnet-fix, cc (none: `--variants ''`).
     #[arg(long, value_delimiter = ',', default_value = "cc,mvnet-fix,mvnet")]
     pub variants: Vec<String>,
+    /// Only the DMVC rows (no per-model runs): `ursa bench deep-clustering`.
+    #[arg(long)]
+    pub only_dmvc: bool,
     #[arg(long, default_value = "../shared/datasets")]
     pub shared: std::path::PathBuf,
     #[arg(long, default_value = "var/eval")]
@@ -112,7 +124,7 @@ async fn dataset_rows(
     let truth = metrics::encode(&items.iter().map(|i| i.label.clone()).collect::<Vec<_>>());
     let k = truth.iter().max().map_or(0, |m| m + 1);
     let mut rows = Vec::new();
-    for model in &a.models {
+    for model in a.models.iter().filter(|_| !a.only_dmvc) {
         for algorithm in ["agglomerative", "gdl"] {
             let t = Instant::now();
             let run = ursa
@@ -138,6 +150,10 @@ async fn dataset_rows(
                 seed: Some(seed),
                 eta: Some(eta_of(dataset)),
                 epochs: a.epochs,
+                gamma: a.gamma,
+                learning_rate: a.learning_rate,
+                margin: a.margin,
+                negatives: a.negatives.clone(),
                 ..Default::default()
             };
             let t = Instant::now();
@@ -225,6 +241,10 @@ async fn dataset_rows(
                         seed: Some(seed),
                         eta: Some(eta_of(dataset)),
                         epochs: a.epochs,
+                        gamma: a.gamma,
+                        learning_rate: a.learning_rate,
+                        margin: a.margin,
+                        negatives: a.negatives.clone(),
                         variant: Some(variant.clone()),
                         ..Default::default()
                     },
@@ -239,10 +259,17 @@ async fn dataset_rows(
                 let m = run.metrics.context("labels are present")?;
                 nmi.push(m.nmi);
                 purity.push(m.purity);
-                for p in run.merging.iter().flat_map(|r| &r.periods) {
-                    split[0] += p.train_ms / 1e3;
-                    split[1] += p.graph_ms / 1e3;
-                    split[2] += p.merge_ms / 1e3;
+                for (i, phase) in ["train", "graph", "merge"].iter().enumerate() {
+                    split[i] += run.timings_ms.get(*phase).copied().unwrap_or(0.0) / 1e3;
+                }
+                if seed == 0 {
+                    let stages: Vec<String> = run
+                        .timings_ms
+                        .iter()
+                        .filter(|(name, _)| name.starts_with("stage "))
+                        .map(|(name, ms)| format!("{} {:.1} s", &name[6..], ms / 1e3))
+                        .collect();
+                    tracing::info!(dataset, variant = %variant, stages = %stages.join(", "), "dmvc stages");
                 }
             }
             let runs = a.seeds.max(1) as f64;
@@ -256,7 +283,6 @@ async fn dataset_rows(
                 purity: mean_std(&purity).0,
                 runs: a.seeds,
                 seconds_per_run: seconds / runs,
-                // The last stage's periods only.
                 split: Some(split.map(|v| v / runs)),
             });
         }

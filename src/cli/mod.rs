@@ -146,6 +146,10 @@ pub enum BenchCommand {
     /// The server under load: well-behaved clients and SSE watchers, calm and beside a
     /// hostile mix (loopback only, bounded in time).
     Load(crate::bench::load::LoadBench),
+    /// Deep clustering's speed: DMVC on UMist and COIL-100 with the features cached, where
+    /// the time goes (each stage; training, neighbour graphs, merging).
+    #[command(name = "deep-clustering")]
+    DeepClustering(deep_eval::DeepEvalArgs),
     /// The view scorer's MLP: a training step hand-written vs on candle (autodiff).
     #[command(name = "scorer-training")]
     ScorerTraining(crate::bench::scorer_training::ScorerTrainingBench),
@@ -179,6 +183,10 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Extraction(b)) => {
             tokio::task::spawn_blocking(move || crate::bench::extraction::run_extraction(&b))
                 .await?
+        }
+        Command::Bench(BenchCommand::DeepClustering(mut args)) => {
+            args.only_dmvc = true;
+            deep_eval::deep_clustering(args, json).await
         }
         Command::Bench(BenchCommand::ScorerTraining(b)) => {
             tokio::task::spawn_blocking(move || {

@@ -214,13 +214,16 @@ impl Ursa {
         let stages = params.stages(models.len());
         let mut done: Vec<StageResult> = Vec::new();
         let mut last = None;
+        // Where the time goes: each stage, and training / graphs / merging over all stages.
+        let (mut stage_ms, mut phase_ms) = (Vec::new(), [0.0; 3]);
         for (index, stage) in stages.iter().copied().enumerate() {
             let result_key = format!("dmvc/{}/result", stage.key());
-            if index + 1 < stages.len() {
-                if let Some(r) = self.checkpoint_of::<StageResult>(ctx, &result_key).await? {
-                    done.push(r);
-                    continue;
-                }
+            // The last stage's result is not kept: its own checkpoint finishes it quickly.
+            if index + 1 < stages.len()
+                && let Some(r) = self.checkpoint_of::<StageResult>(ctx, &result_key).await?
+            {
+                done.push(r);
+                continue;
             }
             let (p, v, d) = (params.clone(), views.clone(), Arc::new(done.clone()));
             let make: MakeRun = Arc::new(move |state| {
@@ -238,7 +241,14 @@ impl Ursa {
                 index,
                 of: stages.len(),
             };
+            let stage_started = Instant::now();
             let out = self.drive_jule(&permit, ctx, part, make).await?;
+            stage_ms.push((format!("stage {}", stage.key()), elapsed_ms(stage_started)));
+            for h in &out.history {
+                phase_ms[0] += h.train_ms;
+                phase_ms[1] += h.graph_ms;
+                phase_ms[2] += h.merge_ms;
+            }
             let result = StageResult::of(&out);
             self.save_checkpoint_of(ctx, &result_key, &result).await?;
             done.push(result);
@@ -250,11 +260,15 @@ impl Ursa {
         let scores = super::features::image_labels(&images)
             .map(|l| Scores::compute(&metrics::encode(&l), &out.labels));
         let learned = self.keep_learned(&out).await?;
-        let timings_ms = BTreeMap::from([
+        let mut timings_ms = BTreeMap::from([
             ("features".to_string(), extract_ms),
             ("cluster".to_string(), cluster_ms),
+            ("train".to_string(), phase_ms[0]),
+            ("graph".to_string(), phase_ms[1]),
+            ("merge".to_string(), phase_ms[2]),
             ("total".to_string(), elapsed_ms(started)),
         ]);
+        timings_ms.extend(stage_ms);
         let merging = MergeReport::of_jule(&out);
         let run = ClusteringRun {
             id: new_id(),
