@@ -72,7 +72,7 @@ pub fn npy_f32_values(bytes: &[u8], cols: usize) -> Result<Array2<f64>, UrsaErro
 }
 
 /// Builds a stage's [`JuleRun`] on the blocking pool, fresh or from a checkpointed state.
-type MakeRun = Arc<dyn Fn(Option<JuleState>) -> Result<JuleRun, UrsaError> + Send + Sync>;
+type MakeRun = Box<dyn FnOnce(Option<JuleState>) -> Result<JuleRun, UrsaError> + Send>;
 
 /// Which part of the job's progress a JULE run is: stage `index` of `of`, named `what`.
 struct Part<'a> {
@@ -93,7 +93,7 @@ impl Ursa {
         ctx: &JobContext,
     ) -> Result<Outcome, UrsaError> {
         let make: MakeRun =
-            Arc::new(move |state| Ok(JuleRun::new(&params, matrix(n, dim, &data)?, state)?));
+            Box::new(move |state| Ok(JuleRun::new(&params, matrix(n, dim, &data)?, state)?));
         let part = Part {
             key: CHECKPOINT,
             what: "jule",
@@ -115,25 +115,30 @@ impl Ursa {
         make: MakeRun,
     ) -> Result<JuleOutcome, UrsaError> {
         let stop = ctx.interrupt();
-        let mut state = self.jule_checkpoint(ctx, part.key).await?;
+        let state: Option<JuleState> = self.checkpoint_of(ctx, part.key).await?;
         if let Some(s) = &state {
             tracing::info!(job = %ctx.job_id, stage = part.what, period = s.period, clusters = s.clusters, "jule resumes from its checkpoint");
         }
+        // The run is built once (its inputs prepared, its network restored) and goes back
+        // and forth between the blocking pool and this task, a period per trip.
+        let mut run = permit.run("jule", move || make(state)).await??;
         loop {
             if let Err(why) = stop.check() {
                 return Err(crate::cluster::ClusterError::from(why).into());
             }
-            let (make_now, st, stop) = (make.clone(), state.take(), stop.clone());
-            let (next, done, periods, epochs) = permit
+            let stop = stop.clone();
+            let (back, next, done, periods, epochs) = permit
                 .run("jule", move || -> Result<_, UrsaError> {
-                    let mut run = make_now(st)?;
                     if !run.merged() {
                         run.period(&stop)?;
                     }
                     let (periods, epochs) = run.plan();
-                    Ok((run.state().clone(), run.merged(), periods, epochs))
+                    let next = run.state().clone();
+                    let done = run.merged();
+                    Ok((run, next, done, periods, epochs))
                 })
                 .await??;
+            run = back;
             if let Some(h) = next.history.last() {
                 let within = next.period as f64 / periods.max(1) as f64;
                 ctx.report(
@@ -152,14 +157,13 @@ impl Ursa {
                 );
             }
             self.save_checkpoint_of(ctx, part.key, &next).await?;
-            state = Some(next);
             if done {
                 break;
             }
         }
         permit
             .run("jule", move || -> Result<JuleOutcome, UrsaError> {
-                Ok(make(state)?.finish(&stop)?)
+                Ok(run.finish(&stop)?)
             })
             .await?
     }
@@ -226,7 +230,7 @@ impl Ursa {
                 continue;
             }
             let (p, v, d) = (params.clone(), views.clone(), Arc::new(done.clone()));
-            let make: MakeRun = Arc::new(move |state| {
+            let make: MakeRun = Box::new(move |state| {
                 let mats = v
                     .iter()
                     .map(|((n, dim), data)| matrix(*n, *dim, data))
@@ -317,14 +321,6 @@ impl Ursa {
             },
             ctx.deadline(),
         )
-    }
-
-    async fn jule_checkpoint(
-        &self,
-        ctx: &JobContext,
-        key: &str,
-    ) -> Result<Option<JuleState>, UrsaError> {
-        self.checkpoint_of(ctx, key).await
     }
 
     /// A value checkpointed under `key` by an earlier attempt of the job; one that does not
