@@ -11,9 +11,11 @@ run: models
 	cargo run --release -- serve
 
 # The whole test suite (unit, integration, reference fixtures, acceptance on ../shared when
-# present, the ImageNet check of the provisioned models).
+# present, the ImageNet check of the provisioned models). In release mode, as `make run`:
+# one build serves both commands (the dependencies and the library are compiled once), and
+# the tests that train networks or cluster real datasets run at the speed users get.
 test: models
-	cargo test
+	cargo test --release
 
 lint:
 	cargo fmt --all -- --check
