@@ -3,7 +3,7 @@
 
 use std::pin::Pin;
 
-use futures::Stream;
+use futures::{Stream, StreamExt};
 use tonic::{Request, Response, Status};
 
 use super::jobs::{EventStream, status_to_pb};
@@ -11,7 +11,7 @@ use super::vocabulary::{COST_MODEL, POLICY_UPDATE, ROBOT};
 use super::{GrpcApi, non_empty, pb, status};
 use crate::model::JobKind;
 use crate::service::UrsaError;
-use crate::service::cell::{CellCommand, DriveEvent};
+use crate::service::cell::{CellCommand, DriveOutput};
 use crate::service::jobs::JobSpec;
 use crate::service::trajectories::{
     LearnerSettings, Noise, Task, TrajectoryJobView, TrajectoryOutcome, TrajectoryParams,
@@ -87,67 +87,42 @@ impl pb::trajectory_service_server::TrajectoryService for GrpcApi {
                 )));
             }
         };
-        let crate::service::cell::DriveSession {
-            mut commands,
-            reports,
-            mut events,
-        } = self.ursa.start_drive(settings).map_err(status)?;
-        let (out_tx, out_rx) = tokio::sync::mpsc::channel(16);
-        // The cell's answers in to the learner; a closed stream ends the learning.
-        tokio::spawn(async move {
-            while let Ok(Some(m)) = incoming.message().await {
-                if let Some(pb::cell_message::Message::State(s)) = m.message
-                    && reports.send((s.joints_deg, s.reading)).await.is_err()
-                {
-                    break;
+        // The cell's states in (a stream error ends them); everything else is ignored.
+        let answers = incoming
+            .take_while(|m| std::future::ready(m.is_ok()))
+            .filter_map(|m| {
+                std::future::ready(match m.ok().and_then(|m| m.message) {
+                    Some(pb::cell_message::Message::State(s)) => Some((s.joints_deg, s.reading)),
+                    _ => None,
+                })
+            });
+        let outputs = self.ursa.start_drive(settings, answers).map_err(status)?;
+        let messages = outputs.map(|out| {
+            let message = match out {
+                DriveOutput::Command(CellCommand::Reset) => {
+                    pb::drive_message::Message::Command(pb::CellCommand {
+                        reset: true,
+                        command_deg: Vec::new(),
+                    })
                 }
-            }
-        });
-        // The learner's commands and reports out to the cell, until its outcome.
-        tokio::spawn(async move {
-            loop {
-                let message = tokio::select! {
-                    Some(c) = commands.recv() => {
-                        let command = match c {
-                            CellCommand::Reset => pb::CellCommand {
-                                reset: true,
-                                command_deg: Vec::new(),
-                            },
-                            CellCommand::Step(u) => pb::CellCommand {
-                                reset: false,
-                                command_deg: u,
-                            },
-                        };
-                        Ok(pb::DriveMessage {
-                            message: Some(pb::drive_message::Message::Command(command)),
-                        })
-                    }
-                    event = events.recv() => match event {
-                        Some(DriveEvent::Iteration(it)) => Ok(pb::DriveMessage {
-                            message: Some(pb::drive_message::Message::Iteration(
-                                iteration_to_pb(it),
-                            )),
-                        }),
-                        Some(DriveEvent::Finished(result)) => {
-                            let last = result.map_err(status).map(|out| pb::DriveMessage {
-                                message: Some(pb::drive_message::Message::Outcome(
-                                    outcome_to_pb(out),
-                                )),
-                            });
-                            let _ = out_tx.send(last).await;
-                            break;
-                        }
-                        None => break,
-                    },
-                };
-                if out_tx.send(message).await.is_err() {
-                    break;
+                DriveOutput::Command(CellCommand::Step(u)) => {
+                    pb::drive_message::Message::Command(pb::CellCommand {
+                        reset: false,
+                        command_deg: u,
+                    })
                 }
-            }
+                DriveOutput::Iteration(it) => {
+                    pb::drive_message::Message::Iteration(iteration_to_pb(it))
+                }
+                DriveOutput::Finished(result) => {
+                    pb::drive_message::Message::Outcome(outcome_to_pb(result.map_err(status)?))
+                }
+            };
+            Ok(pb::DriveMessage {
+                message: Some(message),
+            })
         });
-        Ok(Response::new(Box::pin(
-            tokio_stream::wrappers::ReceiverStream::new(out_rx),
-        )))
+        Ok(Response::new(Box::pin(messages)))
     }
 }
 

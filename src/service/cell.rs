@@ -11,6 +11,7 @@
 use std::sync::Arc;
 use std::time::Duration;
 
+use futures::{Stream, StreamExt};
 use tokio::sync::mpsc;
 
 use super::trajectories::{LearnerSettings, learn_with_backend};
@@ -18,21 +19,13 @@ use super::{Ursa, UrsaError};
 use crate::robot::{Backend, BackendError};
 use crate::trajopt::{IterationReport, LearnOutcome};
 
-/// What a Drive session reports to its client besides the commands.
+/// What a Drive session sends its client, in order: commands for the cell interleaved with
+/// the learner's iterations, then one outcome, after which the stream ends.
 #[derive(Debug)]
-pub enum DriveEvent {
+pub enum DriveOutput {
+    Command(CellCommand),
     Iteration(IterationReport),
     Finished(Result<LearnOutcome, UrsaError>),
-}
-
-/// The core's end of a Drive session, for the transport to connect to its stream.
-pub struct DriveSession {
-    /// Commands for the cell.
-    pub commands: mpsc::Receiver<CellCommand>,
-    /// The cell's answers.
-    pub reports: mpsc::Sender<CellReport>,
-    /// Iterations, then the outcome; the channel closes after it.
-    pub events: mpsc::Receiver<DriveEvent>,
 }
 
 /// Limits of Drive sessions.
@@ -57,8 +50,17 @@ const MAX_CELL_JOINTS: usize = 12;
 
 impl Ursa {
     /// Starts learning against a cell: checks the settings, admits the session (count and
-    /// memory), and runs the learner on a thread of its own.
-    pub fn start_drive(&self, settings: LearnerSettings) -> Result<DriveSession, UrsaError> {
+    /// memory), and runs the learner on a thread of its own. `answers` are the cell's
+    /// answers as the transport decoded them (its end ends the session); the stream
+    /// returned is everything to send back, ending after the outcome.
+    pub fn start_drive<A>(
+        &self,
+        settings: LearnerSettings,
+        answers: A,
+    ) -> Result<impl Stream<Item = DriveOutput> + Send + use<A>, UrsaError>
+    where
+        A: Stream<Item = CellReport> + Send + 'static,
+    {
         let params = settings.learn_params(0, 0.1)?;
         self.limits.budget.admit(
             "a Drive session",
@@ -81,7 +83,7 @@ impl Ursa {
         let handle = tokio::runtime::Handle::current();
         let (command_tx, command_rx) = mpsc::channel::<CellCommand>(1);
         let (report_tx, report_rx) = mpsc::channel::<CellReport>(1);
-        let (event_tx, event_rx) = mpsc::channel::<DriveEvent>(16);
+        let (event_tx, event_rx) = mpsc::channel::<DriveOutput>(16);
         std::thread::Builder::new()
             .name("ursa-drive".into())
             .spawn(move || {
@@ -91,17 +93,36 @@ impl Ursa {
                 let progress = event_tx.clone();
                 let result = learn_with_backend(&settings, &mut backend, &mut |it| {
                     progress
-                        .blocking_send(DriveEvent::Iteration(it.clone()))
+                        .blocking_send(DriveOutput::Iteration(it.clone()))
                         .is_ok()
                 });
-                let _ = event_tx.blocking_send(DriveEvent::Finished(result));
+                let _ = event_tx.blocking_send(DriveOutput::Finished(result));
             })
             .map_err(|e| UrsaError::Unavailable(format!("cannot start a Drive session: {e}")))?;
-        Ok(DriveSession {
-            commands: command_rx,
-            reports: report_tx,
-            events: event_rx,
-        })
+        // The cell's answers in to the learner; the end of the client's stream drops the
+        // sender, which the learner sees as the cell gone.
+        tokio::spawn(async move {
+            let mut answers = std::pin::pin!(answers);
+            while let Some(answer) = answers.next().await {
+                if report_tx.send(answer).await.is_err() {
+                    break;
+                }
+            }
+        });
+        // Commands and events merged in the order they happen, until the outcome.
+        let channels = Some((command_rx, event_rx));
+        Ok(futures::stream::unfold(channels, |channels| async move {
+            let (mut commands, mut events) = channels?;
+            let out = tokio::select! {
+                Some(c) = commands.recv() => DriveOutput::Command(c),
+                event = events.recv() => event?,
+            };
+            let rest = match out {
+                DriveOutput::Finished(_) => None,
+                _ => Some((commands, events)),
+            };
+            Some((out, rest))
+        }))
     }
 
     /// Drive sessions running now.
