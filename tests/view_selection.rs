@@ -396,7 +396,7 @@ async fn a_trained_scorer_prefers_the_poses_that_show_the_object() {
         .unwrap();
     let (stop, shutdown) = tokio::sync::watch::channel(false);
     let workers = ursa::worker::spawn_workers(t.ursa.clone(), Default::default(), shutdown);
-    let mut events = Box::pin(t.ursa.watch_job(&job.id, None, 0).await.unwrap());
+    let mut events = Box::pin(t.ursa.watch_job(&job.id, None, 0).await.unwrap().1);
     while futures::StreamExt::next(&mut events).await.is_some() {}
     let _ = stop.send(true);
     for w in workers {

@@ -384,7 +384,7 @@ pub(crate) async fn run_job_here(
     let job = ursa.create_job(kind, params).await?;
     let (stop, shutdown) = tokio::sync::watch::channel(false);
     let workers = crate::worker::spawn_workers(ursa.clone(), Default::default(), shutdown);
-    let mut events = Box::pin(ursa.watch_job(&job.id, None, 0).await?);
+    let mut events = Box::pin(ursa.watch_job(&job.id, None, 0).await?.1);
     while let Some(e) = futures::StreamExt::next(&mut events).await {
         let e = e?;
         tracing::info!(kind = %e.kind, data = %e.data, "{kind} job");

@@ -62,8 +62,7 @@ pub(super) async fn watch(
     kind: Option<JobKind>,
     after_seq: u64,
 ) -> Result<EventStream, Status> {
-    let job_kind = ursa.get_job(id).await.map_err(status)?.kind;
-    let events = ursa.watch_job(id, kind, after_seq).await.map_err(status)?;
+    let (job_kind, events) = ursa.watch_job(id, kind, after_seq).await.map_err(status)?;
     let stream = events.map(move |e| e.and_then(|e| event_to_pb(job_kind, e)).map_err(status));
     Ok(Box::pin(stream))
 }

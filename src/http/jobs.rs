@@ -138,7 +138,7 @@ pub(super) async fn events_of(
             .ok_or_else(|| UrsaError::invalid("Last-Event-ID", "must be an event id"))?,
         None => q.after.unwrap_or(0),
     };
-    let events = s.ursa.watch_job(&id, kind, after).await?;
+    let (_, events) = s.ursa.watch_job(&id, kind, after).await?;
     let stream = events.map(|item| {
         Ok(match item {
             Ok(e) => Event::default()

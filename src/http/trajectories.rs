@@ -14,7 +14,7 @@ use super::{ApiResult, HttpState, body_bytes, parse_json};
 use crate::model::JobKind;
 use crate::service::TrajectoryRequest;
 use crate::service::jobs::JobSpec;
-use crate::service::trajectories::{SweepRequest, TrajectoryJobView};
+use crate::service::trajectories::{SweepJobView, SweepRequest, TrajectoryJobView};
 
 pub(super) fn routes() -> Router<Arc<HttpState>> {
     Router::new()
@@ -63,14 +63,14 @@ async fn create_sweep_job(
 async fn get_sweep_job(
     State(s): State<Arc<HttpState>>,
     Path(id): Path<String>,
-) -> ApiResult<Json<serde_json::Value>> {
+) -> ApiResult<Json<SweepJobView>> {
     Ok(Json(s.ursa.get_sweep_job(&id).await?))
 }
 
 async fn cancel_sweep_job(
     State(s): State<Arc<HttpState>>,
     Path(id): Path<String>,
-) -> ApiResult<Json<serde_json::Value>> {
+) -> ApiResult<Json<SweepJobView>> {
     Ok(Json(s.ursa.cancel_sweep_job(&id).await?))
 }
 

@@ -313,14 +313,9 @@ impl Ursa {
                 // A job has no deadline, but it has the memory budget. (Image sets are
                 // checked when their features are known.)
                 if let Some(id) = r.dataset_id.as_deref() {
-                    let meta = self.get_dataset_meta(id).await?;
-                    let (algorithm, _) = r.resolve(meta.n_items)?;
-                    self.admit_clustering(
-                        &algorithm,
-                        meta.n_items,
-                        meta.n_features,
-                        &JobContext::detached(),
-                    )?;
+                    let (n, d) = self.dataset_shape(id).await?;
+                    let (algorithm, _) = r.resolve(n)?;
+                    self.admit_clustering(&algorithm, n, d, &JobContext::detached())?;
                 }
             }
             JobSpec::Trajectory(r) => {
@@ -371,14 +366,21 @@ impl Ursa {
     }
 
     /// Events of a job after `after_seq`, then new ones as they happen; the stream ends after
-    /// the job's final status event. Both SSE and gRPC watchers use it. With `kind`, a job of
-    /// another kind is not found (the trajectory routes stream trajectory jobs only).
+    /// the job's final status event, with the job's kind (which says how to read the events'
+    /// data). Both SSE and gRPC watchers use it. With `kind`, a job of another kind is not
+    /// found (the trajectory routes stream trajectory jobs only).
     pub async fn watch_job(
         &self,
         id: &str,
         kind: Option<JobKind>,
         after_seq: u64,
-    ) -> Result<impl Stream<Item = Result<JobEvent, UrsaError>> + Send + use<>, UrsaError> {
+    ) -> Result<
+        (
+            JobKind,
+            impl Stream<Item = Result<JobEvent, UrsaError>> + Send + use<>,
+        ),
+        UrsaError,
+    > {
         let job = self.get_job(id).await?;
         if let Some(kind) = kind
             && job.kind != kind
@@ -400,7 +402,7 @@ impl Ursa {
             done: false,
         };
         let stopping = self.stopping.subscribe();
-        Ok(futures::stream::unfold(state, move |mut s| {
+        let events = futures::stream::unfold(state, move |mut s| {
             let mut stopping = stopping.clone();
             async move {
                 loop {
@@ -451,7 +453,8 @@ impl Ursa {
                     }
                 }
             }
-        }))
+        });
+        Ok((job.kind, events))
     }
 
     /// Runs a claimed job to its result. Errors are the job's failure message.

@@ -442,6 +442,32 @@ pub struct TrajectoryJobView {
     pub created_at: String,
 }
 
+/// A trajectory sweep as `GET /v1/trajectory-sweeps/{id}` shows it.
+#[derive(Debug, Clone, Serialize)]
+pub struct SweepJobView {
+    pub id: String,
+    pub status: RunStatus,
+    pub progress: f64,
+    pub attempts: u32,
+    pub request: SweepRequest,
+    /// The current attempt's finished combinations (all of them once finished).
+    pub rows: Vec<SweepRow>,
+    /// What only a finished sweep has.
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    pub finished: Option<SweepFinished>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    pub created_at: String,
+}
+
+/// The grid as it ran, the seed and the wall time of a finished sweep.
+#[derive(Debug, Clone, Serialize)]
+pub struct SweepFinished {
+    pub grid: Grid,
+    pub seed: u64,
+    pub wall_s: f64,
+}
+
 /// The end of a finished trajectory job, as its result stores it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrajectoryOutcome {
@@ -575,55 +601,53 @@ impl super::Ursa {
     }
 
     /// [`Ursa::cancel_trajectory_job`] for sweeps.
-    pub async fn cancel_sweep_job(&self, id: &str) -> Result<serde_json::Value, UrsaError> {
+    pub async fn cancel_sweep_job(&self, id: &str) -> Result<SweepJobView, UrsaError> {
         self.get_sweep_job(id).await?;
         self.cancel_job(id).await?;
         self.get_sweep_job(id).await
     }
 
-    /// A sweep as `GET /v1/trajectory-sweeps/{id}` shows it: the rows finished so far.
-    pub async fn get_sweep_job(&self, id: &str) -> Result<serde_json::Value, UrsaError> {
-        self.learning_job_view(
-            id,
-            JobKind::TrajectorySweep,
-            ("row", "rows"),
-            &["grid", "seed", "wall_s"],
-        )
-        .await
-    }
-
-    /// A job of `kind` with its list (`event` entries of the log while it runs, the
-    /// result's `list` once done) and some of its result's fields.
-    async fn learning_job_view(
-        &self,
-        id: &str,
-        kind: JobKind,
-        (event, list): (&str, &str),
-        result_keys: &[&str],
-    ) -> Result<serde_json::Value, UrsaError> {
-        let (job, entries) = self.learning_job_snapshot(id, kind, event).await?;
-        let entries = match &job.result {
-            Some(r) => r[list].as_array().cloned().unwrap_or_default(),
-            None => entries,
+    /// A sweep as both faces show it: the rows finished so far (from the event log while it
+    /// runs), and all rows with the grid, seed and wall time once finished.
+    pub async fn get_sweep_job(&self, id: &str) -> Result<SweepJobView, UrsaError> {
+        let (job, entries) = self
+            .learning_job_snapshot(id, JobKind::TrajectorySweep, "row")
+            .await?;
+        let corrupt = |what: &str, e: serde_json::Error| {
+            UrsaError::Internal(format!("sweep job {id}: stored {what}: {e}"))
         };
-        let mut view = json!({
-            "id": job.id,
-            "status": job.status,
-            "progress": job.progress,
-            "attempts": job.attempts,
-            "request": job.params,
-            list: entries,
-            "created_at": job.created_at,
-        });
-        if let Some(r) = &job.result {
-            for key in result_keys {
-                view[*key] = r[*key].clone();
+        let request: SweepRequest =
+            serde_json::from_value(job.params.clone()).map_err(|e| corrupt("request", e))?;
+        let (rows, finished) = match &job.result {
+            Some(r) => {
+                let r = SweepResult::deserialize(r).map_err(|e| corrupt("result", e))?;
+                let finished = SweepFinished {
+                    grid: r.grid,
+                    seed: r.seed,
+                    wall_s: r.wall_s,
+                };
+                (r.rows, Some(finished))
             }
-        }
-        if let Some(e) = &job.error {
-            view["error"] = json!(e);
-        }
-        Ok(view)
+            None => (
+                entries
+                    .into_iter()
+                    .map(serde_json::from_value)
+                    .collect::<Result<_, _>>()
+                    .map_err(|e| corrupt("row", e))?,
+                None,
+            ),
+        };
+        Ok(SweepJobView {
+            id: job.id,
+            status: job.status,
+            progress: job.progress,
+            attempts: job.attempts,
+            request,
+            rows,
+            finished,
+            error: job.error,
+            created_at: job.created_at,
+        })
     }
 
     /// One consistent snapshot of a learning job of `kind`: the job, and while it runs the
