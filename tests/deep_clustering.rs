@@ -196,13 +196,25 @@ async fn a_stopped_jule_job_resumes_from_its_checkpoint() {
     let done = state["period"].as_u64().unwrap();
     assert!(done >= 1 && done < whole.merging.as_ref().unwrap().periods.len() as u64);
     // The next attempt goes on from there and ends as the uninterrupted run.
-    let (ctx, _channels) = JobContext::new(&job.id);
+    let (ctx, mut channels) = JobContext::new(&job.id);
     let resumed = t
         .ursa
         .create_clustering_with(request(&ds.id, "jule", quick(9)), &ctx)
         .await
         .unwrap();
     assert_eq!(resumed.assignments, whole.assignments);
+    // Each period the resumed attempt ran was logged as a typed event, in order.
+    let mut logged = Vec::new();
+    while let Ok(entry) = channels.log.try_recv() {
+        if let Some(p) = entry.get("jule_period") {
+            let p: ursa::service::job_records::PeriodEvent =
+                serde_json::from_value(p.clone()).unwrap();
+            assert_eq!(p.stage, "jule");
+            logged.push(p.report.period as u64);
+        }
+    }
+    let all = whole.merging.as_ref().unwrap().periods.len() as u64;
+    assert_eq!(logged, (done..all).collect::<Vec<_>>());
     let periods = |r: &ursa::model::ClusteringRun| {
         r.merging
             .as_ref()

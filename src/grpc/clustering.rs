@@ -228,32 +228,33 @@ fn merging_to_pb(m: MergeReport) -> pb::MergeReport {
     pb::MergeReport {
         initial_clusters: initial_clusters as u32,
         fallback_merges: fallback_merges as u32,
-        periods: periods
-            .into_iter()
-            .map(
-                |PeriodReport {
-                     period,
-                     clusters_before,
-                     clusters_after,
-                     mean_loss,
-                     triplets,
-                     fallback_merges,
-                     train_ms,
-                     graph_ms,
-                     merge_ms,
-                 }| pb::JulePeriod {
-                    period: period as u32,
-                    clusters_before: clusters_before as u32,
-                    clusters_after: clusters_after as u32,
-                    mean_loss,
-                    triplets,
-                    fallback_merges: fallback_merges as u32,
-                    train_ms,
-                    graph_ms,
-                    merge_ms,
-                },
-            )
-            .collect(),
+        periods: periods.into_iter().map(period_to_pb).collect(),
+    }
+}
+
+/// One JULE period, in a run's merge report and in a job's period events.
+pub(super) fn period_to_pb(p: PeriodReport) -> pb::JulePeriod {
+    let PeriodReport {
+        period,
+        clusters_before,
+        clusters_after,
+        mean_loss,
+        triplets,
+        fallback_merges,
+        train_ms,
+        graph_ms,
+        merge_ms,
+    } = p;
+    pb::JulePeriod {
+        period: period as u32,
+        clusters_before: clusters_before as u32,
+        clusters_after: clusters_after as u32,
+        mean_loss,
+        triplets,
+        fallback_merges: fallback_merges as u32,
+        train_ms,
+        graph_ms,
+        merge_ms,
     }
 }
 

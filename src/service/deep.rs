@@ -10,6 +10,7 @@ use std::time::Instant;
 use ndarray::{Array2, ArrayView2};
 
 use super::clusterings::{ClusterRequest, Source};
+use super::job_records::PeriodEvent;
 use super::{ComputePermit, JobContext, Ursa, UrsaError, elapsed_ms};
 use crate::cluster::dispatch::{MergeReport, Outcome};
 use crate::cluster::jule::{JuleOutcome, JuleParams, JuleRun, JuleState};
@@ -140,6 +141,13 @@ impl Ursa {
                 .await??;
             run = back;
             if let Some(h) = next.history.last() {
+                let event = PeriodEvent {
+                    stage: part.what.to_string(),
+                    periods,
+                    epochs,
+                    report: h.clone(),
+                };
+                ctx.log(serde_json::json!({ "jule_period": event }));
                 let within = next.period as f64 / periods.max(1) as f64;
                 ctx.report(
                     (part.index as f64 + within.min(1.0)) / part.of.max(1) as f64,

@@ -9,6 +9,7 @@ use super::UrsaError;
 use super::evaluation::EvaluationReport;
 use super::trajectories::TrajectoryOutcome;
 use super::view_selection::{PictureScore, PipelineSpec, SelectionReport, SelectorRow};
+use crate::cluster::jule::PeriodReport;
 use crate::metrics::Scores;
 use crate::model::{FeatureSummary, JobEvent, JobKind, RunStatus, ViewScorerInfo};
 use crate::trajopt::sweep::{Grid, SweepRow};
@@ -192,6 +193,19 @@ pub enum EventData {
     },
     /// The server is stopping; the watcher should reconnect.
     Shutdown(String),
+    /// A finished period of a deep-clustering run.
+    JulePeriod(PeriodEvent),
+}
+
+/// A finished JULE period of a clustering job, as its log records it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PeriodEvent {
+    /// `jule`, or `dmvc` and the stage.
+    pub stage: String,
+    /// Periods the stage plans, and the epochs of each.
+    pub periods: usize,
+    pub epochs: usize,
+    pub report: PeriodReport,
 }
 
 impl EventData {
@@ -230,6 +244,8 @@ impl EventData {
             _ => {
                 if let Some(it) = d.get("iteration") {
                     EventData::Iteration(IterationReport::deserialize(it).map_err(corrupt)?)
+                } else if let Some(p) = d.get("jule_period") {
+                    EventData::JulePeriod(PeriodEvent::deserialize(p).map_err(corrupt)?)
                 } else if let Some(row) = d.get("row") {
                     EventData::SweepRow(SweepRow::deserialize(row).map_err(corrupt)?)
                 } else if let (Some(fold), Some(rows)) = (d.get("fold"), d.get("rows")) {

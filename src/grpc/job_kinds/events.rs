@@ -4,7 +4,7 @@ use super::super::pb;
 use super::results::{result_to_pb, selector_row_to_pb, sweep_row_to_pb};
 use crate::model::{JobEvent, JobKind};
 use crate::service::UrsaError;
-use crate::service::job_records::{EventData, StatusChange};
+use crate::service::job_records::{EventData, PeriodEvent, StatusChange};
 
 /// An event of a job of `kind`, typed.
 pub(in crate::grpc) fn event_to_pb(kind: JobKind, e: JobEvent) -> Result<pb::JobEvent, UrsaError> {
@@ -45,6 +45,17 @@ pub(in crate::grpc) fn event_to_pb(kind: JobKind, e: JobEvent) -> Result<pb::Job
             rows: rows.into_iter().map(selector_row_to_pb).collect(),
         }),
         EventData::Shutdown(reason) => Data::Shutdown(reason),
+        EventData::JulePeriod(PeriodEvent {
+            stage,
+            periods,
+            epochs,
+            report,
+        }) => Data::JulePeriod(pb::JulePeriodEvent {
+            stage,
+            planned_periods: periods as u32,
+            epochs: epochs as u32,
+            period: Some(super::super::clustering::period_to_pb(report)),
+        }),
     };
     Ok(pb::JobEvent {
         seq: e.seq,
