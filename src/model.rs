@@ -429,7 +429,7 @@ pub struct ViewScorerInfo {
 pub struct SortingSession {
     pub id: String,
     pub image_set_id: String,
-    /// single-view, mvec-pictures, mvec-models or mvec-all.
+    /// single-view, mvec-pictures, mvec-models, mvec-all or dmvc.
     pub method: String,
     pub n_bins: usize,
     /// The resolved parameters (models, draws, seed), exactly what ran.
@@ -440,18 +440,22 @@ pub struct SortingSession {
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub metrics: Option<Scores>,
     pub features: Vec<FeatureSummary>,
-    /// Partitions behind the consensus (1 for single-view).
+    /// Partitions behind the consensus (1 for single-view and dmvc).
     pub partitions: u32,
     pub timings_ms: BTreeMap<String, f64>,
     pub created_at: String,
+    /// The deep clustering run a dmvc session made (its network assigns newcomers).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub clustering_id: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ObjectDecision {
     pub object_id: String,
     pub bin: usize,
-    /// Mean co-association with its bin mates minus that with the next-best bin (MVEC), or
-    /// the silhouette (single view); in [-1, 1].
+    /// Mean co-association with its bin mates minus that with the next-best bin (MVEC), the
+    /// share of its pictures in its bin minus that in the next-best bin (dmvc), or the
+    /// silhouette (single view, and dmvc objects seen once); in [-1, 1].
     pub confidence: f64,
     pub ambiguous: bool,
     pub n_pictures: usize,

@@ -23,11 +23,20 @@ pub enum SortMethod {
     MvecModels,
     /// Both: every draw clustered with every model.
     MvecAll,
+    /// Deep multi-view clustering of every picture over the models (thesis 4.3.3.2), each
+    /// object then decided by its pictures ([`decide_by_pictures`]). The networks are
+    /// trained by the service's deep-clustering runs, not by [`sort_objects`].
+    Dmvc,
 }
 
 impl SortMethod {
-    pub const NAMES: [&'static str; 4] =
-        ["single-view", "mvec-pictures", "mvec-models", "mvec-all"];
+    pub const NAMES: [&'static str; 5] = [
+        "single-view",
+        "mvec-pictures",
+        "mvec-models",
+        "mvec-all",
+        "dmvc",
+    ];
 
     pub fn parse(name: &str) -> Option<SortMethod> {
         Some(match name {
@@ -35,6 +44,7 @@ impl SortMethod {
             "mvec-pictures" => SortMethod::MvecPictures,
             "mvec-models" => SortMethod::MvecModels,
             "mvec-all" => SortMethod::MvecAll,
+            "dmvc" => SortMethod::Dmvc,
             _ => return None,
         })
     }
@@ -45,12 +55,13 @@ impl SortMethod {
             SortMethod::MvecPictures => "mvec-pictures",
             SortMethod::MvecModels => "mvec-models",
             SortMethod::MvecAll => "mvec-all",
+            SortMethod::Dmvc => "dmvc",
         }
     }
 
     fn draws(self, draws: u64) -> u64 {
         match self {
-            SortMethod::SingleView | SortMethod::MvecModels => 1,
+            SortMethod::SingleView | SortMethod::MvecModels | SortMethod::Dmvc => 1,
             SortMethod::MvecPictures | SortMethod::MvecAll => draws.max(1),
         }
     }
@@ -103,7 +114,7 @@ pub fn sort_cost(method: SortMethod, objects: usize, dims: &[usize], draws: u64)
     let threads = rayon::current_num_threads() as f64;
     let used: &[usize] = match method {
         SortMethod::SingleView | SortMethod::MvecPictures => &dims[..dims.len().min(1)],
-        SortMethod::MvecModels | SortMethod::MvecAll => dims,
+        SortMethod::MvecModels | SortMethod::MvecAll | SortMethod::Dmvc => dims,
     };
     let widest = used.iter().copied().max().unwrap_or(0);
     let draws = method.draws(draws) as f64;
@@ -138,6 +149,14 @@ pub fn sort_objects(p: &SortProblem) -> Result<SortOutcome, ClusterError> {
     let views: &[ArrayView2<f64>] = match p.method {
         SortMethod::SingleView | SortMethod::MvecPictures => &p.views[..1],
         SortMethod::MvecModels | SortMethod::MvecAll => &p.views,
+        SortMethod::Dmvc => {
+            return Err(ClusterError::InvalidParam {
+                name: "method",
+                rule: "an ensemble method (dmvc clusters every picture by deep multi-view \
+                       clustering, then decide_by_pictures decides)",
+                value: "dmvc".into(),
+            });
+        }
     };
     // Each draw of one picture per object is clustered in every view used.
     let co = picture_draws(&p.objects, p.method.draws(p.draws), p.seed, |picked, _| {
@@ -164,6 +183,74 @@ pub fn sort_objects(p: &SortProblem) -> Result<SortOutcome, ClusterError> {
         confidence,
         medoids,
         partitions: co.partitions(),
+    })
+}
+
+/// The decisions from a clustering of every picture into `bins` (`labels[i]` of picture
+/// i, as deep multi-view clustering gives them): an object goes to the bin most of its
+/// pictures are in (a tie to the lower bin). Its confidence is, as MVEC's, the share of its
+/// pictures in that bin minus the share in the next-best one; for an object seen in one
+/// picture it is the silhouette of that picture among one picture per object in `view`
+/// (the learned embedding), as a single-view decision's. A bin's medoid is the medoid of
+/// the pictures clustered into it, so a bin no object's majority chose still has one.
+pub fn decide_by_pictures(
+    labels: &[usize],
+    objects: &[Vec<usize>],
+    bins: usize,
+    view: ArrayView2<f64>,
+) -> Result<SortOutcome, ClusterError> {
+    let n = view.nrows();
+    if objects.is_empty() || n == 0 || objects.iter().any(|p| p.is_empty()) {
+        return Err(ClusterError::EmptyData);
+    }
+    if labels.len() != n || labels.iter().any(|&l| l >= bins) {
+        return Err(ClusterError::InvalidParam {
+            name: "labels",
+            rule: "one bin below `bins` per row of the view",
+            value: format!("{} labels for {n} rows", labels.len()),
+        });
+    }
+    if let Some(&i) = objects.iter().flatten().find(|&&i| i >= n) {
+        return Err(ClusterError::InvalidParam {
+            name: "objects",
+            rule: "picture indices below the rows of the view",
+            value: i.to_string(),
+        });
+    }
+    let mut decided = Vec::with_capacity(objects.len());
+    let mut confidence = Vec::with_capacity(objects.len());
+    for pictures in objects {
+        let mut votes = vec![0usize; bins];
+        for &i in pictures {
+            votes[labels[i]] += 1;
+        }
+        let bin = (0..bins)
+            .max_by_key(|&b| (votes[b], std::cmp::Reverse(b)))
+            .unwrap_or(0);
+        let runner_up = (0..bins)
+            .filter(|&b| b != bin)
+            .map(|b| votes[b])
+            .max()
+            .unwrap_or(0);
+        decided.push(bin);
+        confidence.push((votes[bin] - runner_up) as f64 / pictures.len().max(1) as f64);
+    }
+    if objects.iter().any(|p| p.len() == 1) {
+        let picked: Vec<usize> = objects.iter().map(|p| p[0]).collect();
+        let single = silhouettes(view, &picked, &decided);
+        for (o, pictures) in objects.iter().enumerate() {
+            if pictures.len() == 1 {
+                confidence[o] = single[o];
+            }
+        }
+    }
+    let each: Vec<Vec<usize>> = (0..n).map(|i| vec![i]).collect();
+    let medoids = medoid_pictures(view, &each, labels, bins);
+    Ok(SortOutcome {
+        bins: decided,
+        confidence,
+        medoids,
+        partitions: 1,
     })
 }
 
@@ -327,5 +414,47 @@ mod tests {
         ));
         p.bins = 0;
         assert!(sort_objects(&p).is_err());
+    }
+
+    #[test]
+    fn pictures_decide_their_object_by_majority() {
+        let (x, mut objects, classes) = problem();
+        // Each picture clustered by its class, the outlier pictures (class 0, j = 2) into
+        // bin 2; one more object seen once, near class 1.
+        let mut labels: Vec<usize> = (0..x.nrows())
+            .map(|i| {
+                if i % 3 == 2 && i < 6 {
+                    2
+                } else {
+                    classes[i / 3]
+                }
+            })
+            .collect();
+        let mut rows = x.clone().into_raw_vec_and_offset().0;
+        rows.extend([10.5, 0.5]);
+        let x = Array2::from_shape_vec((x.nrows() + 1, 2), rows).unwrap();
+        labels.push(1);
+        objects.push(vec![x.nrows() - 1]);
+        let out = decide_by_pictures(&labels, &objects, 3, x.view()).unwrap();
+        let mut expected = classes.clone();
+        expected.push(1);
+        assert_eq!(out.bins, expected);
+        // Two of three pictures agree on class 0 objects, all three elsewhere.
+        assert!((out.confidence[0] - 1.0 / 3.0).abs() < 1e-12);
+        assert_eq!(out.confidence[2], 1.0);
+        // The object seen once gets its silhouette, high near its class.
+        assert!(out.confidence[6] > 0.5 && out.confidence[6] <= 1.0);
+        for (b, &m) in out.medoids.iter().enumerate() {
+            assert_eq!(labels[m], b);
+        }
+        // A tie goes to the lower bin, with no confidence.
+        let tie = decide_by_pictures(&[0, 1], &[vec![0, 1]], 2, x.slice(ndarray::s![..2, ..]));
+        let tie = tie.unwrap();
+        assert_eq!((tie.bins[0], tie.confidence[0]), (0, 0.0));
+        // Labels that do not fit are refused, not indexed.
+        assert!(decide_by_pictures(&labels[1..], &objects, 3, x.view()).is_err());
+        assert!(decide_by_pictures(&labels, &objects, 2, x.view()).is_err());
+        assert!(decide_by_pictures(&labels, &[vec![]], 3, x.view()).is_err());
+        assert!(decide_by_pictures(&labels, &[vec![99]], 3, x.view()).is_err());
     }
 }

@@ -103,11 +103,15 @@ async fn invalid_sessions_are_rejected_naming_the_field() {
     assert!(sessions.items.is_empty(), "nothing stored");
 }
 
-#[tokio::test]
-async fn objects_go_to_bins_with_confidence_medoids_and_metrics() {
-    let Some(models) = common::provisioned_models() else {
-        return;
-    };
+/// A core with the provisioned networks and a set of nine generated objects of three kinds,
+/// each seen in three pictures (the core, which holds the database, comes along); none
+/// without `make models`.
+async fn table() -> Option<(
+    common::TestCore,
+    ursa::service::Ursa,
+    ursa::model::ImageSetMeta,
+)> {
+    let models = common::provisioned_models()?;
     let t = common::core().await;
     let ursa = t.ursa.clone().with_models(models);
     let (files, labels) = common::objects(9, 5);
@@ -115,6 +119,14 @@ async fn objects_go_to_bins_with_confidence_medoids_and_metrics() {
         .create_image_set(Some("table".into()), files, Some(metadata(&labels)))
         .await
         .unwrap();
+    Some((t, ursa, set))
+}
+
+#[tokio::test]
+async fn objects_go_to_bins_with_confidence_medoids_and_metrics() {
+    let Some((_core, ursa, set)) = table().await else {
+        return;
+    };
     let images = ursa.get_image_set(&set.id).await.unwrap().images;
     for method in ["single-view", "mvec-pictures", "mvec-models", "mvec-all"] {
         let mut r = request(&set.id, 3, method);
@@ -184,4 +196,63 @@ async fn objects_go_to_bins_with_confidence_medoids_and_metrics() {
     assert_eq!(run.assignments.len(), 27);
     assert_eq!(run.params.partitions, Some(2));
     assert!(run.metrics.unwrap().nmi > 0.9);
+}
+
+#[tokio::test]
+async fn dmvc_sessions_decide_objects_by_their_pictures_and_keep_their_run() {
+    let Some((_core, ursa, set)) = table().await else {
+        return;
+    };
+    let two = vec!["efficientnet-lite0".into(), "efficientnet-lite1".into()];
+    // One model is not multi-view; the session's own field is named.
+    let e = ursa
+        .create_sorting_session(request(&set.id, 3, "dmvc"))
+        .await
+        .unwrap_err();
+    assert_eq!(field_of(e), "models");
+    let mut r = request(&set.id, 1, "dmvc");
+    r.models = Some(two.clone());
+    assert_eq!(
+        field_of(ursa.create_sorting_session(r.clone()).await.unwrap_err()),
+        "bins",
+        "JULE needs two clusters or more"
+    );
+    r.bins = 3;
+    let s = ursa.create_sorting_session(r.clone()).await.unwrap();
+    assert_eq!(s.method, "dmvc");
+    assert_eq!((s.objects.len(), s.bins.len(), s.partitions), (9, 3, 1));
+    assert!(
+        s.objects
+            .iter()
+            .all(|o| o.n_pictures == 3 && (0.0..=1.0).contains(&o.confidence))
+    );
+    let m = s.metrics.as_ref().expect("every object is labelled");
+    assert!(m.nmi > 0.8, "NMI {}", m.nmi);
+    // The run behind it is stored, with its network: newcomers can be assigned.
+    let run = ursa
+        .get_clustering(
+            s.clustering_id
+                .as_deref()
+                .expect("a dmvc session names its run"),
+        )
+        .await
+        .unwrap();
+    assert_eq!((run.algorithm.as_str(), run.k), ("dmvc", 3));
+    assert!(run.learned.is_some());
+    // Each object went where most of its pictures went.
+    let images = ursa.get_image_set(&set.id).await.unwrap().images;
+    for o in &s.objects {
+        let mut votes = [0usize; 3];
+        for (im, &label) in images.iter().zip(&run.assignments) {
+            if im.metadata.object_id.as_deref() == Some(o.object_id.as_str()) {
+                votes[label] += 1;
+            }
+        }
+        assert_eq!(votes[o.bin], *votes.iter().max().unwrap(), "{o:?}");
+    }
+    // The same seed, the same decisions.
+    let again = ursa.create_sorting_session(r).await.unwrap();
+    assert_eq!(again.objects, s.objects);
+    let stored = ursa.get_sorting_session(&s.id).await.unwrap();
+    assert_eq!(stored.clustering_id, s.clustering_id);
 }

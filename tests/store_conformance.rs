@@ -264,6 +264,7 @@ async fn sessions_scorers_and_features(store: &dyn Store) {
         partitions: 3,
         timings_ms: BTreeMap::new(),
         created_at: now_rfc3339(),
+        clustering_id: None,
     };
     let p1 = session("p1", "s1");
     store.insert_sorting_session(&p1).await.unwrap();

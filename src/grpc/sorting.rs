@@ -62,8 +62,10 @@ fn session_to_pb(s: SortingSession) -> pb::SortingSession {
         partitions,
         timings_ms,
         created_at,
+        clustering_id,
     } = s;
     pb::SortingSession {
+        clustering_id: clustering_id.unwrap_or_default(),
         id,
         image_set_id,
         method: SORT_METHOD.value(Some(&method)),

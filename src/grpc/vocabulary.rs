@@ -117,6 +117,7 @@ pub(crate) const SORT_METHOD: Vocabulary = Vocabulary {
         (pb::SortMethod::MvecPictures as i32, "mvec-pictures"),
         (pb::SortMethod::MvecModels as i32, "mvec-models"),
         (pb::SortMethod::MvecAll as i32, "mvec-all"),
+        (pb::SortMethod::Dmvc as i32, "dmvc"),
     ],
     defined: |v| pb::SortMethod::try_from(v).is_ok(),
 };

@@ -8,6 +8,7 @@ use std::time::Instant;
 use ndarray::ArrayView2;
 use serde::{Deserialize, Serialize};
 
+use super::clusterings::{ClusterParams, FeatureRequest};
 use super::{ClusterRequest, JobContext, Ursa, UrsaError, elapsed_ms};
 use crate::cluster::agglomerative::Linkage;
 use crate::metrics::{self, Scores};
@@ -16,7 +17,8 @@ use crate::model::{
     ResolvedParams, RunStatus, SortingSession, new_id, now_rfc3339,
 };
 use crate::sorting::{
-    AMBIGUOUS_BELOW, SortMethod, SortOutcome, SortProblem, sort_cost, sort_objects,
+    AMBIGUOUS_BELOW, SortMethod, SortOutcome, SortProblem, decide_by_pictures, sort_cost,
+    sort_objects,
 };
 
 /// MVEC draws when not given: the thesis' N = 1000.
@@ -102,6 +104,22 @@ struct Plan {
     seed: u64,
 }
 
+impl Plan {
+    fn check_bins(&self, objects: &Objects) -> Result<(), UrsaError> {
+        if self.bins > objects.ids.len() {
+            return Err(UrsaError::invalid(
+                "bins",
+                format!(
+                    "must be at most the number of objects ({}), got {}",
+                    objects.ids.len(),
+                    self.bins
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// The result of a sort with what it ran on.
 struct Sorted {
     images: Vec<ImageRecord>,
@@ -124,7 +142,7 @@ impl Ursa {
             SortMethod::SingleView | SortMethod::MvecPictures => {
                 ready.into_iter().take(1).collect()
             }
-            SortMethod::MvecModels | SortMethod::MvecAll => ready,
+            SortMethod::MvecModels | SortMethod::MvecAll | SortMethod::Dmvc => ready,
         }
     }
 
@@ -169,6 +187,12 @@ impl Ursa {
             .clone()
             .unwrap_or_else(|| self.default_models(method));
         self.check_models(&models, "models")?;
+        if method == SortMethod::Dmvc && models.len() < 2 {
+            return Err(UrsaError::invalid(
+                "models",
+                "dmvc needs two models or more (one view per model)",
+            ));
+        }
         Ok(Plan {
             method,
             models,
@@ -186,16 +210,7 @@ impl Ursa {
         plan: &Plan,
         ctx: &JobContext,
     ) -> Result<Sorted, UrsaError> {
-        if plan.bins > objects.ids.len() {
-            return Err(UrsaError::invalid(
-                "bins",
-                format!(
-                    "must be at most the number of objects ({}), got {}",
-                    objects.ids.len(),
-                    plan.bins
-                ),
-            ));
-        }
+        plan.check_bins(&objects)?;
         let dims = plan
             .models
             .iter()
@@ -261,6 +276,79 @@ impl Ursa {
         })
     }
 
+    /// A dmvc session's sort: a dmvc clustering run of every picture (stored, with its
+    /// network, checkpointed per period inside a job), then each object decided by its
+    /// pictures in the learned embedding. Returns the sort and the run's id.
+    async fn dmvc_sort(
+        &self,
+        image_set_id: &str,
+        images: Vec<ImageRecord>,
+        objects: Objects,
+        plan: &Plan,
+        ctx: &JobContext,
+    ) -> Result<(Sorted, String), UrsaError> {
+        plan.check_bins(&objects)?;
+        let request = ClusterRequest {
+            dataset_id: None,
+            image_set_id: Some(image_set_id.to_string()),
+            features: Some(FeatureRequest {
+                model: None,
+                models: plan.models.clone(),
+            }),
+            algorithm: "dmvc".into(),
+            k: plan.bins as i64,
+            params: ClusterParams {
+                seed: Some(plan.seed),
+                ..Default::default()
+            },
+        };
+        // The run's rules are the session's: errors name the session's fields.
+        let run = self
+            .dmvc_clustering(request, ctx)
+            .await
+            .map_err(|e| match e {
+                UrsaError::InvalidArgument { field, message } => UrsaError::InvalidArgument {
+                    field: match field.as_str() {
+                        "k" => "bins".to_string(),
+                        f => f.strip_prefix("features.").unwrap_or(f).to_string(),
+                    },
+                    message,
+                },
+                other => other,
+            })?;
+        if run.assignments.len() != images.len() {
+            return Err(UrsaError::Aborted(format!(
+                "image set {image_set_id} changed while its pictures were clustered \
+                 ({} pictures, then {}); sort it again",
+                images.len(),
+                run.assignments.len()
+            )));
+        }
+        let (_, embedding) = self.clustering_embedding(&run.id).await?;
+        let cost = sort_cost(SortMethod::Dmvc, objects.ids.len(), &[embedding.ncols()], 1);
+        let permit = self.compute_permit_for(cost).await?;
+        let t = Instant::now();
+        let (labels, pictures, bins) =
+            (run.assignments.clone(), objects.pictures.clone(), plan.bins);
+        let outcome = permit
+            .run("sorting", move || {
+                decide_by_pictures(&labels, &pictures, bins, embedding.view())
+                    .map_err(UrsaError::from)
+            })
+            .await??;
+        let mut timings_ms = run.timings_ms.clone();
+        timings_ms.insert("decide".into(), elapsed_ms(t));
+        timings_ms.remove("total");
+        let sorted = Sorted {
+            images,
+            objects,
+            outcome,
+            features: run.features.into_iter().collect(),
+            timings_ms,
+        };
+        Ok((sorted, run.id))
+    }
+
     pub async fn create_sorting_session(
         &self,
         r: SortRequest,
@@ -275,9 +363,10 @@ impl Ursa {
         client_deadline: Option<std::time::Duration>,
     ) -> Result<SortingSession, UrsaError> {
         let ctx = JobContext::with_deadline(self.limits.budget.deadline(client_deadline));
-        self.create_sorting_session_with(r, &ctx)
-            .await
-            .map_err(|e| ctx.explain(e))
+        match self.create_sorting_session_with(r, &ctx).await {
+            Ok(session) => Ok(session),
+            Err(e) => Err(self.limits.budget.penalise(ctx.explain(e)).await),
+        }
     }
 
     pub async fn create_sorting_session_with(
@@ -289,8 +378,16 @@ impl Ursa {
         let plan = self.plan(&r)?;
         let images = self.pictures_of(&r.image_set_id).await?;
         let objects = group_by_object(&images)?;
-        let sorted = self.sort_set(images, objects, &plan, ctx).await?;
-        let session = session_from(r.image_set_id, &plan, sorted, started);
+        let (sorted, clustering_id) = if plan.method == SortMethod::Dmvc {
+            let (sorted, run) = self
+                .dmvc_sort(&r.image_set_id, images, objects, &plan, ctx)
+                .await?;
+            (sorted, Some(run))
+        } else {
+            (self.sort_set(images, objects, &plan, ctx).await?, None)
+        };
+        let mut session = session_from(r.image_set_id, &plan, sorted, started);
+        session.clustering_id = clustering_id;
         self.store.insert_sorting_session(&session).await?;
         tracing::info!(id = %session.id, method = %session.method, objects = session.objects.len(), "sorting session finished");
         Ok(session)
@@ -462,7 +559,7 @@ fn session_from(image_set_id: String, plan: &Plan, s: Sorted, started: Instant) 
         n_bins: plan.bins,
         params: ResolvedParams {
             models: plan.models.clone(),
-            draws: Some(plan.draws),
+            draws: (plan.method != SortMethod::Dmvc).then_some(plan.draws),
             seed: Some(plan.seed),
             ..Default::default()
         },
@@ -473,5 +570,6 @@ fn session_from(image_set_id: String, plan: &Plan, s: Sorted, started: Instant) 
         partitions: outcome.partitions,
         timings_ms,
         created_at: now_rfc3339(),
+        clustering_id: None,
     }
 }
