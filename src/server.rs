@@ -82,6 +82,11 @@ pub struct ServeConfig {
     /// it stops and answers 504 / DEADLINE_EXCEEDED. Background jobs have none.
     #[arg(long, env = "URSA_REQUEST_DEADLINE", default_value = "30s", value_parser = humantime::parse_duration)]
     pub request_deadline: std::time::Duration,
+    /// How long a synchronous request refused for the budget (413 / RESOURCE_EXHAUSTED, 504
+    /// / DEADLINE_EXCEEDED) waits before its answer, so that a client retrying over-budget
+    /// work back to back cannot take the server's time from the others. 0 turns it off.
+    #[arg(long, env = "URSA_REFUSAL_DELAY", default_value = "250ms", value_parser = humantime::parse_duration)]
+    pub refusal_delay: std::time::Duration,
     /// Attempts of a background job; a job whose attempts all ended with the process dying
     /// (or losing its lease) ends `failed` instead of being claimed again.
     #[arg(long, env = "URSA_JOB_MAX_ATTEMPTS", default_value_t = 3)]
@@ -422,6 +427,7 @@ impl Server {
             budget: crate::service::Budget {
                 max_request_memory,
                 request_deadline: config.request_deadline,
+                refusal_delay: config.refusal_delay,
             },
         };
         let models = Arc::new(config.model_registry());

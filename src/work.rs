@@ -68,6 +68,9 @@ pub enum Interrupted {
     DeadlineExceeded,
 }
 
+/// Time a loop runs before [`Stop::check_pace`] projects its end.
+pub const PACE_AFTER: std::time::Duration = std::time::Duration::from_millis(500);
+
 /// A cheap, cloneable handle that long computations poll. Checking costs one atomic load
 /// and, with a deadline, one clock read: call it between steps of a few milliseconds.
 #[derive(Debug, Clone, Default)]
@@ -105,6 +108,37 @@ impl Stop {
         Ok(())
     }
 
+    /// [`Stop::check`] inside a loop of `total` steps of about equal cost, `done` of them
+    /// done since `started`: also `Err(DeadlineExceeded)` once the pace so far, extrapolated
+    /// to every step, would pass the deadline. Work that cannot finish in time then gives
+    /// its cores back after a small part of it, not at the deadline. The estimates made
+    /// before work starts are lower bounds and admit such work; the pace is measured.
+    /// No projection in the first [`PACE_AFTER`] (caches and pages warming up).
+    pub fn check_pace(
+        &self,
+        started: Instant,
+        done: usize,
+        total: usize,
+    ) -> Result<(), Interrupted> {
+        self.check()?;
+        let Some(deadline) = self.deadline else {
+            return Ok(());
+        };
+        let elapsed = started.elapsed();
+        if done == 0 || done >= total || elapsed < PACE_AFTER {
+            return Ok(());
+        }
+        let projected = std::time::Duration::try_from_secs_f64(
+            elapsed.as_secs_f64() * (total as f64 / done as f64),
+        )
+        .ok()
+        .and_then(|p| started.checked_add(p));
+        match projected {
+            Some(end) if end <= deadline => Ok(()),
+            _ => Err(Interrupted::DeadlineExceeded),
+        }
+    }
+
     /// True once the work should stop.
     pub fn is_set(&self) -> bool {
         self.check().is_err()
@@ -129,6 +163,29 @@ mod tests {
             Some(Instant::now() - Duration::from_millis(1)),
         );
         assert_eq!(past.check(), Err(Interrupted::DeadlineExceeded));
+    }
+
+    #[test]
+    fn a_pace_that_cannot_make_the_deadline_stops_early() {
+        let flag = Arc::new(AtomicBool::new(false));
+        let stop = Stop::new(flag, Some(Instant::now() + Duration::from_secs(2)));
+        let started = Instant::now() - Duration::from_millis(600);
+        // One step in 600 ms of a hundred: 60 s projected, past the deadline.
+        assert_eq!(
+            stop.check_pace(started, 1, 100),
+            Err(Interrupted::DeadlineExceeded)
+        );
+        // Nearly done: about 606 ms projected.
+        assert_eq!(stop.check_pace(started, 99, 100), Ok(()));
+        // Too early to tell, nothing done, or absurd totals: no panic, a clear answer.
+        assert_eq!(stop.check_pace(Instant::now(), 1, 100), Ok(()));
+        assert_eq!(stop.check_pace(started, 0, 100), Ok(()));
+        assert_eq!(
+            stop.check_pace(started, 1, usize::MAX),
+            Err(Interrupted::DeadlineExceeded)
+        );
+        // Without a deadline there is nothing to project against.
+        assert_eq!(Stop::never().check_pace(started, 1, usize::MAX), Ok(()));
     }
 
     #[test]

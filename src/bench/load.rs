@@ -33,6 +33,26 @@ pub struct LoadBench {
     /// The server's `--max-request-memory` (bytes).
     #[arg(long, default_value_t = 2_000_000_000)]
     pub max_request_memory: u64,
+    /// Parts of the hostile mix to run (to see what each costs): over-budget (requests
+    /// over the budgets), slow (slow headers and bodies), idle (idle connections), drive
+    /// (idle Drive sessions), or none (the second phase as calm as the first: what the
+    /// database grown by the first phase costs alone).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "over-budget,slow,idle,drive"
+    )]
+    pub hostile: Vec<HostilePart>,
+}
+
+/// A part of the hostile mix.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum HostilePart {
+    None,
+    OverBudget,
+    Slow,
+    Idle,
+    Drive,
 }
 
 /// Latencies of one kind of request, and its errors.
@@ -199,13 +219,15 @@ async fn hostile(
     base: String,
     grpc: String,
     huge: String,
+    parts: Vec<HostilePart>,
     stop: Arc<AtomicBool>,
     tally: Arc<Mutex<Tally>>,
 ) {
     let addr = base.trim_start_matches("http://").to_string();
     let mut tasks = Vec::new();
+    let runs = |part| if parts.contains(&part) { 1 } else { 0 };
     // Requests over the memory and time budgets, back to back.
-    for i in 0..4 {
+    for i in 0..4 * runs(HostilePart::OverBudget) {
         let (base, huge, stop, tally) = (base.clone(), huge.clone(), stop.clone(), tally.clone());
         tasks.push(tokio::spawn(async move {
             let http = reqwest::Client::new();
@@ -229,7 +251,7 @@ async fn hostile(
         }));
     }
     // Slow-header clients (a byte every 500 ms) and slow bodies, reconnecting when dropped.
-    for i in 0..70 {
+    for i in 0..70 * runs(HostilePart::Slow) {
         let (addr, stop) = (addr.clone(), stop.clone());
         tasks.push(tokio::spawn(async move {
             while !stop.load(Ordering::Relaxed) {
@@ -258,7 +280,7 @@ async fn hostile(
         }));
     }
     // Idle connections, reopened when the server closes them.
-    for _ in 0..500 {
+    for _ in 0..500 * runs(HostilePart::Idle) {
         let (addr, stop) = (addr.clone(), stop.clone());
         tasks.push(tokio::spawn(async move {
             while !stop.load(Ordering::Relaxed) {
@@ -274,7 +296,7 @@ async fn hostile(
         }));
     }
     // Idle Drive sessions: settings, then silence.
-    for _ in 0..32 {
+    for _ in 0..32 * runs(HostilePart::Drive) {
         let (grpc, stop) = (grpc.clone(), stop.clone());
         tasks.push(tokio::spawn(async move {
             use crate::grpc::pb::trajectory_service_client::TrajectoryServiceClient;
@@ -329,6 +351,7 @@ async fn phase(
             base.to_string(),
             grpc,
             huge,
+            b.hostile.clone(),
             stop.clone(),
             tally.clone(),
         ))

@@ -41,6 +41,9 @@ pub struct Budget {
     pub max_request_memory: u64,
     /// Deadline of a synchronous request that names none shorter.
     pub request_deadline: Duration,
+    /// How long a synchronous request refused for the budget (over the memory or time
+    /// budget, or stopped at the deadline) waits before its answer ([`Budget::penalise`]).
+    pub refusal_delay: Duration,
 }
 
 impl Default for Budget {
@@ -48,6 +51,7 @@ impl Default for Budget {
         Budget {
             max_request_memory: default_request_memory(),
             request_deadline: Duration::from_secs(30),
+            refusal_delay: DEFAULT_REFUSAL_DELAY,
         }
     }
 }
@@ -139,7 +143,33 @@ pub fn human_bytes(bytes: f64) -> String {
     }
 }
 
+/// The default [`Budget::refusal_delay`].
+pub const DEFAULT_REFUSAL_DELAY: Duration = Duration::from_millis(250);
+
 impl Budget {
+    /// `e`, after [`Budget::refusal_delay`] when it refuses the request for the budget.
+    ///
+    /// A client that sends over-budget work back to back is refused in microseconds, and
+    /// then sends the next: the load benchmark's four such clients sent 4,000 refusals a
+    /// second and doubled the p99 of everyone else. Waiting (a timer, nothing held) caps each
+    /// at a few requests a second; a client that got one refusal loses a quarter second.
+    pub async fn penalise(&self, e: UrsaError) -> UrsaError {
+        let refused = match &e {
+            UrsaError::ResourceExhausted { .. } | UrsaError::DeadlineExceeded { .. } => true,
+            UrsaError::InvalidArgument { .. }
+            | UrsaError::NotFound { .. }
+            | UrsaError::TooLarge { .. }
+            | UrsaError::Cancelled
+            | UrsaError::Aborted(_)
+            | UrsaError::Unavailable(_)
+            | UrsaError::Internal(_) => false,
+        };
+        if refused && !self.refusal_delay.is_zero() {
+            tokio::time::sleep(self.refusal_delay).await;
+        }
+        e
+    }
+
     /// Admits work of `cost` described as `what` (`agglomerative clustering of 200000 x 1`),
     /// or refuses it naming the limit; `fits` says what would fit ("at most 27000 items"),
     /// `deadline` is the request's when it has one.
@@ -195,17 +225,17 @@ pub struct Deadline {
 
 impl Deadline {
     /// `e` with the deadline's length filled in when it is the deadline's doing (work stopped
-    /// by it answers `Cancelled` or a bare `DeadlineExceeded`).
+    /// by it answers a bare `DeadlineExceeded`, or `Cancelled` once the deadline passed).
     pub fn explain(&self, e: UrsaError) -> UrsaError {
+        let exceeded = || UrsaError::DeadlineExceeded {
+            seconds: self.total.as_secs_f64(),
+            hint: DEADLINE_HINT.to_string(),
+        };
         match e {
-            UrsaError::Cancelled | UrsaError::DeadlineExceeded { .. }
-                if Instant::now() >= self.at =>
-            {
-                UrsaError::DeadlineExceeded {
-                    seconds: self.total.as_secs_f64(),
-                    hint: DEADLINE_HINT.to_string(),
-                }
-            }
+            // Before the deadline too: work whose pace shows it cannot finish in time stops
+            // early ([`crate::work::Stop::check_pace`]).
+            UrsaError::DeadlineExceeded { .. } => exceeded(),
+            UrsaError::Cancelled if Instant::now() >= self.at => exceeded(),
             other => other,
         }
     }
@@ -238,11 +268,32 @@ pub fn largest_fitting(limit: u64, cost: impl Fn(usize) -> Cost) -> usize {
 mod tests {
     use super::*;
 
+    #[tokio::test]
+    async fn refusals_for_the_budget_wait_and_other_errors_do_not() {
+        let b = Budget {
+            max_request_memory: 1 << 30,
+            request_deadline: Duration::from_secs(30),
+            refusal_delay: Duration::from_millis(200),
+        };
+        let t = Instant::now();
+        let e = b.penalise(UrsaError::deadline()).await;
+        assert!(matches!(e, UrsaError::DeadlineExceeded { .. }));
+        assert!(t.elapsed() >= Duration::from_millis(200));
+        let t = Instant::now();
+        let e = b.penalise(UrsaError::invalid("k", "too small")).await;
+        assert!(matches!(e, UrsaError::InvalidArgument { .. }));
+        assert!(
+            t.elapsed() < Duration::from_millis(200),
+            "no wait for a user error"
+        );
+    }
+
     #[test]
     fn refusals_name_the_limit_and_what_fits() {
         let b = Budget {
             max_request_memory: 1 << 30,
             request_deadline: Duration::from_secs(30),
+            refusal_delay: Duration::ZERO,
         };
         let cost = Cost::values(200_000.0 * 200_000.0, 8);
         let e = b

@@ -192,6 +192,44 @@ pub fn parse_csv(bytes: &[u8], name: Option<String>) -> Result<NewDataset, UrsaE
     Ok(out)
 }
 
+/// Shapes kept by [`Ursa::dataset_shape`]; past this many the cache starts over.
+const CACHED_SHAPES: usize = 10_000;
+
+impl super::Ursa {
+    /// Rows and columns of dataset `id`, what every clustering's admission needs. A dataset
+    /// never changes once stored, so its shape is kept in memory after the first read:
+    /// requests refused by the budget then cost no database read (profiled under the load
+    /// benchmark's hostile mix, hundreds of refusals a second took reader connections from
+    /// the other requests). A deleted dataset is forgotten; on another replica a stale
+    /// shape only lets a request on to the full read, which finds nothing.
+    pub async fn dataset_shape(&self, id: &str) -> Result<(usize, usize), UrsaError> {
+        if let Some(&shape) = self.shapes().get(id) {
+            return Ok(shape);
+        }
+        let meta = self.get_dataset_meta(id).await?;
+        let shape = (meta.n_items, meta.n_features);
+        let mut shapes = self.shapes();
+        if shapes.len() >= CACHED_SHAPES {
+            shapes.clear();
+        }
+        shapes.insert(id.to_string(), shape);
+        Ok(shape)
+    }
+
+    pub(super) fn forget_dataset_shape(&self, id: &str) {
+        self.shapes().remove(id);
+    }
+
+    fn shapes(
+        &self,
+    ) -> std::sync::MutexGuard<'_, std::collections::HashMap<String, (usize, usize)>> {
+        // A panic while the lock was held cannot leave a half-written map entry.
+        self.dataset_shapes
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -27,7 +27,7 @@ pub enum UrsaError {
         hint: String,
     },
     /// The request's deadline passed; the work was stopped.
-    #[error("the deadline of {seconds:.1} s passed before the work finished; {hint}")]
+    #[error("the work could not finish within the deadline of {seconds:.1} s; {hint}")]
     DeadlineExceeded { seconds: f64, hint: String },
     /// The work was cancelled before it finished.
     #[error("cancelled")]

@@ -113,6 +113,8 @@ pub struct Ursa {
     /// Parsed view scorers by name with the `created_at` they were stored with: a kNN
     /// scorer is tens of megabytes, too much to read and parse on every scoring request.
     view_scorers: Arc<std::sync::Mutex<HashMap<String, LoadedScorer>>>,
+    /// Rows and columns of datasets by id ([`Ursa::dataset_shape`]).
+    dataset_shapes: Arc<std::sync::Mutex<HashMap<String, (usize, usize)>>>,
 }
 
 /// A view scorer parsed from the store, and which stored version it is.
@@ -246,6 +248,7 @@ impl Ursa {
             stopping: Arc::new(tokio::sync::watch::channel(false).0),
             drive_sessions: cell::drive_semaphore(limits.drive),
             view_scorers: Default::default(),
+            dataset_shapes: Default::default(),
         }
     }
 
@@ -359,6 +362,7 @@ impl Ursa {
     }
 
     pub async fn delete_dataset(&self, id: &str) -> Result<(), UrsaError> {
+        self.forget_dataset_shape(id);
         if self.store.delete_dataset(id).await? {
             Ok(())
         } else {
@@ -417,9 +421,10 @@ impl Ursa {
         client_deadline: Option<std::time::Duration>,
     ) -> Result<ClusteringRun, UrsaError> {
         let ctx = JobContext::with_deadline(self.limits.budget.deadline(client_deadline));
-        self.create_clustering_with(request, &ctx)
-            .await
-            .map_err(|e| ctx.explain(e))
+        match self.create_clustering_with(request, &ctx).await {
+            Ok(run) => Ok(run),
+            Err(e) => Err(self.limits.budget.penalise(ctx.explain(e)).await),
+        }
     }
 
     /// Begins the shutdown: open watch streams send their final event and end.
@@ -455,7 +460,7 @@ impl Ursa {
         let source = request.source()?;
         // Parameters are checked before any feature extraction, so a typo costs nothing.
         let (n_known, is_image_set) = match source {
-            Source::Dataset(id) => (self.get_dataset_meta(id).await?.n_items, false),
+            Source::Dataset(id) => (self.dataset_shape(id).await?.0, false),
             Source::ImageSet { id, ref models } => {
                 self.models.info(models[0])?;
                 (self.get_image_set_meta(id).await?.n_images, true)
@@ -463,7 +468,7 @@ impl Ursa {
         };
         let (algorithm, params) = request.resolve(n_known)?;
         let dim_known = match source {
-            Source::Dataset(id) => self.get_dataset_meta(id).await?.n_features,
+            Source::Dataset(id) => self.dataset_shape(id).await?.1,
             // Before extraction only the model's declared width is known; checked again on
             // the real one.
             Source::ImageSet { ref models, .. } => self.declared_dim(models[0])?,

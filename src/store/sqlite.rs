@@ -462,19 +462,41 @@ impl Store for SqliteStore {
         filter: &RunFilter,
         page: &PageRequest,
     ) -> Result<Page<ClusteringRun>, StoreError> {
-        let rows: Vec<(i64, String)> = sqlx::query_as(
-            "SELECT seq, result FROM runs WHERE seq < ?
-               AND (? IS NULL OR dataset_id = ?) AND (? IS NULL OR image_set_id = ?)
-             ORDER BY seq DESC LIMIT ?",
-        )
-        .bind(page.after.unwrap_or(i64::MAX))
-        .bind(&filter.dataset_id)
-        .bind(&filter.dataset_id)
-        .bind(&filter.image_set_id)
-        .bind(&filter.image_set_id)
-        .bind(page.limit as i64 + 1)
-        .fetch_all(&self.reader)
-        .await?;
+        // One statement per filter, each answered by its index (`runs_by_dataset`,
+        // `runs_by_image_set`): `(? IS NULL OR dataset_id = ?)` made SQLite walk every run
+        // backwards by seq, so listing one dataset's runs grew with the whole table (found
+        // profiling the load benchmark, whose second phase ran 1.6x slower for it).
+        let (sql, keys): (&'static str, Vec<&str>) =
+            match (filter.dataset_id.as_deref(), filter.image_set_id.as_deref()) {
+                (None, None) => (
+                    "SELECT seq, result FROM runs WHERE seq < ? ORDER BY seq DESC LIMIT ?",
+                    vec![],
+                ),
+                (Some(d), None) => (
+                    "SELECT seq, result FROM runs WHERE dataset_id = ? AND seq < ?
+                     ORDER BY seq DESC LIMIT ?",
+                    vec![d],
+                ),
+                (None, Some(s)) => (
+                    "SELECT seq, result FROM runs WHERE image_set_id = ? AND seq < ?
+                     ORDER BY seq DESC LIMIT ?",
+                    vec![s],
+                ),
+                (Some(d), Some(s)) => (
+                    "SELECT seq, result FROM runs WHERE dataset_id = ? AND image_set_id = ?
+                     AND seq < ? ORDER BY seq DESC LIMIT ?",
+                    vec![d, s],
+                ),
+            };
+        let mut query = sqlx::query_as(sql);
+        for key in keys {
+            query = query.bind(key);
+        }
+        let rows: Vec<(i64, String)> = query
+            .bind(page.after.unwrap_or(i64::MAX))
+            .bind(page.limit as i64 + 1)
+            .fetch_all(&self.reader)
+            .await?;
         let rows = rows
             .into_iter()
             .map(|(seq, t)| Ok((seq, json(&t, "run")?)))
@@ -656,16 +678,23 @@ impl Store for SqliteStore {
         image_set_id: Option<&str>,
         page: &PageRequest,
     ) -> Result<Page<SortingSession>, StoreError> {
-        let rows: Vec<(i64, String)> = sqlx::query_as(
-            "SELECT seq, result FROM sorting_sessions WHERE seq < ? AND (? IS NULL OR image_set_id = ?)
-             ORDER BY seq DESC LIMIT ?",
-        )
-        .bind(page.after.unwrap_or(i64::MAX))
-        .bind(image_set_id)
-        .bind(image_set_id)
-        .bind(page.limit as i64 + 1)
-        .fetch_all(&self.reader)
-        .await?;
+        // One statement per filter, as in `list_runs`.
+        let query = match image_set_id {
+            None => sqlx::query_as(
+                "SELECT seq, result FROM sorting_sessions WHERE seq < ?
+                 ORDER BY seq DESC LIMIT ?",
+            ),
+            Some(set) => sqlx::query_as(
+                "SELECT seq, result FROM sorting_sessions WHERE image_set_id = ? AND seq < ?
+                 ORDER BY seq DESC LIMIT ?",
+            )
+            .bind(set),
+        };
+        let rows: Vec<(i64, String)> = query
+            .bind(page.after.unwrap_or(i64::MAX))
+            .bind(page.limit as i64 + 1)
+            .fetch_all(&self.reader)
+            .await?;
         let rows = rows
             .into_iter()
             .map(|(seq, t)| Ok((seq, json(&t, "sorting session")?)))
@@ -688,5 +717,74 @@ mod tests {
         let e = super::stored_json(&nan, "view of a.png").unwrap_err();
         assert!(e.to_string().contains("would not read back"), "{e}");
         assert_eq!(super::stored_json(&View::Index(3), "view").unwrap(), "3");
+    }
+
+    /// Migration 7 rebuilds the parent table of runs: a database made by the migrations
+    /// before it keeps every dataset and every run, and the features now come last.
+    #[tokio::test]
+    async fn moving_the_features_last_keeps_datasets_and_their_runs() {
+        use sqlx::sqlite::{SqliteConnectOptions, SqlitePoolOptions};
+        let dir = tempfile::tempdir().unwrap();
+        let options = SqliteConnectOptions::new()
+            .filename(dir.path().join("old.db"))
+            .create_if_missing(true)
+            .foreign_keys(true);
+        let pool = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(options)
+            .await
+            .unwrap();
+        // The migrations before 7, as a database made by an earlier version had them.
+        let old = dir.path().join("migrations");
+        std::fs::create_dir(&old).unwrap();
+        let source = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("migrations");
+        for entry in std::fs::read_dir(source).unwrap() {
+            let path = entry.unwrap().path();
+            let name = path.file_name().unwrap().to_string_lossy().to_string();
+            if name.as_str() < "0007" {
+                std::fs::copy(&path, old.join(&name)).unwrap();
+            }
+        }
+        let before = sqlx::migrate::Migrator::new(old.as_path()).await.unwrap();
+        assert_eq!(before.iter().count(), 6);
+        before.run(&pool).await.unwrap();
+        for sql in [
+            "INSERT INTO datasets (id, name, n_items, n_features, feature_names, features, created_at) \
+             VALUES ('d1', 'one', 1, 1, '[\"x\"]', x'0000803f', 'then')",
+            "INSERT INTO runs (id, dataset_id, algorithm, k, status, params, result, created_at) \
+             VALUES ('r1', 'd1', 'kmeans', 1, 'finished', '{}', '{}', 'then')",
+        ] {
+            sqlx::query(sql).execute(&pool).await.unwrap();
+        }
+        super::MIGRATOR.run(&pool).await.unwrap();
+        let runs: i64 = sqlx::query_scalar("SELECT count(*) FROM runs WHERE dataset_id = 'd1'")
+            .fetch_one(&pool)
+            .await
+            .unwrap();
+        assert_eq!(
+            runs, 1,
+            "the run outlived the rebuild of its dataset's table"
+        );
+        let columns: Vec<String> =
+            sqlx::query_scalar("SELECT name FROM pragma_table_info('datasets')")
+                .fetch_all(&pool)
+                .await
+                .unwrap();
+        assert_eq!(columns.last().map(String::as_str), Some("features"));
+        let fk: bool = sqlx::query_scalar("PRAGMA foreign_keys")
+            .fetch_one(&pool)
+            .await
+            .unwrap();
+        assert!(fk, "foreign keys are on again after the migration");
+        // The cascade still holds on the new table.
+        sqlx::query("DELETE FROM datasets WHERE id = 'd1'")
+            .execute(&pool)
+            .await
+            .unwrap();
+        let runs: i64 = sqlx::query_scalar("SELECT count(*) FROM runs")
+            .fetch_one(&pool)
+            .await
+            .unwrap();
+        assert_eq!(runs, 0);
     }
 }

@@ -106,19 +106,38 @@ impl JobStore for SqliteStore {
         filter: &JobFilter,
         page: &PageRequest,
     ) -> Result<Page<Job>, StoreError> {
+        // One statement per filter, each answered by an index (`jobs_by_status`,
+        // `jobs_by_kind`), as in the store's `list_runs`.
         let status = filter.status.map(RunStatus::as_str);
-        let rows = sqlx::query(
-            "SELECT * FROM jobs WHERE seq < ? AND (? IS NULL OR status = ?) AND (? IS NULL OR kind = ?)
-             ORDER BY seq DESC LIMIT ?",
-        )
-        .bind(page.after.unwrap_or(i64::MAX))
-        .bind(status)
-        .bind(status)
-        .bind(filter.kind.map(JobKind::as_str))
-        .bind(filter.kind.map(JobKind::as_str))
-        .bind(page.limit as i64 + 1)
-        .fetch_all(&self.reader)
-        .await?;
+        let kind = filter.kind.map(JobKind::as_str);
+        let (sql, keys): (&'static str, Vec<&str>) = match (status, kind) {
+            (None, None) => (
+                "SELECT * FROM jobs WHERE seq < ? ORDER BY seq DESC LIMIT ?",
+                vec![],
+            ),
+            (Some(s), None) => (
+                "SELECT * FROM jobs WHERE status = ? AND seq < ? ORDER BY seq DESC LIMIT ?",
+                vec![s],
+            ),
+            (None, Some(k)) => (
+                "SELECT * FROM jobs WHERE kind = ? AND seq < ? ORDER BY seq DESC LIMIT ?",
+                vec![k],
+            ),
+            (Some(s), Some(k)) => (
+                "SELECT * FROM jobs WHERE status = ? AND kind = ? AND seq < ?
+                 ORDER BY seq DESC LIMIT ?",
+                vec![s, k],
+            ),
+        };
+        let mut query = sqlx::query(sql);
+        for key in keys {
+            query = query.bind(key);
+        }
+        let rows = query
+            .bind(page.after.unwrap_or(i64::MAX))
+            .bind(page.limit as i64 + 1)
+            .fetch_all(&self.reader)
+            .await?;
         let rows = rows
             .iter()
             .map(|r| Ok((r.try_get::<i64, _>("seq")?, job_from_row(r)?)))

@@ -69,6 +69,7 @@ pub async fn core() -> TestCore {
         budget: ursa::service::Budget {
             max_request_memory: 256 << 20,
             request_deadline: std::time::Duration::from_secs(30),
+            refusal_delay: std::time::Duration::ZERO,
         },
         drive: Default::default(),
     };

@@ -207,9 +207,9 @@ fn assign_two<T: Real>(
 ) -> Vec<(usize, usize, Bounds<T>)> {
     let k = centers.nrows();
     points
-        .par_chunks(ROW_BLOCK)
-        .flat_map_iter(|chunk| {
-            let mut dots = Array2::<T>::zeros((chunk.len(), k));
+        .par_chunks(rows_per_block(k))
+        .map_init(Vec::new, |scratch: &mut Vec<T>, chunk| {
+            let mut dots = block_of(scratch, chunk.len(), k);
             // `points` is ascending: a chunk without gaps is a slice of the data, no copy.
             let (first, last) = (chunk[0], chunk[chunk.len() - 1]);
             if last - first + 1 == chunk.len() {
@@ -219,7 +219,7 @@ fn assign_two<T: Real>(
                 let rows = data.select(Axis(0), chunk);
                 neg_two_dots_into(rows.view(), centers, dots.view_mut());
             }
-            let dots = dots.as_slice().expect("standard layout");
+            let dots = dots.into_slice().expect("standard layout");
             let x_norms: Vec<T> = chunk.iter().map(|&x| norms[x]).collect();
             let mut nearest = Vec::with_capacity(chunk.len());
             nearest_two_rows(dots, &x_norms, c_norms, &mut nearest);
@@ -235,7 +235,29 @@ fn assign_two<T: Real>(
                 })
                 .collect::<Vec<_>>()
         })
+        .flatten_iter()
         .collect()
+}
+
+/// Products held at once by one block of [`assign_two`] or [`half_separation`]: rows times
+/// centres. Blocks of [`ROW_BLOCK`] rows, fewer where `k` is large: at k = 50,000 a block of
+/// 256 rows was 51 MB, allocated, page-faulted and unmapped once per block; that kernel work
+/// slowed every other thread of the server (measured beside the load benchmark's hostile
+/// mix) and the block no longer fitted any cache.
+const BLOCK_VALUES: usize = 1 << 20;
+
+fn rows_per_block(k: usize) -> usize {
+    (BLOCK_VALUES / k.max(1)).clamp(1, ROW_BLOCK)
+}
+
+/// A `rows x k` block in `scratch`, which is kept from block to block (the product
+/// overwrites it, so stale values do not matter).
+fn block_of<T: Real>(scratch: &mut Vec<T>, rows: usize, k: usize) -> ndarray::ArrayViewMut2<'_, T> {
+    if scratch.len() < rows * k {
+        scratch.resize(rows * k, T::zero());
+    }
+    ndarray::ArrayViewMut2::from_shape((rows, k), &mut scratch[..rows * k])
+        .expect("the slice holds rows x k values")
 }
 
 /// Half the distance from each centre to its nearest other centre: a point closer than that
@@ -245,13 +267,14 @@ fn assign_two<T: Real>(
 /// `CENTRE_BLOCK x k` per thread instead of `k x k` (20 GB at k = 50,000).
 fn half_separation<T: Real>(centers: ArrayView2<T>, c_norms: &[T]) -> Vec<T> {
     let k = centers.nrows();
+    let block = rows_per_block(k).min(CENTRE_BLOCK);
     (0..k)
-        .step_by(CENTRE_BLOCK)
+        .step_by(block)
         .collect::<Vec<_>>()
         .into_par_iter()
-        .flat_map_iter(|start| {
-            let end = (start + CENTRE_BLOCK).min(k);
-            let mut d = Array2::<T>::zeros((end - start, k));
+        .map_init(Vec::new, |scratch: &mut Vec<T>, start| {
+            let end = (start + block).min(k);
+            let mut d = block_of(scratch, end - start, k);
             sq_distances_into(
                 centers.slice(ndarray::s![start..end, ..]),
                 &c_norms[start..end],
@@ -273,6 +296,7 @@ fn half_separation<T: Real>(centers: ArrayView2<T>, c_norms: &[T]) -> Vec<T> {
                 })
                 .collect::<Vec<_>>()
         })
+        .flatten_iter()
         .collect()
 }
 

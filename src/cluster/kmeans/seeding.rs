@@ -84,8 +84,14 @@ pub fn kmeans_plus_plus_batch_until<T: Real>(
             })
             .collect();
         let mut candidates = vec![0usize; r * trials];
+        // Every step's distances in the same matrix: a fresh one per step (n x r x trials,
+        // megabytes) was allocated and page-faulted 50,000 times at k = 50,000.
+        let mut dist = Array2::<T>::zeros((n, r * trials));
+        let started = std::time::Instant::now();
         for c in 1..k {
-            stop.check()?;
+            // Every step costs the same: seeding that cannot finish before the deadline
+            // stops after half a second, not at the deadline.
+            stop.check_pace(started, c - 1, k - 1)?;
             for (i, rng) in group.iter_mut().enumerate() {
                 let cumulative = cumsum(closest.column(i).iter().copied());
                 for t in 0..trials {
@@ -93,7 +99,12 @@ pub fn kmeans_plus_plus_batch_until<T: Real>(
                     candidates[t * r + i] = cumulative.partition_point(|&v| v < target).min(n - 1);
                 }
             }
-            let dist = distances_to(data, norms, data.select(Axis(0), &candidates).view());
+            distances_into(
+                data,
+                norms,
+                data.select(Axis(0), &candidates).view(),
+                dist.view_mut(),
+            );
             let pots = candidate_potentials(
                 dist.as_slice().expect("standard layout"),
                 closest.as_slice().expect("standard layout"),
@@ -179,9 +190,20 @@ fn distances_to<T: Real>(
     norms: &Array1<T>,
     points: ArrayView2<T>,
 ) -> Array2<T> {
+    let mut out = Array2::<T>::zeros((data.nrows(), points.nrows()));
+    distances_into(data, norms, points, out.view_mut());
+    out
+}
+
+/// [`distances_to`] into `out` (`data.nrows() x points.nrows()`).
+fn distances_into<T: Real>(
+    data: ArrayView2<T>,
+    norms: &Array1<T>,
+    points: ArrayView2<T>,
+    mut out: ndarray::ArrayViewMut2<T>,
+) {
     let p_norms = row_norms_sq(points);
     let p_norms = p_norms.as_slice().expect("contiguous");
-    let mut out = Array2::<T>::zeros((data.nrows(), points.nrows()));
     let norms = norms.as_slice().expect("contiguous norms");
     out.axis_chunks_iter_mut(Axis(0), SEEDING_ROW_BLOCK)
         .into_par_iter()
@@ -191,5 +213,4 @@ fn distances_to<T: Real>(
             let rows = data.slice(ndarray::s![start..start + block.nrows(), ..]);
             sq_distances_into(rows, &norms[start..], points, p_norms, block);
         });
-    out
 }
