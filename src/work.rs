@@ -69,7 +69,7 @@ pub enum Interrupted {
 }
 
 /// Time a loop runs before [`Stop::check_pace`] projects its end.
-pub const PACE_AFTER: std::time::Duration = std::time::Duration::from_millis(500);
+pub const PACE_AFTER: std::time::Duration = std::time::Duration::from_millis(200);
 
 /// A cheap, cloneable handle that long computations poll. Checking costs one atomic load
 /// and, with a deadline, one clock read: call it between steps of a few milliseconds.

@@ -90,7 +90,7 @@ pub fn kmeans_plus_plus_batch_until<T: Real>(
         let started = std::time::Instant::now();
         for c in 1..k {
             // Every step costs the same: seeding that cannot finish before the deadline
-            // stops after half a second, not at the deadline.
+            // stops after a fifth of a second, not at the deadline.
             stop.check_pace(started, c - 1, k - 1)?;
             for (i, rng) in group.iter_mut().enumerate() {
                 let cumulative = cumsum(closest.column(i).iter().copied());
