@@ -178,12 +178,13 @@ impl Ursa {
 
     /// A `dmvc` clustering of an image set over several models' features (thesis 4.3.3.2):
     /// the stages of [`DmvcParams`], each a JULE run checkpointed per period; a finished
-    /// stage's result is checkpointed too, so a restarted job skips it.
+    /// stage's result is checkpointed too, so a restarted job skips it. Returns the stored
+    /// run and the learned embedding of its pictures (for a sorting session's decisions).
     pub(super) async fn dmvc_clustering(
         &self,
         request: ClusterRequest,
         ctx: &JobContext,
-    ) -> Result<ClusteringRun, UrsaError> {
+    ) -> Result<(ClusteringRun, Array2<f64>), UrsaError> {
         let started = Instant::now();
         let (set_id, models) = match request.source()? {
             Source::ImageSet { id, models } => (
@@ -304,7 +305,7 @@ impl Ursa {
         };
         self.store.insert_run(&run).await?;
         tracing::info!(id = %run.id, variant = params.variant.name(), k = run.k, ms = run.timings_ms["total"], "dmvc clustering finished");
-        Ok(run)
+        Ok((run, out.embedding))
     }
 
     fn admit_dmvc(

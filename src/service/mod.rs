@@ -455,7 +455,7 @@ impl Ursa {
             return self.mvec_clustering(request, ctx).await;
         }
         if request.algorithm == "dmvc" && request.image_set_id.is_some() {
-            return self.dmvc_clustering(request, ctx).await;
+            return Ok(self.dmvc_clustering(request, ctx).await?.0);
         }
         let source = request.source()?;
         // Parameters are checked before any feature extraction, so a typo costs nothing.

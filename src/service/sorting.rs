@@ -127,6 +127,8 @@ struct Sorted {
     outcome: SortOutcome,
     features: Vec<FeatureSummary>,
     timings_ms: BTreeMap<String, f64>,
+    /// The dmvc run behind the decisions.
+    clustering_id: Option<String>,
 }
 
 impl Ursa {
@@ -187,12 +189,6 @@ impl Ursa {
             .clone()
             .unwrap_or_else(|| self.default_models(method));
         self.check_models(&models, "models")?;
-        if method == SortMethod::Dmvc && models.len() < 2 {
-            return Err(UrsaError::invalid(
-                "models",
-                "dmvc needs two models or more (one view per model)",
-            ));
-        }
         Ok(Plan {
             method,
             models,
@@ -273,12 +269,13 @@ impl Ursa {
             outcome,
             features,
             timings_ms,
+            clustering_id: None,
         })
     }
 
     /// A dmvc session's sort: a dmvc clustering run of every picture (stored, with its
     /// network, checkpointed per period inside a job), then each object decided by its
-    /// pictures in the learned embedding. Returns the sort and the run's id.
+    /// pictures in the learned embedding.
     async fn dmvc_sort(
         &self,
         image_set_id: &str,
@@ -286,7 +283,7 @@ impl Ursa {
         objects: Objects,
         plan: &Plan,
         ctx: &JobContext,
-    ) -> Result<(Sorted, String), UrsaError> {
+    ) -> Result<Sorted, UrsaError> {
         plan.check_bins(&objects)?;
         let request = ClusterRequest {
             dataset_id: None,
@@ -303,7 +300,7 @@ impl Ursa {
             },
         };
         // The run's rules are the session's: errors name the session's fields.
-        let run = self
+        let (run, embedding) = self
             .dmvc_clustering(request, ctx)
             .await
             .map_err(|e| match e {
@@ -324,7 +321,6 @@ impl Ursa {
                 run.assignments.len()
             )));
         }
-        let (_, embedding) = self.clustering_embedding(&run.id).await?;
         let cost = sort_cost(SortMethod::Dmvc, objects.ids.len(), &[embedding.ncols()], 1);
         let permit = self.compute_permit_for(cost).await?;
         let t = Instant::now();
@@ -345,8 +341,9 @@ impl Ursa {
             outcome,
             features: run.features.into_iter().collect(),
             timings_ms,
+            clustering_id: Some(run.id),
         };
-        Ok((sorted, run.id))
+        Ok(sorted)
     }
 
     pub async fn create_sorting_session(
@@ -378,16 +375,13 @@ impl Ursa {
         let plan = self.plan(&r)?;
         let images = self.pictures_of(&r.image_set_id).await?;
         let objects = group_by_object(&images)?;
-        let (sorted, clustering_id) = if plan.method == SortMethod::Dmvc {
-            let (sorted, run) = self
-                .dmvc_sort(&r.image_set_id, images, objects, &plan, ctx)
-                .await?;
-            (sorted, Some(run))
+        let sorted = if plan.method == SortMethod::Dmvc {
+            self.dmvc_sort(&r.image_set_id, images, objects, &plan, ctx)
+                .await?
         } else {
-            (self.sort_set(images, objects, &plan, ctx).await?, None)
+            self.sort_set(images, objects, &plan, ctx).await?
         };
-        let mut session = session_from(r.image_set_id, &plan, sorted, started);
-        session.clustering_id = clustering_id;
+        let session = session_from(r.image_set_id, &plan, sorted, started);
         self.store.insert_sorting_session(&session).await?;
         tracing::info!(id = %session.id, method = %session.method, objects = session.objects.len(), "sorting session finished");
         Ok(session)
@@ -516,6 +510,7 @@ fn session_from(image_set_id: String, plan: &Plan, s: Sorted, started: Instant) 
         outcome,
         features,
         mut timings_ms,
+        clustering_id,
     } = s;
     let labels: Vec<Option<String>> = objects
         .pictures
@@ -570,6 +565,6 @@ fn session_from(image_set_id: String, plan: &Plan, s: Sorted, started: Instant) 
         partitions: outcome.partitions,
         timings_ms,
         created_at: now_rfc3339(),
-        clustering_id: None,
+        clustering_id,
     }
 }

@@ -557,27 +557,16 @@ impl super::Ursa {
     /// A trajectory job as both faces show it: its status, the iterations of its current
     /// attempt so far (from the event log while it runs), and the outcome once finished.
     pub async fn get_trajectory_job(&self, id: &str) -> Result<TrajectoryJobView, UrsaError> {
-        let (job, entries) = self
-            .learning_job_snapshot(id, JobKind::Trajectory, "iteration")
+        let (job, request, result, running) = self
+            .learning_job::<TrajectoryRequest, TrajectoryResult, IterationReport>(
+                id,
+                JobKind::Trajectory,
+                "iteration",
+            )
             .await?;
-        let corrupt = |what: &str, e: serde_json::Error| {
-            UrsaError::Internal(format!("trajectory job {id}: stored {what}: {e}"))
-        };
-        let request: TrajectoryRequest =
-            serde_json::from_value(job.params.clone()).map_err(|e| corrupt("request", e))?;
-        let (iterations, outcome) = match &job.result {
-            Some(r) => {
-                let r = TrajectoryResult::deserialize(r).map_err(|e| corrupt("result", e))?;
-                (r.iterations, Some(r.outcome))
-            }
-            None => (
-                entries
-                    .into_iter()
-                    .map(serde_json::from_value)
-                    .collect::<Result<_, _>>()
-                    .map_err(|e| corrupt("iteration", e))?,
-                None,
-            ),
+        let (iterations, outcome) = match result {
+            Some(r) => (r.iterations, Some(r.outcome)),
+            None => (running, None),
         };
         Ok(TrajectoryJobView {
             id: job.id,
@@ -610,17 +599,15 @@ impl super::Ursa {
     /// A sweep as both faces show it: the rows finished so far (from the event log while it
     /// runs), and all rows with the grid, seed and wall time once finished.
     pub async fn get_sweep_job(&self, id: &str) -> Result<SweepJobView, UrsaError> {
-        let (job, entries) = self
-            .learning_job_snapshot(id, JobKind::TrajectorySweep, "row")
+        let (job, request, result, running) = self
+            .learning_job::<SweepRequest, SweepResult, SweepRow>(
+                id,
+                JobKind::TrajectorySweep,
+                "row",
+            )
             .await?;
-        let corrupt = |what: &str, e: serde_json::Error| {
-            UrsaError::Internal(format!("sweep job {id}: stored {what}: {e}"))
-        };
-        let request: SweepRequest =
-            serde_json::from_value(job.params.clone()).map_err(|e| corrupt("request", e))?;
-        let (rows, finished) = match &job.result {
+        let (rows, finished) = match result {
             Some(r) => {
-                let r = SweepResult::deserialize(r).map_err(|e| corrupt("result", e))?;
                 let finished = SweepFinished {
                     grid: r.grid,
                     seed: r.seed,
@@ -628,14 +615,7 @@ impl super::Ursa {
                 };
                 (r.rows, Some(finished))
             }
-            None => (
-                entries
-                    .into_iter()
-                    .map(serde_json::from_value)
-                    .collect::<Result<_, _>>()
-                    .map_err(|e| corrupt("row", e))?,
-                None,
-            ),
+            None => (running, None),
         };
         Ok(SweepJobView {
             id: job.id,
@@ -648,6 +628,38 @@ impl super::Ursa {
             error: job.error,
             created_at: job.created_at,
         })
+    }
+
+    /// [`Ursa::learning_job_snapshot`] read back typed: the job, its request, its result once
+    /// finished, and while it runs the `event` entries of its current attempt.
+    async fn learning_job<Req, Res, Entry>(
+        &self,
+        id: &str,
+        kind: JobKind,
+        event: &str,
+    ) -> Result<(crate::model::Job, Req, Option<Res>, Vec<Entry>), UrsaError>
+    where
+        Req: serde::de::DeserializeOwned,
+        Res: serde::de::DeserializeOwned,
+        Entry: serde::de::DeserializeOwned,
+    {
+        let (job, entries) = self.learning_job_snapshot(id, kind, event).await?;
+        let corrupt = |what: &str, e: serde_json::Error| {
+            UrsaError::Internal(format!("{kind} job {id}: stored {what}: {e}"))
+        };
+        let request = Req::deserialize(&job.params).map_err(|e| corrupt("request", e))?;
+        let result = job
+            .result
+            .as_ref()
+            .map(Res::deserialize)
+            .transpose()
+            .map_err(|e| corrupt("result", e))?;
+        let running = entries
+            .into_iter()
+            .map(serde_json::from_value)
+            .collect::<Result<_, _>>()
+            .map_err(|e| corrupt(event, e))?;
+        Ok((job, request, result, running))
     }
 
     /// One consistent snapshot of a learning job of `kind`: the job, and while it runs the
