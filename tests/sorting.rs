@@ -256,3 +256,44 @@ async fn dmvc_sessions_decide_objects_by_their_pictures_and_keep_their_run() {
     let stored = ursa.get_sorting_session(&s.id).await.unwrap();
     assert_eq!(stored.clustering_id, s.clustering_id);
 }
+
+#[tokio::test]
+async fn the_evaluation_reports_dmvc_sessions_beside_mvec_pictures() {
+    let Some((_core, ursa, set)) = table().await else {
+        return;
+    };
+    let two: Vec<String> = vec!["efficientnet-lite0".into(), "efficientnet-lite1".into()];
+    let mut r = ursa::service::evaluation::EvaluationRequest::new(set.id.clone());
+    r.models = Some(two.clone());
+    (r.problems, r.draws, r.repeats, r.seed) = (5, 50, 1, 4);
+    let report = ursa
+        .evaluate_sorting(&r, &ursa::service::JobContext::detached())
+        .await
+        .unwrap();
+    let protocols: Vec<(&str, &str)> = report
+        .rows
+        .iter()
+        .map(|row| (row.protocol.as_str(), row.model.as_str()))
+        .collect();
+    assert_eq!(
+        protocols,
+        [
+            ("single-picture", "efficientnet-lite0"),
+            ("single-picture", "efficientnet-lite0"),
+            ("mvec-pictures", "efficientnet-lite0"),
+            ("single-picture", "efficientnet-lite1"),
+            ("single-picture", "efficientnet-lite1"),
+            ("mvec-pictures", "efficientnet-lite1"),
+            ("dmvc-pictures", "efficientnet-lite0+efficientnet-lite1"),
+        ]
+    );
+    // The row is what a dmvc session with the same seed and models decides.
+    let dmvc = report.rows.last().unwrap();
+    let mut session = request(&set.id, 3, "dmvc");
+    session.models = Some(two);
+    let s = ursa.create_sorting_session(session).await.unwrap();
+    let m = s.metrics.expect("every object is labelled");
+    assert!((dmvc.nmi - m.nmi).abs() < 1e-9, "{} vs {}", dmvc.nmi, m.nmi);
+    assert!((dmvc.purity - m.purity).abs() < 1e-9);
+    assert_eq!(dmvc.algorithm, "dmvc mvnet");
+}

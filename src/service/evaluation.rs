@@ -7,6 +7,9 @@
 //!   NMI and purity.
 //! - Table 5.4: MVEC over the pictures of each object (`draws` draws, ward per draw,
 //!   average-linkage consensus), repeated for `repeats` seeds; mean NMI and purity.
+//! - Beside it, the `dmvc` sorting of a session over all the models (deep multi-view
+//!   clustering of every picture, each object in the bin of most of its pictures), for
+//!   `repeats` seeds.
 //!
 //! Runs as the `evaluation` job kind (its report is the job's result) and from the CLI.
 
@@ -16,14 +19,17 @@ use std::time::Instant;
 use ndarray::ArrayView2;
 use serde::{Deserialize, Serialize};
 
-use super::{JobContext, Ursa, UrsaError, elapsed_ms};
+use super::features::SetFeatures;
+use super::{
+    ClusterParams, ClusterRequest, FeatureRequest, JobContext, Ursa, UrsaError, elapsed_ms,
+};
 use crate::cluster::agglomerative::Linkage;
 use crate::cluster::dispatch::Algorithm;
 use crate::cluster::kmeans::KMeansParams;
 use crate::eval::sampled_problems;
 use crate::metrics;
 use crate::model::ImageRecord;
-use crate::sorting::{SortMethod, SortProblem, sort_objects};
+use crate::sorting::{SortMethod, SortProblem, decide_by_pictures, sort_objects};
 
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
@@ -98,7 +104,8 @@ fn default_repeats() -> u64 {
 pub struct EvaluationRow {
     pub condition: String,
     pub model: String,
-    /// `single-picture` (Table 5.2) or `mvec-pictures` (Table 5.4).
+    /// `single-picture` (Table 5.2), `mvec-pictures` (Table 5.4) or `dmvc-pictures` (a
+    /// `dmvc` session over every model: `model` names them joined by `+`).
     pub protocol: String,
     pub algorithm: String,
     pub nmi: f64,
@@ -199,6 +206,7 @@ impl Ursa {
         let mut features_ms = 0.0;
         let total = (conditions.len() * models.len()).max(1);
         for (ci, c) in conditions.iter().enumerate() {
+            let mut views = Vec::with_capacity(models.len());
             for (mi, model) in models.iter().enumerate() {
                 let t = Instant::now();
                 let f = self
@@ -218,14 +226,17 @@ impl Ursa {
                 );
                 let r2 = r.clone();
                 let stop = ctx.interrupt();
+                let data = f.data.clone();
+                views.push(f);
+                let (n, dim) = (views[mi].n, views[mi].dim);
                 let new_rows = permit
                     .run("evaluation", move || {
                         evaluate_condition(
                             &name,
                             &model_name,
-                            &f.data,
-                            f.n,
-                            f.dim,
+                            &data,
+                            n,
+                            dim,
                             &objects,
                             &pc,
                             &op,
@@ -242,6 +253,9 @@ impl Ursa {
                     format!("{} / {model} done", c.name),
                 );
             }
+            if views.len() >= 2 {
+                rows.push(self.evaluate_dmvc(c, &models, views, r, ctx).await?);
+            }
         }
         Ok(EvaluationReport {
             rows,
@@ -250,6 +264,82 @@ impl Ursa {
                 .map(|c| (c.name.clone(), c.objects.len()))
                 .collect(),
             features_ms,
+        })
+    }
+}
+
+impl Ursa {
+    /// The `dmvc` sorting of a session (thesis 4.3.3.2 then a majority of each object's
+    /// pictures, [`decide_by_pictures`]) over every model at once, `repeats` seeds: the
+    /// parameters a session with default parameters resolves to, the same rules.
+    async fn evaluate_dmvc(
+        &self,
+        c: &Condition,
+        models: &[String],
+        views: Vec<SetFeatures>,
+        r: &EvaluationRequest,
+        ctx: &JobContext,
+    ) -> Result<EvaluationRow, UrsaError> {
+        let k = c.object_classes.iter().max().map_or(0, |m| m + 1);
+        let request = ClusterRequest {
+            dataset_id: None,
+            image_set_id: Some(r.image_set_id.clone()),
+            features: Some(FeatureRequest {
+                model: None,
+                models: models.to_vec(),
+            }),
+            algorithm: "dmvc".into(),
+            k: k as i64,
+            params: ClusterParams {
+                seed: Some(r.seed),
+                ..Default::default()
+            },
+        };
+        let (params, _) = request.resolve_dmvc(c.images.len(), models)?;
+        let dims: Vec<(usize, usize)> = views.iter().map(|v| (v.n, v.dim)).collect();
+        let cost = params.cost(&dims).times(r.repeats as f64);
+        let permit = self.compute_permit_for(cost).await?;
+        let (objects, classes, repeats, seed) = (
+            c.objects.clone(),
+            c.object_classes.clone(),
+            r.repeats,
+            r.seed,
+        );
+        let stop = ctx.interrupt();
+        let t = Instant::now();
+        let algorithm = format!("dmvc {}", params.variant.name());
+        let (nmi, purity) = permit
+            .run("evaluation", move || {
+                let x = views
+                    .iter()
+                    .map(|v| {
+                        ArrayView2::from_shape((v.n, v.dim), &v.data[..])
+                            .map_err(|e| UrsaError::Internal(format!("feature matrix: {e}")))
+                    })
+                    .collect::<Result<Vec<_>, _>>()?;
+                let (mut nmi, mut purity) = (0.0, 0.0);
+                for rep in 0..repeats {
+                    let mut p = params.clone();
+                    p.jule.seed = seed.wrapping_add(rep.wrapping_mul(1_000_003));
+                    let run = p.fit_until(&x, &stop)?;
+                    let out = decide_by_pictures(&run.labels, &objects, k, run.embedding.view())?;
+                    nmi += metrics::nmi(&classes, &out.bins);
+                    purity += metrics::purity(&classes, &out.bins);
+                }
+                Ok::<_, UrsaError>((nmi / repeats as f64, purity / repeats as f64))
+            })
+            .await??;
+        let ms = elapsed_ms(t);
+        Ok(EvaluationRow {
+            condition: c.name.clone(),
+            model: models.join("+"),
+            protocol: "dmvc-pictures".into(),
+            algorithm,
+            nmi,
+            purity,
+            runs: repeats,
+            ms,
+            ms_per_run: ms / repeats.max(1) as f64,
         })
     }
 }
