@@ -3,7 +3,8 @@
 //! model agglomerative (ward), the merging rule alone (gdl) and JULE over several seeds, NMI
 //! and purity with the thesis' figures beside them, where the time of JULE goes (training,
 //! neighbour graphs, merging), and Figure 4.8's check: K-means on JULE's learned embedding
-//! against K-means on the raw features.
+//! against K-means on the raw features; over all the models MVEC, then DMVC's CC,
+//! MVnet_fix, MVnet and MVnet-retrain.
 
 use std::time::Instant;
 
@@ -41,8 +42,13 @@ pub struct DeepEvalArgs {
     pub margin: Option<f64>,
     #[arg(long)]
     pub negatives: Option<String>,
-    /// DMVC variants over all the models: mvnet, mvnet-fix, cc (none: `--variants ''`).
-    #[arg(long, value_delimiter = ',', default_value = "cc,mvnet-fix,mvnet")]
+    /// DMVC variants over all the models: mvnet, mvnet-fix, cc, mvnet-retrain (mvnet with
+    /// the final retraining); none: `--variants ''`.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "cc,mvnet-fix,mvnet,mvnet-retrain"
+    )]
     pub variants: Vec<String>,
     /// Only the DMVC rows (no per-model runs): `ursa bench deep-clustering`.
     #[arg(long)]
@@ -67,12 +73,14 @@ fn thesis(dataset: &str, algorithm: &str) -> &'static str {
     match (dataset, algorithm) {
         ("umist", "agglomerative") => "0.68-0.78 (one network)",
         ("umist", "jule") => "0.84-0.95 (one network)",
-        ("umist", "dmvc mvnet") => "0.966 (MVnet), 0.984 (retrain)",
+        ("umist", "dmvc mvnet") => "0.966 (MVnet)",
+        ("umist", "dmvc mvnet-retrain") => "0.984 (MVnet-retrain)",
         ("umist", "dmvc mvnet-fix") => "MVnet_fix (Table E.4)",
         ("umist", "dmvc cc") => "CC (Table E.4)",
         ("coil-100", "agglomerative") => "0.93-0.97 (one network)",
         ("coil-100", "jule") => "0.979-0.996 (one network)",
-        ("coil-100", "dmvc mvnet") => "0.995-0.996",
+        ("coil-100", "dmvc mvnet") => "0.995 (MVnet)",
+        ("coil-100", "dmvc mvnet-retrain") => "0.996 (MVnet-retrain)",
         _ => "",
     }
 }
@@ -228,7 +236,42 @@ async fn dataset_rows(
         }
     }
     if a.models.len() > 1 {
-        for variant in a.variants.iter().filter(|v| !v.is_empty()) {
+        // MVEC over the models (thesis 4.2, MVEC_agg): the ensemble baseline of Table E.x.
+        let mut r = request(
+            &set,
+            &a.models[0],
+            "mvec",
+            k,
+            ClusterParams {
+                seed: Some(0),
+                views: Some("models".into()),
+                ..Default::default()
+            },
+        );
+        r.features = Some(FeatureRequest {
+            model: None,
+            models: a.models.clone(),
+        });
+        let t = Instant::now();
+        let run = ursa.create_clustering(r).await?;
+        let m = run.metrics.context("labels are present")?;
+        rows.push(Row {
+            dataset: dataset.into(),
+            model: "all models".into(),
+            algorithm: "mvec".into(),
+            nmi: m.nmi,
+            nmi_std: 0.0,
+            purity: m.purity,
+            runs: 1,
+            seconds_per_run: t.elapsed().as_secs_f64(),
+            split: None,
+        });
+        for name in a.variants.iter().filter(|v| !v.is_empty()) {
+            // `mvnet-retrain` is mvnet with JULE's final retraining (thesis MVnet-retrain).
+            let (variant, retrain) = match name.strip_suffix("-retrain") {
+                Some(base) => (base.to_string(), true),
+                None => (name.clone(), false),
+            };
             let (mut nmi, mut purity, mut seconds, mut split) =
                 (Vec::new(), Vec::new(), 0.0, [0.0; 3]);
             for seed in 0..a.seeds {
@@ -246,6 +289,7 @@ async fn dataset_rows(
                         margin: a.margin,
                         negatives: a.negatives.clone(),
                         variant: Some(variant.clone()),
+                        retrain: Some(retrain),
                         ..Default::default()
                     },
                 );
@@ -269,7 +313,7 @@ async fn dataset_rows(
                         .filter(|(name, _)| name.starts_with("stage "))
                         .map(|(name, ms)| format!("{} {:.1} s", &name[6..], ms / 1e3))
                         .collect();
-                    tracing::info!(dataset, variant = %variant, stages = %stages.join(", "), "dmvc stages");
+                    tracing::info!(dataset, variant = %name, stages = %stages.join(", "), "dmvc stages");
                 }
             }
             let runs = a.seeds.max(1) as f64;
@@ -277,7 +321,7 @@ async fn dataset_rows(
             rows.push(Row {
                 dataset: dataset.into(),
                 model: "all models".into(),
-                algorithm: format!("dmvc {variant}"),
+                algorithm: format!("dmvc {name}"),
                 nmi: m,
                 nmi_std: s,
                 purity: mean_std(&purity).0,
