@@ -109,6 +109,8 @@ async fn bad_scoring_and_training_requests_are_rejected_naming_the_field() {
         ),
         "{e}"
     );
+    // A fresh install has no scorer: the error says how to train one.
+    assert!(e.to_string().contains("POST /v1/view-scorers"), "{e}");
     // Both references, neither, bad base64, bytes that are no picture.
     let mut r = score_request(vec![(0.0, 10.0)]);
     r.reference_image = Some("aGVsbG8=".into());

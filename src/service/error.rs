@@ -9,9 +9,14 @@ pub enum UrsaError {
     /// The client's request is wrong; `field` names what to fix (`features[3][1]`, `k`, ...).
     #[error("{field}: {message}")]
     InvalidArgument { field: String, message: String },
-    /// A referenced resource does not exist.
-    #[error("{resource} {id} not found")]
-    NotFound { resource: &'static str, id: String },
+    /// A referenced resource does not exist; `hint` (empty, or starting with "; ") says
+    /// how to make one where a newcomer would not know.
+    #[error("{resource} {id} not found{hint}")]
+    NotFound {
+        resource: &'static str,
+        id: String,
+        hint: &'static str,
+    },
     /// The request body is over the configured limit.
     #[error("request body is larger than the limit of {limit} bytes")]
     TooLarge { limit: usize },
@@ -77,9 +82,24 @@ impl UrsaError {
         UrsaError::NotFound {
             resource,
             id: id.into(),
+            hint: "",
+        }
+    }
+
+    /// A view scorer that is not stored: a fresh install has none, so say how to train one.
+    pub fn no_view_scorer(name: impl Into<String>) -> Self {
+        UrsaError::NotFound {
+            resource: "view scorer",
+            id: name.into(),
+            hint: VIEW_SCORER_HINT,
         }
     }
 }
+
+/// How a view scorer comes to exist (README, "Semantic view selection").
+pub const VIEW_SCORER_HINT: &str = "; a fresh install has none: train one with POST \
+     /v1/view-scorers, a `view-scorer` job over an image set whose pictures carry `label` and \
+     `view` metadata (README, \"Semantic view selection\"), then score with its name";
 
 impl From<StoreError> for UrsaError {
     fn from(e: StoreError) -> Self {

@@ -475,7 +475,7 @@ impl Ursa {
         self.store
             .get_view_scorer_info(name)
             .await?
-            .ok_or_else(|| UrsaError::not_found("view scorer", name))
+            .ok_or_else(|| UrsaError::no_view_scorer(name))
     }
 
     /// The scorer `name` parsed, from the in-process cache when the stored version is the
@@ -498,7 +498,7 @@ impl Ursa {
             .store
             .get_view_scorer(name)
             .await?
-            .ok_or_else(|| UrsaError::not_found("view scorer", name))?;
+            .ok_or_else(|| UrsaError::no_view_scorer(name))?;
         let scorer: ViewScorer = tokio::task::spawn_blocking(move || serde_json::from_str(&text))
             .await
             .map_err(|e| UrsaError::Internal(format!("parse task failed: {e}")))?
