@@ -18,12 +18,13 @@ use crate::server::ServeConfig;
     about = "Unsupervised robotic sorting: clustering, view selection, trajectory learning"
 )]
 pub struct Cli {
-    /// Base URL of the ursa HTTP API (client commands).
+    /// Base URL of the ursa HTTP API (client commands); `host:port` means `http://host:port`.
     #[arg(
         long,
         global = true,
         env = "URSA_SERVER",
-        default_value = "http://127.0.0.1:8080"
+        default_value = "http://127.0.0.1:8080",
+        value_parser = server_url
     )]
     pub server: String,
     /// Print JSON instead of tables.
@@ -155,6 +156,24 @@ pub enum BenchCommand {
     ScorerTraining(crate::bench::scorer_training::ScorerTrainingBench),
 }
 
+/// The `--server` value as a base URL: `http://` added when no scheme is given (a newcomer's
+/// `--server 127.0.0.1:8080` failed with a message that blamed the server), no trailing `/`.
+fn server_url(given: &str) -> Result<String, String> {
+    let given = given.trim();
+    let full = if given.contains("://") {
+        given.to_string()
+    } else {
+        format!("http://{given}")
+    };
+    let url = reqwest::Url::parse(&full).map_err(|e| format!("not a URL ({e}): {given}"))?;
+    if !matches!(url.scheme(), "http" | "https") || url.host_str().is_none() {
+        return Err(format!(
+            "expected http://HOST:PORT or https://HOST:PORT, got {given}"
+        ));
+    }
+    Ok(full.trim_end_matches('/').to_string())
+}
+
 /// Runs the parsed command line.
 pub async fn run(cli: Cli) -> anyhow::Result<()> {
     let Cli {
@@ -210,5 +229,22 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
             }
             tokio::task::spawn_blocking(move || crate::bench::run_clustering(&b, extra)).await?
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::server_url;
+
+    #[test]
+    fn a_server_without_scheme_is_http_and_nonsense_is_refused() {
+        assert_eq!(
+            server_url("127.0.0.1:8080").unwrap(),
+            "http://127.0.0.1:8080"
+        );
+        assert_eq!(server_url("https://ursa.lab/").unwrap(), "https://ursa.lab");
+        assert_eq!(server_url("http://h:1").unwrap(), "http://h:1");
+        assert!(server_url("ftp://h").is_err());
+        assert!(server_url("http://").is_err());
     }
 }
