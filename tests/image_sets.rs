@@ -74,18 +74,21 @@ async fn send(
         .unwrap();
     let resp = app.clone().oneshot(req).await.unwrap();
     let status = resp.status();
-    let bytes = resp
-        .into_body()
-        .collect()
-        .await
-        .unwrap()
-        .to_bytes()
-        .to_vec();
+    let bytes = body_of(resp).await;
     (
         status,
         serde_json::from_slice(&bytes).unwrap_or(Value::Null),
         bytes,
     )
+}
+
+async fn body_of(resp: axum::response::Response) -> Vec<u8> {
+    resp.into_body()
+        .collect()
+        .await
+        .unwrap()
+        .to_bytes()
+        .to_vec()
 }
 
 fn blob_count(dir: &std::path::Path) -> usize {
@@ -386,4 +389,83 @@ fn walk_files(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
         }
     }
     out
+}
+
+#[tokio::test]
+async fn thumbnails_fit_their_size_are_tagged_and_refuse_bad_sizes() {
+    let core = common::core().await;
+    let app = ursa::http::router(core.ursa.clone(), 4 << 20);
+    let big = encode(
+        image::RgbImage::from_fn(400, 300, |x, y| image::Rgb([x as u8, y as u8, 7])),
+        image::ImageFormat::Png,
+    );
+    let body = multipart(vec![
+        Part::File("image", "big.png", big.clone()),
+        Part::File("image", "small.jpg", jpeg()),
+    ]);
+    let (s, set, _) = send(&app, "POST", "/v1/image-sets", body).await;
+    assert_eq!(s, StatusCode::CREATED, "{set}");
+    let id = set["id"].as_str().unwrap().to_string();
+    let (_, full, _) = send(&app, "GET", &format!("/v1/image-sets/{id}"), vec![]).await;
+    let ids: Vec<String> = full["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|im| im["id"].as_str().unwrap().to_string())
+        .collect();
+    let uri = |image: &str, q: &str| format!("/v1/image-sets/{id}/images/{image}/thumbnail{q}");
+    let get = |uri: String, tag: Option<String>| {
+        let app = app.clone();
+        async move {
+            let mut req = Request::builder().uri(uri);
+            if let Some(tag) = tag {
+                req = req.header("if-none-match", tag);
+            }
+            let resp = app.oneshot(req.body(Body::empty()).unwrap()).await.unwrap();
+            let status = resp.status();
+            let headers = resp.headers().clone();
+            (status, headers, body_of(resp).await)
+        }
+    };
+    // A JPEG that fits the square, aspect kept; a small picture is not enlarged.
+    let (s, headers, bytes) = get(uri(&ids[0], "?size=100"), None).await;
+    assert_eq!(s, StatusCode::OK);
+    assert_eq!(headers["content-type"], "image/jpeg");
+    let thumb = image::load_from_memory(&bytes).unwrap();
+    assert_eq!((thumb.width(), thumb.height()), (100, 75));
+    assert!(bytes.len() < big.len());
+    let (_, _, small) = get(uri(&ids[1], ""), None).await;
+    let small = image::load_from_memory(&small).unwrap();
+    assert_eq!((small.width(), small.height()), (20, 10));
+    // The tag names content and size: a browser that has it gets 304, and the same
+    // request again gives the same bytes (from the cache).
+    let tag = headers["etag"].to_str().unwrap().to_string();
+    let (s, _, empty) = get(uri(&ids[0], "?size=100"), Some(tag.clone())).await;
+    assert_eq!((s, empty.len()), (StatusCode::NOT_MODIFIED, 0));
+    let (_, again, bytes_again) = get(uri(&ids[0], "?size=100"), None).await;
+    assert_eq!(
+        (again["etag"].to_str().unwrap(), &bytes_again),
+        (tag.as_str(), &bytes)
+    );
+    let (_, other, _) = get(uri(&ids[0], "?size=50"), None).await;
+    assert_ne!(other["etag"], headers["etag"]);
+    // Sizes out of range name the field; unknown pictures and sets are 404.
+    for q in ["?size=8", "?size=5000"] {
+        let (s, _, body) = get(uri(&ids[0], q), None).await;
+        let e: Value = serde_json::from_slice(&body).unwrap();
+        assert_eq!(
+            (s, e["error"]["field"].as_str()),
+            (StatusCode::BAD_REQUEST, Some("size"))
+        );
+    }
+    let (s, _, _) = get(uri(&ids[0], "?size=big"), None).await;
+    assert_eq!(s, StatusCode::BAD_REQUEST);
+    let (s, _, _) = get(uri("nope", ""), None).await;
+    assert_eq!(s, StatusCode::NOT_FOUND);
+    let (s, _, _) = get(
+        format!("/v1/image-sets/other/images/{}/thumbnail", ids[0]),
+        None,
+    )
+    .await;
+    assert_eq!(s, StatusCode::NOT_FOUND, "a picture of another set");
 }

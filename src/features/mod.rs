@@ -6,6 +6,7 @@
 //! - [`preprocess`]: bytes of a JPEG/PNG to the network's input tensor, as the config says.
 //!   Pure: decoding, centre crop and resizing, no I/O.
 //! - [`registry`]: the model repository directory, one folder per model.
+//! - [`thumbnail`]: small JPEG versions of pictures for pages. Pure.
 //! - [`onnx`]: the ONNX Runtime library (loaded at start-up from the `onnxruntime` wheel,
 //!   never downloaded) and batched extraction with one session per model.
 //!
@@ -16,6 +17,7 @@ pub mod config;
 pub mod onnx;
 pub mod preprocess;
 pub mod registry;
+pub mod thumbnail;
 
 pub use config::ModelConfig;
 pub use onnx::{Extraction, OnnxRuntime};

@@ -72,6 +72,10 @@ pub fn router(ursa: Ursa, max_body_bytes: usize) -> Router {
             "/v1/image-sets/{id}/images/{image_id}",
             get(get_image_bytes),
         )
+        .route(
+            "/v1/image-sets/{id}/images/{image_id}/thumbnail",
+            get(get_thumbnail),
+        )
         .merge(jobs::routes())
         .merge(sorting::routes())
         .merge(trajectories::routes())
@@ -506,6 +510,44 @@ async fn get_image_bytes(
             (header::X_CONTENT_TYPE_OPTIONS, "nosniff"),
         ],
         bytes,
+    )
+        .into_response())
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ThumbnailQuery {
+    size: Option<u32>,
+}
+
+/// A picture's thumbnail (`?size=N`, the side of the square it fits). Its tag names its
+/// content and size, so browsers keep it and revalidate with `If-None-Match`.
+async fn get_thumbnail(
+    State(s): State<Arc<HttpState>>,
+    Path((id, image_id)): Path<(String, String)>,
+    q: Result<Query<ThumbnailQuery>, QueryRejection>,
+    headers: HeaderMap,
+) -> ApiResult<Response> {
+    let q = query(q)?;
+    let t = s.ursa.thumbnail(&id, &image_id, q.size).await?;
+    let cache = [
+        (header::ETAG, t.etag.clone()),
+        (header::CACHE_CONTROL, "private, max-age=86400".to_string()),
+    ];
+    let seen = headers
+        .get(header::IF_NONE_MATCH)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.split(',').any(|tag| tag.trim() == t.etag));
+    if seen {
+        return Ok((StatusCode::NOT_MODIFIED, cache).into_response());
+    }
+    Ok((
+        cache,
+        [
+            (header::CONTENT_TYPE, t.content_type),
+            (header::X_CONTENT_TYPE_OPTIONS, "nosniff"),
+        ],
+        t.bytes.as_ref().clone(),
     )
         .into_response())
 }

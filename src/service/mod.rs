@@ -18,6 +18,7 @@ pub mod images;
 pub mod job_records;
 pub mod jobs;
 pub mod sorting;
+pub mod thumbnails;
 pub mod trajectories;
 pub mod view_selection;
 pub mod views;
@@ -115,6 +116,8 @@ pub struct Ursa {
     view_scorers: Arc<std::sync::Mutex<HashMap<String, LoadedScorer>>>,
     /// Rows and columns of datasets by id ([`Ursa::dataset_shape`]).
     dataset_shapes: Arc<std::sync::Mutex<HashMap<String, (usize, usize)>>>,
+    /// Thumbnails by content and size ([`Ursa::thumbnail`]).
+    thumbnails: Arc<std::sync::Mutex<thumbnails::ThumbnailCache>>,
 }
 
 /// A view scorer parsed from the store, and which stored version it is.
@@ -249,6 +252,7 @@ impl Ursa {
             drive_sessions: cell::drive_semaphore(limits.drive),
             view_scorers: Default::default(),
             dataset_shapes: Default::default(),
+            thumbnails: Default::default(),
         }
     }
 
@@ -729,18 +733,25 @@ impl Ursa {
     }
 
     /// The stored bytes of an image of a set.
+    /// Picture `image_id` of set `set_id`.
+    pub async fn image_record(
+        &self,
+        set_id: &str,
+        image_id: &str,
+    ) -> Result<ImageRecord, UrsaError> {
+        self.store
+            .get_image(image_id)
+            .await?
+            .filter(|im| im.image_set_id == set_id)
+            .ok_or_else(|| UrsaError::not_found("image", image_id))
+    }
+
     pub async fn image_bytes(
         &self,
         set_id: &str,
         image_id: &str,
     ) -> Result<(ImageRecord, Vec<u8>), UrsaError> {
-        let record = self
-            .store
-            .list_images(set_id)
-            .await?
-            .into_iter()
-            .find(|im| im.id == image_id)
-            .ok_or_else(|| UrsaError::not_found("image", image_id))?;
+        let record = self.image_record(set_id, image_id).await?;
         let bytes = self
             .blobs
             .get(&record.sha256)
