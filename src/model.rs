@@ -469,4 +469,8 @@ pub struct BinSummary {
     /// The bin's representative picture (its medoid in the first model's features).
     pub medoid_image_id: String,
     pub object_ids: Vec<String>,
+    /// The label most of the bin's labelled objects carry (ties to the first in
+    /// alphabetical order); none when none of them has a label.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub majority_label: Option<String>,
 }

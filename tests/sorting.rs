@@ -153,6 +153,16 @@ async fn objects_go_to_bins_with_confidence_medoids_and_metrics() {
                 b.object_ids
                     .contains(medoid.metadata.object_id.as_ref().unwrap())
             );
+            // The bin's majority label is the most frequent among its objects.
+            let labels: Vec<&str> = s
+                .objects
+                .iter()
+                .filter(|o| o.bin == b.bin)
+                .filter_map(|o| o.label.as_deref())
+                .collect();
+            let count = |l: &str| labels.iter().filter(|&&x| x == l).count();
+            let top = b.majority_label.as_deref().expect("labelled objects");
+            assert!(labels.iter().all(|&l| count(l) <= count(top)), "{b:?}");
         }
         let expected_partitions = match method {
             "single-view" => 1,
@@ -296,4 +306,45 @@ async fn the_evaluation_reports_dmvc_sessions_beside_mvec_pictures() {
     assert!((dmvc.nmi - m.nmi).abs() < 1e-9, "{} vs {}", dmvc.nmi, m.nmi);
     assert!((dmvc.purity - m.purity).abs() < 1e-9);
     assert_eq!(dmvc.algorithm, "dmvc mvnet");
+}
+
+#[tokio::test]
+async fn a_session_over_http_links_each_bin_to_its_medoid_picture_and_thumbnail() {
+    use http_body_util::BodyExt;
+    use tower::ServiceExt;
+    let Some((_core, ursa, set)) = table().await else {
+        return;
+    };
+    let s = ursa
+        .create_sorting_session(request(&set.id, 3, "mvec-pictures"))
+        .await
+        .unwrap();
+    let app = ursa::http::router(ursa.clone(), 4 << 20);
+    let get = |uri: String| {
+        let app = app.clone();
+        async move {
+            let req = axum::http::Request::builder()
+                .uri(uri)
+                .body(axum::body::Body::empty())
+                .unwrap();
+            let resp = app.oneshot(req).await.unwrap();
+            let status = resp.status();
+            let ctype = resp.headers().get("content-type").cloned();
+            let bytes = resp.into_body().collect().await.unwrap().to_bytes();
+            (status, ctype, bytes)
+        }
+    };
+    let (status, _, body) = get(format!("/v1/sorting-sessions/{}", s.id)).await;
+    assert_eq!(status, 200);
+    let v: serde_json::Value = serde_json::from_slice(&body).unwrap();
+    for (bin, b) in v["bins"].as_array().unwrap().iter().zip(&s.bins) {
+        let picture = format!("/v1/image-sets/{}/images/{}", set.id, b.medoid_image_id);
+        assert_eq!(bin["medoid_url"], picture.as_str());
+        assert_eq!(bin["majority_label"].as_str(), b.majority_label.as_deref());
+        let (status, ctype, _) = get(bin["medoid_thumbnail_url"].as_str().unwrap().into()).await;
+        assert_eq!(
+            (status.as_u16(), ctype.unwrap().to_str().unwrap()),
+            (200, "image/jpeg")
+        );
+    }
 }

@@ -258,6 +258,7 @@ async fn sessions_scorers_and_features(store: &dyn Store) {
             bin: 1,
             medoid_image_id: "a".into(),
             object_ids: vec!["o-a".into()],
+            majority_label: Some("mug".into()),
         }],
         metrics: None,
         features: vec![],

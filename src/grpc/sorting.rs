@@ -98,10 +98,12 @@ fn session_to_pb(s: SortingSession) -> pb::SortingSession {
                      bin,
                      medoid_image_id,
                      object_ids,
+                     majority_label,
                  }| pb::BinSummary {
                     bin: bin as u32,
                     medoid_image_id,
                     object_ids,
+                    majority_label: majority_label.unwrap_or_default(),
                 },
             )
             .collect(),

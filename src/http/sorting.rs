@@ -12,6 +12,7 @@ use serde::Deserialize;
 use serde_json::json;
 
 use super::{ApiResult, HttpState, body_bytes, parse_json, query};
+use crate::model::SortingSession;
 use crate::service::{SortRequest, page_request};
 
 pub(super) fn routes() -> Router<Arc<HttpState>> {
@@ -29,7 +30,22 @@ async fn create_session(
 ) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
     let request: SortRequest = parse_json(&body_bytes(&s, body)?)?;
     let session = s.ursa.create_sorting_session(request).await?;
-    Ok((StatusCode::CREATED, Json(json!(session))))
+    Ok((StatusCode::CREATED, Json(session_json(&session))))
+}
+
+/// A session as JSON, each bin's medoid also as the paths of its picture and thumbnail, so
+/// a page or a person can open them.
+fn session_json(session: &SortingSession) -> serde_json::Value {
+    let mut v = json!(session);
+    if let Some(bins) = v["bins"].as_array_mut() {
+        for b in bins {
+            let id = b["medoid_image_id"].as_str().unwrap_or_default();
+            let picture = format!("/v1/image-sets/{}/images/{id}", session.image_set_id);
+            b["medoid_thumbnail_url"] = json!(format!("{picture}/thumbnail"));
+            b["medoid_url"] = json!(picture);
+        }
+    }
+    v
 }
 
 #[derive(Debug, Deserialize)]
@@ -49,8 +65,9 @@ async fn list_sessions(
         .ursa
         .list_sorting_sessions(q.image_set_id.as_deref(), page)
         .await?;
+    let sessions: Vec<serde_json::Value> = page.items.iter().map(session_json).collect();
     Ok(Json(
-        json!({"sorting_sessions": page.items, "next_page_token": page.next_page_token}),
+        json!({"sorting_sessions": sessions, "next_page_token": page.next_page_token}),
     ))
 }
 
@@ -58,5 +75,5 @@ async fn get_session(
     State(s): State<Arc<HttpState>>,
     Path(id): Path<String>,
 ) -> ApiResult<Json<serde_json::Value>> {
-    Ok(Json(json!(s.ursa.get_sorting_session(&id).await?)))
+    Ok(Json(session_json(&s.ursa.get_sorting_session(&id).await?)))
 }

@@ -502,6 +502,19 @@ impl Ursa {
     }
 }
 
+/// The most frequent of `labels`, ties to the first in alphabetical order.
+fn majority<'a>(labels: impl Iterator<Item = &'a str>) -> Option<String> {
+    let mut counts: std::collections::BTreeMap<&str, usize> = Default::default();
+    for l in labels {
+        *counts.entry(l).or_default() += 1;
+    }
+    let top = counts.values().copied().max()?;
+    counts
+        .into_iter()
+        .find(|&(_, c)| c == top)
+        .map(|(l, _)| l.to_string())
+}
+
 /// The stored session: indices turned into ids, labels and metrics added.
 fn session_from(image_set_id: String, plan: &Plan, s: Sorted, started: Instant) -> SortingSession {
     let Sorted {
@@ -531,14 +544,14 @@ fn session_from(image_set_id: String, plan: &Plan, s: Sorted, started: Instant) 
         })
         .collect();
     let bins = (0..plan.bins)
-        .map(|b| BinSummary {
-            bin: b,
-            medoid_image_id: images[outcome.medoids[b]].id.clone(),
-            object_ids: decisions
-                .iter()
-                .filter(|d| d.bin == b)
-                .map(|d| d.object_id.clone())
-                .collect(),
+        .map(|b| {
+            let members = || decisions.iter().filter(move |d| d.bin == b);
+            BinSummary {
+                bin: b,
+                medoid_image_id: images[outcome.medoids[b]].id.clone(),
+                object_ids: members().map(|d| d.object_id.clone()).collect(),
+                majority_label: majority(members().filter_map(|d| d.label.as_deref())),
+            }
         })
         .collect();
     let metrics = labels
