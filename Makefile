@@ -1,7 +1,7 @@
 # The two set-up commands of the README are `make run` and `make test`; both install what they
 # need on a fresh machine with a Rust toolchain and Python 3.
 
-.PHONY: run test lint bench eval fixtures python-deps models fuzz
+.PHONY: run test lint bench eval fixtures python-deps models fuzz install
 
 PYTHON ?= python3
 PIP := $(PYTHON) -m pip install --quiet --disable-pip-version-check
@@ -16,6 +16,12 @@ run: models
 # the tests that train networks or cluster real datasets run at the speed users get.
 test: models
 	cargo test --release
+
+# The release binary on the PATH (client commands: `ursa image-sets upload`, `ursa sort`, ...).
+PREFIX ?= $(HOME)/.local
+install:
+	cargo build --release
+	install -D target/release/ursa $(PREFIX)/bin/ursa
 
 lint:
 	cargo fmt --all -- --check

@@ -6,7 +6,7 @@ use serde_json::{Value, json};
 
 use super::{ClusterArgs, DatasetsCommand, RunsCommand};
 
-async fn send(request: reqwest::RequestBuilder) -> anyhow::Result<Value> {
+pub(super) async fn send(request: reqwest::RequestBuilder) -> anyhow::Result<Value> {
     let response = request
         .send()
         .await
@@ -37,7 +37,7 @@ async fn send(request: reqwest::RequestBuilder) -> anyhow::Result<Value> {
     Ok(body)
 }
 
-fn print_table(headers: &[&str], rows: Vec<Vec<String>>) {
+pub(super) fn print_table(headers: &[&str], rows: Vec<Vec<String>>) {
     let mut table = Table::new();
     table.load_preset(comfy_table::presets::UTF8_BORDERS_ONLY);
     table.set_header(headers.to_vec());

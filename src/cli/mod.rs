@@ -5,6 +5,7 @@ mod client;
 mod deep_eval;
 mod image_eval;
 mod local;
+mod resources;
 mod view_eval;
 
 use clap::{Parser, Subcommand};
@@ -46,6 +47,14 @@ pub enum Command {
     /// List and show clustering runs.
     #[command(subcommand)]
     Runs(RunsCommand),
+    /// Upload a folder of pictures, list, show and delete image sets.
+    #[command(subcommand, name = "image-sets")]
+    ImageSets(resources::ImagesCommand),
+    /// Sort an image set's objects into bins and print the bins.
+    Sort(resources::SortArgs),
+    /// List, show, watch (with a progress bar) and cancel background jobs.
+    #[command(subcommand)]
+    Jobs(resources::JobsCommand),
     /// Run a thesis evaluation protocol locally.
     #[command(subcommand)]
     Eval(EvalCommand),
@@ -189,6 +198,9 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Datasets(cmd) => client::datasets(&server, json, cmd).await,
         Command::Cluster(args) => client::cluster(&server, json, args).await,
         Command::Runs(cmd) => client::runs(&server, json, cmd).await,
+        Command::ImageSets(cmd) => resources::images(&server, json, cmd).await,
+        Command::Sort(args) => resources::sort(&server, json, args).await,
+        Command::Jobs(cmd) => resources::jobs(&server, json, cmd).await,
         Command::Eval(EvalCommand::Table22 { data_dir, seeds }) => {
             tokio::task::spawn_blocking(move || local::table_2_2(&data_dir, seeds, json)).await?
         }

@@ -1,0 +1,114 @@
+//! The `ursa` binary as a client of a live server: a folder of pictures uploaded with
+//! metadata from its layout, image sets listed and shown, jobs listed, errors in one line.
+
+mod common;
+
+use serde_json::Value;
+
+/// Runs `ursa --server SERVER --json ARGS` and parses what it prints.
+fn ursa(server: &str, args: &[&str]) -> (bool, Value, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_ursa"))
+        .args(["--server", server, "--json"])
+        .args(args)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    (
+        out.status.success(),
+        serde_json::from_str(&stdout).unwrap_or(Value::Null),
+        stderr,
+    )
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_folder_uploads_with_metadata_from_its_layout() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = common::start_server(&common::serve_config(dir.path())).await;
+    // `CLASS/IJ.png`: object I of CLASS, picture J (the tools' layout).
+    let pictures = tempfile::tempdir().unwrap();
+    for (class, seed) in [("mug", 1u8), ("cat", 2)] {
+        std::fs::create_dir(pictures.path().join(class)).unwrap();
+        for name in ["11", "12", "21"] {
+            let img = image::RgbImage::from_fn(8, 6, |x, y| {
+                image::Rgb([x as u8 * seed, y as u8, name.as_bytes()[1]])
+            });
+            std::fs::write(
+                pictures.path().join(class).join(format!("{name}.png")),
+                common::png(img),
+            )
+            .unwrap();
+        }
+    }
+    let addr = server.addr();
+    let folder = pictures.path().to_str().unwrap().to_string();
+    let (ok, set, err) = tokio::task::spawn_blocking({
+        let addr = addr.clone();
+        move || {
+            ursa(
+                &addr,
+                &[
+                    "image-sets",
+                    "upload",
+                    &folder,
+                    "--label-from-dir",
+                    "--object-from-name",
+                    "1",
+                    "--name",
+                    "desk",
+                ],
+            )
+        }
+    })
+    .await
+    .unwrap();
+    assert!(ok, "{err}");
+    assert_eq!(
+        (set["name"].as_str(), set["n_images"].as_u64()),
+        (Some("desk"), Some(6))
+    );
+    let id = set["id"].as_str().unwrap().to_string();
+    let (ok, full, err) = tokio::task::spawn_blocking({
+        let addr = addr.clone();
+        move || ursa(&addr, &["image-sets", "show", &id])
+    })
+    .await
+    .unwrap();
+    assert!(ok, "{err}");
+    let meta: Vec<(String, String, String)> = full["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|im| {
+            let f = |k: &str| im[k].as_str().unwrap_or("").to_string();
+            (f("file_name"), f("label"), f("object_id"))
+        })
+        .collect();
+    // Sorted by path: cat/ before mug/.
+    assert_eq!(meta[0], ("11.png".into(), "cat".into(), "cat-1".into()));
+    assert_eq!(meta[2], ("21.png".into(), "cat".into(), "cat-2".into()));
+    assert_eq!(meta[5], ("21.png".into(), "mug".into(), "mug-2".into()));
+    let (ok, jobs, err) = tokio::task::spawn_blocking({
+        let addr = addr.clone();
+        move || ursa(&addr, &["jobs", "list"])
+    })
+    .await
+    .unwrap();
+    assert!(ok, "{err}");
+    assert!(jobs["jobs"].as_array().unwrap().is_empty());
+    // A folder without pictures and an unknown job are one-line errors.
+    let empty = tempfile::tempdir().unwrap();
+    let empty = empty.path().to_str().unwrap().to_string();
+    let (ok, _, err) = tokio::task::spawn_blocking({
+        let addr = addr.clone();
+        move || ursa(&addr, &["image-sets", "upload", &empty])
+    })
+    .await
+    .unwrap();
+    assert!(!ok && err.contains("no .jpg, .jpeg or .png file"), "{err}");
+    let (ok, _, err) = tokio::task::spawn_blocking(move || ursa(&addr, &["jobs", "show", "nope"]))
+        .await
+        .unwrap();
+    assert!(!ok && err.contains("404"), "{err}");
+    server.shutdown().await;
+}
