@@ -92,8 +92,10 @@ pub struct SortOutcome {
     pub partitions: u32,
 }
 
-/// Below this confidence a decision is flagged ambiguous: the object was grouped with the
-/// next-best bin's members at least half as often as with its own bin's.
+/// Below this confidence a decision is flagged ambiguous. For MVEC: the share of draws in
+/// which the object was grouped with its bin mates exceeds the share with the next-best
+/// bin's members by less than half of all draws (a ratio of the two shares flagged the
+/// tools' misplaced objects worse: README, "What confidence means").
 pub const AMBIGUOUS_BELOW: f64 = 0.5;
 
 fn cluster_pictures(
