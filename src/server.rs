@@ -43,6 +43,11 @@ pub struct ServeConfig {
     /// Directory of the SQLite database (created if missing).
     #[arg(long, env = "URSA_DATA_DIR", default_value = "./var")]
     pub data_dir: PathBuf,
+    /// A web origin (`https://dash.example:8443`) whose pages may call the HTTP API, or `*`
+    /// for any; repeatable or comma-separated. None by default: then only pages served by
+    /// ursa itself may write, and other pages' writes are refused.
+    #[arg(long = "cors-origin", env = "URSA_CORS_ORIGINS", value_delimiter = ',')]
+    pub cors_origins: Vec<String>,
     /// Largest accepted request body (HTTP) or message (gRPC), in bytes.
     #[arg(long, env = "URSA_MAX_BODY_BYTES", default_value_t = 64 * 1024 * 1024)]
     pub max_body_bytes: usize,
@@ -189,6 +194,7 @@ pub struct Server {
     pub ursa: Ursa,
     pub store: Arc<SqliteStore>,
     pub max_body_bytes: usize,
+    pub origins: crate::http::origin::Origins,
     pub workers: crate::worker::WorkerConfig,
     pub connections: ConnectionLimits,
 }
@@ -397,6 +403,8 @@ const DRAIN: Duration = Duration::from_secs(20);
 impl Server {
     /// Creates the data directory, opens and migrates the database, binds both addresses.
     pub async fn bind(config: &ServeConfig) -> anyhow::Result<Server> {
+        let origins = crate::http::origin::Origins::parse(&config.cors_origins)
+            .map_err(anyhow::Error::msg)?;
         std::fs::create_dir_all(&config.data_dir)
             .with_context(|| format!("cannot create data dir {}", config.data_dir.display()))?;
         let db = config.data_dir.join("ursa.db");
@@ -445,6 +453,7 @@ impl Server {
             ursa,
             store,
             max_body_bytes: config.max_body_bytes,
+            origins,
             workers: crate::worker::WorkerConfig {
                 workers: config.job_workers,
                 lease: std::time::Duration::from_secs(config.job_lease_secs.max(1)),
@@ -469,9 +478,10 @@ impl Server {
         };
         tracing::info!(http = %self.http.local_addr()?, grpc = %self.grpc.local_addr()?, "ursa listening");
 
-        let app = crate::http::router(self.ursa.clone(), self.max_body_bytes).layer(
-            tower_http::timeout::RequestBodyTimeoutLayer::new(self.connections.client_timeout),
-        );
+        let app = crate::http::router_with(self.ursa.clone(), self.max_body_bytes, &self.origins)
+            .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(
+                self.connections.client_timeout,
+            ));
         let http = serve_http(self.http, app, stop_rx.clone(), self.connections);
 
         let (health_reporter, health) = tonic_health::server::health_reporter();

@@ -387,3 +387,98 @@ async fn camera_poses_around_an_object() {
     assert_eq!(status, StatusCode::BAD_REQUEST);
     assert_eq!(e["error"]["field"], "candidates[1].phi_deg");
 }
+
+/// A request as a browser sends it from a page of `origin` to the host `host`.
+async fn from_page(
+    app: &axum::Router,
+    method: &str,
+    uri: &str,
+    origin: &str,
+    body: Value,
+) -> (StatusCode, axum::http::HeaderMap) {
+    let req = Request::builder()
+        .method(method)
+        .uri(uri)
+        .header("host", "127.0.0.1:8080")
+        .header("origin", origin)
+        .header("content-type", "application/json")
+        .header("access-control-request-method", "POST")
+        .body(Body::from(body.to_string()))
+        .unwrap();
+    let resp = app.clone().oneshot(req).await.unwrap();
+    (resp.status(), resp.headers().clone())
+}
+
+#[tokio::test]
+async fn pages_of_other_origins_cannot_write_unless_allowed() {
+    let core = common::core().await;
+    let app = ursa::http::router(core.ursa.clone(), LIMIT);
+    // Another site's page: the write is refused and nothing is stored.
+    let (s, _) = from_page(
+        &app,
+        "POST",
+        "/v1/datasets",
+        "http://evil.example",
+        three_groups(),
+    )
+    .await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    let (s, _) = from_page(&app, "POST", "/v1/datasets", "null", three_groups()).await;
+    assert_eq!(s, StatusCode::FORBIDDEN, "a sandboxed page");
+    assert_eq!(count_rows(&core).await, (0, 0));
+    // It may still read (CORS keeps the answer from its script), and no CORS header invites it.
+    let (s, headers) = from_page(
+        &app,
+        "GET",
+        "/v1/datasets",
+        "http://evil.example",
+        json!({}),
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK);
+    assert!(headers.get("access-control-allow-origin").is_none());
+    // The server's own pages, and clients that are not browsers, write.
+    let (s, _) = from_page(
+        &app,
+        "POST",
+        "/v1/datasets",
+        "http://127.0.0.1:8080",
+        three_groups(),
+    )
+    .await;
+    assert_eq!(s, StatusCode::CREATED);
+    let (s, _) = post_json(&app, "/v1/datasets", three_groups()).await;
+    assert_eq!(s, StatusCode::CREATED);
+    // --cors-origin: that origin writes and gets CORS answers (preflight included); others not.
+    let origins = ursa::http::origin::Origins::parse(&["https://dash.lab".into()]).unwrap();
+    let app = ursa::http::router_with(core.ursa.clone(), LIMIT, &origins);
+    let (s, headers) = from_page(
+        &app,
+        "OPTIONS",
+        "/v1/datasets",
+        "https://dash.lab",
+        json!({}),
+    )
+    .await;
+    assert!(s.is_success(), "{s}");
+    assert_eq!(headers["access-control-allow-origin"], "https://dash.lab");
+    let (s, _) = from_page(
+        &app,
+        "POST",
+        "/v1/datasets",
+        "https://dash.lab",
+        three_groups(),
+    )
+    .await;
+    assert_eq!(s, StatusCode::CREATED);
+    let (s, _) = from_page(
+        &app,
+        "DELETE",
+        "/v1/datasets/x",
+        "http://evil.example",
+        json!({}),
+    )
+    .await;
+    assert_eq!(s, StatusCode::FORBIDDEN);
+    assert_eq!(count_rows(&core).await.0, 3);
+}

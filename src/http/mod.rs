@@ -3,6 +3,7 @@
 //! [`ApiError`].
 
 mod jobs;
+pub mod origin;
 mod sorting;
 mod trajectories;
 mod views;
@@ -35,8 +36,26 @@ pub struct HttpState {
     pub max_body_bytes: usize,
 }
 
-/// The whole HTTP API as a router (tests drive it with `oneshot`, `serve` binds it).
+/// The whole HTTP API as a router (tests drive it with `oneshot`, `serve` binds it), with
+/// no other origin allowed ([`origin`]).
 pub fn router(ursa: Ursa, max_body_bytes: usize) -> Router {
+    router_with(ursa, max_body_bytes, &origin::Origins::default())
+}
+
+/// The API with the web origins allowed besides the server's own: CORS for them, and
+/// writes from any other page refused.
+pub fn router_with(ursa: Ursa, max_body_bytes: usize, origins: &origin::Origins) -> Router {
+    let guard = origins.clone();
+    let app = routes(ursa, max_body_bytes).layer(axum::middleware::from_fn(move |req, next| {
+        origin::refuse_foreign_writes(guard.clone(), req, next)
+    }));
+    match origins.cors() {
+        Some(cors) => app.layer(cors),
+        None => app,
+    }
+}
+
+fn routes(ursa: Ursa, max_body_bytes: usize) -> Router {
     let state = Arc::new(HttpState {
         ursa,
         max_body_bytes,
