@@ -24,15 +24,19 @@ pub struct ExtractionBench {
     /// Folder of pictures (JPEG/PNG); the first `--n` in name order are used.
     #[arg(long, default_value = "../shared/datasets/tools/conditions1")]
     pub images: PathBuf,
+    /// Pictures timed: the folder's first n in name order.
     #[arg(long, default_value_t = 112)]
     pub n: usize,
     /// Inference threads on both sides (default: every core).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Pictures per inference batch, on both sides.
     #[arg(long, default_value_t = EXTRACTION_BATCH)]
     pub batch: usize,
+    /// The model registry (one folder per model).
     #[arg(long, default_value = "var/models")]
     pub models_dir: PathBuf,
+    /// Folder holding the ONNX Runtime library.
     #[arg(long, default_value = "var/onnxruntime")]
     pub onnxruntime_dir: PathBuf,
     /// Python interpreter with onnxruntime, numpy and Pillow (`make python-deps`).

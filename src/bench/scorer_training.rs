@@ -27,10 +27,13 @@ pub struct ScorerTrainingBench {
     /// Views per scene.
     #[arg(long, default_value_t = 24)]
     pub views: usize,
+    /// Feature dimension of the generated pictures.
     #[arg(long, default_value_t = 1_280)]
     pub dim: usize,
+    /// Training epochs, on both sides.
     #[arg(long, default_value_t = 5)]
     pub epochs: usize,
+    /// Seed of the generated scenes and the networks.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }

@@ -12,11 +12,13 @@ use crate::trajopt::{CostModel, LearnParams, Update, learn};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct TrajectoryBench {
+    /// Seeds per combination.
     #[arg(long, default_value_t = 10)]
     pub seeds: u64,
     /// Rollouts per iteration, comma-separated list.
     #[arg(long, default_value = "40", value_delimiter = ',')]
     pub samples: Vec<usize>,
+    /// Time steps of the trajectory, comma-separated list.
     #[arg(long, default_value = "1", value_delimiter = ',')]
     pub horizons: Vec<usize>,
     /// quadratic-regression and/or state-augmented.
@@ -28,8 +30,10 @@ pub struct TrajectoryBench {
     /// Earlier batches reused, comma-separated list.
     #[arg(long, default_value = "0", value_delimiter = ',')]
     pub reuse: Vec<usize>,
+    /// Most learning iterations of one run.
     #[arg(long, default_value_t = 16)]
     pub max_iterations: usize,
+    /// The simulated arm: iiwa14, ur10 or irb140.
     #[arg(long, default_value = "iiwa14")]
     pub robot: String,
     /// Target in mm (default the acceptance target of the robot).

@@ -42,8 +42,10 @@ pub struct ViewScoresBench {
     /// Problems of ursa's own Monte Carlo loop (sampling included).
     #[arg(long, default_value_t = 2_000_000)]
     pub monte_carlo_problems: u64,
+    /// Feature dimension of the generated pictures.
     #[arg(long, default_value_t = 1_280)]
     pub dim: usize,
+    /// Seed of the generated scenes and problems.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }

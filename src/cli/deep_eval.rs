@@ -21,6 +21,7 @@ pub struct DeepEvalArgs {
     /// Datasets to run: umist, coil-100.
     #[arg(long, value_delimiter = ',', default_value = "umist,coil-100")]
     pub datasets: Vec<String>,
+    /// Models of the per-model rows; DMVC uses them all.
     #[arg(
         long,
         value_delimiter = ',',
@@ -36,10 +37,13 @@ pub struct DeepEvalArgs {
     /// JULE's other parameters, when not the paper's defaults.
     #[arg(long)]
     pub gamma: Option<f64>,
+    /// JULE's SGD learning rate (default 0.01).
     #[arg(long)]
     pub learning_rate: Option<f64>,
+    /// JULE's triplet margin (default 0.2).
     #[arg(long)]
     pub margin: Option<f64>,
+    /// Where JULE's negatives come from: any (default) or affine.
     #[arg(long)]
     pub negatives: Option<String>,
     /// DMVC variants over all the models: mvnet, mvnet-fix, cc, mvnet-retrain (mvnet with
@@ -53,12 +57,16 @@ pub struct DeepEvalArgs {
     /// Only the DMVC rows (no per-model runs): `ursa bench deep-clustering`.
     #[arg(long)]
     pub only_dmvc: bool,
+    /// The shared datasets folder.
     #[arg(long, default_value = "../shared/datasets")]
     pub shared: std::path::PathBuf,
+    /// Data dir of the evaluation's own store (features cached there).
     #[arg(long, default_value = "var/eval")]
     pub data_dir: std::path::PathBuf,
+    /// The model registry (one folder per model).
     #[arg(long, default_value = "var/models")]
     pub models_dir: std::path::PathBuf,
+    /// Folder holding the ONNX Runtime library.
     #[arg(long, default_value = "var/onnxruntime")]
     pub onnxruntime_dir: std::path::PathBuf,
 }

@@ -26,6 +26,7 @@ pub struct ImageEvalArgs {
     /// Datasets to run: coil-100, umist, tools.
     #[arg(long, value_delimiter = ',', default_value = "umist,tools,coil-100")]
     pub datasets: Vec<String>,
+    /// Models whose features are clustered, comma-separated.
     #[arg(
         long,
         value_delimiter = ',',
@@ -42,8 +43,10 @@ pub struct ImageEvalArgs {
     /// Data dir of the evaluation's own store (uploads and feature cache).
     #[arg(long, default_value = "var/eval")]
     pub data_dir: PathBuf,
+    /// The model registry (one folder per model).
     #[arg(long, default_value = "var/models")]
     pub models_dir: PathBuf,
+    /// Folder holding the ONNX Runtime library.
     #[arg(long, default_value = "var/onnxruntime")]
     pub onnxruntime_dir: PathBuf,
     /// Sampled problems per tool condition (thesis: 1000).
@@ -55,6 +58,7 @@ pub struct ImageEvalArgs {
     /// MVEC runs (seeds) averaged per condition and model.
     #[arg(long, default_value_t = 5)]
     pub repeats: u64,
+    /// Seed of the sampled problems and MVEC draws.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }

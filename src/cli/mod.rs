@@ -67,39 +67,54 @@ pub enum Command {
 pub enum DatasetsCommand {
     /// Upload a CSV file (header row, optional `label` and `object_id` columns).
     Upload {
+        /// The CSV file.
         file: std::path::PathBuf,
         /// Dataset name (default: the file name).
         #[arg(long)]
         name: Option<String>,
     },
+    /// List the datasets.
     List,
+    /// Show a dataset's description.
     Show {
+        /// The dataset's id.
         id: String,
     },
+    /// Delete a dataset and its clustering runs.
     Delete {
+        /// The dataset's id.
         id: String,
     },
 }
 
 #[derive(Debug, clap::Args)]
 pub struct ClusterArgs {
+    /// The dataset to cluster (its id).
     #[arg(long)]
     pub dataset: String,
-    /// kmeans, gr-kmeans, cv-kmeans or agglomerative.
+    /// kmeans, gr-kmeans, cv-kmeans, agglomerative, gdl or jule.
     #[arg(long, default_value = "kmeans")]
     pub algorithm: String,
+    /// Number of clusters.
     #[arg(long)]
     pub k: i64,
+    /// gr-kmeans / cv-kmeans: the exponent p of the feature weights (thesis chapter 2).
     #[arg(long)]
     pub exponent: Option<f64>,
+    /// agglomerative: ward, average, complete or single.
     #[arg(long)]
     pub linkage: Option<String>,
+    /// Random seed (the server draws one when omitted; the run shows it).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// K-means family: restarts from new seeds, the best kept.
     #[arg(long)]
     pub n_init: Option<u64>,
+    /// K-means family: most iterations of one restart.
     #[arg(long)]
     pub max_iter: Option<u64>,
+    /// K-means family: summed squared centre shift, relative to the features' mean variance,
+    /// that ends a restart.
     #[arg(long)]
     pub tol: Option<f64>,
     /// Z-score the features first (kmeans, agglomerative).
@@ -109,13 +124,18 @@ pub struct ClusterArgs {
 
 #[derive(Debug, Subcommand)]
 pub enum RunsCommand {
+    /// List clustering runs, newest first.
     List {
+        /// Only the runs of this dataset.
         #[arg(long)]
         dataset: Option<String>,
+        /// Most runs listed.
         #[arg(long, default_value_t = 50)]
         limit: usize,
     },
+    /// Show a run: its parameters, assignments and metrics.
     Show {
+        /// The run's id.
         id: String,
     },
 }
@@ -128,6 +148,7 @@ pub enum EvalCommand {
         /// Folder holding iris.csv and wine.csv.
         #[arg(long, default_value = "../shared/datasets/uci")]
         data_dir: std::path::PathBuf,
+        /// Runs averaged per method (seeds 0, 1, ...).
         #[arg(long, default_value_t = 200)]
         seeds: u64,
     },
@@ -258,5 +279,35 @@ mod tests {
         assert_eq!(server_url("http://h:1").unwrap(), "http://h:1");
         assert!(server_url("ftp://h").is_err());
         assert!(server_url("http://").is_err());
+    }
+}
+
+#[cfg(test)]
+mod help {
+    /// Every command and flag of `ursa` says what it is (`ursa help ...`).
+    #[test]
+    fn every_command_and_flag_has_help_text() {
+        fn walk(cmd: &clap::Command, path: &str, missing: &mut Vec<String>) {
+            let here = format!("{path} {}", cmd.get_name());
+            if cmd.get_about().is_none() && path.contains(' ') {
+                missing.push(here.clone());
+            }
+            for arg in cmd.get_arguments() {
+                let builtin = matches!(arg.get_id().as_str(), "help" | "version");
+                if !builtin && arg.get_help().is_none() && arg.get_long_help().is_none() {
+                    missing.push(format!("{here} {}", arg.get_id()));
+                }
+            }
+            for sub in cmd.get_subcommands().filter(|s| s.get_name() != "help") {
+                walk(sub, &here, missing);
+            }
+        }
+        let mut missing = Vec::new();
+        walk(
+            &<super::Cli as clap::CommandFactory>::command(),
+            "",
+            &mut missing,
+        );
+        assert!(missing.is_empty(), "without help text: {missing:#?}");
     }
 }

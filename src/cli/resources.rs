@@ -35,9 +35,15 @@ pub enum ImagesCommand {
     /// List the image sets.
     List,
     /// Show an image set and its pictures.
-    Show { id: String },
+    Show {
+        /// The image set's id.
+        id: String,
+    },
     /// Delete an image set (its pictures' blobs stay while other sets use them).
-    Delete { id: String },
+    Delete {
+        /// The image set's id.
+        id: String,
+    },
 }
 
 #[derive(Debug, clap::Args)]
@@ -54,6 +60,7 @@ pub struct SortArgs {
     /// Models to use (default: the method's).
     #[arg(long, value_delimiter = ',')]
     pub models: Option<Vec<String>>,
+    /// Seed of the picture draws (the server draws one when omitted; the session shows it).
     #[arg(long)]
     pub seed: Option<u64>,
 }
@@ -67,16 +74,23 @@ pub enum JobsCommand {
         kind: Option<String>,
     },
     /// Show a job (its result once finished).
-    Show { id: String },
+    Show {
+        /// The job's id.
+        id: String,
+    },
     /// Follow a job with a progress bar until it ends; prints its result.
     Watch {
+        /// The job's id.
         id: String,
         /// Seconds between two looks at the job.
         #[arg(long, default_value_t = 0.5)]
         every: f64,
     },
     /// Ask a job to stop.
-    Cancel { id: String },
+    Cancel {
+        /// The job's id.
+        id: String,
+    },
 }
 
 /// The pictures under `dir`, sorted by path.

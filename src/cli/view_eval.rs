@@ -18,12 +18,16 @@ use crate::service::view_selection::{Comparison, SelectionReport};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct ViewEvalArgs {
+    /// The shared datasets folder (COIL-100 is read from it).
     #[arg(long, default_value = "../shared/datasets")]
     pub shared: PathBuf,
+    /// Data dir of the evaluation's own store (features cached there).
     #[arg(long, default_value = "var/eval")]
     pub data_dir: PathBuf,
+    /// The model registry (one folder per model).
     #[arg(long, default_value = "var/models")]
     pub models_dir: PathBuf,
+    /// Folder holding the ONNX Runtime library.
     #[arg(long, default_value = "var/onnxruntime")]
     pub onnxruntime_dir: PathBuf,
     /// Feature extractor of the scores and the scorers.
@@ -38,8 +42,10 @@ pub struct ViewEvalArgs {
     /// Problems per fold for the evaluation.
     #[arg(long, default_value_t = 10_000)]
     pub evaluation_problems: u64,
+    /// Cross-validation folds over the objects.
     #[arg(long, default_value_t = 5)]
     pub folds: usize,
+    /// Seed of the folds, problems and Monte Carlo draws.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Name the trained scorer is stored under (in the evaluation's store).
