@@ -216,6 +216,9 @@ async fn heartbeat(
     // Renewal also brings cancellation requests back, so it runs often (a cheap UPDATE).
     let mut renew = tokio::time::interval((lease / 3).min(Duration::from_secs(1)));
     renew.tick().await;
+    // The progress last written: the one reported after it is written when the work ends,
+    // so a finished job does not keep an earlier step's message.
+    let mut written: Option<(f64, String)> = None;
     loop {
         tokio::select! {
             _ = renew.tick() => {
@@ -230,6 +233,13 @@ async fn heartbeat(
                     if let Err(e) = store.job_log(&id, &owner, &data).await {
                         tracing::warn!(%id, error = %e, "cannot record a job event");
                     }
+                }
+                let last = progress.borrow().clone();
+                if !last.1.is_empty()
+                    && written.as_ref() != Some(&last)
+                    && let Err(e) = store.job_progress(&id, &owner, last.0, &last.1).await
+                {
+                    tracing::warn!(%id, error = %e, "cannot record progress");
                 }
                 return;
             }
@@ -246,6 +256,7 @@ async fn heartbeat(
                 if let Err(e) = store.job_progress(&id, &owner, fraction, &message).await {
                     tracing::warn!(%id, error = %e, "cannot record progress");
                 }
+                written = Some((fraction, message));
                 // At most a few progress writes per second, whatever the work reports.
                 tokio::time::sleep(Duration::from_millis(250)).await;
             }

@@ -318,6 +318,22 @@ async fn cancelling_a_running_features_job_stops_it_and_keeps_what_was_cached() 
         "{progress:?} {cached}"
     );
     assert!(progress.windows(2).all(|w| w[0] <= w[1]), "{progress:?}");
+    // A finished job's message is its last step's, not an earlier chunk's (the worker writes
+    // the last report when the work ends; the race that lost it is timing-dependent and
+    // not forced here).
+    let finished = get(&format!(
+        "{}/v1/jobs/{}",
+        s.http,
+        again["id"].as_str().unwrap()
+    ))
+    .await;
+    assert!(
+        finished["message"]
+            .as_str()
+            .unwrap()
+            .starts_with("256/256 pictures"),
+        "{finished}"
+    );
     s.shutdown().await;
 }
 
