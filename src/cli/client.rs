@@ -37,6 +37,19 @@ pub(super) async fn send(request: reqwest::RequestBuilder) -> anyhow::Result<Val
     Ok(body)
 }
 
+/// The items of a list answer under `key`, or the answer itself when it is one item.
+pub(super) fn items(body: &Value, key: &str) -> Vec<Value> {
+    body[key]
+        .as_array()
+        .cloned()
+        .unwrap_or_else(|| vec![body.clone()])
+}
+
+/// A string field of an answer, empty when absent.
+pub(super) fn text(v: &Value, key: &str) -> String {
+    v[key].as_str().unwrap_or("").to_string()
+}
+
 pub(super) fn print_table(headers: &[&str], rows: Vec<Vec<String>>) {
     let mut table = Table::new();
     table.load_preset(comfy_table::presets::UTF8_BORDERS_ONLY);
@@ -81,10 +94,7 @@ pub async fn datasets(server: &str, json_out: bool, cmd: DatasetsCommand) -> any
         println!("{}", serde_json::to_string_pretty(&body)?);
         return Ok(());
     }
-    let items = body["datasets"]
-        .as_array()
-        .cloned()
-        .unwrap_or_else(|| vec![body.clone()]);
+    let items = items(&body, "datasets");
     if items.iter().all(|d| d.get("id").is_none()) {
         println!("{body}");
         return Ok(());
@@ -93,12 +103,12 @@ pub async fn datasets(server: &str, json_out: bool, cmd: DatasetsCommand) -> any
         .iter()
         .map(|d| {
             vec![
-                d["id"].as_str().unwrap_or("").to_string(),
-                d["name"].as_str().unwrap_or("").to_string(),
+                text(d, "id"),
+                text(d, "name"),
                 d["n_items"].to_string(),
                 d["n_features"].to_string(),
                 d["has_labels"].to_string(),
-                d["created_at"].as_str().unwrap_or("").to_string(),
+                text(d, "created_at"),
             ]
         })
         .collect();
@@ -115,8 +125,8 @@ fn print_runs(runs: &[Value]) {
         .map(|r| {
             let m = &r["metrics"];
             vec![
-                r["id"].as_str().unwrap_or("").to_string(),
-                r["algorithm"].as_str().unwrap_or("").to_string(),
+                text(r, "id"),
+                text(r, "algorithm"),
                 r["k"].to_string(),
                 fmt_f(&m["nmi"]),
                 fmt_f(&m["purity"]),
@@ -194,10 +204,7 @@ pub async fn runs(server: &str, json_out: bool, cmd: RunsCommand) -> anyhow::Res
     if json_out {
         println!("{}", serde_json::to_string_pretty(&body)?);
     } else {
-        let runs = body["clusterings"]
-            .as_array()
-            .cloned()
-            .unwrap_or_else(|| vec![body.clone()]);
+        let runs = items(&body, "clusterings");
         print_runs(&runs);
     }
     Ok(())

@@ -107,17 +107,26 @@ struct Row {
     split: Option<[f64; 3]>,
 }
 
+/// A clustering of the set over the features of `models` (one, or several for the
+/// multi-view algorithms).
 fn request(
     set: &str,
-    model: &str,
+    models: &[String],
     algorithm: &str,
     k: usize,
     params: ClusterParams,
 ) -> ClusterRequest {
+    let features = match models {
+        [one] => FeatureRequest::single(one),
+        many => FeatureRequest {
+            model: None,
+            models: many.to_vec(),
+        },
+    };
     ClusterRequest {
         dataset_id: None,
         image_set_id: Some(set.into()),
-        features: Some(FeatureRequest::single(model)),
+        features: Some(features),
         algorithm: algorithm.into(),
         k: k as i64,
         params,
@@ -141,10 +150,11 @@ async fn dataset_rows(
     let k = truth.iter().max().map_or(0, |m| m + 1);
     let mut rows = Vec::new();
     for model in a.models.iter().filter(|_| !a.only_dmvc) {
+        let one = std::slice::from_ref(model);
         for algorithm in ["agglomerative", "gdl"] {
             let t = Instant::now();
             let run = ursa
-                .create_clustering(request(&set, model, algorithm, k, Default::default()))
+                .create_clustering(request(&set, one, algorithm, k, Default::default()))
                 .await?;
             let m = run.metrics.context("labels are present")?;
             rows.push(Row {
@@ -174,7 +184,7 @@ async fn dataset_rows(
             };
             let t = Instant::now();
             let run = ursa
-                .create_clustering(request(&set, model, "jule", k, params))
+                .create_clustering(request(&set, one, "jule", k, params))
                 .await?;
             seconds += t.elapsed().as_secs_f64();
             let m = run.metrics.context("labels are present")?;
@@ -211,7 +221,7 @@ async fn dataset_rows(
         let raw = ursa
             .create_clustering(request(
                 &set,
-                model,
+                one,
                 "kmeans",
                 k,
                 ClusterParams {
@@ -244,10 +254,10 @@ async fn dataset_rows(
         }
     }
     if a.models.len() > 1 {
-        // MVEC over the models (thesis 4.2, MVEC_agg): the ensemble baseline of Table E.x.
-        let mut r = request(
+        // MVEC over the models (thesis 4.2, MVEC_agg): Appendix E's ensemble baseline.
+        let r = request(
             &set,
-            &a.models[0],
+            &a.models,
             "mvec",
             k,
             ClusterParams {
@@ -256,10 +266,6 @@ async fn dataset_rows(
                 ..Default::default()
             },
         );
-        r.features = Some(FeatureRequest {
-            model: None,
-            models: a.models.clone(),
-        });
         let t = Instant::now();
         let run = ursa.create_clustering(r).await?;
         let m = run.metrics.context("labels are present")?;
@@ -283,9 +289,9 @@ async fn dataset_rows(
             let (mut nmi, mut purity, mut seconds, mut split) =
                 (Vec::new(), Vec::new(), 0.0, [0.0; 3]);
             for seed in 0..a.seeds {
-                let mut r = request(
+                let r = request(
                     &set,
-                    &a.models[0],
+                    &a.models,
                     "dmvc",
                     k,
                     ClusterParams {
@@ -301,10 +307,6 @@ async fn dataset_rows(
                         ..Default::default()
                     },
                 );
-                r.features = Some(FeatureRequest {
-                    model: None,
-                    models: a.models.clone(),
-                });
                 let t = Instant::now();
                 let run = ursa.create_clustering(r).await?;
                 seconds += t.elapsed().as_secs_f64();

@@ -9,7 +9,7 @@ use anyhow::{Context, bail};
 use clap::Subcommand;
 use serde_json::{Value, json};
 
-use super::client::{print_table, send};
+use super::client::{items, print_table, send, text};
 
 #[derive(Debug, Subcommand)]
 pub enum ImagesCommand {
@@ -240,18 +240,15 @@ pub async fn images(server: &str, json_out: bool, cmd: ImagesCommand) -> anyhow:
         println!("deleted {deleted}");
         return Ok(());
     }
-    let sets = body["image_sets"]
-        .as_array()
-        .cloned()
-        .unwrap_or_else(|| vec![body.clone()]);
+    let sets = items(&body, "image_sets");
     let rows = sets
         .iter()
         .map(|s| {
             vec![
-                s["id"].as_str().unwrap_or("").to_string(),
-                s["name"].as_str().unwrap_or("").to_string(),
+                text(s, "id"),
+                text(s, "name"),
                 s["n_images"].to_string(),
-                s["created_at"].as_str().unwrap_or("").to_string(),
+                text(s, "created_at"),
             ]
         })
         .collect();
@@ -260,7 +257,7 @@ pub async fn images(server: &str, json_out: bool, cmd: ImagesCommand) -> anyhow:
         let rows = images
             .iter()
             .map(|im| {
-                let field = |k: &str| im[k].as_str().unwrap_or("").to_string();
+                let field = |k: &str| text(im, k);
                 vec![
                     field("id"),
                     field("file_name"),
@@ -324,7 +321,7 @@ pub async fn sort(server: &str, json_out: bool, a: SortArgs) -> anyhow::Result<(
                 .collect();
             vec![
                 b["bin"].to_string(),
-                b["majority_label"].as_str().unwrap_or("").to_string(),
+                text(b, "majority_label"),
                 members.join(", "),
                 format!(
                     "{server}{}",
@@ -385,7 +382,7 @@ pub async fn jobs(server: &str, json_out: bool, cmd: JobsCommand) -> anyhow::Res
             );
             let job = loop {
                 let job = send(http.get(format!("{server}/v1/jobs/{id}"))).await?;
-                let status = job["status"].as_str().unwrap_or("").to_string();
+                let status = text(&job, "status");
                 bar.set_position(
                     (job["progress"].as_f64().unwrap_or(0.0).clamp(0.0, 1.0) * 1000.0) as u64,
                 );
@@ -406,20 +403,17 @@ pub async fn jobs(server: &str, json_out: bool, cmd: JobsCommand) -> anyhow::Res
         println!("{}", serde_json::to_string_pretty(&body)?);
         return Ok(());
     }
-    let jobs = body["jobs"]
-        .as_array()
-        .cloned()
-        .unwrap_or_else(|| vec![body.clone()]);
+    let jobs = items(&body, "jobs");
     let rows = jobs
         .iter()
         .map(|j| {
             vec![
-                j["id"].as_str().unwrap_or("").to_string(),
-                j["kind"].as_str().unwrap_or("").to_string(),
-                j["status"].as_str().unwrap_or("").to_string(),
+                text(j, "id"),
+                text(j, "kind"),
+                text(j, "status"),
                 format!("{:.0}%", j["progress"].as_f64().unwrap_or(0.0) * 100.0),
-                j["message"].as_str().unwrap_or("").to_string(),
-                j["created_at"].as_str().unwrap_or("").to_string(),
+                text(j, "message"),
+                text(j, "created_at"),
             ]
         })
         .collect();

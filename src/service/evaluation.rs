@@ -209,9 +209,11 @@ impl Ursa {
             let mut views = Vec::with_capacity(models.len());
             for (mi, model) in models.iter().enumerate() {
                 let t = Instant::now();
-                let f = self
-                    .features_with_progress(&c.images, model, &JobContext::detached())
-                    .await?;
+                // Shared with the condition's dmvc row below, not copied.
+                let f = std::sync::Arc::new(
+                    self.features_with_progress(&c.images, model, &JobContext::detached())
+                        .await?,
+                );
                 features_ms += elapsed_ms(t);
                 if ctx.should_stop() {
                     return Err(UrsaError::Cancelled);
@@ -226,17 +228,15 @@ impl Ursa {
                 );
                 let r2 = r.clone();
                 let stop = ctx.interrupt();
-                let data = f.data.clone();
-                views.push(f);
-                let (n, dim) = (views[mi].n, views[mi].dim);
+                views.push(f.clone());
                 let new_rows = permit
                     .run("evaluation", move || {
                         evaluate_condition(
                             &name,
                             &model_name,
-                            &data,
-                            n,
-                            dim,
+                            &f.data,
+                            f.n,
+                            f.dim,
                             &objects,
                             &pc,
                             &op,
@@ -276,7 +276,7 @@ impl Ursa {
         &self,
         c: &Condition,
         models: &[String],
-        views: Vec<SetFeatures>,
+        views: Vec<std::sync::Arc<SetFeatures>>,
         r: &EvaluationRequest,
         ctx: &JobContext,
     ) -> Result<EvaluationRow, UrsaError> {

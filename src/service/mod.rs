@@ -752,13 +752,17 @@ impl Ursa {
         image_id: &str,
     ) -> Result<(ImageRecord, Vec<u8>), UrsaError> {
         let record = self.image_record(set_id, image_id).await?;
-        let bytes = self
-            .blobs
+        let bytes = self.picture_bytes(&record).await?;
+        Ok((record, bytes))
+    }
+
+    /// The stored bytes of a picture.
+    pub(crate) async fn picture_bytes(&self, record: &ImageRecord) -> Result<Vec<u8>, UrsaError> {
+        self.blobs
             .get(&record.sha256)
             .await
             .map_err(|e| UrsaError::Internal(format!("blob store: {e}")))?
-            .ok_or_else(|| UrsaError::Internal(format!("blob {} is missing", record.sha256)))?;
-        Ok((record, bytes))
+            .ok_or_else(|| UrsaError::Internal(format!("blob {} is missing", record.sha256)))
     }
 
     pub async fn get_clustering(&self, id: &str) -> Result<ClusteringRun, UrsaError> {

@@ -85,7 +85,7 @@ impl Ursa {
                     |_| "a smaller picture".to_string(),
                     None,
                 )?;
-                let (_, original) = self.image_bytes(set_id, image_id).await?;
+                let original = self.picture_bytes(&record).await?;
                 let permit = self.compute_permit_for(cost).await?;
                 let made = permit
                     .run("thumbnail", move || {
