@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::metrics::Scores;
 
 /// Summary of a numeric dataset, without its data.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct DatasetMeta {
     pub id: String,
     pub name: String,
@@ -32,7 +32,7 @@ pub struct Dataset {
 }
 
 /// Life cycle of a run, as experiment trackers name it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum RunStatus {
     Queued,
@@ -71,7 +71,7 @@ impl RunStatus {
 
 /// What a background job does; the one table of the kinds' names (the parameters and the
 /// execution of each kind are [`crate::service::jobs::JobSpec`]'s).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum JobKind {
     Features,
@@ -130,7 +130,7 @@ impl std::fmt::Display for JobKind {
 /// `max_iter`, `tol`, `seed`, `precision`, and `standardize` or `exponent`; agglomerative:
 /// `linkage`, `standardize`; MVEC: `views`, `models`, `draws`, `seed`, `consensus`,
 /// `partitions`; GDL: `neighbours`).
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ResolvedParams {
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -173,7 +173,7 @@ pub struct ResolvedParams {
 }
 
 /// The parameters of a JULE run besides `neighbours` and `seed`, defaults filled in.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct JuleResolved {
     pub eta: f64,
     pub epochs: usize,
@@ -207,7 +207,7 @@ impl JuleResolved {
 }
 
 /// A persisted clustering run: parameters (defaults and seed resolved), result and timings.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct ClusteringRun {
     pub id: String,
     /// What was clustered: a numeric dataset, or an image set through a model's features.
@@ -226,6 +226,7 @@ pub struct ClusteringRun {
     pub assignments: Vec<usize>,
     /// Present when the dataset has labels.
     #[serde(skip_serializing_if = "Option::is_none", default)]
+    #[schema(value_type = Option<Object>)]
     pub metrics: Option<Scores>,
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub weights: Option<Vec<f64>>,
@@ -237,6 +238,7 @@ pub struct ClusteringRun {
     pub n_iter: Option<usize>,
     /// How the graph merging went (gdl, jule).
     #[serde(skip_serializing_if = "Option::is_none", default)]
+    #[schema(value_type = Option<Object>)]
     pub merging: Option<crate::cluster::dispatch::MergeReport>,
     /// The network a jule run learned and its embedding of the rows, in the blob store.
     #[serde(skip_serializing_if = "Option::is_none", default)]
@@ -247,7 +249,7 @@ pub struct ClusteringRun {
 }
 
 /// Where a deep clustering run keeps what it learned: blobs named by their SHA-256.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct LearnedNetwork {
     /// The layer widths of each MLP of the network, input first (one MLP for jule; one
     /// per model and the output MLP for dmvc's MVnet).
@@ -260,7 +262,7 @@ pub struct LearnedNetwork {
 }
 
 /// The features behind a clustering of an image set.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct FeatureSummary {
     pub model: String,
     /// Model name and start of the ONNX file's SHA-256: exactly which network.
@@ -300,7 +302,7 @@ pub fn new_id() -> String {
 }
 
 /// Summary of an image set.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct ImageSetMeta {
     pub id: String,
     pub name: String,
@@ -309,7 +311,7 @@ pub struct ImageSetMeta {
 }
 
 /// The camera view of a picture: an index into a set of views, or angles on the half-sphere.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(untagged)]
 pub enum View {
     Index(u32),
@@ -325,7 +327,7 @@ pub enum View {
 }
 
 /// What is known about one picture besides its pixels (all optional).
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ImageMetadata {
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -341,7 +343,7 @@ pub struct ImageMetadata {
 }
 
 /// One stored picture: where its bytes are (`sha256` in the blob store) and what it shows.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct ImageRecord {
     pub id: String,
     pub image_set_id: String,
@@ -358,7 +360,7 @@ pub struct ImageRecord {
 }
 
 /// An image set with its pictures, in order.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct ImageSet {
     #[serde(flatten)]
     pub meta: ImageSetMeta,
@@ -366,7 +368,7 @@ pub struct ImageSet {
 }
 
 /// A background job: long work with progress, cancellation and a lease (see `jobs`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Job {
     pub id: String,
     pub kind: JobKind,
@@ -391,7 +393,7 @@ pub struct Job {
 }
 
 /// One entry of a job's append-only event log; `seq` is the resume point of watchers.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct JobEvent {
     pub seq: u64,
     pub at: String,
@@ -412,7 +414,7 @@ impl RunStatus {
 
 /// A trained view scorer as listed (`GET /v1/view-scorers`); the scorer itself (weights or
 /// reference scenes) is stored beside it and loaded only to score.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct ViewScorerInfo {
     pub name: String,
     /// knn or mlp.
@@ -425,7 +427,7 @@ pub struct ViewScorerInfo {
 }
 
 /// A sorting decision for the objects of an image set: which bin each object goes to.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct SortingSession {
     pub id: String,
     pub image_set_id: String,
@@ -435,9 +437,13 @@ pub struct SortingSession {
     /// The resolved parameters (models, draws, seed), exactly what ran.
     pub params: ResolvedParams,
     pub objects: Vec<ObjectDecision>,
+    // Skipped when empty (a session always has bins) so that the HTTP face can flatten a
+    // session and send its own `bins`, with the medoids' addresses, in their place.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub bins: Vec<BinSummary>,
     /// Against the objects' labels, when every object has one.
     #[serde(skip_serializing_if = "Option::is_none", default)]
+    #[schema(value_type = Option<Object>)]
     pub metrics: Option<Scores>,
     pub features: Vec<FeatureSummary>,
     /// Partitions behind the consensus (1 for single-view and dmvc).
@@ -449,7 +455,7 @@ pub struct SortingSession {
     pub clustering_id: Option<String>,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct ObjectDecision {
     pub object_id: String,
     pub bin: usize,
@@ -463,7 +469,7 @@ pub struct ObjectDecision {
     pub label: Option<String>,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct BinSummary {
     pub bin: usize,
     /// The bin's representative picture (its medoid in the first model's features).

@@ -28,7 +28,7 @@ use super::onnx::{LoadedModel, OnnxRuntime};
 use crate::store::blobs::sha256_hex;
 
 /// What `GET /v1/models` shows of a model.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct ModelInfo {
     pub name: String,
     pub description: String,
@@ -37,6 +37,7 @@ pub struct ModelInfo {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Object>)]
     pub config: Option<ModelConfig>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sha256: Option<String>,

@@ -8,59 +8,91 @@
 use std::convert::Infallible;
 use std::sync::Arc;
 
+use axum::Json;
 use axum::body::Bytes;
 use axum::extract::rejection::{BytesRejection, QueryRejection};
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
-use axum::routing::{get, post};
-use axum::{Json, Router};
 use futures::{Stream, StreamExt};
-use serde::Deserialize;
-use serde_json::json;
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
-use super::{ApiResult, HttpState, body_bytes, parse_json, query};
-use crate::model::{JobKind, RunStatus};
+use super::{ApiResult, ErrorBody, HttpState, body_bytes, parse_json, query};
+use crate::model::{Job, JobKind, RunStatus};
 use crate::service::{UrsaError, page_request};
 use crate::store::JobFilter;
 
-pub(super) fn routes() -> Router<Arc<HttpState>> {
-    Router::new()
-        .route("/v1/jobs", get(list_jobs).post(create_job))
-        .route("/v1/jobs/{id}", get(get_job))
-        .route("/v1/jobs/{id}/cancel", post(cancel_job))
-        .route("/v1/jobs/{id}/events", get(job_events))
+pub(super) fn routes() -> OpenApiRouter<Arc<HttpState>> {
+    OpenApiRouter::new()
+        .routes(routes!(list_jobs, create_job))
+        .routes(routes!(get_job))
+        .routes(routes!(cancel_job))
+        .routes(routes!(job_events))
 }
 
-#[derive(Debug, Deserialize)]
+/// A job to queue: its kind and the parameters that kind takes (the body of the kind's own
+/// route, e.g. a `ClusterRequest` for `clustering`).
+#[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct NewJob {
+    /// features, clustering, sorting, evaluation, trajectory, trajectory-sweep,
+    /// view-scores or view-scorer.
     kind: String,
     #[serde(default)]
+    #[schema(value_type = Object)]
     params: serde_json::Value,
 }
 
+/// Queues a job; it runs when a worker slot is free. Watch it with `GET /v1/jobs/{id}/events`.
+#[utoipa::path(
+    post, path = "/v1/jobs", tag = "jobs", request_body = NewJob,
+    responses(
+        (status = 202, description = "queued", body = Job),
+        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+    )
+)]
 async fn create_job(
     State(s): State<Arc<HttpState>>,
     body: Result<Bytes, BytesRejection>,
-) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
+) -> ApiResult<(StatusCode, Json<Job>)> {
     let NewJob { kind, params } = parse_json(&body_bytes(&s, body)?)?;
     let job = s.ursa.create_job(&kind, params).await?;
-    Ok((StatusCode::ACCEPTED, Json(json!(job))))
+    Ok((StatusCode::ACCEPTED, Json(job)))
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 struct JobQuery {
     page_size: Option<usize>,
     page_token: Option<String>,
+    /// queued, running, finished, failed, cancelled or interrupted.
     status: Option<String>,
+    /// Only jobs of this kind.
     kind: Option<String>,
 }
 
+/// A page of jobs, newest first.
+#[derive(Debug, Serialize, ToSchema)]
+pub(super) struct JobList {
+    jobs: Vec<Job>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    next_page_token: Option<String>,
+}
+
+#[utoipa::path(
+    get, path = "/v1/jobs", tag = "jobs", params(JobQuery),
+    responses(
+        (status = 200, description = "the answer", body = JobList),
+        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+    )
+)]
 async fn list_jobs(
     State(s): State<Arc<HttpState>>,
     q: Result<Query<JobQuery>, QueryRejection>,
-) -> ApiResult<Json<serde_json::Value>> {
+) -> ApiResult<Json<JobList>> {
     let q = query(q)?;
     let status = q
         .status
@@ -88,30 +120,58 @@ async fn list_jobs(
         .transpose()?;
     let filter = JobFilter { status, kind };
     let page = s.ursa.list_jobs(filter, page).await?;
-    Ok(Json(
-        json!({"jobs": page.items, "next_page_token": page.next_page_token}),
-    ))
+    Ok(Json(JobList {
+        jobs: page.items,
+        next_page_token: page.next_page_token,
+    }))
 }
 
-async fn get_job(
-    State(s): State<Arc<HttpState>>,
-    Path(id): Path<String>,
-) -> ApiResult<Json<serde_json::Value>> {
-    Ok(Json(json!(s.ursa.get_job(&id).await?)))
+#[utoipa::path(
+    get, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path)),
+    responses(
+        (status = 200, description = "the answer", body = Job),
+        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+    )
+)]
+async fn get_job(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> ApiResult<Json<Job>> {
+    Ok(Json(s.ursa.get_job(&id).await?))
 }
 
+/// Asks a job to stop: a queued job is cancelled at once, a running one at its next
+/// checkpoint.
+#[utoipa::path(
+    post, path = "/v1/jobs/{id}/cancel", tag = "jobs", params(("id" = String, Path)),
+    responses(
+        (status = 200, description = "the answer", body = Job),
+        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+    )
+)]
 async fn cancel_job(
     State(s): State<Arc<HttpState>>,
     Path(id): Path<String>,
-) -> ApiResult<Json<serde_json::Value>> {
-    Ok(Json(json!(s.ursa.cancel_job(&id).await?)))
+) -> ApiResult<Json<Job>> {
+    Ok(Json(s.ursa.cancel_job(&id).await?))
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 pub(super) struct EventsQuery {
+    /// Replay the events after this sequence number (the `Last-Event-ID` header wins).
     after: Option<u64>,
 }
 
+/// The job's events as Server-Sent Events: the log after `Last-Event-ID` (or `?after=`),
+/// then new ones as they happen, until the final status event. Each event's `data` is a
+/// `JobEvent`.
+#[utoipa::path(
+    get, path = "/v1/jobs/{id}/events", tag = "jobs",
+    params(("id" = String, Path), EventsQuery,
+        ("Last-Event-ID" = Option<String>, Header, description = "the last event id seen")),
+    responses(
+        (status = 200, description = "the answer", content_type = "text/event-stream", body = super::openapi::SseEvent),
+        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+    )
+)]
 pub(super) async fn job_events(
     state: State<Arc<HttpState>>,
     id: Path<String>,

@@ -2,78 +2,138 @@
 
 use std::sync::Arc;
 
+use axum::Json;
 use axum::body::Bytes;
 use axum::extract::rejection::{BytesRejection, QueryRejection};
 use axum::extract::{Path, Query, State};
 use axum::http::StatusCode;
-use axum::routing::get;
-use axum::{Json, Router};
-use serde::Deserialize;
-use serde_json::json;
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
-use super::{ApiResult, HttpState, body_bytes, parse_json, query};
-use crate::model::SortingSession;
+use super::{ApiResult, ErrorBody, HttpState, body_bytes, parse_json, query};
+use crate::model::{BinSummary, SortingSession};
 use crate::service::{SortRequest, page_request};
 
-pub(super) fn routes() -> Router<Arc<HttpState>> {
-    Router::new()
-        .route(
-            "/v1/sorting-sessions",
-            get(list_sessions).post(create_session),
-        )
-        .route("/v1/sorting-sessions/{id}", get(get_session))
+pub(super) fn routes() -> OpenApiRouter<Arc<HttpState>> {
+    OpenApiRouter::new()
+        .routes(routes!(list_sessions, create_session))
+        .routes(routes!(get_session))
 }
 
+/// A sorting session as the API shows it: each bin's medoid also as the paths of its
+/// picture and thumbnail, so a page or a person can open them.
+#[derive(Debug, Serialize, ToSchema)]
+pub(crate) struct SessionView {
+    #[serde(flatten)]
+    session: SortingSession,
+    /// The bins again, with their medoids' addresses.
+    #[serde(rename = "bins")]
+    bin_views: Vec<BinView>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub(crate) struct BinView {
+    #[serde(flatten)]
+    bin: BinSummary,
+    /// The medoid picture as uploaded.
+    medoid_url: String,
+    /// Its thumbnail (`?size=` to choose the side).
+    medoid_thumbnail_url: String,
+}
+
+impl SessionView {
+    pub(crate) fn of(mut session: SortingSession) -> SessionView {
+        let bins = std::mem::take(&mut session.bins);
+        let bin_views = bins
+            .into_iter()
+            .map(|bin| {
+                let picture = format!(
+                    "/v1/image-sets/{}/images/{}",
+                    session.image_set_id, bin.medoid_image_id
+                );
+                BinView {
+                    medoid_thumbnail_url: format!("{picture}/thumbnail"),
+                    medoid_url: picture,
+                    bin,
+                }
+            })
+            .collect();
+        SessionView { session, bin_views }
+    }
+}
+
+/// Sorts the objects of an image set into bins (MVEC over their pictures by default).
+#[utoipa::path(
+    post, path = "/v1/sorting-sessions", tag = "sorting", request_body = SortRequest,
+    responses(
+        (status = 201, description = "created", body = SessionView),
+        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        (status = "5XX", description = "the server failed or is overloaded; see `error.message`", body = ErrorBody),
+    )
+)]
 async fn create_session(
     State(s): State<Arc<HttpState>>,
     body: Result<Bytes, BytesRejection>,
-) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
+) -> ApiResult<(StatusCode, Json<SessionView>)> {
     let request: SortRequest = parse_json(&body_bytes(&s, body)?)?;
     let session = s.ursa.create_sorting_session(request).await?;
-    Ok((StatusCode::CREATED, Json(session_json(&session))))
+    Ok((StatusCode::CREATED, Json(SessionView::of(session))))
 }
 
-/// A session as JSON, each bin's medoid also as the paths of its picture and thumbnail, so
-/// a page or a person can open them.
-fn session_json(session: &SortingSession) -> serde_json::Value {
-    let mut v = json!(session);
-    if let Some(bins) = v["bins"].as_array_mut() {
-        for b in bins {
-            let id = b["medoid_image_id"].as_str().unwrap_or_default();
-            let picture = format!("/v1/image-sets/{}/images/{id}", session.image_set_id);
-            b["medoid_thumbnail_url"] = json!(format!("{picture}/thumbnail"));
-            b["medoid_url"] = json!(picture);
-        }
-    }
-    v
-}
-
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 struct SessionQuery {
     page_size: Option<usize>,
     page_token: Option<String>,
+    /// Only sessions of this image set.
     image_set_id: Option<String>,
 }
 
+/// A page of sorting sessions, newest first.
+#[derive(Debug, Serialize, ToSchema)]
+pub(super) struct SessionList {
+    sorting_sessions: Vec<SessionView>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    next_page_token: Option<String>,
+}
+
+#[utoipa::path(
+    get, path = "/v1/sorting-sessions", tag = "sorting", params(SessionQuery),
+    responses(
+        (status = 200, description = "the answer", body = SessionList),
+        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+    )
+)]
 async fn list_sessions(
     State(s): State<Arc<HttpState>>,
     q: Result<Query<SessionQuery>, QueryRejection>,
-) -> ApiResult<Json<serde_json::Value>> {
+) -> ApiResult<Json<SessionList>> {
     let q = query(q)?;
     let page = page_request(q.page_size, q.page_token.as_deref())?;
     let page = s
         .ursa
         .list_sorting_sessions(q.image_set_id.as_deref(), page)
         .await?;
-    let sessions: Vec<serde_json::Value> = page.items.iter().map(session_json).collect();
-    Ok(Json(
-        json!({"sorting_sessions": sessions, "next_page_token": page.next_page_token}),
-    ))
+    Ok(Json(SessionList {
+        sorting_sessions: page.items.into_iter().map(SessionView::of).collect(),
+        next_page_token: page.next_page_token,
+    }))
 }
 
+#[utoipa::path(
+    get, path = "/v1/sorting-sessions/{id}", tag = "sorting", params(("id" = String, Path)),
+    responses(
+        (status = 200, description = "the answer", body = SessionView),
+        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+    )
+)]
 async fn get_session(
     State(s): State<Arc<HttpState>>,
     Path(id): Path<String>,
-) -> ApiResult<Json<serde_json::Value>> {
-    Ok(Json(session_json(&s.ursa.get_sorting_session(&id).await?)))
+) -> ApiResult<Json<SessionView>> {
+    Ok(Json(SessionView::of(
+        s.ursa.get_sorting_session(&id).await?,
+    )))
 }

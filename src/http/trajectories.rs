@@ -1,91 +1,73 @@
-//! Trajectory-learning jobs over HTTP: a typed front door to the `trajectory` job kind.
+//! Trajectory-learning jobs over HTTP: a typed front door to the `trajectory` and
+//! `trajectory-sweep` job kinds.
 
+use std::convert::Infallible;
 use std::sync::Arc;
 
+use axum::Json;
 use axum::body::Bytes;
-use axum::extract::rejection::BytesRejection;
-use axum::extract::{Path, State};
-use axum::http::StatusCode;
-use axum::routing::get;
-use axum::{Json, Router};
-use serde_json::json;
+use axum::extract::rejection::{BytesRejection, QueryRejection};
+use axum::extract::{Path, Query, State};
+use axum::http::{HeaderMap, StatusCode};
+use axum::response::sse::{Event, Sse};
+use futures::Stream;
+use serde::Serialize;
+use utoipa::ToSchema;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
-use super::{ApiResult, HttpState, body_bytes, parse_json};
-use crate::model::JobKind;
+use super::jobs::{EventsQuery, events_of};
+use super::{ApiResult, ErrorBody, HttpState, body_bytes, parse_json};
+use crate::model::{JobKind, RunStatus};
 use crate::service::TrajectoryRequest;
 use crate::service::jobs::JobSpec;
 use crate::service::trajectories::{SweepJobView, SweepRequest, TrajectoryJobView};
 
-pub(super) fn routes() -> Router<Arc<HttpState>> {
-    Router::new()
-        .route(
-            "/v1/trajectory-jobs",
-            axum::routing::post(create_trajectory_job),
-        )
-        .route(
-            "/v1/trajectory-jobs/{id}",
-            get(get_trajectory_job).delete(cancel_trajectory_job),
-        )
-        .route(
-            "/v1/trajectory-jobs/{id}/events",
-            get(|state, id, headers, q| async move {
-                super::jobs::events_of(state, id, headers, q, Some(JobKind::Trajectory)).await
-            }),
-        )
-        .route(
-            "/v1/trajectory-sweeps",
-            axum::routing::post(create_sweep_job),
-        )
-        .route(
-            "/v1/trajectory-sweeps/{id}",
-            get(get_sweep_job).delete(cancel_sweep_job),
-        )
-        .route(
-            "/v1/trajectory-sweeps/{id}/events",
-            get(|state, id, headers, q| async move {
-                super::jobs::events_of(state, id, headers, q, Some(JobKind::TrajectorySweep)).await
-            }),
-        )
+pub(super) fn routes() -> OpenApiRouter<Arc<HttpState>> {
+    OpenApiRouter::new()
+        .routes(routes!(create_trajectory_job))
+        .routes(routes!(get_trajectory_job, cancel_trajectory_job))
+        .routes(routes!(trajectory_events))
+        .routes(routes!(create_sweep_job))
+        .routes(routes!(get_sweep_job, cancel_sweep_job))
+        .routes(routes!(sweep_events))
 }
 
-async fn create_sweep_job(
-    State(s): State<Arc<HttpState>>,
-    body: Result<Bytes, BytesRejection>,
-) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
-    let request: SweepRequest = parse_json(&body_bytes(&s, body)?)?;
-    let job = s.ursa.submit_job(JobSpec::TrajectorySweep(request)).await?;
-    Ok((
-        StatusCode::ACCEPTED,
-        Json(json!({"id": job.id, "status": job.status})),
-    ))
+/// A queued job: its id (the path of its resource) and status.
+#[derive(Debug, Serialize, ToSchema)]
+pub(super) struct Queued {
+    id: String,
+    status: RunStatus,
 }
 
-async fn get_sweep_job(
-    State(s): State<Arc<HttpState>>,
-    Path(id): Path<String>,
-) -> ApiResult<Json<SweepJobView>> {
-    Ok(Json(s.ursa.get_sweep_job(&id).await?))
-}
-
-async fn cancel_sweep_job(
-    State(s): State<Arc<HttpState>>,
-    Path(id): Path<String>,
-) -> ApiResult<Json<SweepJobView>> {
-    Ok(Json(s.ursa.cancel_sweep_job(&id).await?))
-}
-
+/// Queues a trajectory-learning job (thesis chapter 7) against the simulated arm.
+#[utoipa::path(
+    post, path = "/v1/trajectory-jobs", tag = "trajectories", request_body = TrajectoryRequest,
+    responses(
+        (status = 202, description = "queued", body = Queued),
+        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+    )
+)]
 async fn create_trajectory_job(
     State(s): State<Arc<HttpState>>,
     body: Result<Bytes, BytesRejection>,
-) -> ApiResult<(StatusCode, Json<serde_json::Value>)> {
+) -> ApiResult<(StatusCode, Json<Queued>)> {
     let request: TrajectoryRequest = parse_json(&body_bytes(&s, body)?)?;
     let job = s.ursa.submit_job(JobSpec::Trajectory(request)).await?;
-    Ok((
-        StatusCode::ACCEPTED,
-        Json(json!({"id": job.id, "status": job.status})),
-    ))
+    let queued = Queued {
+        id: job.id,
+        status: job.status,
+    };
+    Ok((StatusCode::ACCEPTED, Json(queued)))
 }
 
+#[utoipa::path(
+    get, path = "/v1/trajectory-jobs/{id}", tag = "trajectories", params(("id" = String, Path)),
+    responses(
+        (status = 200, description = "the answer", body = TrajectoryJobView),
+        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+    )
+)]
 async fn get_trajectory_job(
     State(s): State<Arc<HttpState>>,
     Path(id): Path<String>,
@@ -93,9 +75,104 @@ async fn get_trajectory_job(
     Ok(Json(s.ursa.get_trajectory_job(&id).await?))
 }
 
+/// Cancels a trajectory job (at its next iteration when running).
+#[utoipa::path(
+    delete, path = "/v1/trajectory-jobs/{id}", tag = "trajectories", params(("id" = String, Path)),
+    responses(
+        (status = 200, description = "the answer", body = TrajectoryJobView),
+        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+    )
+)]
 async fn cancel_trajectory_job(
     State(s): State<Arc<HttpState>>,
     Path(id): Path<String>,
 ) -> ApiResult<Json<TrajectoryJobView>> {
     Ok(Json(s.ursa.cancel_trajectory_job(&id).await?))
+}
+
+/// A trajectory job's events over SSE (an `iteration` event per learning iteration).
+#[utoipa::path(
+    get, path = "/v1/trajectory-jobs/{id}/events", tag = "trajectories",
+    params(("id" = String, Path), EventsQuery,
+        ("Last-Event-ID" = Option<String>, Header, description = "the last event id seen")),
+    responses(
+        (status = 200, description = "the answer", content_type = "text/event-stream", body = super::openapi::SseEvent),
+        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+    )
+)]
+async fn trajectory_events(
+    state: State<Arc<HttpState>>,
+    id: Path<String>,
+    headers: HeaderMap,
+    q: Result<Query<EventsQuery>, QueryRejection>,
+) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
+    events_of(state, id, headers, q, Some(JobKind::Trajectory)).await
+}
+
+/// Queues a sweep: the request learned at every combination of the grid (Table 7.1).
+#[utoipa::path(
+    post, path = "/v1/trajectory-sweeps", tag = "trajectories", request_body = SweepRequest,
+    responses(
+        (status = 202, description = "queued", body = Queued),
+        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+    )
+)]
+async fn create_sweep_job(
+    State(s): State<Arc<HttpState>>,
+    body: Result<Bytes, BytesRejection>,
+) -> ApiResult<(StatusCode, Json<Queued>)> {
+    let request: SweepRequest = parse_json(&body_bytes(&s, body)?)?;
+    let job = s.ursa.submit_job(JobSpec::TrajectorySweep(request)).await?;
+    let queued = Queued {
+        id: job.id,
+        status: job.status,
+    };
+    Ok((StatusCode::ACCEPTED, Json(queued)))
+}
+
+#[utoipa::path(
+    get, path = "/v1/trajectory-sweeps/{id}", tag = "trajectories", params(("id" = String, Path)),
+    responses(
+        (status = 200, description = "the answer", body = SweepJobView),
+        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+    )
+)]
+async fn get_sweep_job(
+    State(s): State<Arc<HttpState>>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<SweepJobView>> {
+    Ok(Json(s.ursa.get_sweep_job(&id).await?))
+}
+
+#[utoipa::path(
+    delete, path = "/v1/trajectory-sweeps/{id}", tag = "trajectories", params(("id" = String, Path)),
+    responses(
+        (status = 200, description = "the answer", body = SweepJobView),
+        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+    )
+)]
+async fn cancel_sweep_job(
+    State(s): State<Arc<HttpState>>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<SweepJobView>> {
+    Ok(Json(s.ursa.cancel_sweep_job(&id).await?))
+}
+
+/// A sweep's events over SSE (a `row` event per finished combination).
+#[utoipa::path(
+    get, path = "/v1/trajectory-sweeps/{id}/events", tag = "trajectories",
+    params(("id" = String, Path), EventsQuery,
+        ("Last-Event-ID" = Option<String>, Header, description = "the last event id seen")),
+    responses(
+        (status = 200, description = "the answer", content_type = "text/event-stream", body = super::openapi::SseEvent),
+        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+    )
+)]
+async fn sweep_events(
+    state: State<Arc<HttpState>>,
+    id: Path<String>,
+    headers: HeaderMap,
+    q: Result<Query<EventsQuery>, QueryRejection>,
+) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
+    events_of(state, id, headers, q, Some(JobKind::TrajectorySweep)).await
 }

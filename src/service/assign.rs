@@ -18,7 +18,7 @@ use super::{JobContext, Ursa, UrsaError};
 
 /// What to assign: pictures already uploaded (any set; for runs of an image set), or rows
 /// (for runs of a dataset).
-#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct AssignRequest {
     #[serde(default)]
@@ -30,7 +30,7 @@ pub struct AssignRequest {
 /// Most newcomers of one request.
 pub const MAX_ASSIGN: usize = 10_000;
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Assigned {
     /// The picture's id, or the row's position in the request.
     pub item: String,
@@ -41,7 +41,7 @@ pub struct Assigned {
     pub distance: f64,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct AssignAnswer {
     pub clustering_id: String,
     pub assignments: Vec<Assigned>,

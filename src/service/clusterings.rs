@@ -14,7 +14,7 @@ use crate::cluster::weights::WeightKind;
 use crate::model::{JuleResolved, ResolvedParams};
 
 /// The body of `POST /v1/clusterings`.
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ClusterRequest {
     /// A numeric dataset to cluster ...
@@ -32,7 +32,7 @@ pub struct ClusterRequest {
 }
 
 /// Which network's features represent the pictures of an image set.
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FeatureRequest {
     /// A model of the registry (`GET /v1/models`) ...
@@ -70,7 +70,7 @@ pub enum Source<'a> {
 }
 
 /// Optional parameters; which ones apply depends on the algorithm (see README).
-#[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ClusterParams {
     pub n_init: Option<u64>,

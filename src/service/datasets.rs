@@ -7,7 +7,7 @@ use super::UrsaError;
 use crate::model::{Dataset, DatasetMeta, new_id, now_rfc3339};
 
 /// An upload of a numeric dataset (the JSON body of `POST /v1/datasets`).
-#[derive(Debug, Clone, Default, Deserialize)]
+#[derive(Debug, Clone, Default, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NewDataset {
     #[serde(default)]

@@ -81,7 +81,7 @@ impl ComputePermit<'_> {
 pub const MAX_COMPUTE_WAITING: usize = 32;
 
 /// What `/readyz` reports of the process' load.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
 pub struct Readiness {
     pub compute_slots: usize,
     pub compute_busy: usize,

@@ -38,7 +38,7 @@ fn checked_draws(draws: Option<u64>, field: &str) -> Result<u64, UrsaError> {
 }
 
 /// The body of `POST /v1/sorting-sessions`.
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SortRequest {
     pub image_set_id: String,

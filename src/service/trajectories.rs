@@ -26,7 +26,7 @@ pub fn arm_named(name: &str) -> Result<Arm, UrsaError> {
 }
 
 /// The body of `POST /v1/trajectory-jobs`.
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TrajectoryRequest {
     /// iiwa14, ur10 or irb140.
@@ -51,7 +51,7 @@ pub struct TrajectoryRequest {
     pub noise: Option<Noise>,
 }
 
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, utoipa::ToSchema)]
 #[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
 pub enum Task {
     // Lists rather than arrays, so that a list of the wrong length is refused by `plan`,
@@ -78,7 +78,7 @@ pub enum Task {
     },
 }
 
-#[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TrajectoryParams {
     pub sigma_ini: Option<f64>,
@@ -93,7 +93,7 @@ pub struct TrajectoryParams {
     pub pooled_cost: Option<bool>,
 }
 
-#[derive(Debug, Clone, Copy, Default, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Copy, Default, Deserialize, Serialize, PartialEq, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Noise {
     #[serde(default)]
@@ -425,7 +425,7 @@ pub fn run_trajectory(
 }
 
 /// A trajectory job as `GET /v1/trajectory-jobs/{id}` and gRPC `GetTrajectory` show it.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct TrajectoryJobView {
     pub id: String,
     pub status: RunStatus,
@@ -433,6 +433,7 @@ pub struct TrajectoryJobView {
     pub attempts: u32,
     pub request: TrajectoryRequest,
     /// The current attempt's iterations (all of them once finished).
+    #[schema(value_type = Vec<Object>)]
     pub iterations: Vec<IterationReport>,
     /// What learning ended with, once the job finished.
     #[serde(flatten, skip_serializing_if = "Option::is_none")]
@@ -443,7 +444,7 @@ pub struct TrajectoryJobView {
 }
 
 /// A trajectory sweep as `GET /v1/trajectory-sweeps/{id}` shows it.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct SweepJobView {
     pub id: String,
     pub status: RunStatus,
@@ -451,6 +452,7 @@ pub struct SweepJobView {
     pub attempts: u32,
     pub request: SweepRequest,
     /// The current attempt's finished combinations (all of them once finished).
+    #[schema(value_type = Vec<Object>)]
     pub rows: Vec<SweepRow>,
     /// What only a finished sweep has.
     #[serde(flatten, skip_serializing_if = "Option::is_none")]
@@ -461,15 +463,16 @@ pub struct SweepJobView {
 }
 
 /// The grid as it ran, the seed and the wall time of a finished sweep.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct SweepFinished {
+    #[schema(value_type = Object)]
     pub grid: Grid,
     pub seed: u64,
     pub wall_s: f64,
 }
 
 /// The end of a finished trajectory job, as its result stores it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct TrajectoryOutcome {
     /// The seed the job learned with (pinned at creation).
     pub seed: u64,
@@ -482,11 +485,12 @@ pub struct TrajectoryOutcome {
 
 /// The body of `POST /v1/trajectory-sweeps`: a trajectory request whose four
 /// hyperparameters are replaced by every combination of the grid (Table 7.1 by default).
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SweepRequest {
     pub request: TrajectoryRequest,
     #[serde(default)]
+    #[schema(value_type = Object)]
     pub grid: Grid,
 }
 

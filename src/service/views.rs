@@ -15,11 +15,12 @@ pub const MAX_CANDIDATES: usize = 10_000;
 pub const MAX_REACHABILITY_CANDIDATES: usize = 1_000;
 
 /// The body of `POST /v1/camera-poses`.
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CameraPosesRequest {
     pub center_m: [f64; 3],
     pub size_m: [f64; 3],
+    #[schema(value_type = Object)]
     pub intrinsics: Intrinsics,
     pub candidates: Vec<Candidate>,
     /// A simulated arm (iiwa14, ur10, irb140) whose base frame is the world frame: poses
@@ -28,7 +29,7 @@ pub struct CameraPosesRequest {
     pub robot: Option<String>,
 }
 
-#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Candidate {
     pub theta_deg: f64,
@@ -74,9 +75,10 @@ impl super::Ursa {
     }
 }
 
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, PartialEq, utoipa::ToSchema)]
 pub struct CameraPoses {
     pub radius_m: f64,
+    #[schema(value_type = Vec<Object>)]
     pub poses: Vec<CameraPose>,
 }
 

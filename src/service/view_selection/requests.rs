@@ -35,7 +35,9 @@ fn default_scorer() -> String {
 
 /// A clustering pipeline: feature extractor and algorithm (`ward`, `average`, `complete`,
 /// `single`, `kmeans`).
-#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize, utoipa::ToSchema,
+)]
 #[serde(deny_unknown_fields)]
 pub struct PipelineSpec {
     #[serde(default = "default_model")]
@@ -69,7 +71,7 @@ impl PipelineSpec {
 }
 
 /// Pose of the scenes' reference views.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ReferenceView {
     pub theta_deg: f64,
@@ -92,7 +94,7 @@ pub struct ViewScoresRequest {
 }
 
 /// Parameters of the `view-scorer` job (`POST /v1/view-scorers`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ViewScorerRequest {
     pub name: String,
@@ -104,6 +106,7 @@ pub struct ViewScorerRequest {
     #[serde(default = "default_problems")]
     pub problems: u64,
     #[serde(default)]
+    #[schema(value_type = Object)]
     pub shape: ProblemShape,
     #[serde(default)]
     pub reference_view: ReferenceView,
@@ -121,10 +124,13 @@ pub struct ViewScorerRequest {
     #[serde(default = "default_scorer")]
     pub scorer: String,
     #[serde(default)]
+    #[schema(value_type = Object)]
     pub knn: KnnParams,
     #[serde(default)]
+    #[schema(value_type = Object)]
     pub mlp: MlpParams,
     #[serde(default)]
+    #[schema(value_type = Object)]
     pub ensemble: EnsembleParams,
     #[serde(default)]
     pub seed: Option<u64>,
@@ -290,7 +296,7 @@ impl ViewScorerRequest {
 }
 
 /// The body of `POST /v1/view-scores`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ViewScoreRequest {
     pub scorer: String,
@@ -342,7 +348,7 @@ impl ViewScoreRequest {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct ScoredPose {
     pub theta_deg: f64,
     pub phi_deg: f64,
@@ -351,7 +357,7 @@ pub struct ScoredPose {
     pub rank: usize,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct ViewScoreAnswer {
     pub scorer: String,
     pub kind: String,
