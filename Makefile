@@ -1,7 +1,7 @@
 # The two set-up commands of the README are `make run` and `make test`; both install what they
 # need on a fresh machine with a Rust toolchain and Python 3.
 
-.PHONY: run test lint bench eval fixtures python-deps models fuzz install
+.PHONY: run test lint bench eval fixtures python-deps models fuzz install browser-deps
 
 PYTHON ?= python3
 PIP := $(PYTHON) -m pip install --quiet --disable-pip-version-check
@@ -14,7 +14,7 @@ run: models
 # present, the ImageNet check of the provisioned models). In release mode, as `make run`:
 # one build serves both commands (the dependencies and the library are compiled once), and
 # the tests that train networks or cluster real datasets run at the speed users get.
-test: models
+test: models browser-deps
 	cargo test --release
 
 # The release binary on the PATH (client commands: `ursa image-sets upload`, `ursa sort`, ...).
@@ -22,6 +22,15 @@ PREFIX ?= $(HOME)/.local
 install:
 	cargo build --release
 	install -D target/release/ursa $(PREFIX)/bin/ursa
+
+# Debian's Chromium and ChromeDriver for the dashboard's browser test (tests/browser.rs),
+# installed when missing and when apt-get can run; otherwise that test says why it skips.
+browser-deps:
+	@if command -v chromium >/dev/null && command -v chromedriver >/dev/null; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get install -y --no-install-recommends chromium chromium-driver >/dev/null || \
+		(apt-get update >/dev/null && apt-get install -y --no-install-recommends chromium chromium-driver >/dev/null); \
+	else echo "chromium/chromium-driver missing and not installable here: the browser test will skip"; fi
 
 lint:
 	cargo fmt --all -- --check

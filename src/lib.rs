@@ -24,5 +24,6 @@ pub mod sorting;
 pub mod store;
 pub mod trajopt;
 pub mod views;
+pub mod web;
 pub mod work;
 pub mod worker;

@@ -77,6 +77,7 @@ fn routes(ursa: Ursa, max_body_bytes: usize) -> Router {
     let (api, mut document) = api().split_for_parts();
     openapi::amend(&mut document);
     api.merge(openapi::routes(document))
+        .merge(crate::web::routes())
         .fallback(|| async { ApiError(UrsaError::not_found("route", "")).into_response() })
         .method_not_allowed_fallback(|method: axum::http::Method| async move {
             error_response(

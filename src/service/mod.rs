@@ -17,6 +17,7 @@ pub mod features;
 pub mod images;
 pub mod job_records;
 pub mod jobs;
+pub mod review;
 pub mod sorting;
 pub mod thumbnails;
 pub mod trajectories;

@@ -1,0 +1,193 @@
+// ursa's dashboard: live job progress over the API's Server-Sent Events, the cancel
+// button, and the forms, which write through the JSON API and show its field-named errors
+// next to the fields. Plain JavaScript, no library, nothing loaded from elsewhere.
+"use strict";
+
+function showError(form, err) {
+  const field = (err && err.field) || "";
+  const slot = form.querySelector(`[data-error-of="${field}"]`)
+    || form.querySelector(`[data-error-of="${field.split(/[.[]/)[0]}"]`)
+    || form.querySelector("[data-error-of]");
+  if (slot) slot.textContent = (err && err.message) || String(err);
+}
+
+function clearErrors(form) {
+  form.querySelectorAll("[data-error-of]").forEach((e) => { e.textContent = ""; });
+}
+
+async function call(method, url, body, headers) {
+  const res = await fetch(url, { method, body, headers, credentials: "same-origin" });
+  const text = await res.text();
+  let json = null;
+  try { json = text ? JSON.parse(text) : null; } catch (_) { json = null; }
+  if (!res.ok) {
+    throw (json && json.error) || { message: `${res.status} ${res.statusText}` };
+  }
+  return json;
+}
+
+// Live progress: every progress bar of a job that has not ended follows the job's events.
+const TERMINAL = ["finished", "failed", "cancelled"];
+function follow(jobId) {
+  const source = new EventSource(`/v1/jobs/${jobId}/events`);
+  const log = document.querySelector(`[data-events-of="${jobId}"]`);
+  const onEvent = (msg) => {
+    let e;
+    try { e = JSON.parse(msg.data); } catch (_) { return; }
+    if (log) {
+      const li = document.createElement("li");
+      li.textContent = `${e.at.slice(11, 19)} ${e.kind} ${JSON.stringify(e.data)}`;
+      log.appendChild(li);
+      log.scrollTop = log.scrollHeight;
+    }
+    if (e.kind === "progress") {
+      const pct = Math.round(100 * Math.max(0, Math.min(1, e.data.progress || 0)));
+      document.querySelectorAll(`[data-job="${jobId}"]`).forEach((bar) => {
+        bar.querySelector("progress").value = pct;
+        bar.querySelector(".pct").textContent = `${pct}%`;
+      });
+      document.querySelectorAll(`[data-message-of="${jobId}"]`).forEach((m) => {
+        m.textContent = e.data.message || "";
+      });
+    }
+    if (e.kind === "status") {
+      const status = e.data.status;
+      document.querySelectorAll(`[data-status-of="${jobId}"]`).forEach((cell) => {
+        cell.innerHTML = `<span class="badge ${status}">${status}</span>`;
+      });
+      if (TERMINAL.includes(status)) {
+        source.close();
+        // The job's page shows its result and links once it has ended.
+        if (log) setTimeout(() => window.location.reload(), 300);
+      }
+    }
+  };
+  ["progress", "status", "log", "row", "shutdown"].forEach((k) => source.addEventListener(k, onEvent));
+  source.onerror = () => { /* the browser reconnects with Last-Event-ID */ };
+}
+
+document.querySelectorAll("[data-job]").forEach((bar) => {
+  const id = bar.dataset.job;
+  if (!TERMINAL.includes(bar.dataset.status) && !bar.dataset.followed) {
+    document.querySelectorAll(`[data-job="${id}"]`).forEach((b) => { b.dataset.followed = "1"; });
+    follow(id);
+  }
+});
+// The events of an ended job, once (its stream replays them and ends).
+document.querySelectorAll("[data-events-of]").forEach((log) => {
+  const bar = document.querySelector(`[data-job="${log.dataset.eventsOf}"]`);
+  if (bar && TERMINAL.includes(bar.dataset.status)) follow(log.dataset.eventsOf);
+});
+
+document.querySelectorAll("[data-cancel]").forEach((button) => {
+  button.addEventListener("click", async () => {
+    button.disabled = true;
+    const slot = document.querySelector('[data-error-of="cancel"]');
+    try {
+      const job = await call("POST", `/v1/jobs/${button.dataset.cancel}/cancel`);
+      button.textContent = job.status === "cancelled" ? "Cancelled" : "Cancelling…";
+    } catch (err) {
+      if (slot) slot.textContent = err.message;
+      button.disabled = false;
+    }
+  });
+});
+
+// Upload: several files or a folder; metadata from folder and file names when asked.
+const upload = document.querySelector("[data-upload]");
+if (upload) {
+  const files = upload.querySelector("#upload-files");
+  upload.querySelector("#upload-folder").addEventListener("change", (e) => {
+    files.webkitdirectory = e.target.checked;
+  });
+  upload.addEventListener("submit", async (e) => {
+    e.preventDefault();
+    clearErrors(upload);
+    const status = upload.querySelector(".status");
+    const chosen = Array.from(files.files).filter((f) => /\.(png|jpe?g)$/i.test(f.name));
+    if (chosen.length === 0) {
+      showError(upload, { field: "image", message: "choose at least one PNG or JPEG picture" });
+      return;
+    }
+    const labelFromDir = upload.querySelector("#upload-label").checked;
+    const prefix = parseInt(upload.querySelector("#upload-object").value, 10);
+    const form = new FormData();
+    const name = upload.querySelector("#upload-name").value.trim();
+    if (name) form.append("name", name);
+    const metadata = chosen.map((f) => {
+      const parts = (f.webkitRelativePath || f.name).split("/");
+      const folder = parts.length > 1 ? parts[parts.length - 2] : "";
+      const stem = f.name.replace(/\.[^.]+$/, "");
+      const m = {};
+      if (labelFromDir && folder) m.label = folder;
+      if (prefix > 0) m.object_id = `${folder}-${stem.slice(0, prefix)}`;
+      return m;
+    });
+    chosen.forEach((f) => form.append("image", f, f.name));
+    if (metadata.some((m) => Object.keys(m).length > 0)) form.append("metadata", JSON.stringify(metadata));
+    const button = upload.querySelector("button");
+    button.disabled = true;
+    status.textContent = `uploading ${chosen.length} pictures…`;
+    try {
+      const set = await call("POST", upload.dataset.upload, form);
+      window.location.href = `/image-sets/${set.id}`;
+    } catch (err) {
+      status.textContent = "";
+      showError(upload, err);
+      button.disabled = false;
+    }
+  });
+}
+
+// Sorting: queued as a job, whose page shows the progress and then links the session.
+const sort = document.querySelector("[data-sort]");
+if (sort) {
+  sort.addEventListener("submit", async (e) => {
+    e.preventDefault();
+    clearErrors(sort);
+    const bins = Number(sort.querySelector("#sort-bins").value);
+    const model = sort.querySelector("#sort-model").value;
+    const params = {
+      image_set_id: sort.dataset.sort,
+      bins,
+      method: sort.querySelector("#sort-method").value,
+    };
+    if (model) params.models = [model];
+    const button = sort.querySelector("button");
+    button.disabled = true;
+    try {
+      const job = await call("POST", "/v1/jobs", JSON.stringify({ kind: "sorting", params }),
+        { "content-type": "application/json" });
+      window.location.href = `/jobs/${job.id}`;
+    } catch (err) {
+      const field = (err.field || "").replace(/^params\./, "");
+      showError(sort, { field, message: err.message });
+      button.disabled = false;
+    }
+  });
+}
+
+// A trajectory job's charts, redrawn by the server at most once a second while it learns.
+document.querySelectorAll("[data-curves]").forEach((box) => {
+  const id = box.dataset.curves;
+  if (TERMINAL.includes(box.dataset.status)) return;
+  let pending = false;
+  let ended = false;
+  const redraw = async () => {
+    if (pending) return;
+    pending = true;
+    setTimeout(async () => {
+      try {
+        const res = await fetch(`/trajectory-jobs/${id}/curves`, { credentials: "same-origin" });
+        if (res.ok) box.innerHTML = await res.text();
+      } finally { pending = false; }
+      if (ended) setTimeout(() => window.location.reload(), 300);
+    }, 1000);
+  };
+  const source = new EventSource(`/v1/jobs/${id}/events`);
+  source.addEventListener("log", redraw);
+  source.addEventListener("status", (msg) => {
+    const e = JSON.parse(msg.data);
+    if (TERMINAL.includes(e.data.status)) { ended = true; source.close(); redraw(); }
+  });
+});

@@ -1,0 +1,96 @@
+//! A clustering run's page: its metrics, the confusion matrix against the labels, and the
+//! pictures grouped by cluster with the doubtful ones (low local Fowlkes-Mallows) marked.
+
+use std::sync::Arc;
+
+use axum::Router;
+use axum::extract::{Path, State};
+use axum::routing::get;
+use maud::html;
+
+use super::{PageResult, layout, when};
+use crate::http::HttpState;
+use crate::service::review::DOUBTFUL_LOCAL_FM;
+
+pub(super) fn routes() -> Router<Arc<HttpState>> {
+    Router::new().route("/clusterings/{id}", get(page))
+}
+
+async fn page(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> PageResult {
+    let r = s.ursa.review_clustering(&id).await?;
+    let run = &r.run;
+    let clusters = r
+        .confusion
+        .len()
+        .max(run.assignments.iter().max().map_or(0, |m| m + 1));
+    let doubtful = r
+        .local_fm
+        .iter()
+        .filter(|&&f| f < DOUBTFUL_LOCAL_FM)
+        .count();
+    let source = match (&run.image_set_id, &run.dataset_id) {
+        (Some(set), _) => html! { "image set " a href={ "/image-sets/" (set) } { code { (set) } } },
+        (None, Some(d)) => html! { "dataset " code { (d) } },
+        (None, None) => html! { "?" },
+    };
+    let body = html! {
+        h1 { "Clustering: " (run.algorithm) ", k = " (run.k) }
+        p.muted { (source) " · " (run.assignments.len()) " items · " (when(&run.created_at))
+            @if let Some(f) = &run.features { " · features " (f.model) " (" (f.dim) " dimensions)" } }
+        @if let Some(m) = &run.metrics {
+            p { "NMI " strong { (format!("{:.3}", m.nmi)) } " · purity " strong { (format!("{:.3}", m.purity)) }
+                " · Fowlkes-Mallows " strong { (format!("{:.3}", m.fmi)) } " · ARI " strong { (format!("{:.3}", m.ari)) } }
+        }
+        @if !r.classes.is_empty() {
+            h2 { "Clusters against the labels" }
+            p.muted.small { (doubtful) " items have a local Fowlkes-Mallows score below " (DOUBTFUL_LOCAL_FM)
+                " (thesis eq. 6.9: how well the pairs an item is in agree between its cluster and its class); they are outlined below." }
+            div.scroll {
+                table.confusion {
+                    thead { tr { th { "cluster" } @for c in &r.classes { th { (c) } } th { "total" } } }
+                    tbody {
+                        @for (k, row) in r.confusion.iter().enumerate() {
+                            @let total: usize = row.iter().sum();
+                            tr {
+                                th { (k + 1) }
+                                @for &v in row {
+                                    td style={ "background: rgba(26, 95, 180, " (format!("{:.2}", if total == 0 { 0.0 } else { v as f64 / total as f64 * 0.6 })) ")" } {
+                                        @if v > 0 { (v) }
+                                    }
+                                }
+                                td { (total) }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        @if let Some(pictures) = &r.pictures {
+            @for k in 0..clusters {
+                @let members: Vec<usize> = run.assignments.iter().enumerate().filter(|&(_, &a)| a == k).map(|(i, _)| i).collect();
+                section.cluster {
+                    h2 { "Cluster " (k + 1) " " span.muted { "· " (members.len()) " pictures" } }
+                    ul.sheet.compact {
+                        @for &i in &members {
+                            @let p = &pictures[i];
+                            @let fm = r.local_fm.get(i).copied();
+                            @let doubt = fm.is_some_and(|f| f < DOUBTFUL_LOCAL_FM);
+                            li class=[doubt.then_some("doubtful")] {
+                                img src={ "/v1/image-sets/" (p.image_set_id) "/images/" (p.id) "/thumbnail?size=160" }
+                                    width="80" height="80" loading="lazy"
+                                    alt={ (p.file_name) (r.labels.as_ref().map(|l| format!(", label {}", l[i])).unwrap_or_default()) };
+                                span.caption {
+                                    @if let Some(l) = &r.labels { (l[i]) }
+                                    @if let Some(f) = fm { " · FM " (format!("{f:.2}")) }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        } @else if run.image_set_id.is_some() {
+            p.muted { "The image set has been deleted or changed since this run: its pictures cannot be shown." }
+        }
+    };
+    Ok(layout("Clustering", body))
+}

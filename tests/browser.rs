@@ -1,0 +1,427 @@
+//! The dashboard in a real browser: Debian's Chromium driven over WebDriver (chromedriver)
+//! against a server holding the tool pictures of `../shared/datasets/tools/conditions1`
+//! sorted into 7 bins and a running trajectory job. It asserts on what a person sees: the
+//! bins and their medoid pictures, no broken picture, no console error, a job's progress
+//! moving on screen without a reload, the cancel button cancelling; and it saves
+//! screenshots (light and dark, 1280 and 390 px wide) under `target/screenshots/`.
+//!
+//! The WebDriver calls are a few JSON requests over reqwest (already a dependency) rather
+//! than a client crate: the test needs six endpoints of the W3C protocol.
+
+mod common;
+
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+
+struct Driver {
+    base: String,
+    session: String,
+    http: reqwest::Client,
+    child: std::process::Child,
+}
+
+impl Driver {
+    async fn start(dark: bool, width: u32, height: u32) -> Driver {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let child = std::process::Command::new("chromedriver")
+            .arg(format!("--port={port}"))
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("chromedriver starts");
+        let base = format!("http://127.0.0.1:{port}");
+        let http = reqwest::Client::new();
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while http.get(format!("{base}/status")).send().await.is_err() {
+            assert!(Instant::now() < deadline, "chromedriver did not answer");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        let mut args = vec![
+            "--headless=new".to_string(),
+            "--no-sandbox".into(),
+            "--disable-gpu".into(),
+            "--hide-scrollbars".into(),
+            format!("--window-size={width},{height}"),
+        ];
+        if dark {
+            args.push("--blink-settings=preferredColorScheme=0".into());
+            args.push("--force-dark-mode".into());
+        }
+        let caps = json!({"capabilities": {"alwaysMatch": {
+            "browserName": "chrome",
+            "goog:chromeOptions": {"binary": "/usr/bin/chromium", "args": args},
+            "goog:loggingPrefs": {"browser": "ALL"}
+        }}});
+        let r: Value = http
+            .post(format!("{base}/session"))
+            .json(&caps)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let session = r["value"]["sessionId"]
+            .as_str()
+            .unwrap_or_else(|| panic!("no WebDriver session: {r}"))
+            .to_string();
+        Driver {
+            base,
+            session,
+            http,
+            child,
+        }
+    }
+
+    async fn cmd(&self, method: reqwest::Method, path: &str, body: Value) -> Value {
+        let url = format!("{}/session/{}{path}", self.base, self.session);
+        let request = self.http.request(method.clone(), &url);
+        let request = if method == reqwest::Method::GET {
+            request
+        } else {
+            request.json(&body)
+        };
+        let r = request.send().await.unwrap();
+        let v: Value = r.json().await.unwrap();
+        assert!(
+            v["value"].get("error").is_none(),
+            "WebDriver {path}: {}",
+            v["value"]
+        );
+        v["value"].clone()
+    }
+
+    async fn go(&self, url: &str) {
+        self.cmd(reqwest::Method::POST, "/url", json!({"url": url}))
+            .await;
+    }
+
+    /// Runs `script` (a function body) in the page and returns its value.
+    async fn js(&self, script: &str) -> Value {
+        self.cmd(
+            reqwest::Method::POST,
+            "/execute/sync",
+            json!({"script": script, "args": []}),
+        )
+        .await
+    }
+
+    /// The browser console's errors since the last call (chromedriver's log endpoint).
+    async fn console_errors(&self) -> Vec<String> {
+        let v = self
+            .cmd(reqwest::Method::POST, "/se/log", json!({"type": "browser"}))
+            .await;
+        v.as_array()
+            .into_iter()
+            .flatten()
+            .filter(|e| e["level"] == "SEVERE")
+            .map(|e| e["message"].as_str().unwrap_or("").to_string())
+            .collect()
+    }
+
+    async fn screenshot(&self, name: &str) {
+        use base64::Engine;
+        let v = self
+            .cmd(reqwest::Method::GET, "/screenshot", Value::Null)
+            .await;
+        let png = base64::engine::general_purpose::STANDARD
+            .decode(v.as_str().unwrap())
+            .unwrap();
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/screenshots");
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join(format!("{name}.png")), png).unwrap();
+    }
+
+    async fn quit(mut self) {
+        let _ = self
+            .http
+            .delete(format!("{}/session/{}", self.base, self.session))
+            .send()
+            .await;
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Waits until `script` returns true in the page.
+async fn until(d: &Driver, script: &str, what: &str) {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while d.js(script).await != json!(true) {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+/// Every picture on the page has loaded (lazy ones are scrolled into view first).
+const ALL_PICTURES_LOADED: &str = "window.scrollTo(0, document.body.scrollHeight);\
+    const imgs = Array.from(document.images);\
+    return imgs.length > 0 && imgs.every(i => i.complete && i.naturalWidth > 0);";
+
+/// Every picture has alternative text.
+const ALL_ALT: &str = "return Array.from(document.images).every(i => i.alt.trim().length > 0);";
+
+fn tools_available() -> Option<std::path::PathBuf> {
+    let found = |cmd: &str| {
+        std::process::Command::new(cmd)
+            .arg("--version")
+            .output()
+            .is_ok_and(|o| o.status.success())
+    };
+    if !found("chromium") || !found("chromedriver") {
+        common::skip("chromium and chromium-driver are not installed (make browser-deps)");
+        return None;
+    }
+    common::provisioned_models()?;
+    common::shared_dataset("tools/conditions1")
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
+    let Some(pictures) = tools_available() else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = common::serve_config(dir.path());
+    config.max_body_bytes = 64 << 20;
+    let s = common::start_server(&config).await;
+    let http = s.http.clone();
+
+    // The pictures, uploaded as a person would from a terminal.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_ursa"))
+        .args([
+            "image-sets",
+            "upload",
+            "--label-from-dir",
+            "--object-from-name",
+            "1",
+        ])
+        .args(["--name", "tools, condition 1", "--json", "--server", &http])
+        .arg(&pictures)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let set: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let set_id = set["id"].as_str().unwrap().to_string();
+    let client = reqwest::Client::new();
+    let session: Value = client
+        .post(format!("{http}/v1/sorting-sessions"))
+        .json(&json!({"image_set_id": set_id, "bins": 7, "seed": 1}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let session_id = session["id"]
+        .as_str()
+        .unwrap_or_else(|| panic!("{session}"));
+    let clustering: Value = client
+        .post(format!("{http}/v1/clusterings"))
+        .json(
+            &json!({"image_set_id": set_id, "algorithm": "agglomerative", "k": 7,
+                      "features": {"model": "efficientnet-lite0"}}),
+        )
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert!(clustering["id"].is_string(), "{clustering}");
+    // A trajectory job long enough to be watched and cancelled.
+    let job: Value = client
+        .post(format!("{http}/v1/trajectory-jobs"))
+        .json(&json!({"robot": "iiwa14", "task": {"kind": "positioning", "target_mm": [500, 500, 500]},
+                      "samples": 2000, "max_iterations": 1000, "seed": 3,
+                      "params": {"tolerance_mm": 1e-9, "horizon": 10}}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let job_id = job["id"].as_str().unwrap().to_string();
+
+    let d = Driver::start(false, 1280, 1000).await;
+
+    // The sorting session: 7 bins, each with its medoid picture; every picture loads.
+    d.go(&format!("{http}/sorting-sessions/{session_id}")).await;
+    let bins = d
+        .js("return document.querySelectorAll('section.bin').length;")
+        .await;
+    assert_eq!(bins, json!(7));
+    let medoids = d
+        .js("return document.querySelectorAll('section.bin figure.medoid img').length;")
+        .await;
+    assert_eq!(medoids, json!(7));
+    let objects = d
+        .js("return document.querySelectorAll('li.object').length;")
+        .await;
+    assert_eq!(objects, json!(28));
+    let flagged = d
+        .js("return document.querySelectorAll('li.object.ambiguous').length;")
+        .await;
+    let expected = session["objects"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|o| o["ambiguous"] == true)
+        .count();
+    assert_eq!(
+        flagged,
+        json!(expected),
+        "every doubtful object is flagged on the page"
+    );
+    d.screenshot("session-light-1280").await;
+    until(&d, ALL_PICTURES_LOADED, "the session's pictures").await;
+    assert_eq!(d.js(ALL_ALT).await, json!(true));
+    assert_eq!(d.console_errors().await, Vec::<String>::new());
+
+    // The clustering: the confusion matrix against the 7 labels, the 112 pictures by
+    // cluster, every picture loaded.
+    d.go(&format!(
+        "{http}/clusterings/{}",
+        clustering["id"].as_str().unwrap()
+    ))
+    .await;
+    let rows = d
+        .js("return document.querySelectorAll('table.confusion tbody tr').length;")
+        .await;
+    assert_eq!(rows, json!(7));
+    let columns = d
+        .js("return document.querySelectorAll('table.confusion thead th').length;")
+        .await;
+    assert_eq!(columns, json!(9), "cluster, the 7 labels, total");
+    let shown = d
+        .js("return document.querySelectorAll('section.cluster img').length;")
+        .await;
+    assert_eq!(shown, json!(112));
+    until(&d, ALL_PICTURES_LOADED, "the clustering's pictures").await;
+    assert_eq!(d.js(ALL_ALT).await, json!(true));
+    assert_eq!(d.console_errors().await, Vec::<String>::new());
+
+    // The contact sheet pages its pictures.
+    d.go(&format!("{http}/image-sets/{set_id}")).await;
+    let shown = d
+        .js("return document.querySelectorAll('ul.sheet img').length;")
+        .await;
+    assert_eq!(
+        shown,
+        json!(60),
+        "the first page holds 60 of the 112 pictures"
+    );
+    until(&d, ALL_PICTURES_LOADED, "the contact sheet").await;
+    assert_eq!(d.js(ALL_ALT).await, json!(true));
+    d.js("window.scrollTo(0, 0); return 0;").await;
+    d.screenshot("image-set-light-1280").await;
+
+    // The running job: its progress changes on screen without a reload.
+    d.go(&format!("{http}/jobs/{job_id}")).await;
+    d.js("window.__same_page = 'yes'; return 0;").await;
+    until(
+        &d,
+        "return document.querySelector('[data-status-of] .badge, .badge').textContent.length > 0;",
+        "the job page",
+    )
+    .await;
+    let first = d
+        .js("return document.querySelector('.progress .pct').textContent;")
+        .await;
+    until(
+        &d,
+        &format!(
+            "return document.querySelector('.progress .pct').textContent !== {first} \
+             && document.querySelectorAll('ol.events li').length > 0;"
+        ),
+        "the progress to move",
+    )
+    .await;
+    assert_eq!(
+        d.js("return window.__same_page;").await,
+        json!("yes"),
+        "no reload"
+    );
+    d.screenshot("job-running-light-1280").await;
+
+    // Its learning curve grows on screen without a reload.
+    d.go(&format!("{http}/trajectory-jobs/{job_id}")).await;
+    d.js("window.__same_page = 'yes'; return 0;").await;
+    let points = "return document.querySelector('[data-curves] polyline').getAttribute('points').split(' ').length;";
+    let before = d.js(points).await.as_u64().unwrap();
+    until(
+        &d,
+        &format!("{} > {before};", points.trim_end_matches(';')),
+        "the learning curve to grow",
+    )
+    .await;
+    assert_eq!(
+        d.js("return window.__same_page;").await,
+        json!("yes"),
+        "no reload"
+    );
+    d.screenshot("trajectory-running-light-1280").await;
+    assert_eq!(d.console_errors().await, Vec::<String>::new());
+
+    // The cancel button cancels it.
+    d.go(&format!("{http}/jobs/{job_id}")).await;
+    d.js("document.querySelector('[data-cancel]').click(); return 0;")
+        .await;
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let job: Value = reqwest::get(format!("{http}/v1/jobs/{job_id}"))
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        if job["status"] == "cancelled" {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the job was not cancelled: {}",
+            job["status"]
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    until(
+        &d,
+        "return document.body.textContent.includes('cancelled');",
+        "the page to show the cancellation",
+    )
+    .await;
+    assert_eq!(d.console_errors().await, Vec::<String>::new());
+
+    // Overview and models render without errors.
+    for page in ["/", "/jobs", "/image-sets", "/models"] {
+        d.go(&format!("{http}{page}")).await;
+        assert_eq!(
+            d.js("return document.querySelector('h1') !== null;").await,
+            json!(true)
+        );
+        assert_eq!(d.console_errors().await, Vec::<String>::new(), "{page}");
+    }
+    d.go(&format!("{http}/")).await;
+    d.screenshot("overview-light-1280").await;
+    d.quit().await;
+
+    // Dark mode at a phone's width: the bins stack and nothing overflows sideways.
+    let d = Driver::start(true, 390, 900).await;
+    d.go(&format!("{http}/sorting-sessions/{session_id}")).await;
+    let overflow = d
+        .js("return document.documentElement.scrollWidth <= window.innerWidth;")
+        .await;
+    assert_eq!(overflow, json!(true), "the page is wider than a phone");
+    d.screenshot("session-dark-390").await;
+    d.quit().await;
+    s.shutdown().await;
+}
