@@ -112,3 +112,52 @@ async fn a_folder_uploads_with_metadata_from_its_layout() {
     assert!(!ok && err.contains("404"), "{err}");
     server.shutdown().await;
 }
+
+/// `ursa trajectories learn` follows the job's learning curve line by line from its event
+/// stream and ends with the outcome; `show` prints the same iterations again.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_trajectory_is_learned_and_its_learning_curve_printed() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = common::start_server(&common::serve_config(dir.path())).await;
+    let http = server.http.clone();
+    let out = tokio::task::spawn_blocking(move || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_ursa"))
+            .args([
+                "--server",
+                &http,
+                "trajectories",
+                "learn",
+                "--target-mm",
+                "500,500,500",
+            ])
+            .args(["--samples", "40", "--max-iterations", "12", "--seed", "2"])
+            .output()
+            .unwrap()
+    })
+    .await
+    .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let curve: Vec<&str> = text.lines().filter(|l| l.contains(" mm  cost ")).collect();
+    assert!(!curve.is_empty(), "{text}");
+    assert!(
+        curve[0].trim_start().starts_with("0 "),
+        "from the first iteration: {text}"
+    );
+    let last = text.lines().last().unwrap();
+    assert!(last.starts_with("finished: final distance"), "{text}");
+    // The job is the newest trajectory job; `show` prints the same curve.
+    let id = text.split_whitespace().nth(2).unwrap().to_string();
+    let (ok, view, err) = ursa(&server.http, &["trajectories", "show", &id]);
+    assert!(ok, "{err}");
+    assert_eq!(
+        view["iterations"].as_array().unwrap().len(),
+        curve.len(),
+        "{text}"
+    );
+    server.shutdown().await;
+}

@@ -6,6 +6,7 @@ mod deep_eval;
 mod image_eval;
 mod local;
 mod resources;
+mod trajectories;
 mod view_eval;
 
 use clap::{Parser, Subcommand};
@@ -55,6 +56,9 @@ pub enum Command {
     /// List, show, watch (with a progress bar) and cancel background jobs.
     #[command(subcommand)]
     Jobs(resources::JobsCommand),
+    /// Learn a trajectory on the simulated arm and follow its learning curve.
+    #[command(subcommand)]
+    Trajectories(trajectories::TrajectoriesCommand),
     /// Run a thesis evaluation protocol locally.
     #[command(subcommand)]
     Eval(EvalCommand),
@@ -222,6 +226,7 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::ImageSets(cmd) => resources::images(&server, json, cmd).await,
         Command::Sort(args) => resources::sort(&server, json, args).await,
         Command::Jobs(cmd) => resources::jobs(&server, json, cmd).await,
+        Command::Trajectories(cmd) => trajectories::trajectories(&server, json, cmd).await,
         Command::Eval(EvalCommand::Table22 { data_dir, seeds }) => {
             tokio::task::spawn_blocking(move || local::table_2_2(&data_dir, seeds, json)).await?
         }
