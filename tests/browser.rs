@@ -157,6 +157,16 @@ async fn until(d: &Driver, script: &str, what: &str) {
     }
 }
 
+/// Marks the page, so that [`assert_same_page`] can tell it was not reloaded since.
+async fn mark_page(d: &Driver) {
+    d.js("window.__same_page = 'yes'; return 0;").await;
+}
+
+async fn assert_same_page(d: &Driver) {
+    let same = d.js("return window.__same_page;").await;
+    assert_eq!(same, json!("yes"), "the page was reloaded");
+}
+
 /// Every picture on the page has loaded (lazy ones are scrolled into view first).
 const ALL_PICTURES_LOADED: &str = "window.scrollTo(0, document.body.scrollHeight);\
     const imgs = Array.from(document.images);\
@@ -326,7 +336,7 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
 
     // The running job: its progress changes on screen without a reload.
     d.go(&format!("{http}/jobs/{job_id}")).await;
-    d.js("window.__same_page = 'yes'; return 0;").await;
+    mark_page(&d).await;
     until(
         &d,
         "return document.querySelector('[data-status-of] .badge, .badge').textContent.length > 0;",
@@ -345,16 +355,12 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
         "the progress to move",
     )
     .await;
-    assert_eq!(
-        d.js("return window.__same_page;").await,
-        json!("yes"),
-        "no reload"
-    );
+    assert_same_page(&d).await;
     d.screenshot("job-running-light-1280").await;
 
     // Its learning curve grows on screen without a reload.
     d.go(&format!("{http}/trajectory-jobs/{job_id}")).await;
-    d.js("window.__same_page = 'yes'; return 0;").await;
+    mark_page(&d).await;
     let points = "return document.querySelector('[data-curves] polyline').getAttribute('points').split(' ').length;";
     let before = d.js(points).await.as_u64().unwrap();
     until(
@@ -363,11 +369,7 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
         "the learning curve to grow",
     )
     .await;
-    assert_eq!(
-        d.js("return window.__same_page;").await,
-        json!("yes"),
-        "no reload"
-    );
+    assert_same_page(&d).await;
     d.screenshot("trajectory-running-light-1280").await;
     assert_eq!(d.console_errors().await, Vec::<String>::new());
 

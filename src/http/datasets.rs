@@ -13,9 +13,7 @@ use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::{
-    ApiResult, ErrorBody, HttpState, ListQuery, body_bytes, content_type, parse_json, query,
-};
+use super::{ApiResult, HttpState, ListQuery, body_bytes, content_type, parse_json, query};
 use crate::model::{ClusteringRun, DatasetMeta};
 use crate::service::assign::{AssignAnswer, AssignRequest};
 use crate::service::{ClusterRequest, NewDataset, UrsaError, page_request, parse_csv};
@@ -48,7 +46,7 @@ struct UploadQuery {
     )),
     responses(
         (status = 201, description = "stored", body = DatasetMeta),
-        (status = "4XX", description = "rejected, naming the field", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn create_dataset(
@@ -91,7 +89,7 @@ pub(super) struct DatasetList {
     get, path = "/v1/datasets", tag = "datasets", params(ListQuery),
     responses(
         (status = 200, description = "the answer", body = DatasetList),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn list_datasets(
@@ -134,7 +132,7 @@ pub(super) struct DatasetView {
     get, path = "/v1/datasets/{id}", tag = "datasets", params(("id" = String, Path), GetDatasetQuery),
     responses(
         (status = 200, description = "the answer", body = DatasetView),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn get_dataset(
@@ -168,7 +166,7 @@ async fn get_dataset(
     delete, path = "/v1/datasets/{id}", tag = "datasets", params(("id" = String, Path)),
     responses(
         (status = 204, description = "deleted with its runs"),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn delete_dataset(
@@ -185,8 +183,7 @@ async fn delete_dataset(
     post, path = "/v1/clusterings", tag = "clusterings", request_body = ClusterRequest,
     responses(
         (status = 201, description = "created", body = ClusteringRun),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
-        (status = "5XX", description = "the server failed or is overloaded; see `error.message`", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn create_clustering(
@@ -204,7 +201,7 @@ async fn create_clustering(
     get, path = "/v1/clusterings/{id}", tag = "clusterings", params(("id" = String, Path)),
     responses(
         (status = 200, description = "the answer", body = ClusteringRun),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn get_clustering(
@@ -226,7 +223,7 @@ pub(super) struct ClusteringList {
     get, path = "/v1/clusterings", tag = "clusterings", params(ListQuery),
     responses(
         (status = 200, description = "the answer", body = ClusteringList),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn list_clusterings(
@@ -253,8 +250,7 @@ async fn list_clusterings(
     params(("id" = String, Path)), request_body = AssignRequest,
     responses(
         (status = 200, description = "the answer", body = AssignAnswer),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
-        (status = "5XX", description = "the server failed or is overloaded; see `error.message`", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn assign_to_clustering(
@@ -302,7 +298,7 @@ pub(super) struct Embedding {
             (Embedding = "application/json"),
             (Vec<u8> = "application/octet-stream"),
         )),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn clustering_embedding(

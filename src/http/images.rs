@@ -13,7 +13,7 @@ use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::{ApiError, ApiResult, ErrorBody, HttpState, ListQuery, query};
+use super::{ApiError, ApiResult, HttpState, ListQuery, query};
 use crate::features::registry::ModelInfo;
 use crate::model::{ImageMetadata, ImageSet, ImageSetMeta};
 use crate::service::{UploadedImage, UrsaError, page_request, parse_metadata};
@@ -102,7 +102,7 @@ pub(super) async fn read_image_upload(
     request_body(content = ImageUploadForm, content_type = "multipart/form-data"),
     responses(
         (status = 201, description = "created", body = ImageSetMeta),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn create_image_set(
@@ -124,7 +124,7 @@ async fn create_image_set(
     request_body(content = ImageUploadForm, content_type = "multipart/form-data"),
     responses(
         (status = 200, description = "the answer", body = ImageSetMeta),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn add_images(
@@ -152,7 +152,7 @@ pub(super) struct ImageSetList {
     get, path = "/v1/image-sets", tag = "image-sets", params(ListQuery),
     responses(
         (status = 200, description = "the answer", body = ImageSetList),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn list_image_sets(
@@ -175,7 +175,7 @@ async fn list_image_sets(
     get, path = "/v1/image-sets/{id}", tag = "image-sets", params(("id" = String, Path)),
     responses(
         (status = 200, description = "the answer", body = ImageSet),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn get_image_set(
@@ -189,7 +189,7 @@ async fn get_image_set(
     delete, path = "/v1/image-sets/{id}", tag = "image-sets", params(("id" = String, Path)),
     responses(
         (status = 204, description = "deleted with its pictures"),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn delete_image_set(
@@ -209,7 +209,7 @@ async fn delete_image_set(
             (Vec<u8> = "image/png"),
             (Vec<u8> = "image/jpeg"),
         )),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn get_image_bytes(
@@ -251,8 +251,7 @@ struct ThumbnailQuery {
             (Vec<u8> = "image/png"),
         )),
         (status = 304, description = "the tag sent in If-None-Match is current"),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
-        (status = "5XX", description = "the server failed or is overloaded; see `error.message`", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn get_thumbnail(
@@ -307,7 +306,7 @@ async fn list_models(State(s): State<Arc<HttpState>>) -> Json<ModelList> {
     get, path = "/v1/models/{name}", tag = "models", params(("name" = String, Path)),
     responses(
         (status = 200, description = "the answer", body = ModelInfo),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn get_model(

@@ -20,7 +20,7 @@ use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::{ApiResult, ErrorBody, HttpState, body_bytes, parse_json, query};
+use super::{ApiResult, HttpState, body_bytes, parse_json, query};
 use crate::model::{Job, JobKind, RunStatus};
 use crate::service::{UrsaError, page_request};
 use crate::store::JobFilter;
@@ -51,7 +51,7 @@ struct NewJob {
     post, path = "/v1/jobs", tag = "jobs", request_body = NewJob,
     responses(
         (status = 202, description = "queued", body = Job),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn create_job(
@@ -86,7 +86,7 @@ pub(super) struct JobList {
     get, path = "/v1/jobs", tag = "jobs", params(JobQuery),
     responses(
         (status = 200, description = "the answer", body = JobList),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn list_jobs(
@@ -130,7 +130,7 @@ async fn list_jobs(
     get, path = "/v1/jobs/{id}", tag = "jobs", params(("id" = String, Path)),
     responses(
         (status = 200, description = "the answer", body = Job),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn get_job(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> ApiResult<Json<Job>> {
@@ -143,7 +143,7 @@ async fn get_job(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> Api
     post, path = "/v1/jobs/{id}/cancel", tag = "jobs", params(("id" = String, Path)),
     responses(
         (status = 200, description = "the answer", body = Job),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn cancel_job(
@@ -169,7 +169,7 @@ pub(super) struct EventsQuery {
         ("Last-Event-ID" = Option<String>, Header, description = "the last event id seen")),
     responses(
         (status = 200, description = "the answer", content_type = "text/event-stream", body = super::openapi::SseEvent),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 pub(super) async fn job_events(

@@ -108,6 +108,19 @@ struct ErrorDetail {
     message: String,
 }
 
+/// The error answers of every operation, described once for the document: a refusal
+/// (4xx, naming the field to fix) or a failure of the server (5xx).
+#[derive(utoipa::IntoResponses)]
+#[allow(dead_code)] // describes `ApiError`'s answers; `ApiError::into_response` writes them
+pub(crate) enum ErrorAnswers {
+    /// refused: `error.code` says why, `error.field` names the field to fix
+    #[response(status = "4XX")]
+    Refused(ErrorBody),
+    /// the server failed or is overloaded; see `error.message`
+    #[response(status = "5XX")]
+    Failed(ErrorBody),
+}
+
 /// The query of every list: the page (`page_size` up to 1,000, `page_token` from the
 /// previous page) and, where the resource has them, filters.
 #[derive(Debug, Deserialize, IntoParams)]

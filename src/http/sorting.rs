@@ -12,7 +12,7 @@ use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::{ApiResult, ErrorBody, HttpState, body_bytes, parse_json, query};
+use super::{ApiResult, HttpState, body_bytes, parse_json, query};
 use crate::model::{BinSummary, SortingSession};
 use crate::service::{SortRequest, page_request};
 
@@ -69,8 +69,7 @@ impl SessionView {
     post, path = "/v1/sorting-sessions", tag = "sorting", request_body = SortRequest,
     responses(
         (status = 201, description = "created", body = SessionView),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
-        (status = "5XX", description = "the server failed or is overloaded; see `error.message`", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn create_session(
@@ -103,7 +102,7 @@ pub(super) struct SessionList {
     get, path = "/v1/sorting-sessions", tag = "sorting", params(SessionQuery),
     responses(
         (status = 200, description = "the answer", body = SessionList),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn list_sessions(
@@ -126,7 +125,7 @@ async fn list_sessions(
     get, path = "/v1/sorting-sessions/{id}", tag = "sorting", params(("id" = String, Path)),
     responses(
         (status = 200, description = "the answer", body = SessionView),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn get_session(

@@ -17,7 +17,7 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::jobs::{EventsQuery, events_of};
-use super::{ApiResult, ErrorBody, HttpState, body_bytes, parse_json};
+use super::{ApiResult, HttpState, body_bytes, parse_json};
 use crate::model::{JobKind, RunStatus};
 use crate::service::TrajectoryRequest;
 use crate::service::jobs::JobSpec;
@@ -45,7 +45,7 @@ pub(super) struct Queued {
     post, path = "/v1/trajectory-jobs", tag = "trajectories", request_body = TrajectoryRequest,
     responses(
         (status = 202, description = "queued", body = Queued),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn create_trajectory_job(
@@ -65,7 +65,7 @@ async fn create_trajectory_job(
     get, path = "/v1/trajectory-jobs/{id}", tag = "trajectories", params(("id" = String, Path)),
     responses(
         (status = 200, description = "the answer", body = TrajectoryJobView),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn get_trajectory_job(
@@ -80,7 +80,7 @@ async fn get_trajectory_job(
     delete, path = "/v1/trajectory-jobs/{id}", tag = "trajectories", params(("id" = String, Path)),
     responses(
         (status = 200, description = "the answer", body = TrajectoryJobView),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn cancel_trajectory_job(
@@ -97,7 +97,7 @@ async fn cancel_trajectory_job(
         ("Last-Event-ID" = Option<String>, Header, description = "the last event id seen")),
     responses(
         (status = 200, description = "the answer", content_type = "text/event-stream", body = super::openapi::SseEvent),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn trajectory_events(
@@ -114,7 +114,7 @@ async fn trajectory_events(
     post, path = "/v1/trajectory-sweeps", tag = "trajectories", request_body = SweepRequest,
     responses(
         (status = 202, description = "queued", body = Queued),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn create_sweep_job(
@@ -134,7 +134,7 @@ async fn create_sweep_job(
     get, path = "/v1/trajectory-sweeps/{id}", tag = "trajectories", params(("id" = String, Path)),
     responses(
         (status = 200, description = "the answer", body = SweepJobView),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn get_sweep_job(
@@ -148,7 +148,7 @@ async fn get_sweep_job(
     delete, path = "/v1/trajectory-sweeps/{id}", tag = "trajectories", params(("id" = String, Path)),
     responses(
         (status = 200, description = "the answer", body = SweepJobView),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn cancel_sweep_job(
@@ -165,7 +165,7 @@ async fn cancel_sweep_job(
         ("Last-Event-ID" = Option<String>, Header, description = "the last event id seen")),
     responses(
         (status = 200, description = "the answer", content_type = "text/event-stream", body = super::openapi::SseEvent),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn sweep_events(

@@ -13,7 +13,7 @@ use utoipa::ToSchema;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::{ApiResult, ErrorBody, HttpState, body_bytes, parse_json};
+use super::{ApiResult, HttpState, body_bytes, parse_json};
 use crate::model::{Job, ViewScorerInfo};
 use crate::service::jobs::JobSpec;
 use crate::service::view_selection::{ViewScoreAnswer, ViewScoreRequest, ViewScorerRequest};
@@ -33,7 +33,7 @@ pub(super) fn routes() -> OpenApiRouter<Arc<HttpState>> {
     post, path = "/v1/view-scorers", tag = "views", request_body = ViewScorerRequest,
     responses(
         (status = 202, description = "queued", body = Job),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn create_view_scorer(
@@ -55,7 +55,6 @@ pub(super) struct ScorerList {
     get, path = "/v1/view-scorers", tag = "views",
     responses(
         (status = 200, description = "the answer", body = ScorerList),
-        (status = "5XX", description = "the server failed or is overloaded; see `error.message`", body = ErrorBody),
     )
 )]
 async fn list_view_scorers(State(s): State<Arc<HttpState>>) -> ApiResult<Json<ScorerList>> {
@@ -68,7 +67,7 @@ async fn list_view_scorers(State(s): State<Arc<HttpState>>) -> ApiResult<Json<Sc
     get, path = "/v1/view-scorers/{name}", tag = "views", params(("name" = String, Path)),
     responses(
         (status = 200, description = "the answer", body = ViewScorerInfo),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn get_view_scorer(
@@ -83,8 +82,7 @@ async fn get_view_scorer(
     post, path = "/v1/view-scores", tag = "views", request_body = ViewScoreRequest,
     responses(
         (status = 200, description = "the answer", body = ViewScoreAnswer),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
-        (status = "5XX", description = "the server failed or is overloaded; see `error.message`", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn score_views(
@@ -101,8 +99,7 @@ async fn score_views(
     post, path = "/v1/camera-poses", tag = "views", request_body = CameraPosesRequest,
     responses(
         (status = 200, description = "the answer", body = CameraPoses),
-        (status = "4XX", description = "refused: `error.code` says why, `error.field` names the field to fix", body = ErrorBody),
-        (status = "5XX", description = "the server failed or is overloaded; see `error.message`", body = ErrorBody),
+        super::ErrorAnswers,
     )
 )]
 async fn camera_poses(
