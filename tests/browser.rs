@@ -157,6 +157,25 @@ async fn until(d: &Driver, script: &str, what: &str) {
     }
 }
 
+/// POSTs a JSON body and returns the JSON answer.
+async fn post(url: &str, body: &Value) -> Value {
+    let r = reqwest::Client::new()
+        .post(url)
+        .json(body)
+        .send()
+        .await
+        .unwrap();
+    r.json().await.unwrap()
+}
+
+/// How many elements of the page match `selector`.
+async fn count(d: &Driver, selector: &str) -> Value {
+    d.js(&format!(
+        "return document.querySelectorAll('{selector}').length;"
+    ))
+    .await
+}
+
 /// Marks the page, so that [`assert_same_page`] can tell it was not reloaded since.
 async fn mark_page(d: &Driver) {
     d.js("window.__same_page = 'yes'; return 0;").await;
@@ -176,14 +195,10 @@ const ALL_PICTURES_LOADED: &str = "window.scrollTo(0, document.body.scrollHeight
 const ALL_ALT: &str = "return Array.from(document.images).every(i => i.alt.trim().length > 0);";
 
 fn tools_available() -> Option<std::path::PathBuf> {
-    let found = |cmd: &str| {
-        std::process::Command::new(cmd)
-            .arg("--version")
-            .output()
-            .is_ok_and(|o| o.status.success())
-    };
-    if !found("chromium") || !found("chromedriver") {
-        common::skip("chromium and chromium-driver are not installed (make browser-deps)");
+    let why = "chromium and chromium-driver are not installed (make browser-deps)";
+    if !common::tool("chromium", &["--version"], why)
+        || !common::tool("chromedriver", &["--version"], why)
+    {
         return None;
     }
     common::provisioned_models()?;
@@ -221,65 +236,42 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
     );
     let set: Value = serde_json::from_slice(&out.stdout).unwrap();
     let set_id = set["id"].as_str().unwrap().to_string();
-    let client = reqwest::Client::new();
-    let session: Value = client
-        .post(format!("{http}/v1/sorting-sessions"))
-        .json(&json!({"image_set_id": set_id, "bins": 7, "seed": 1}))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let session: Value = post(
+        &format!("{http}/v1/sorting-sessions"),
+        &json!({"image_set_id": set_id, "bins": 7, "seed": 1}),
+    )
+    .await;
     let session_id = session["id"]
         .as_str()
         .unwrap_or_else(|| panic!("{session}"));
-    let clustering: Value = client
-        .post(format!("{http}/v1/clusterings"))
-        .json(
-            &json!({"image_set_id": set_id, "algorithm": "agglomerative", "k": 7,
+    let clustering: Value = post(
+        &format!("{http}/v1/clusterings"),
+        &json!({"image_set_id": set_id, "algorithm": "agglomerative", "k": 7,
                       "features": {"model": "efficientnet-lite0"}}),
-        )
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    )
+    .await;
     assert!(clustering["id"].is_string(), "{clustering}");
     // A trajectory job long enough to be watched and cancelled.
-    let job: Value = client
-        .post(format!("{http}/v1/trajectory-jobs"))
-        .json(&json!({"robot": "iiwa14", "task": {"kind": "positioning", "target_mm": [500, 500, 500]},
+    let job: Value = post(
+        &format!("{http}/v1/trajectory-jobs"),
+        &json!({"robot": "iiwa14", "task": {"kind": "positioning", "target_mm": [500, 500, 500]},
                       "samples": 2000, "max_iterations": 1000, "seed": 3,
-                      "params": {"tolerance_mm": 1e-9, "horizon": 10}}))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+                      "params": {"tolerance_mm": 1e-9, "horizon": 10}}),
+    )
+    .await;
     let job_id = job["id"].as_str().unwrap().to_string();
 
     let d = Driver::start(false, 1280, 1000).await;
 
     // The sorting session: 7 bins, each with its medoid picture; every picture loads.
     d.go(&format!("{http}/sorting-sessions/{session_id}")).await;
-    let bins = d
-        .js("return document.querySelectorAll('section.bin').length;")
-        .await;
+    let bins = count(&d, "section.bin").await;
     assert_eq!(bins, json!(7));
-    let medoids = d
-        .js("return document.querySelectorAll('section.bin figure.medoid img').length;")
-        .await;
+    let medoids = count(&d, "section.bin figure.medoid img").await;
     assert_eq!(medoids, json!(7));
-    let objects = d
-        .js("return document.querySelectorAll('li.object').length;")
-        .await;
+    let objects = count(&d, "li.object").await;
     assert_eq!(objects, json!(28));
-    let flagged = d
-        .js("return document.querySelectorAll('li.object.ambiguous').length;")
-        .await;
+    let flagged = count(&d, "li.object.ambiguous").await;
     let expected = session["objects"]
         .as_array()
         .unwrap()
@@ -303,17 +295,11 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
         clustering["id"].as_str().unwrap()
     ))
     .await;
-    let rows = d
-        .js("return document.querySelectorAll('table.confusion tbody tr').length;")
-        .await;
+    let rows = count(&d, "table.confusion tbody tr").await;
     assert_eq!(rows, json!(7));
-    let columns = d
-        .js("return document.querySelectorAll('table.confusion thead th').length;")
-        .await;
+    let columns = count(&d, "table.confusion thead th").await;
     assert_eq!(columns, json!(9), "cluster, the 7 labels, total");
-    let shown = d
-        .js("return document.querySelectorAll('section.cluster img').length;")
-        .await;
+    let shown = count(&d, "section.cluster img").await;
     assert_eq!(shown, json!(112));
     until(&d, ALL_PICTURES_LOADED, "the clustering's pictures").await;
     assert_eq!(d.js(ALL_ALT).await, json!(true));
@@ -321,9 +307,7 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
 
     // The contact sheet pages its pictures.
     d.go(&format!("{http}/image-sets/{set_id}")).await;
-    let shown = d
-        .js("return document.querySelectorAll('ul.sheet img').length;")
-        .await;
+    let shown = count(&d, "ul.sheet img").await;
     assert_eq!(
         shown,
         json!(60),

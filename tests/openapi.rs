@@ -158,12 +158,11 @@ async fn the_reference_pages_are_served_from_the_binary() {
 /// implementation independent of the one that wrote it.
 #[tokio::test]
 async fn the_document_validates_as_openapi_3_1() {
-    let has_validator = std::process::Command::new("python3")
-        .args(["-c", "import openapi_spec_validator"])
-        .status()
-        .is_ok_and(|s| s.success());
-    if !has_validator {
-        common::skip("openapi-spec-validator is not installed (make python-deps)");
+    if !common::tool(
+        "python3",
+        &["-c", "import openapi_spec_validator"],
+        "openapi-spec-validator is not installed (make python-deps)",
+    ) {
         return;
     }
     let c = common::core().await;

@@ -7,12 +7,11 @@ mod common;
 #[tokio::test(flavor = "multi_thread")]
 async fn a_python_client_generated_from_the_protos_drives_the_main_flows() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let has_tools = std::process::Command::new("python3")
-        .args(["-c", "import grpc_tools, grpc"])
-        .status()
-        .is_ok_and(|s| s.success());
-    if !has_tools {
-        common::skip("grpcio-tools is not installed (make python-deps)");
+    if !common::tool(
+        "python3",
+        &["-c", "import grpc_tools, grpc"],
+        "grpcio-tools is not installed (make python-deps)",
+    ) {
         return;
     }
     let models = common::provisioned_models().is_some();

@@ -97,12 +97,11 @@ fn block(operations: &[&str], params: &[(&str, &str)]) -> String {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn schemathesis_finds_no_server_error_and_no_answer_against_the_document() {
-    let has_tool = std::process::Command::new("schemathesis")
-        .arg("--version")
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !has_tool {
-        common::skip("schemathesis is not installed (make python-deps)");
+    if !common::tool(
+        "schemathesis",
+        &["--version"],
+        "schemathesis is not installed (make python-deps)",
+    ) {
         return;
     }
     let models = common::provisioned_models().is_some();

@@ -30,6 +30,19 @@ pub fn skip(why: &str) {
     eprintln!("skipping: {why}");
 }
 
+/// Whether `program args` runs and succeeds: a tool a test needs is installed. When it is
+/// not, says so ([`skip`]: a failure under [`REQUIRE_FIXTURES`]) with `why`.
+pub fn tool(program: &str, args: &[&str], why: &str) -> bool {
+    let found = std::process::Command::new(program)
+        .args(args)
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !found {
+        skip(why);
+    }
+    found
+}
+
 /// The models provisioned by `make models` in the repository's `var/`, or None (and a
 /// message, or a failure under [`REQUIRE_FIXTURES`]) when they are not there.
 pub fn provisioned_models() -> Option<Arc<ModelRegistry>> {
