@@ -76,6 +76,9 @@ async fn detail(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> Page
             @if job.kind == crate::model::JobKind::Trajectory {
                 p { a href={ "/trajectory-jobs/" (job.id) } { "The learning curve" } }
             }
+            @if job.kind == crate::model::JobKind::TrajectorySweep {
+                p { a href={ "/trajectory-sweeps/" (job.id) } { "The grid as a heat map" } }
+            }
             @if let Some(session) = job.result.as_ref().and_then(|r| r["sorting_session_id"].as_str()) {
                 p { a href={ "/sorting-sessions/" (session) } { "Open the sorting session" } }
             }

@@ -9,6 +9,7 @@ mod images;
 mod jobs;
 mod plot;
 mod sorting;
+mod sweeps;
 mod trajectories;
 
 use std::sync::Arc;
@@ -38,6 +39,7 @@ pub fn routes() -> Router<Arc<HttpState>> {
         .merge(images::routes())
         .merge(jobs::routes())
         .merge(sorting::routes())
+        .merge(sweeps::routes())
         .merge(trajectories::routes())
 }
 

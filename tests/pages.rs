@@ -1,0 +1,85 @@
+//! The dashboard's pages over HTTP, without a browser: each answers HTML with its heading,
+//! a sweep's grid is a heat map with one cell per combination, and a page for something
+//! that does not exist answers the API's status in an HTML error page.
+
+mod common;
+
+async fn page(url: &str) -> (u16, String) {
+    let r = reqwest::get(url).await.unwrap();
+    let status = r.status().as_u16();
+    let ctype = r.headers()["content-type"].to_str().unwrap().to_string();
+    assert!(ctype.starts_with("text/html"), "{url}: {ctype}");
+    (status, r.text().await.unwrap())
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_sweep_is_a_heat_map_and_missing_things_are_404_pages() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = common::start_server(&common::serve_config(dir.path())).await;
+    let http = s.http.clone();
+    let body = serde_json::json!({
+        "request": {"robot": "iiwa14", "task": {"kind": "positioning", "target_mm": [500, 500, 500]},
+                    "samples": 20, "max_iterations": 3, "seed": 1, "params": {"horizon": 1}},
+        "grid": {"sigma_ini": [1.0, 10.0], "v": [0.1], "epsilon_ini": [0.1, 1.0], "alpha": [1e-7], "seeds": 1}
+    });
+    let r = reqwest::Client::new()
+        .post(format!("{http}/v1/trajectory-sweeps"))
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 202);
+    let id = r.json::<serde_json::Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    for _ in 0..300 {
+        let job: serde_json::Value = reqwest::get(format!("{http}/v1/jobs/{id}"))
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        if job["status"] == "finished" {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+    let (status, html) = page(&format!("{http}/trajectory-sweeps/{id}")).await;
+    assert_eq!(status, 200, "{html}");
+    assert!(html.contains("<table class=\"heat\">"), "{html}");
+    assert_eq!(
+        html.matches("data-cell").count(),
+        4,
+        "one cell per combination"
+    );
+    assert_eq!(
+        html.matches("<tr>").count(),
+        3,
+        "a header and one row per (sigma_ini, v)"
+    );
+    let (status, html) = page(&format!("{http}/jobs/{id}")).await;
+    assert_eq!(status, 200);
+    assert!(
+        html.contains(&format!("/trajectory-sweeps/{id}")),
+        "the job links its grid"
+    );
+    for path in ["/", "/image-sets", "/jobs", "/models"] {
+        let (status, html) = page(&format!("{http}{path}")).await;
+        assert_eq!(status, 200, "{path}");
+        assert!(html.contains("<h1>"), "{path}");
+    }
+    for path in [
+        "/jobs/none",
+        "/image-sets/none",
+        "/sorting-sessions/none",
+        "/clusterings/none",
+        "/trajectory-jobs/none",
+        "/trajectory-sweeps/none",
+    ] {
+        let (status, html) = page(&format!("{http}{path}")).await;
+        assert_eq!(status, 404, "{path}");
+        assert!(html.contains("not found"), "{path}: {html}");
+    }
+    s.shutdown().await;
+}
