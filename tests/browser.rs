@@ -124,6 +124,15 @@ impl Driver {
             .collect()
     }
 
+    /// Presses and releases a key (a WebDriver key code, e.g. `\u{E004}` for Tab).
+    async fn key(&self, key: char) {
+        let actions = json!({"actions": [{"type": "key", "id": "keyboard", "actions": [
+            {"type": "keyDown", "value": key.to_string()},
+            {"type": "keyUp", "value": key.to_string()}
+        ]}]});
+        self.cmd(reqwest::Method::POST, "/actions", actions).await;
+    }
+
     async fn screenshot(&self, name: &str) {
         use base64::Engine;
         let v = self
@@ -287,6 +296,34 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
     until(&d, ALL_PICTURES_LOADED, "the session's pictures").await;
     assert_eq!(d.js(ALL_ALT).await, json!(true));
     assert_eq!(d.console_errors().await, Vec::<String>::new());
+
+    // The keyboard reaches everything: the first Tab lands on the skip link, which moves
+    // past the navigation; Tab then walks the navigation's links in order.
+    const TAB: char = '\u{E004}';
+    const ENTER: char = '\u{E007}';
+    let focused = "return document.activeElement.textContent.trim();";
+    d.key(TAB).await;
+    assert_eq!(d.js(focused).await, json!("Skip to content"));
+    d.key(ENTER).await;
+    assert_eq!(d.js("return window.location.hash;").await, json!("#main"));
+    d.go(&format!("{http}/sorting-sessions/{session_id}")).await;
+    let mut order = vec![];
+    for _ in 0..7 {
+        d.key(TAB).await;
+        order.push(d.js(focused).await.as_str().unwrap_or("").to_string());
+    }
+    assert_eq!(
+        order,
+        [
+            "Skip to content",
+            "ursa",
+            "Overview",
+            "Image sets",
+            "Jobs",
+            "Models",
+            "API"
+        ]
+    );
 
     // The clustering: the confusion matrix against the 7 labels, the 112 pictures by
     // cluster, every picture loaded.
