@@ -351,7 +351,7 @@ pub async fn sort(server: &str, json_out: bool, a: SortArgs) -> anyhow::Result<(
 }
 
 /// Whether a job status is final.
-fn ended(status: &str) -> bool {
+pub(super) fn ended(status: &str) -> bool {
     matches!(status, "finished" | "failed" | "cancelled")
 }
 

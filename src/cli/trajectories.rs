@@ -6,6 +6,7 @@ use clap::Subcommand;
 use serde_json::{Value, json};
 
 use super::client::{print_table, send, text};
+use super::resources::ended;
 
 #[derive(Debug, Subcommand)]
 pub enum TrajectoriesCommand {
@@ -150,12 +151,7 @@ async fn follow(http: &reqwest::Client, url: &str, id: &str) -> anyhow::Result<(
                     first = first.or(it["distance_mm"].as_f64());
                     println!("{}", curve_line(it, first));
                 }
-                Some("status")
-                    if matches!(
-                        e["data"]["status"].as_str(),
-                        Some("finished" | "failed" | "cancelled")
-                    ) =>
-                {
+                Some("status") if ended(e["data"]["status"].as_str().unwrap_or("")) => {
                     break 'stream;
                 }
                 _ => {}

@@ -29,6 +29,21 @@ pub(super) fn routes() -> OpenApiRouter<Arc<HttpState>> {
         .routes(routes!(get_model))
 }
 
+/// The address of a picture as uploaded (the route of `get_image_bytes`).
+pub(crate) fn picture_url(set_id: &str, image_id: &str) -> String {
+    format!("/v1/image-sets/{set_id}/images/{image_id}")
+}
+
+/// The address of a picture's thumbnail (the route of `get_thumbnail`), of the server's
+/// default side or of `size` pixels.
+pub(crate) fn thumbnail_url(set_id: &str, image_id: &str, size: Option<u32>) -> String {
+    let picture = picture_url(set_id, image_id);
+    match size {
+        Some(side) => format!("{picture}/thumbnail?size={side}"),
+        None => format!("{picture}/thumbnail"),
+    }
+}
+
 /// The parts of an image upload, in a `multipart/form-data` body.
 #[derive(ToSchema)]
 #[allow(dead_code)] // describes the form for the OpenAPI document; read by `read_image_upload`

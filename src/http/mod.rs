@@ -28,6 +28,8 @@ use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
+pub(crate) use images::{picture_url, thumbnail_url};
+
 use crate::service::{Readiness, Ursa, UrsaError};
 
 /// Shared state of the handlers.
@@ -143,9 +145,19 @@ impl From<UrsaError> for ApiError {
     }
 }
 
-impl IntoResponse for ApiError {
+/// What an error answers: status, code, the field at fault, and the message a client may
+/// see (an internal error's detail goes to the log, not to the client).
+pub(crate) struct Answer {
+    pub status: StatusCode,
+    pub code: &'static str,
+    pub field: Option<String>,
+    pub message: String,
+}
+
+impl ApiError {
+    /// The one mapping of core errors to answers, for the API and the dashboard's pages.
     #[deny(clippy::wildcard_enum_match_arm)]
-    fn into_response(self) -> Response {
+    pub(crate) fn answer(&self) -> Answer {
         let (status, code, field, message) = match &self.0 {
             UrsaError::InvalidArgument { field, message } => (
                 StatusCode::BAD_REQUEST,
@@ -205,7 +217,19 @@ impl IntoResponse for ApiError {
                 )
             }
         };
-        error_response(status, code, field, message)
+        Answer {
+            status,
+            code,
+            field,
+            message,
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let a = self.answer();
+        error_response(a.status, a.code, a.field, a.message)
     }
 }
 

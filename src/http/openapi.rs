@@ -55,13 +55,6 @@ pub(super) struct SseEvent {
     data: String,
 }
 
-/// The whole document, as `/openapi.json` serves it.
-pub fn document() -> OpenApi {
-    let mut doc = super::api().into_openapi();
-    amend(&mut doc);
-    doc
-}
-
 /// `/openapi.json` and `/docs`.
 pub(super) fn routes(document: OpenApi) -> Router<Arc<HttpState>> {
     SwaggerUi::new("/docs")

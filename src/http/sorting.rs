@@ -48,16 +48,14 @@ impl SessionView {
         let bins = std::mem::take(&mut session.bins);
         let bin_views = bins
             .into_iter()
-            .map(|bin| {
-                let picture = format!(
-                    "/v1/image-sets/{}/images/{}",
-                    session.image_set_id, bin.medoid_image_id
-                );
-                BinView {
-                    medoid_thumbnail_url: format!("{picture}/thumbnail"),
-                    medoid_url: picture,
-                    bin,
-                }
+            .map(|bin| BinView {
+                medoid_url: super::picture_url(&session.image_set_id, &bin.medoid_image_id),
+                medoid_thumbnail_url: super::thumbnail_url(
+                    &session.image_set_id,
+                    &bin.medoid_image_id,
+                    None,
+                ),
+                bin,
             })
             .collect();
         SessionView { session, bin_views }

@@ -9,7 +9,7 @@ use axum::routing::get;
 use maud::html;
 
 use super::{PageResult, layout, when};
-use crate::http::HttpState;
+use crate::http::{HttpState, thumbnail_url};
 use crate::service::review::DOUBTFUL_LOCAL_FM;
 
 pub(super) fn routes() -> Router<Arc<HttpState>> {
@@ -19,10 +19,8 @@ pub(super) fn routes() -> Router<Arc<HttpState>> {
 async fn page(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> PageResult {
     let r = s.ursa.review_clustering(&id).await?;
     let run = &r.run;
-    let clusters = r
-        .confusion
-        .len()
-        .max(run.assignments.iter().max().map_or(0, |m| m + 1));
+    // One row per cluster, labels or not.
+    let clusters = r.confusion.len();
     let doubtful = r
         .local_fm
         .iter()
@@ -76,7 +74,7 @@ async fn page(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> PageRe
                             @let fm = r.local_fm.get(i).copied();
                             @let doubt = fm.is_some_and(|f| f < DOUBTFUL_LOCAL_FM);
                             li class=[doubt.then_some("doubtful")] {
-                                img src={ "/v1/image-sets/" (p.image_set_id) "/images/" (p.id) "/thumbnail?size=160" }
+                                img src=(thumbnail_url(&p.image_set_id, &p.id, Some(160)))
                                     width="80" height="80" loading="lazy"
                                     alt={ (p.file_name) (r.labels.as_ref().map(|l| format!(", label {}", l[i])).unwrap_or_default()) };
                                 span.caption {

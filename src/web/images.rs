@@ -9,7 +9,7 @@ use axum::routing::get;
 use maud::html;
 
 use super::{PageQuery, PageResult, first, layout, page_range, pager, when};
-use crate::http::HttpState;
+use crate::http::{HttpState, picture_url, thumbnail_url};
 
 /// Pictures on one page of a contact sheet: a 7,200-picture set sends 60 thumbnails, not
 /// 7,200 pictures.
@@ -128,8 +128,8 @@ async fn sheet(
             ul.sheet {
                 @for r in &set.images[range] {
                     li {
-                        a href={ "/v1/image-sets/" (set.meta.id) "/images/" (r.id) } {
-                            img src={ "/v1/image-sets/" (set.meta.id) "/images/" (r.id) "/thumbnail?size=" (THUMB * 2) }
+                        a href=(picture_url(&set.meta.id, &r.id)) {
+                            img src=(thumbnail_url(&set.meta.id, &r.id, Some(THUMB * 2)))
                                 width=(THUMB) height=(THUMB) loading="lazy"
                                 alt={ "picture " (r.position + 1) ": " (r.file_name) (r.metadata.object_id.as_deref().map(|o| format!(", object {o}")).unwrap_or_default()) };
                         }

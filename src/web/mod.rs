@@ -56,9 +56,11 @@ impl From<UrsaError> for PageError {
 
 impl IntoResponse for PageError {
     fn into_response(self) -> Response {
-        let message = self.0.to_string();
-        // The status comes from the API's one mapping of errors to codes.
-        let status = ApiError(self.0).into_response().status();
+        // The API's one mapping of errors to answers: the same status, and an internal
+        // error's detail stays in the log.
+        let crate::http::Answer {
+            status, message, ..
+        } = ApiError(self.0).answer();
         let body = layout(
             "Error",
             html! {

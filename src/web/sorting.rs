@@ -10,7 +10,7 @@ use axum::routing::get;
 use maud::html;
 
 use super::{PageResult, layout, when};
-use crate::http::HttpState;
+use crate::http::{HttpState, thumbnail_url};
 use crate::model::ImageRecord;
 
 pub(super) fn routes() -> Router<Arc<HttpState>> {
@@ -25,14 +25,7 @@ async fn session(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> Pag
         let object = r.metadata.object_id.as_deref().unwrap_or(&r.id);
         pictures.entry(object).or_default().push(r);
     }
-    let thumb = |r: &ImageRecord, side: u32| {
-        format!(
-            "/v1/image-sets/{}/images/{}/thumbnail?size={}",
-            set.meta.id,
-            r.id,
-            side * 2
-        )
-    };
+    let thumb = |r: &ImageRecord, side: u32| thumbnail_url(&set.meta.id, &r.id, Some(side * 2));
     let by_id: HashMap<&str, &ImageRecord> =
         set.images.iter().map(|r| (r.id.as_str(), r)).collect();
     let flagged = session.objects.iter().filter(|o| o.ambiguous).count();

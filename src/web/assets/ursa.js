@@ -34,6 +34,8 @@ function follow(jobId) {
   const onEvent = (msg) => {
     let e;
     try { e = JSON.parse(msg.data); } catch (_) { return; }
+    // Other parts of the page (a trajectory's charts) listen here: one stream per job.
+    document.dispatchEvent(new CustomEvent("ursa:job-event", { detail: { jobId, event: e } }));
     if (log) {
       const li = document.createElement("li");
       li.textContent = `${e.at.slice(11, 19)} ${e.kind} ${JSON.stringify(e.data)}`;
@@ -167,7 +169,8 @@ if (sort) {
   });
 }
 
-// A trajectory job's charts, redrawn by the server at most once a second while it learns.
+// A trajectory job's charts, redrawn by the server at most once a second while it learns,
+// from the events of the job's progress bar (which `follow` streams).
 document.querySelectorAll("[data-curves]").forEach((box) => {
   const id = box.dataset.curves;
   if (TERMINAL.includes(box.dataset.status)) return;
@@ -184,10 +187,12 @@ document.querySelectorAll("[data-curves]").forEach((box) => {
       if (ended) setTimeout(() => window.location.reload(), 300);
     }, 1000);
   };
-  const source = new EventSource(`/v1/jobs/${id}/events`);
-  source.addEventListener("log", redraw);
-  source.addEventListener("status", (msg) => {
-    const e = JSON.parse(msg.data);
-    if (TERMINAL.includes(e.data.status)) { ended = true; source.close(); redraw(); }
+  document.addEventListener("ursa:job-event", ({ detail }) => {
+    if (detail.jobId !== id) return;
+    if (detail.event.kind === "log") redraw();
+    if (detail.event.kind === "status" && TERMINAL.includes(detail.event.data.status)) {
+      ended = true;
+      redraw();
+    }
   });
 });
