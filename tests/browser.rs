@@ -166,17 +166,6 @@ async fn until(d: &Driver, script: &str, what: &str) {
     }
 }
 
-/// POSTs a JSON body and returns the JSON answer.
-async fn post(url: &str, body: &Value) -> Value {
-    let r = reqwest::Client::new()
-        .post(url)
-        .json(body)
-        .send()
-        .await
-        .unwrap();
-    r.json().await.unwrap()
-}
-
 /// How many elements of the page match `selector`.
 async fn count(d: &Driver, selector: &str) -> Value {
     d.js(&format!(
@@ -245,7 +234,7 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
     );
     let set: Value = serde_json::from_slice(&out.stdout).unwrap();
     let set_id = set["id"].as_str().unwrap().to_string();
-    let session: Value = post(
+    let session: Value = common::post_json(
         &format!("{http}/v1/sorting-sessions"),
         &json!({"image_set_id": set_id, "bins": 7, "seed": 1}),
     )
@@ -253,7 +242,7 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
     let session_id = session["id"]
         .as_str()
         .unwrap_or_else(|| panic!("{session}"));
-    let clustering: Value = post(
+    let clustering: Value = common::post_json(
         &format!("{http}/v1/clusterings"),
         &json!({"image_set_id": set_id, "algorithm": "agglomerative", "k": 7,
                       "features": {"model": "efficientnet-lite0"}}),
@@ -261,7 +250,7 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
     .await;
     assert!(clustering["id"].is_string(), "{clustering}");
     // A trajectory job long enough to be watched and cancelled.
-    let job: Value = post(
+    let job: Value = common::post_json(
         &format!("{http}/v1/trajectory-jobs"),
         &json!({"robot": "iiwa14", "task": {"kind": "positioning", "target_mm": [500, 500, 500]},
                       "samples": 2000, "max_iterations": 1000, "seed": 3,
@@ -398,24 +387,7 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
     d.go(&format!("{http}/jobs/{job_id}")).await;
     d.js("document.querySelector('[data-cancel]').click(); return 0;")
         .await;
-    let deadline = Instant::now() + Duration::from_secs(30);
-    loop {
-        let job: Value = reqwest::get(format!("{http}/v1/jobs/{job_id}"))
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        if job["status"] == "cancelled" {
-            break;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the job was not cancelled: {}",
-            job["status"]
-        );
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    }
+    common::job_reaches(&http, &job_id, "cancelled").await;
     until(
         &d,
         "return document.body.textContent.includes('cancelled');",

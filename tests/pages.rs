@@ -22,29 +22,10 @@ async fn a_sweep_is_a_heat_map_and_missing_things_are_404_pages() {
                     "samples": 20, "max_iterations": 3, "seed": 1, "params": {"horizon": 1}},
         "grid": {"sigma_ini": [1.0, 10.0], "v": [0.1], "epsilon_ini": [0.1, 1.0], "alpha": [1e-7], "seeds": 1}
     });
-    let r = reqwest::Client::new()
-        .post(format!("{http}/v1/trajectory-sweeps"))
-        .json(&body)
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status().as_u16(), 202);
-    let id = r.json::<serde_json::Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    for _ in 0..300 {
-        let job: serde_json::Value = reqwest::get(format!("{http}/v1/jobs/{id}"))
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        if job["status"] == "finished" {
-            break;
-        }
-        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
-    }
+    let queued = common::post_json(&format!("{http}/v1/trajectory-sweeps"), &body).await;
+    assert_eq!(queued["status"], "queued");
+    let id = queued["id"].as_str().unwrap().to_string();
+    common::job_reaches(&http, &id, "finished").await;
     let (status, html) = page(&format!("{http}/trajectory-sweeps/{id}")).await;
     assert_eq!(status, 200, "{html}");
     assert!(html.contains("<table class=\"heat\">"), "{html}");

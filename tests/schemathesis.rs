@@ -9,39 +9,6 @@ mod common;
 
 use serde_json::{Value, json};
 
-async fn post(url: String, body: Value) -> Value {
-    let r = reqwest::Client::new()
-        .post(&url)
-        .json(&body)
-        .send()
-        .await
-        .unwrap();
-    let status = r.status();
-    let v: Value = r.json().await.unwrap();
-    assert!(status.is_success(), "{url}: {v}");
-    v
-}
-
-async fn finished(http: &str, id: &str) {
-    for _ in 0..600 {
-        let job: Value = reqwest::get(format!("{http}/v1/jobs/{id}"))
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        if job["status"] == "finished" {
-            return;
-        }
-        assert!(
-            !["failed", "cancelled"].contains(&job["status"].as_str().unwrap()),
-            "{job}"
-        );
-        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
-    }
-    panic!("job {id} did not finish");
-}
-
 async fn image_set(http: &str, name: &str) -> Value {
     let mut form = reqwest::multipart::Form::new().text("name", name.to_string());
     let mut metadata = vec![];
@@ -116,12 +83,12 @@ async fn schemathesis_finds_no_server_error_and_no_answer_against_the_document()
         .map(|i| vec![(i / 4) as f64 * 5.0 + i as f64 * 0.1, 1.0])
         .collect();
     let dataset = |name: &str| json!({"name": name, "features": rows, "labels": (0..12).map(|i| format!("g{}", i / 4)).collect::<Vec<_>>()});
-    let d1 = post(format!("{http}/v1/datasets"), dataset("read")).await;
-    let d2 = post(format!("{http}/v1/datasets"), dataset("delete")).await;
+    let d1 = common::post_json(&format!("{http}/v1/datasets"), &dataset("read")).await;
+    let d2 = common::post_json(&format!("{http}/v1/datasets"), &dataset("delete")).await;
     let (d1, d2) = (d1["id"].as_str().unwrap(), d2["id"].as_str().unwrap());
-    let run = post(
-        format!("{http}/v1/clusterings"),
-        json!({"dataset_id": d1, "algorithm": "kmeans", "k": 3}),
+    let run = common::post_json(
+        &format!("{http}/v1/clusterings"),
+        &json!({"dataset_id": d1, "algorithm": "kmeans", "k": 3}),
     )
     .await;
     let i1 = image_set(&http, "read").await;
@@ -132,12 +99,12 @@ async fn schemathesis_finds_no_server_error_and_no_answer_against_the_document()
         "robot": "iiwa14", "task": {"kind": "positioning", "target_mm": [500, 500, 500]},
         "samples": 20, "max_iterations": 3, "seed": 1, "params": {"horizon": 1}
     });
-    let t = post(format!("{http}/v1/trajectory-jobs"), trajectory.clone()).await;
+    let t = common::post_json(&format!("{http}/v1/trajectory-jobs"), &trajectory.clone()).await;
     let sweep = json!({"request": trajectory, "grid": {"sigma_ini": [1.0], "v": [0.1], "epsilon_ini": [0.1], "alpha": [1e-7], "seeds": 1}});
-    let w = post(format!("{http}/v1/trajectory-sweeps"), sweep).await;
+    let w = common::post_json(&format!("{http}/v1/trajectory-sweeps"), &sweep).await;
     let (t, w) = (t["id"].as_str().unwrap(), w["id"].as_str().unwrap());
-    finished(&http, t).await;
-    finished(&http, w).await;
+    common::job_reaches(&http, t, "finished").await;
+    common::job_reaches(&http, w, "finished").await;
 
     let c = run["id"].as_str().unwrap();
     let mut toml = String::new();
@@ -190,9 +157,9 @@ async fn schemathesis_finds_no_server_error_and_no_answer_against_the_document()
         &[("name", "efficientnet-lite0")],
     );
     if models {
-        let session = post(
-            format!("{http}/v1/sorting-sessions"),
-            json!({"image_set_id": i1, "bins": 2, "method": "single-view"}),
+        let session = common::post_json(
+            &format!("{http}/v1/sorting-sessions"),
+            &json!({"image_set_id": i1, "bins": 2, "method": "single-view"}),
         )
         .await;
         let id = session["id"].as_str().unwrap();

@@ -43,6 +43,48 @@ pub fn tool(program: &str, args: &[&str], why: &str) -> bool {
     found
 }
 
+/// POSTs `body` as JSON to `url`; the answer must be a success, and is returned.
+pub async fn post_json(url: &str, body: &serde_json::Value) -> serde_json::Value {
+    let r = reqwest::Client::new()
+        .post(url)
+        .json(body)
+        .send()
+        .await
+        .unwrap();
+    let status = r.status();
+    let v: serde_json::Value = r.json().await.unwrap();
+    assert!(status.is_success(), "{url}: {status} {v}");
+    v
+}
+
+/// Waits (at most 60 s) until the job `id` of the server at `http` has `status`, and
+/// returns it; another final status fails the test.
+pub async fn job_reaches(http: &str, id: &str, status: &str) -> serde_json::Value {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    loop {
+        let job: serde_json::Value = reqwest::get(format!("{http}/v1/jobs/{id}"))
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let now = job["status"].as_str().unwrap_or("");
+        if now == status {
+            return job;
+        }
+        assert!(
+            !["finished", "failed", "cancelled"].contains(&now),
+            "job {id} ended {now}, not {status}: {}",
+            job["error"]
+        );
+        assert!(
+            std::time::Instant::now() < deadline,
+            "job {id} is still {now}, not {status}"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+}
+
 /// The models provisioned by `make models` in the repository's `var/`, or None (and a
 /// message, or a failure under [`REQUIRE_FIXTURES`]) when they are not there.
 pub fn provisioned_models() -> Option<Arc<ModelRegistry>> {
