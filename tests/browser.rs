@@ -297,7 +297,7 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
     assert_eq!(d.js("return window.location.hash;").await, json!("#main"));
     d.go(&format!("{http}/sorting-sessions/{session_id}")).await;
     let mut order = vec![];
-    for _ in 0..7 {
+    for _ in 0..8 {
         d.key(TAB).await;
         order.push(d.js(focused).await.as_str().unwrap_or("").to_string());
     }
@@ -309,6 +309,7 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
             "Overview",
             "Image sets",
             "Jobs",
+            "Views",
             "Models",
             "API"
         ]

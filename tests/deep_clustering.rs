@@ -142,6 +142,50 @@ async fn jule_finds_non_convex_groups_keeps_its_network_and_assigns_newcomers() 
         .filter(|(i, a)| a.cluster == jule.assignments[*i])
         .count();
     assert!(agree >= 11, "{agree} of 12 assigned to their own cluster");
+    // The review draws the embedding on its principal plane: one point per row, and the
+    // learned clusters apart on it (a row is nearer its own cluster's rows on average).
+    let review = t.ursa.review_clustering(&jule.id).await.unwrap();
+    let plane = review.embedding_plane.as_ref().expect("a deep run's plane");
+    assert_eq!(plane.len(), 400);
+    let (mut within, mut between) = ((0.0, 0), (0.0, 0));
+    for a in 0..plane.len() {
+        for b in a + 1..plane.len() {
+            let d = (plane[a][0] - plane[b][0]).hypot(plane[a][1] - plane[b][1]);
+            let acc = if jule.assignments[a] == jule.assignments[b] {
+                &mut within
+            } else {
+                &mut between
+            };
+            *acc = (acc.0 + d, acc.1 + 1);
+        }
+    }
+    let mean = |(sum, n): (f64, usize)| sum / n as f64;
+    assert!(mean(within) < 0.7 * mean(between), "{within:?} {between:?}");
+    assert!(
+        t.ursa
+            .review_clustering(&ward.id)
+            .await
+            .unwrap()
+            .embedding_plane
+            .is_none()
+    );
+    // The same scatter on the run's page, and none on ward's.
+    let app = ursa::http::router(t.ursa.clone(), 1 << 20);
+    for (id, circles) in [(&jule.id, 400), (&ward.id, 0)] {
+        let r = tower::ServiceExt::oneshot(
+            app.clone(),
+            axum::http::Request::get(format!("/clusterings/{id}"))
+                .body(axum::body::Body::empty())
+                .unwrap(),
+        )
+        .await
+        .unwrap();
+        assert_eq!(r.status(), 200);
+        let html = axum::body::to_bytes(r.into_body(), 1 << 24).await.unwrap();
+        let html = String::from_utf8_lossy(&html);
+        assert_eq!(html.matches("<circle").count(), circles, "{id}");
+        assert_eq!(html.contains("chart scatter"), circles > 0);
+    }
     // Only deep runs have an embedding.
     match t.ursa.clustering_embedding(&ward.id).await {
         Err(UrsaError::InvalidArgument { field, .. }) => assert_eq!(field, "clustering"),

@@ -45,7 +45,7 @@ async fn a_sweep_is_a_heat_map_and_missing_things_are_404_pages() {
         html.contains(&format!("/trajectory-sweeps/{id}")),
         "the job links its grid"
     );
-    for path in ["/", "/image-sets", "/jobs", "/models"] {
+    for path in ["/", "/image-sets", "/jobs", "/models", "/view-scorers"] {
         let (status, html) = page(&format!("{http}{path}")).await;
         assert_eq!(status, 200, "{path}");
         assert!(html.contains("<h1>"), "{path}");
@@ -57,6 +57,7 @@ async fn a_sweep_is_a_heat_map_and_missing_things_are_404_pages() {
         "/clusterings/none",
         "/trajectory-jobs/none",
         "/trajectory-sweeps/none",
+        "/view-scorers/none",
     ] {
         let (status, html) = page(&format!("{http}{path}")).await;
         assert_eq!(status, 404, "{path}");

@@ -500,4 +500,76 @@ async fn a_trained_scorer_prefers_the_poses_that_show_the_object() {
         answer.scores
     );
     assert_eq!(answer.scores.iter().filter(|s| s.rank == 1).count(), 1);
+
+    // Choosing a view for a stored picture: the candidates are the poses its scene was
+    // photographed at, and the chosen view is one of the scene's pictures, a clearer one
+    // for a warm object (small theta) than for a cool one.
+    let chosen_theta = |choice: &ursa::service::view_selection::ViewChoice| {
+        let chosen = choice.chosen_picture().expect("a picture of the scene");
+        assert_eq!(chosen.metadata.scene, choice.reference.metadata.scene);
+        match chosen.metadata.view {
+            Some(View::Angles { theta_deg, .. }) => theta_deg,
+            _ => panic!("a posed picture"),
+        }
+    };
+    let warm = t
+        .ursa
+        .choose_view("objects", &warm_reference.id)
+        .await
+        .unwrap();
+    assert_eq!(warm.answer.scores.len(), 8, "the scene's 8 poses");
+    let cool_reference = images
+        .iter()
+        .find(|im| im.file_name == "cool-ring-1-0.png")
+        .unwrap();
+    let cool = t
+        .ursa
+        .choose_view("objects", &cool_reference.id)
+        .await
+        .unwrap();
+    assert!(
+        chosen_theta(&warm) < chosen_theta(&cool),
+        "{:?} / {:?}",
+        warm.answer.scores,
+        cool.answer.scores
+    );
+
+    // The same choice on the scorer's page: the poses on the half-sphere with their
+    // scores, the chosen view's picture, the cross-validation table of every selector.
+    let app = ursa::http::router(t.ursa.clone(), 1 << 20);
+    let page = |uri: String| {
+        let app = app.clone();
+        async move {
+            let r = tower::ServiceExt::oneshot(
+                app,
+                axum::http::Request::get(uri)
+                    .body(axum::body::Body::empty())
+                    .unwrap(),
+            )
+            .await
+            .unwrap();
+            let status = r.status().as_u16();
+            let body = axum::body::to_bytes(r.into_body(), 1 << 24).await.unwrap();
+            (status, String::from_utf8(body.to_vec()).unwrap())
+        }
+    };
+    let (status, html) = page(format!("/view-scorers/objects?image={}", warm_reference.id)).await;
+    assert_eq!(status, 200, "{html}");
+    assert_eq!(html.matches("data-score=").count(), 8, "{html}");
+    assert_eq!(html.matches("class=\"best\"").count(), 1);
+    let chosen = warm.chosen_picture().unwrap();
+    assert!(html.contains(&format!("Chosen view: {}", chosen.file_name)));
+    for selector in [
+        "FIXED", "RAND", "OPT_glob", "OPT_ind", "knn", "mlp", "ensemble",
+    ] {
+        assert!(html.contains(&format!("<th>{selector}</th>")), "{selector}");
+    }
+    let (status, html) = page("/view-scorers".into()).await;
+    assert_eq!(status, 200);
+    assert!(html.contains("href=\"/view-scorers/objects\""));
+    // An unknown reference is said on the page, beside the form, with the API's message.
+    let (status, html) = page("/view-scorers/objects?image=none".into()).await;
+    assert_eq!(status, 200);
+    assert!(html.contains("role=\"alert\""), "{html}");
+    assert!(html.contains("not found"), "{html}");
 }

@@ -11,6 +11,7 @@
 //! - [`agglomerative`]: hierarchical clustering (ward, average, complete, single) with the
 //!   nearest-neighbour-chain algorithm, on features or on a precomputed distance matrix.
 //! - [`dense`]: the matrix-product kernels both of them use for squared distances.
+//! - [`projection`]: the principal plane of an embedding, to draw it.
 
 pub mod agglomerative;
 pub mod dense;
@@ -21,6 +22,7 @@ pub mod jule;
 pub mod kmeans;
 pub mod mvnet;
 pub mod network;
+pub mod projection;
 pub mod weights;
 
 use thiserror::Error;

@@ -3,6 +3,7 @@
 //! Fowlkes-Mallows score (thesis eq. 6.9), low for an item whose cluster and class disagree.
 
 use super::{Ursa, UrsaError, features};
+use crate::cluster::projection::principal_plane;
 use crate::metrics;
 use crate::model::{ClusteringRun, ImageRecord};
 
@@ -23,6 +24,9 @@ pub struct ClusteringReview {
     pub confusion: Vec<Vec<usize>>,
     /// Each item's local Fowlkes-Mallows score (empty without labels).
     pub local_fm: Vec<f64>,
+    /// A deep clustering run's learned embedding on its principal plane, one `[x, y]` per
+    /// item (absent for the other algorithms).
+    pub embedding_plane: Option<Vec<[f64; 2]>>,
 }
 
 impl Ursa {
@@ -59,6 +63,7 @@ impl Ursa {
             }
             local_fm = metrics::fowlkes_mallows_local(&metrics::encode(labels), &run.assignments);
         }
+        let embedding_plane = self.embedding_plane(&run).await;
         Ok(ClusteringReview {
             run,
             pictures,
@@ -66,6 +71,24 @@ impl Ursa {
             classes,
             confusion,
             local_fm,
+            embedding_plane,
         })
+    }
+
+    /// The principal plane of a run's embedding, computed off the async executor. A review
+    /// without it is still a review: an unreadable embedding is logged, not answered.
+    async fn embedding_plane(&self, run: &ClusteringRun) -> Option<Vec<[f64; 2]>> {
+        run.learned.as_ref()?;
+        let values = match self.clustering_embedding(&run.id).await {
+            Ok((_, values)) => values,
+            Err(e) => {
+                tracing::warn!(run = %run.id, error = %e, "the run's embedding cannot be read");
+                return None;
+            }
+        };
+        tokio::task::spawn_blocking(move || principal_plane(values.view()))
+            .await
+            .ok()
+            .flatten()
     }
 }

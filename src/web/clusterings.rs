@@ -1,5 +1,6 @@
 //! A clustering run's page: its metrics, the confusion matrix against the labels, and the
-//! pictures grouped by cluster with the doubtful ones (low local Fowlkes-Mallows) marked.
+//! pictures grouped by cluster with the doubtful ones (low local Fowlkes-Mallows) marked,
+//! and a deep clustering run's learned embedding as a scatter.
 
 use std::sync::Arc;
 
@@ -8,9 +9,9 @@ use axum::extract::{Path, State};
 use axum::routing::get;
 use maud::html;
 
-use super::{PageResult, layout, when};
+use super::{PageResult, layout, plot, when};
 use crate::http::{HttpState, thumbnail_url};
-use crate::service::review::DOUBTFUL_LOCAL_FM;
+use crate::service::review::{ClusteringReview, DOUBTFUL_LOCAL_FM};
 
 pub(super) fn routes() -> Router<Arc<HttpState>> {
     Router::new().route("/clusterings/{id}", get(page))
@@ -63,6 +64,12 @@ async fn page(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> PageRe
                 }
             }
         }
+        @if let Some(plane) = &r.embedding_plane {
+            h2 { "The learned embedding" }
+            p.muted.small { "Each item on the two principal axes of the space the network learned, coloured by cluster"
+                @if !r.local_fm.is_empty() { "; the doubtful items are ringed" } "." }
+            (plot::scatter("the learned embedding on its principal plane", &dots(&r, plane), "first principal axis", "second principal axis", |k| format!("cluster {}", k + 1)))
+        }
         @if let Some(pictures) = &r.pictures {
             @for k in 0..clusters {
                 @let members: Vec<usize> = run.assignments.iter().enumerate().filter(|&(_, &a)| a == k).map(|(i, _)| i).collect();
@@ -91,4 +98,34 @@ async fn page(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> PageRe
         }
     };
     Ok(layout("Clustering", body))
+}
+
+/// The scatter's points: each item's cluster, and its name, label and local score as the
+/// tooltip.
+fn dots(r: &ClusteringReview, plane: &[[f64; 2]]) -> Vec<plot::Dot> {
+    plane
+        .iter()
+        .enumerate()
+        .map(|(i, &xy)| {
+            let group = r.run.assignments.get(i).copied().unwrap_or(0);
+            let fm = r.local_fm.get(i).copied();
+            let mut title = match &r.pictures {
+                Some(p) => p[i].file_name.clone(),
+                None => format!("item {i}"),
+            };
+            title.push_str(&format!(" · cluster {}", group + 1));
+            if let Some(l) = &r.labels {
+                title.push_str(&format!(" · label {}", l[i]));
+            }
+            if let Some(f) = fm {
+                title.push_str(&format!(" · FM {f:.2}"));
+            }
+            plot::Dot {
+                xy,
+                group,
+                title,
+                flagged: fm.is_some_and(|f| f < DOUBTFUL_LOCAL_FM),
+            }
+        })
+        .collect()
 }

@@ -11,6 +11,7 @@ mod plot;
 mod sorting;
 mod sweeps;
 mod trajectories;
+mod views;
 
 use std::sync::Arc;
 
@@ -41,6 +42,7 @@ pub fn routes() -> Router<Arc<HttpState>> {
         .merge(sorting::routes())
         .merge(sweeps::routes())
         .merge(trajectories::routes())
+        .merge(views::routes())
 }
 
 /// A page, or the error page with the status the API would answer.
@@ -95,6 +97,7 @@ fn layout(title: &str, body: Markup) -> Markup {
                         a href="/" { "Overview" }
                         a href="/image-sets" { "Image sets" }
                         a href="/jobs" { "Jobs" }
+                        a href="/view-scorers" { "Views" }
                         a href="/models" { "Models" }
                         a href="/docs/" { "API" }
                     }

@@ -9,9 +9,11 @@
 //! matrices, runs the Monte Carlo in chunks on the blocking pool, checkpoints every group of
 //! chunks (a resumed job continues where it was) and persists the result.
 
+mod choice;
 mod requests;
 
 pub use crate::semantic::validation::{Comparison, FoldReport, SelectionReport, SelectorRow};
+pub use choice::{ViewChoice, half_sphere_grid, scene_of};
 pub use requests::*;
 
 use std::collections::BTreeMap;

@@ -413,7 +413,7 @@ pub(super) fn catalog_of(
         };
         let object = m.object_id.clone().unwrap_or_else(|| label.clone());
         pictures.push(PictureInfo {
-            scene: m.scene.clone().unwrap_or_else(|| object.clone()),
+            scene: super::choice::scene_of(m).unwrap_or_else(|| object.clone()),
             object,
             category: label,
             theta_deg,
