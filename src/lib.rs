@@ -22,6 +22,7 @@ pub mod server;
 pub mod service;
 pub mod sorting;
 pub mod store;
+pub mod telemetry;
 pub mod trajopt;
 pub mod views;
 pub mod web;

@@ -390,6 +390,9 @@ pub struct Job {
     pub started_at: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub finished_at: Option<String>,
+    /// The `x-request-id` of the request that queued it: its worker logs under it.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub request_id: Option<String>,
 }
 
 /// One entry of a job's append-only event log; `seq` is the resume point of watchers.
@@ -479,4 +482,47 @@ pub struct BinSummary {
     /// alphabetical order); none when none of them has a label.
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub majority_label: Option<String>,
+}
+
+/// What a token lets its holder do; each scope includes the ones before it.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize, utoipa::ToSchema,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Scope {
+    /// Read everything.
+    Read,
+    /// Also create and run: uploads, clusterings, sorting, jobs and their cancellation.
+    Write,
+    /// Also delete, and manage tokens.
+    Admin,
+}
+
+impl Scope {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Scope::Read => "read",
+            Scope::Write => "write",
+            Scope::Admin => "admin",
+        }
+    }
+
+    pub fn parse(text: &str) -> Option<Scope> {
+        match text {
+            "read" => Some(Scope::Read),
+            "write" => Some(Scope::Write),
+            "admin" => Some(Scope::Admin),
+            _ => None,
+        }
+    }
+}
+
+/// An API token as listed: never its secret.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct ApiToken {
+    /// The token's public part (`ursa_<id>_<secret>`).
+    pub id: String,
+    pub name: String,
+    pub scope: Scope,
+    pub created_at: String,
 }

@@ -116,7 +116,37 @@ impl Worker {
         }
     }
 
+    /// Runs a claimed job in its span, which names the request that queued it, and records
+    /// its queue wait (first claim), duration and end in the metrics.
     async fn run_job(&self, job: Job, shutdown: &mut watch::Receiver<bool>) {
+        use tracing::Instrument;
+        let kind = job.kind.as_str();
+        if job.attempts == 1
+            && let Ok(created) = humantime::parse_rfc3339_weak(&job.created_at)
+        {
+            let wait = std::time::SystemTime::now()
+                .duration_since(created)
+                .unwrap_or_default();
+            ::metrics::histogram!(crate::telemetry::JOB_QUEUE_WAIT, "kind" => kind)
+                .record(wait.as_secs_f64());
+        }
+        let span = tracing::info_span!(
+            "job",
+            id = %job.id,
+            kind,
+            request_id = job.request_id.as_deref().unwrap_or("-"),
+        );
+        let started = std::time::Instant::now();
+        let ended = self.run_claimed(job, shutdown).instrument(span).await;
+        ::metrics::histogram!(crate::telemetry::JOB_DURATION, "kind" => kind)
+            .record(started.elapsed().as_secs_f64());
+        ::metrics::counter!(crate::telemetry::JOBS_ENDED, "kind" => kind, "status" => ended)
+            .increment(1);
+    }
+
+    /// Runs a claimed job to its end; answers how it ended (`finished`, `failed`,
+    /// `cancelled`, or `released` when the process stops first).
+    async fn run_claimed(&self, job: Job, shutdown: &mut watch::Receiver<bool>) -> &'static str {
         tracing::info!(id = %job.id, kind = %job.kind, attempt = job.attempts, "job started");
         let (ctx, channels) = JobContext::new(&job.id);
         let (done, done_rx) = tokio::sync::oneshot::channel::<()>();
@@ -152,6 +182,12 @@ impl Worker {
         let _ = done.send(());
         let _ = heartbeat.await;
         let store = self.ursa.store();
+        let ended = match &outcome {
+            Outcome::ShutDown => "released",
+            Outcome::Done(Ok(_)) => "finished",
+            Outcome::Done(Err(UrsaError::Cancelled)) => "cancelled",
+            Outcome::Done(Err(_)) => "failed",
+        };
         let recorded = match outcome {
             Outcome::ShutDown => store.release_job(&job.id, &self.owner).await,
             Outcome::Done(Ok(result)) => {
@@ -194,6 +230,7 @@ impl Worker {
             Ok(false) => tracing::warn!(id = %job.id, "job was taken over by another worker"),
             Err(e) => tracing::error!(id = %job.id, error = %e, "cannot record the end of a job"),
         }
+        ended
     }
 }
 

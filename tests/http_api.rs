@@ -451,7 +451,14 @@ async fn pages_of_other_origins_cannot_write_unless_allowed() {
     assert_eq!(s, StatusCode::CREATED);
     // --cors-origin: that origin writes and gets CORS answers (preflight included); others not.
     let origins = ursa::http::origin::Origins::parse(&["https://dash.lab".into()]).unwrap();
-    let app = ursa::http::router_with(core.ursa.clone(), LIMIT, &origins);
+    let app = ursa::http::router_with(
+        core.ursa.clone(),
+        &ursa::http::HttpOptions {
+            max_body_bytes: LIMIT,
+            origins,
+            secure_cookies: false,
+        },
+    );
     let (s, headers) = from_page(
         &app,
         "OPTIONS",

@@ -75,6 +75,9 @@ async fn schemathesis_finds_no_server_error_and_no_answer_against_the_document()
     let dir = tempfile::tempdir().unwrap();
     let mut config = common::serve_config(dir.path());
     config.max_body_bytes = 1 << 20;
+    // Authentication off: the fuzzer makes tokens through `POST /v1/tokens`, and the first
+    // one would close every other operation to it (401s: documented, but nothing tested).
+    config.insecure_no_auth = true;
     let s = common::start_server(&config).await;
     let http = s.http.clone();
 

@@ -8,6 +8,7 @@ mod common;
 use std::collections::{BTreeMap, HashSet};
 use std::sync::Arc;
 
+use ursa::model::{ApiToken, Scope};
 use ursa::model::{
     BinSummary, ClusteringRun, Dataset, DatasetMeta, ImageMetadata, ImageRecord, ImageSetMeta,
     JobKind, ObjectDecision, PageRequest, ResolvedParams, RunStatus, SortingSession,
@@ -93,6 +94,67 @@ pub async fn conformance(store: Arc<dyn Store>) {
     sessions_scorers_and_features(store.as_ref()).await;
     job_life_cycle(store.as_ref()).await;
     concurrent_claims(store.clone()).await;
+    job_counts(store.as_ref()).await;
+    tokens(store.as_ref()).await;
+}
+
+/// The jobs by kind and status (the metrics' gauge) agree with the listings.
+async fn job_counts(store: &dyn Store) {
+    let counts = store.count_jobs().await.unwrap();
+    let all = store
+        .list_jobs(&JobFilter::default(), &page(1000))
+        .await
+        .unwrap()
+        .items;
+    assert_eq!(counts.iter().map(|c| c.2).sum::<u64>(), all.len() as u64);
+    for (kind, status, n) in counts {
+        let listed = all
+            .iter()
+            .filter(|j| j.kind == kind && j.status == status)
+            .count();
+        assert_eq!(n, listed as u64, "{kind:?} {status:?}");
+        assert!(n > 0, "combinations without jobs are left out");
+    }
+}
+
+/// Tokens: the hash is stored beside the public part, listing shows no hash, ids are
+/// unique, revoking removes.
+async fn tokens(store: &dyn Store) {
+    assert!(!store.has_tokens().await.unwrap());
+    let token = |id: &str, scope| ApiToken {
+        id: id.into(),
+        name: format!("holder {id}"),
+        scope,
+        created_at: now_rfc3339(),
+    };
+    store
+        .insert_token(&token("t1", Scope::Read), "aa11")
+        .await
+        .unwrap();
+    store
+        .insert_token(&token("t2", Scope::Admin), "bb22")
+        .await
+        .unwrap();
+    assert!(
+        store
+            .insert_token(&token("t1", Scope::Write), "cc33")
+            .await
+            .is_err()
+    );
+    assert!(store.has_tokens().await.unwrap());
+    let (t, hash) = store.get_token("t2").await.unwrap().unwrap();
+    assert_eq!((t.scope, hash.as_str()), (Scope::Admin, "bb22"));
+    assert!(store.get_token("none").await.unwrap().is_none());
+    let listed = store.list_tokens().await.unwrap();
+    assert_eq!(
+        listed.iter().map(|t| t.id.as_str()).collect::<Vec<_>>(),
+        ["t1", "t2"],
+        "oldest first"
+    );
+    assert!(store.delete_token("t1").await.unwrap());
+    assert!(!store.delete_token("t1").await.unwrap());
+    assert!(store.delete_token("t2").await.unwrap());
+    assert!(!store.has_tokens().await.unwrap());
 }
 
 async fn datasets_and_runs(store: &dyn Store) {

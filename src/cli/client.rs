@@ -65,7 +65,7 @@ fn fmt_f(v: &Value) -> String {
 }
 
 pub async fn datasets(server: &str, json_out: bool, cmd: DatasetsCommand) -> anyhow::Result<()> {
-    let http = reqwest::Client::new();
+    let http = super::http_client();
     let body = match cmd {
         DatasetsCommand::Upload { file, name } => {
             let bytes =
@@ -170,7 +170,7 @@ pub async fn cluster(server: &str, json_out: bool, a: ClusterArgs) -> anyhow::Re
     let body =
         json!({"dataset_id": a.dataset, "algorithm": a.algorithm, "k": a.k, "params": params});
     let run = send(
-        reqwest::Client::new()
+        super::http_client()
             .post(format!("{server}/v1/clusterings"))
             .json(&body),
     )
@@ -188,7 +188,7 @@ pub async fn cluster(server: &str, json_out: bool, a: ClusterArgs) -> anyhow::Re
 }
 
 pub async fn runs(server: &str, json_out: bool, cmd: RunsCommand) -> anyhow::Result<()> {
-    let http = reqwest::Client::new();
+    let http = super::http_client();
     let body = match cmd {
         RunsCommand::List { dataset, limit } => {
             let mut req = http

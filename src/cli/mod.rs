@@ -6,9 +6,11 @@ mod deep_eval;
 mod image_eval;
 mod local;
 mod resources;
+mod tokens;
 mod trajectories;
 mod view_eval;
 
+use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 use crate::server::ServeConfig;
@@ -32,8 +34,32 @@ pub struct Cli {
     /// Print JSON instead of tables.
     #[arg(long, global = true)]
     pub json: bool,
+    /// How log lines are written (to stderr): `text` for people, `json` (one object per
+    /// line, with the request id of each) for log shippers.
+    #[arg(
+        long,
+        global = true,
+        env = "URSA_LOG_FORMAT",
+        value_enum,
+        default_value = "text"
+    )]
+    pub log_format: LogFormat,
+    /// The API token client commands send (`Authorization: Bearer`), when the server
+    /// needs one; `ursa tokens create` makes one.
+    #[arg(long, global = true, env = "URSA_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// A PEM certificate client commands also trust (a server's self-signed or private-CA
+    /// certificate, for `--server https://...`).
+    #[arg(long, global = true, env = "URSA_CA_CERT")]
+    pub ca_cert: Option<std::path::PathBuf>,
     #[command(subcommand)]
     pub command: Command,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
 }
 
 #[derive(Debug, Subcommand)]
@@ -59,6 +85,9 @@ pub enum Command {
     /// Learn a trajectory on the simulated arm and follow its learning curve.
     #[command(subcommand)]
     Trajectories(trajectories::TrajectoriesCommand),
+    /// Create, list and revoke API tokens, in the server's data directory.
+    #[command(subcommand)]
+    Tokens(tokens::TokensCommand),
     /// Run a thesis evaluation protocol locally.
     #[command(subcommand)]
     Eval(EvalCommand),
@@ -208,13 +237,56 @@ fn server_url(given: &str) -> Result<String, String> {
     Ok(full.trim_end_matches('/').to_string())
 }
 
+/// `--token` and `--ca-cert` of this invocation. Global to every client command, as the
+/// flags are, so that each one's HTTP client uses them without threading them through
+/// every signature.
+struct ClientSettings {
+    token: Option<String>,
+    ca: Option<reqwest::Certificate>,
+}
+
+static CLIENT: std::sync::OnceLock<ClientSettings> = std::sync::OnceLock::new();
+
+/// The HTTP client of the client commands: it sends `--token` when there is one and also
+/// trusts `--ca-cert`.
+pub(crate) fn http_client() -> reqwest::Client {
+    let settings = CLIENT.get();
+    let mut headers = reqwest::header::HeaderMap::new();
+    if let Some(token) = settings.and_then(|s| s.token.as_deref()) {
+        match reqwest::header::HeaderValue::from_str(&format!("Bearer {}", token.trim())) {
+            Ok(mut v) => {
+                v.set_sensitive(true);
+                headers.insert(reqwest::header::AUTHORIZATION, v);
+            }
+            Err(_) => tracing::warn!("--token holds characters a header cannot carry; not sent"),
+        }
+    }
+    let mut builder = reqwest::Client::builder().default_headers(headers);
+    if let Some(ca) = settings.and_then(|s| s.ca.clone()) {
+        builder = builder.add_root_certificate(ca);
+    }
+    builder.build().unwrap_or_default()
+}
+
 /// Runs the parsed command line.
 pub async fn run(cli: Cli) -> anyhow::Result<()> {
     let Cli {
         server,
         json,
+        token,
+        ca_cert,
         command,
+        log_format: _,
     } = cli;
+    let ca = match ca_cert {
+        Some(path) => {
+            let pem = std::fs::read(&path)
+                .with_context(|| format!("--ca-cert: cannot read {}", path.display()))?;
+            Some(reqwest::Certificate::from_pem(&pem).context("--ca-cert: not a PEM certificate")?)
+        }
+        None => None,
+    };
+    let _ = CLIENT.set(ClientSettings { token, ca });
     match command {
         Command::Serve(config) => {
             let server = crate::server::Server::bind(&config).await?;
@@ -223,6 +295,7 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Datasets(cmd) => client::datasets(&server, json, cmd).await,
         Command::Cluster(args) => client::cluster(&server, json, args).await,
         Command::Runs(cmd) => client::runs(&server, json, cmd).await,
+        Command::Tokens(cmd) => tokens::tokens(json, cmd).await,
         Command::ImageSets(cmd) => resources::images(&server, json, cmd).await,
         Command::Sort(args) => resources::sort(&server, json, args).await,
         Command::Jobs(cmd) => resources::jobs(&server, json, cmd).await,

@@ -177,7 +177,7 @@ fn picture_metadata(
 }
 
 pub async fn images(server: &str, json_out: bool, cmd: ImagesCommand) -> anyhow::Result<()> {
-    let http = reqwest::Client::new();
+    let http = super::http_client();
     let body = match cmd {
         ImagesCommand::Upload {
             dir,
@@ -288,7 +288,7 @@ pub async fn sort(server: &str, json_out: bool, a: SortArgs) -> anyhow::Result<(
         request["seed"] = json!(seed);
     }
     let body = send(
-        reqwest::Client::new()
+        super::http_client()
             .post(format!("{server}/v1/sorting-sessions"))
             .json(&request),
     )
@@ -356,7 +356,7 @@ pub(super) fn ended(status: &str) -> bool {
 }
 
 pub async fn jobs(server: &str, json_out: bool, cmd: JobsCommand) -> anyhow::Result<()> {
-    let http = reqwest::Client::new();
+    let http = super::http_client();
     let body = match cmd {
         JobsCommand::List { kind } => {
             let mut req = http.get(format!("{server}/v1/jobs"));

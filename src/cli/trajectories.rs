@@ -56,7 +56,7 @@ pub async fn trajectories(
     json_out: bool,
     cmd: TrajectoriesCommand,
 ) -> anyhow::Result<()> {
-    let http = reqwest::Client::new();
+    let http = super::http_client();
     let url = format!("{server}/v1/trajectory-jobs");
     match cmd {
         TrajectoriesCommand::Learn {

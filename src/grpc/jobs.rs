@@ -32,6 +32,7 @@ fn job_to_pb(j: Job) -> Result<pb::Job, UrsaError> {
         created_at,
         started_at,
         finished_at,
+        request_id,
     } = j;
     let params = spec_to_pb(JobSpec::from_json(kind, &params)?);
     let result = result
@@ -52,6 +53,7 @@ fn job_to_pb(j: Job) -> Result<pb::Job, UrsaError> {
         created_at,
         started_at: started_at.unwrap_or_default(),
         finished_at: finished_at.unwrap_or_default(),
+        request_id: request_id.unwrap_or_default(),
     })
 }
 

@@ -12,11 +12,13 @@ pub mod pb {
         include_bytes!(concat!(env!("OUT_DIR"), "/ursa_descriptor.bin"));
 }
 
+pub mod auth;
 mod clustering;
 pub mod images;
 mod job_kinds;
 mod jobs;
 mod models;
+pub mod observe;
 mod sorting;
 mod trajectories;
 
@@ -50,6 +52,8 @@ pub fn status(e: UrsaError) -> Status {
         UrsaError::DeadlineExceeded { .. } => Status::deadline_exceeded(e.to_string()),
         UrsaError::Unavailable(_) => Status::unavailable(e.to_string()),
         UrsaError::Cancelled => Status::cancelled(e.to_string()),
+        UrsaError::Unauthenticated(_) => Status::unauthenticated(e.to_string()),
+        UrsaError::PermissionDenied(_) => Status::permission_denied(e.to_string()),
         UrsaError::Aborted(_) => Status::aborted(e.to_string()),
         UrsaError::Internal(detail) => {
             tracing::error!(%detail, "internal error");

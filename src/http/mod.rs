@@ -4,12 +4,15 @@
 //! puts it in the OpenAPI document as it puts it in the router ([`openapi`]); a test checks
 //! that no route is added any other way.
 
+pub(crate) mod auth;
 mod datasets;
 mod images;
 mod jobs;
+pub(crate) mod observe;
 pub mod openapi;
 pub mod origin;
 mod sorting;
+mod tokens;
 mod trajectories;
 mod views;
 
@@ -37,22 +40,39 @@ use crate::service::{Readiness, Ursa, UrsaError};
 pub struct HttpState {
     pub ursa: Ursa,
     pub max_body_bytes: usize,
+    /// Whether the dashboard's cookies are `Secure` (the listener speaks TLS).
+    pub secure_cookies: bool,
+}
+
+/// How the HTTP face is set up, besides the core it serves.
+#[derive(Debug, Clone, Default)]
+pub struct HttpOptions {
+    pub max_body_bytes: usize,
+    /// The web origins allowed besides the server's own ([`origin`]).
+    pub origins: origin::Origins,
+    pub secure_cookies: bool,
 }
 
 /// The whole HTTP API as a router (tests drive it with `oneshot`, `serve` binds it), with
 /// no other origin allowed ([`origin`]).
 pub fn router(ursa: Ursa, max_body_bytes: usize) -> Router {
-    router_with(ursa, max_body_bytes, &origin::Origins::default())
+    router_with(
+        ursa,
+        &HttpOptions {
+            max_body_bytes,
+            ..Default::default()
+        },
+    )
 }
 
 /// The API with the web origins allowed besides the server's own: CORS for them, and
 /// writes from any other page refused.
-pub fn router_with(ursa: Ursa, max_body_bytes: usize, origins: &origin::Origins) -> Router {
-    let guard = origins.clone();
-    let app = routes(ursa, max_body_bytes).layer(axum::middleware::from_fn(move |req, next| {
+pub fn router_with(ursa: Ursa, options: &HttpOptions) -> Router {
+    let guard = options.origins.clone();
+    let app = routes(ursa, options).layer(axum::middleware::from_fn(move |req, next| {
         origin::refuse_foreign_writes(guard.clone(), req, next)
     }));
-    match origins.cors() {
+    match options.origins.cors() {
         Some(cors) => app.layer(cors),
         None => app,
     }
@@ -63,23 +83,27 @@ pub(crate) fn api() -> OpenApiRouter<Arc<HttpState>> {
     OpenApiRouter::with_openapi(openapi::base())
         .routes(routes!(healthz))
         .routes(routes!(readyz))
+        .routes(routes!(metrics))
         .merge(datasets::routes())
         .merge(images::routes())
         .merge(jobs::routes())
         .merge(sorting::routes())
+        .merge(tokens::routes())
         .merge(trajectories::routes())
         .merge(views::routes())
 }
 
-fn routes(ursa: Ursa, max_body_bytes: usize) -> Router {
+fn routes(ursa: Ursa, options: &HttpOptions) -> Router {
     let state = Arc::new(HttpState {
         ursa,
-        max_body_bytes,
+        max_body_bytes: options.max_body_bytes,
+        secure_cookies: options.secure_cookies,
     });
     let (api, mut document) = api().split_for_parts();
     openapi::amend(&mut document);
     api.merge(openapi::routes(document))
         .merge(crate::web::routes())
+        .route_layer(axum::middleware::from_fn(observe::tag_route))
         .fallback(|| async { ApiError(UrsaError::not_found("route", "")).into_response() })
         .method_not_allowed_fallback(|method: axum::http::Method| async move {
             error_response(
@@ -89,9 +113,18 @@ fn routes(ursa: Ursa, max_body_bytes: usize) -> Router {
                 format!("{method} is not allowed on this route"),
             )
         })
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            auth::require_token,
+        ))
         .layer(axum::middleware::from_fn(limit_uri))
-        .layer(DefaultBodyLimit::max(max_body_bytes))
-        .layer(tower_http::trace::TraceLayer::new_for_http())
+        .layer(DefaultBodyLimit::max(options.max_body_bytes))
+        .layer(axum::middleware::from_fn(observe::observe))
+        .layer(tower_http::trace::TraceLayer::new_for_http().make_span_with(observe::request_span))
+        .layer(tower_http::request_id::PropagateRequestIdLayer::x_request_id())
+        .layer(tower_http::request_id::SetRequestIdLayer::x_request_id(
+            tower_http::request_id::MakeRequestUuid,
+        ))
         .with_state(state)
 }
 
@@ -195,6 +228,18 @@ impl ApiError {
                 self.0.to_string(),
             ),
             UrsaError::Cancelled => (StatusCode::CONFLICT, "cancelled", None, self.0.to_string()),
+            UrsaError::Unauthenticated(_) => (
+                StatusCode::UNAUTHORIZED,
+                "unauthenticated",
+                None,
+                self.0.to_string(),
+            ),
+            UrsaError::PermissionDenied(_) => (
+                StatusCode::FORBIDDEN,
+                "permission_denied",
+                None,
+                self.0.to_string(),
+            ),
             UrsaError::Aborted(_) => (
                 StatusCode::UNPROCESSABLE_ENTITY,
                 "aborted",
@@ -336,4 +381,22 @@ async fn readyz(State(s): State<Arc<HttpState>>) -> ApiResult<Json<Ready>> {
         status: "ready",
         load,
     }))
+}
+
+/// The Prometheus metrics of this process, in the text exposition format (open, as health
+/// is: it holds counts and timings, no data).
+#[utoipa::path(
+    get, path = "/metrics", tag = "health",
+    responses((status = 200, description = "Prometheus text format", body = String, content_type = "text/plain")),
+)]
+async fn metrics(State(s): State<Arc<HttpState>>) -> Response {
+    s.ursa.record_gauges().await;
+    (
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        crate::telemetry::render(),
+    )
+        .into_response()
 }

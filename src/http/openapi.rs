@@ -41,6 +41,21 @@ pub(super) fn amend(doc: &mut OpenApi) {
     if let Some(RefOr::T(Schema::Object(meta))) = schemas.and_then(|s| s.get_mut("ImageMetadata")) {
         meta.additional_properties = None;
     }
+    // Tokens: `Authorization: Bearer`, needed once any token exists or when ursa listens
+    // off loopback; `{}` beside it says that a server without tokens asks for none.
+    use utoipa::openapi::security::{
+        HttpAuthScheme, HttpBuilder, SecurityRequirement, SecurityScheme,
+    };
+    doc.components
+        .get_or_insert_with(Default::default)
+        .add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+    doc.security = Some(vec![
+        SecurityRequirement::new("bearer", Vec::<String>::new()),
+        SecurityRequirement::default(),
+    ]);
 }
 
 /// One Server-Sent Event of a job's stream, as a client parses it.

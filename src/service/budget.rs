@@ -162,6 +162,8 @@ impl Budget {
             | UrsaError::Cancelled
             | UrsaError::Aborted(_)
             | UrsaError::Unavailable(_)
+            | UrsaError::Unauthenticated(_)
+            | UrsaError::PermissionDenied(_)
             | UrsaError::Internal(_) => false,
         };
         if refused && !self.refusal_delay.is_zero() {

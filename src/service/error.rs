@@ -47,6 +47,12 @@ pub enum UrsaError {
     /// A bug or a broken environment. The message is logged, not sent to clients.
     #[error("internal error: {0}")]
     Internal(String),
+    /// No credential, or one that opens nothing (unknown, revoked, malformed).
+    #[error("unauthenticated: {0}")]
+    Unauthenticated(String),
+    /// A valid credential that may not do this; the message names the scope needed.
+    #[error("permission denied: {0}")]
+    PermissionDenied(String),
 }
 
 impl UrsaError {

@@ -84,6 +84,7 @@ impl Ursa {
             .iter()
             .filter(|im| known.contains_key(&im.sha256))
             .count();
+        count_cache_lookups(n_cached, images.len() - n_cached);
         let missing: Vec<&ImageRecord> = {
             let mut seen = std::collections::HashSet::new();
             images
@@ -175,8 +176,10 @@ impl Ursa {
             .await?
             .remove(&sha)
         {
+            count_cache_lookups(1, 0);
             return Ok(v);
         }
+        count_cache_lookups(0, 1);
         let loaded = self.models.load(model)?;
         let _permit = self.compute_permit().await?;
         let bytes = picture.bytes;
@@ -225,6 +228,7 @@ impl Ursa {
             let out = model.extract(&pictures, EXTRACTION_BATCH, &mut |_| true)?;
             let seconds = t.elapsed().as_secs_f64();
             tracing::info!(model = %model.name, n = pictures.len(), seconds, "features extracted");
+            count_extraction(&model.name, pictures.len(), seconds);
             let vectors = out
                 .features
                 .chunks_exact(out.dim.max(1))
@@ -236,6 +240,18 @@ impl Ursa {
         .await
         .map_err(|e| UrsaError::Internal(format!("extraction task failed: {e}")))?
     }
+}
+
+fn count_cache_lookups(hits: usize, misses: usize) {
+    use crate::telemetry::FEATURE_CACHE;
+    ::metrics::counter!(FEATURE_CACHE, "result" => "hit").increment(hits as u64);
+    ::metrics::counter!(FEATURE_CACHE, "result" => "miss").increment(misses as u64);
+}
+
+fn count_extraction(model: &str, pictures: usize, seconds: f64) {
+    use crate::telemetry::{FEATURE_PICTURES, FEATURE_SECONDS};
+    ::metrics::counter!(FEATURE_PICTURES, "model" => model.to_string()).increment(pictures as u64);
+    ::metrics::histogram!(FEATURE_SECONDS, "model" => model.to_string()).record(seconds);
 }
 
 /// Labels of a set's pictures for the metrics: present only when every picture has one.

@@ -277,6 +277,7 @@ impl Ursa {
             created_at: now_rfc3339(),
             started_at: None,
             finished_at: None,
+            request_id: super::request_context::current(),
         };
         self.store.insert_job(&job).await?;
         self.job_wake.notify_one();

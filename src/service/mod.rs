@@ -6,6 +6,7 @@
 //! executor, so that a long clustering does not stall other requests.
 
 pub mod assign;
+pub mod auth;
 pub mod budget;
 pub mod cell;
 pub mod clusterings;
@@ -14,9 +15,11 @@ pub mod deep;
 pub mod error;
 pub mod evaluation;
 pub mod features;
+pub mod gauges;
 pub mod images;
 pub mod job_records;
 pub mod jobs;
+pub mod request_context;
 pub mod review;
 pub mod sorting;
 pub mod thumbnails;
@@ -119,6 +122,8 @@ pub struct Ursa {
     dataset_shapes: Arc<std::sync::Mutex<HashMap<String, (usize, usize)>>>,
     /// Thumbnails by content and size ([`Ursa::thumbnail`]).
     thumbnails: Arc<std::sync::Mutex<thumbnails::ThumbnailCache>>,
+    /// When requests need a token ([`auth`]).
+    auth: auth::AuthPolicy,
 }
 
 /// A view scorer parsed from the store, and which stored version it is.
@@ -254,7 +259,14 @@ impl Ursa {
             view_scorers: Default::default(),
             dataset_shapes: Default::default(),
             thumbnails: Default::default(),
+            auth: auth::AuthPolicy::default(),
         }
+    }
+
+    /// The same core with `policy` deciding when requests need a token.
+    pub fn with_auth(mut self, policy: auth::AuthPolicy) -> Ursa {
+        self.auth = policy;
+        self
     }
 
     /// The same core with the networks of `models` for image features.

@@ -10,14 +10,15 @@
 pub mod blobs;
 pub mod sqlite;
 mod sqlite_jobs;
+mod sqlite_tokens;
 
 use std::collections::HashMap;
 
 use async_trait::async_trait;
 
 use crate::model::{
-    ClusteringRun, Dataset, DatasetMeta, ImageRecord, ImageSetMeta, Job, JobEvent, JobKind, Page,
-    PageRequest, RunStatus, SortingSession, ViewScorerInfo,
+    ApiToken, ClusteringRun, Dataset, DatasetMeta, ImageRecord, ImageSetMeta, Job, JobEvent,
+    JobKind, Page, PageRequest, RunStatus, SortingSession, ViewScorerInfo,
 };
 
 /// Which runs a listing shows: all, or those of one dataset or image set.
@@ -114,6 +115,9 @@ pub trait JobStore: Send + Sync + 'static {
     /// Cancels a queued job at once, or flags a running one for its worker. None: no such job.
     async fn request_cancel(&self, id: &str) -> Result<Option<Job>, StoreError>;
     /// Events after `after_seq`, oldest first, at most `limit`.
+    /// How many jobs there are of each kind and status (those with none are left out).
+    async fn count_jobs(&self) -> Result<Vec<(JobKind, RunStatus, u64)>, StoreError>;
+
     async fn job_events(
         &self,
         id: &str,
@@ -122,10 +126,27 @@ pub trait JobStore: Send + Sync + 'static {
     ) -> Result<Vec<JobEvent>, StoreError>;
 }
 
+/// API tokens: the token's public id, name and scope, and the SHA-256 of its secret (never
+/// the secret itself).
 #[async_trait]
-pub trait Store: JobStore + Send + Sync + 'static {
+pub trait TokenStore: Send + Sync + 'static {
+    async fn insert_token(&self, token: &ApiToken, secret_sha256: &str) -> Result<(), StoreError>;
+    /// The token `id` and the SHA-256 of its secret.
+    async fn get_token(&self, id: &str) -> Result<Option<(ApiToken, String)>, StoreError>;
+    /// Every token, oldest first.
+    async fn list_tokens(&self) -> Result<Vec<ApiToken>, StoreError>;
+    async fn delete_token(&self, id: &str) -> Result<bool, StoreError>;
+    /// Whether any token exists (then every request needs one).
+    async fn has_tokens(&self) -> Result<bool, StoreError>;
+}
+
+#[async_trait]
+pub trait Store: JobStore + TokenStore + Send + Sync + 'static {
     /// Succeeds when the database answers and its schema is current.
     async fn ready(&self) -> Result<(), StoreError>;
+
+    /// `(pool, idle, open)` connections of each connection pool, for the metrics.
+    fn pool_connections(&self) -> Vec<(&'static str, u32, u32)>;
 
     async fn insert_dataset(&self, dataset: &Dataset) -> Result<(), StoreError>;
     async fn get_dataset(&self, id: &str) -> Result<Option<Dataset>, StoreError>;

@@ -261,6 +261,13 @@ impl Store for SqliteStore {
         Ok(())
     }
 
+    fn pool_connections(&self) -> Vec<(&'static str, u32, u32)> {
+        [("writer", &self.writer), ("reader", &self.reader)]
+            .into_iter()
+            .map(|(name, pool)| (name, pool.num_idle() as u32, pool.size()))
+            .collect()
+    }
+
     async fn insert_dataset(&self, d: &Dataset) -> Result<(), StoreError> {
         let to_json = |v: &Vec<String>| serde_json::to_string(v).expect("strings serialise");
         sqlx::query(

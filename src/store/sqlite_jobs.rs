@@ -34,6 +34,7 @@ fn job_from_row(row: &SqliteRow) -> Result<Job, StoreError> {
         created_at: row.try_get("created_at")?,
         started_at: row.try_get("started_at")?,
         finished_at: row.try_get("finished_at")?,
+        request_id: row.try_get("request_id")?,
     })
 }
 
@@ -69,17 +70,37 @@ fn status_event(status: RunStatus, extra: serde_json::Value) -> serde_json::Valu
 
 #[async_trait]
 impl JobStore for SqliteStore {
+    async fn count_jobs(&self) -> Result<Vec<(JobKind, RunStatus, u64)>, StoreError> {
+        let rows =
+            sqlx::query("SELECT kind, status, COUNT(*) AS n FROM jobs GROUP BY kind, status")
+                .fetch_all(&self.reader)
+                .await?;
+        rows.iter()
+            .map(|r| {
+                let (kind, status): (String, String) = (r.try_get("kind")?, r.try_get("status")?);
+                Ok((
+                    JobKind::parse(&kind)
+                        .ok_or_else(|| StoreError::Corrupt(format!("job kind {kind}")))?,
+                    RunStatus::parse(&status)
+                        .ok_or_else(|| StoreError::Corrupt(format!("job status {status}")))?,
+                    r.try_get::<i64, _>("n")? as u64,
+                ))
+            })
+            .collect()
+    }
+
     async fn insert_job(&self, job: &Job) -> Result<(), StoreError> {
         let mut tx = self.writer.begin().await?;
         sqlx::query(
-            "INSERT INTO jobs (id, kind, status, params, progress, message, created_at)
-             VALUES (?, ?, ?, ?, 0, '', ?)",
+            "INSERT INTO jobs (id, kind, status, params, progress, message, created_at, request_id)
+             VALUES (?, ?, ?, ?, 0, '', ?, ?)",
         )
         .bind(&job.id)
         .bind(job.kind.as_str())
         .bind(job.status.as_str())
         .bind(job.params.to_string())
         .bind(&job.created_at)
+        .bind(&job.request_id)
         .execute(&mut *tx)
         .await?;
         append_event(

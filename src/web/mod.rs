@@ -7,6 +7,7 @@
 mod clusterings;
 mod images;
 mod jobs;
+mod login;
 mod plot;
 mod sorting;
 mod sweeps;
@@ -39,6 +40,7 @@ pub fn routes() -> Router<Arc<HttpState>> {
         .merge(clusterings::routes())
         .merge(images::routes())
         .merge(jobs::routes())
+        .merge(login::routes())
         .merge(sorting::routes())
         .merge(sweeps::routes())
         .merge(trajectories::routes())

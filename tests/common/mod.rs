@@ -153,6 +153,7 @@ pub fn queued_job(id: &str, kind: &str, params: serde_json::Value) -> ursa::mode
         created_at: ursa::model::now_rfc3339(),
         started_at: None,
         finished_at: None,
+        request_id: None,
     }
 }
 

@@ -15,8 +15,17 @@ function clearErrors(form) {
   form.querySelectorAll("[data-error-of]").forEach((e) => { e.textContent = ""; });
 }
 
+// The CSRF token of the session, set beside the session cookie at login (readable by this
+// page's script, not by another site's): every write carries it.
+function csrfToken() {
+  const m = document.cookie.match(/(?:^|;\s*)ursa_csrf=([^;]+)/);
+  return m ? decodeURIComponent(m[1]) : "";
+}
+
 async function call(method, url, body, headers) {
-  const res = await fetch(url, { method, body, headers, credentials: "same-origin" });
+  const all = Object.assign({}, headers || {});
+  if (method !== "GET") all["x-csrf-token"] = csrfToken();
+  const res = await fetch(url, { method, body, headers: all, credentials: "same-origin" });
   const text = await res.text();
   let json = null;
   try { json = text ? JSON.parse(text) : null; } catch (_) { json = null; }

@@ -13,8 +13,12 @@ use std::time::Duration;
 use anyhow::Context;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
-use tokio_stream::StreamExt;
-use tokio_stream::wrappers::TcpListenerStream;
+
+mod listeners;
+mod tls;
+
+use listeners::counted_connections;
+pub use listeners::{ConnectionLimits, serve_http};
 
 use crate::features::ModelRegistry;
 use crate::features::onnx::{OnnxRuntime, find_library};
@@ -27,7 +31,9 @@ use crate::grpc::pb::sorting_service_server::SortingServiceServer;
 use crate::grpc::pb::trajectory_service_server::TrajectoryServiceServer;
 use crate::grpc::pb::view_service_server::ViewServiceServer;
 use crate::grpc::{self, GrpcApi};
+use crate::service::auth::AuthPolicy;
 use crate::service::{DatasetLimits, ImageLimits, Limits, Ursa};
+use crate::store::TokenStore;
 use crate::store::blobs::DiskBlobStore;
 use crate::store::sqlite::SqliteStore;
 
@@ -112,6 +118,16 @@ pub struct ServeConfig {
     /// Threads of one inference call (default: every core).
     #[arg(long, env = "URSA_INFERENCE_THREADS")]
     pub inference_threads: Option<usize>,
+    /// Serve without authentication even off loopback. Without it, ursa with no token
+    /// serves only when both listeners are on loopback, and refuses to start otherwise.
+    #[arg(long, env = "URSA_INSECURE_NO_AUTH")]
+    pub insecure_no_auth: bool,
+    /// A PEM certificate chain: both listeners speak TLS with it (with `--tls-key`).
+    #[arg(long, env = "URSA_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// The PEM private key of `--tls-cert`.
+    #[arg(long, env = "URSA_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
 }
 
 impl ServeConfig {
@@ -197,214 +213,22 @@ pub struct Server {
     pub origins: crate::http::origin::Origins,
     pub workers: crate::worker::WorkerConfig,
     pub connections: ConnectionLimits,
+    /// Both listeners' TLS, when configured.
+    pub tls: Option<tls::Tls>,
 }
-
-/// How the listeners treat slow and idle clients.
-#[derive(Debug, Clone, Copy)]
-pub struct ConnectionLimits {
-    /// Open connections at once, on each listener.
-    pub max_connections: usize,
-    /// Longest wait for a request's headers, and for each part of its body.
-    pub client_timeout: Duration,
-}
-
-impl Default for ConnectionLimits {
-    fn default() -> Self {
-        ConnectionLimits {
-            max_connections: 1024,
-            client_timeout: Duration::from_secs(10),
-        }
-    }
-}
-
-/// Serves `app` on `listener` until `stop` turns true, then lets open connections finish
-/// (for at most [`DRAIN`]).
-///
-/// axum's own `serve` has no header-read timeout and no connection limit: 100 clients that
-/// send their headers one byte at a time, or 3,000 that connect and say nothing, kept their
-/// connections forever. This loop is hyper's server with those settings; connections past
-/// the limit are closed on arrival.
-pub async fn serve_http(
-    listener: TcpListener,
-    app: axum::Router,
-    mut stop: watch::Receiver<bool>,
-    limits: ConnectionLimits,
-) {
-    use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
-    use hyper_util::server::conn::auto;
-    use hyper_util::service::TowerToHyperService;
-    let graceful = hyper_util::server::graceful::GracefulShutdown::new();
-    let slots = Arc::new(tokio::sync::Semaphore::new(limits.max_connections.max(1)));
-    let mut builder = auto::Builder::new(TokioExecutor::new());
-    builder
-        .http1()
-        .timer(TokioTimer::new())
-        .header_read_timeout(limits.client_timeout);
-    builder
-        .http2()
-        .timer(TokioTimer::new())
-        .keep_alive_interval(Some(Duration::from_secs(30)))
-        .keep_alive_timeout(limits.client_timeout)
-        .max_concurrent_streams(256);
-    loop {
-        let stream = tokio::select! {
-            accepted = listener.accept() => match accepted {
-                Ok((stream, _)) => stream,
-                Err(e) => {
-                    // Out of file descriptors, for example: wait instead of spinning.
-                    tracing::warn!(error = %e, "cannot accept a connection");
-                    tokio::time::sleep(Duration::from_millis(50)).await;
-                    continue;
-                }
-            },
-            _ = async { let _ = stop.wait_for(|&s| s).await; } => break,
-        };
-        let Ok(slot) = slots.clone().try_acquire_owned() else {
-            tracing::warn!(
-                limit = limits.max_connections,
-                "connection limit reached; closing a new connection"
-            );
-            drop(stream);
-            continue;
-        };
-        let _ = stream.set_nodelay(true);
-        let connection = builder
-            .serve_connection_with_upgrades(
-                TokioIo::new(stream),
-                TowerToHyperService::new(app.clone()),
-            )
-            .into_owned();
-        let connection = graceful.watch(connection);
-        tokio::spawn(async move {
-            let _slot = slot;
-            let _ = connection.await;
-        });
-    }
-    drop(listener);
-    tokio::select! {
-        _ = graceful.shutdown() => {}
-        _ = tokio::time::sleep(DRAIN) => tracing::warn!("HTTP connections still open after {DRAIN:?}; closing them"),
-    }
-}
-
-/// The gRPC listener's connections, each holding one of `max` slots until it closes;
-/// connections past the limit are closed on arrival (tonic's server has no such limit).
-fn counted_connections(
-    listener: TcpListener,
-    max: usize,
-    first_byte_within: Duration,
-) -> impl tokio_stream::Stream<Item = std::io::Result<Counted>> {
-    let slots = Arc::new(tokio::sync::Semaphore::new(max.max(1)));
-    TcpListenerStream::new(listener).filter_map(move |conn| {
-        let stream = match conn {
-            Ok(stream) => stream,
-            Err(e) => return Some(Err(e)),
-        };
-        let Ok(slot) = slots.clone().try_acquire_owned() else {
-            tracing::warn!(
-                limit = max,
-                "gRPC connection limit reached; closing a new connection"
-            );
-            return None;
-        };
-        // No Nagle delay: a Drive session is a ping-pong of small messages, one round trip
-        // per robot command (40 ms each with Nagle and delayed ACKs).
-        let _ = stream.set_nodelay(true);
-        Some(Ok(Counted {
-            stream,
-            _slot: slot,
-            first_byte: Some(Box::pin(tokio::time::sleep(first_byte_within))),
-        }))
-    })
-}
-
-/// A TCP connection that gives its slot back when it is dropped, and fails when its client
-/// sends nothing within the client timeout (so that silent connections cannot keep every slot:
-/// HTTP/2 pings only start once the client has spoken).
-struct Counted {
-    stream: tokio::net::TcpStream,
-    _slot: tokio::sync::OwnedSemaphorePermit,
-    /// Until the first byte arrives: when the client must have sent it.
-    first_byte: Option<std::pin::Pin<Box<tokio::time::Sleep>>>,
-}
-
-impl tonic::transport::server::Connected for Counted {
-    type ConnectInfo = tonic::transport::server::TcpConnectInfo;
-
-    fn connect_info(&self) -> Self::ConnectInfo {
-        self.stream.connect_info()
-    }
-}
-
-impl tokio::io::AsyncRead for Counted {
-    fn poll_read(
-        self: std::pin::Pin<&mut Self>,
-        cx: &mut std::task::Context<'_>,
-        buf: &mut tokio::io::ReadBuf<'_>,
-    ) -> std::task::Poll<std::io::Result<()>> {
-        let this = self.get_mut();
-        let before = buf.filled().len();
-        let read = std::pin::Pin::new(&mut this.stream).poll_read(cx, buf);
-        if let Some(deadline) = &mut this.first_byte {
-            if buf.filled().len() > before {
-                this.first_byte = None;
-            } else if read.is_pending()
-                && std::future::Future::poll(deadline.as_mut(), cx).is_ready()
-            {
-                return std::task::Poll::Ready(Err(std::io::Error::new(
-                    std::io::ErrorKind::TimedOut,
-                    "the client sent nothing within the client timeout",
-                )));
-            }
-        }
-        read
-    }
-}
-
-impl tokio::io::AsyncWrite for Counted {
-    fn poll_write(
-        self: std::pin::Pin<&mut Self>,
-        cx: &mut std::task::Context<'_>,
-        buf: &[u8],
-    ) -> std::task::Poll<std::io::Result<usize>> {
-        std::pin::Pin::new(&mut self.get_mut().stream).poll_write(cx, buf)
-    }
-
-    fn poll_write_vectored(
-        self: std::pin::Pin<&mut Self>,
-        cx: &mut std::task::Context<'_>,
-        bufs: &[std::io::IoSlice<'_>],
-    ) -> std::task::Poll<std::io::Result<usize>> {
-        std::pin::Pin::new(&mut self.get_mut().stream).poll_write_vectored(cx, bufs)
-    }
-
-    fn is_write_vectored(&self) -> bool {
-        self.stream.is_write_vectored()
-    }
-
-    fn poll_flush(
-        self: std::pin::Pin<&mut Self>,
-        cx: &mut std::task::Context<'_>,
-    ) -> std::task::Poll<std::io::Result<()>> {
-        std::pin::Pin::new(&mut self.get_mut().stream).poll_flush(cx)
-    }
-
-    fn poll_shutdown(
-        self: std::pin::Pin<&mut Self>,
-        cx: &mut std::task::Context<'_>,
-    ) -> std::task::Poll<std::io::Result<()>> {
-        std::pin::Pin::new(&mut self.get_mut().stream).poll_shutdown(cx)
-    }
-}
-
-/// Longest wait for open connections at shutdown.
-const DRAIN: Duration = Duration::from_secs(20);
 
 impl Server {
     /// Creates the data directory, opens and migrates the database, binds both addresses.
     pub async fn bind(config: &ServeConfig) -> anyhow::Result<Server> {
+        // The metrics recorder, before anything is counted.
+        crate::telemetry::handle();
         let origins = crate::http::origin::Origins::parse(&config.cors_origins)
             .map_err(anyhow::Error::msg)?;
+        let tls = match (&config.tls_cert, &config.tls_key) {
+            (Some(cert), Some(key)) => Some(tls::Tls::load(cert, key)?),
+            (None, None) => None,
+            _ => anyhow::bail!("--tls-cert and --tls-key go together"),
+        };
         std::fs::create_dir_all(&config.data_dir)
             .with_context(|| format!("cannot create data dir {}", config.data_dir.display()))?;
         let db = config.data_dir.join("ursa.db");
@@ -438,8 +262,11 @@ impl Server {
                 refusal_delay: config.refusal_delay,
             },
         };
+        let policy = auth_policy(config, store.has_tokens().await?)?;
         let models = Arc::new(config.model_registry());
-        let ursa = Ursa::new(store.clone(), blobs, limits).with_models(models);
+        let ursa = Ursa::new(store.clone(), blobs, limits)
+            .with_models(models)
+            .with_auth(policy);
         let http = TcpListener::bind(config.http_addr)
             .await
             .with_context(|| format!("cannot bind HTTP {}", config.http_addr))?;
@@ -464,6 +291,7 @@ impl Server {
                 max_connections: config.max_connections,
                 client_timeout: config.client_timeout,
             },
+            tls,
         })
     }
 
@@ -476,13 +304,26 @@ impl Server {
         let stopped = |mut rx: watch::Receiver<bool>| async move {
             let _ = rx.wait_for(|&s| s).await;
         };
-        tracing::info!(http = %self.http.local_addr()?, grpc = %self.grpc.local_addr()?, "ursa listening");
+        tracing::info!(http = %self.http.local_addr()?, grpc = %self.grpc.local_addr()?, tls = self.tls.is_some(), "ursa listening");
 
-        let app = crate::http::router_with(self.ursa.clone(), self.max_body_bytes, &self.origins)
-            .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(
-                self.connections.client_timeout,
-            ));
-        let http = serve_http(self.http, app, stop_rx.clone(), self.connections);
+        let app = crate::http::router_with(
+            self.ursa.clone(),
+            &crate::http::HttpOptions {
+                max_body_bytes: self.max_body_bytes,
+                origins: self.origins.clone(),
+                secure_cookies: self.tls.is_some(),
+            },
+        )
+        .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(
+            self.connections.client_timeout,
+        ));
+        let http = serve_http(
+            self.http,
+            app,
+            stop_rx.clone(),
+            self.connections,
+            self.tls.as_ref().map(tls::Tls::acceptor),
+        );
 
         let (health_reporter, health) = tonic_health::server::health_reporter();
         health_reporter
@@ -527,15 +368,25 @@ impl Server {
             trajectories,
             views,
         } = grpc::services(self.ursa.clone(), self.max_body_bytes);
-        let grpc = tonic::transport::Server::builder()
+        let mut builder = tonic::transport::Server::builder();
+        if let Some(tls) = &self.tls {
+            builder = builder.tls_config(tls.grpc())?;
+        }
+        let grpc = builder
             // Dead peers and idle connections are found by pings, not kept forever.
             .http2_keepalive_interval(Some(Duration::from_secs(30)))
             .http2_keepalive_timeout(Some(self.connections.client_timeout))
             .tcp_keepalive(Some(Duration::from_secs(60)))
             .max_concurrent_streams(Some(256))
+            // Outermost first: every call is counted and logged under its request id, with
+            // the status clients get.
+            .layer(grpc::observe::ObserveLayer)
             .layer(tower::util::MapResponseLayer::new(
                 grpc::too_large_is_resource_exhausted,
             ))
+            .layer(grpc::auth::AuthLayer {
+                ursa: self.ursa.clone(),
+            })
             .add_service(health)
             .add_service(reflection)
             .add_service(reflection_v1alpha)
@@ -577,6 +428,35 @@ impl Server {
         tracing::info!("ursa stopped");
         Ok(())
     }
+}
+
+/// When requests need a token, from the listeners' addresses and whether tokens exist:
+/// secure by default, so listeners off loopback with no token refuse to start (in one
+/// line saying what to do) unless `--insecure-no-auth` says otherwise.
+pub fn auth_policy(config: &ServeConfig, has_tokens: bool) -> anyhow::Result<AuthPolicy> {
+    let loopback = config.http_addr.ip().is_loopback() && config.grpc_addr.ip().is_loopback();
+    if config.insecure_no_auth {
+        tracing::warn!(
+            "--insecure-no-auth: anyone who reaches the listeners may read, write and delete everything"
+        );
+        return Ok(AuthPolicy::Off);
+    }
+    if loopback {
+        if !has_tokens {
+            tracing::info!("no API token: serving without authentication on loopback only");
+        }
+        return Ok(AuthPolicy::WhenTokensExist);
+    }
+    if !has_tokens {
+        anyhow::bail!(
+            "refusing to serve {} / {} off loopback without authentication: create a token \
+             (`ursa tokens create --scope admin --name me --data-dir {}`) or pass --insecure-no-auth",
+            config.http_addr,
+            config.grpc_addr,
+            config.data_dir.display()
+        );
+    }
+    Ok(AuthPolicy::Always)
 }
 
 /// Parses a byte count: a number with an optional unit (`B`, `KB`, `MB`, `GB`, `TB` in

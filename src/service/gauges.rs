@@ -1,0 +1,44 @@
+//! The gauges of `/metrics` that are a state rather than an event: jobs by kind and status
+//! (as stored, so every replica over one database reports the same), the store's pool
+//! connections, the process's memory. Read when the metrics are scraped.
+
+use super::Ursa;
+use crate::model::{JobKind, RunStatus};
+use crate::telemetry::{JOBS, POOL_CONNECTIONS, record_process_memory};
+
+const STATUSES: [RunStatus; 6] = [
+    RunStatus::Queued,
+    RunStatus::Running,
+    RunStatus::Finished,
+    RunStatus::Failed,
+    RunStatus::Cancelled,
+    RunStatus::Interrupted,
+];
+
+impl Ursa {
+    /// Sets the state gauges; a store that does not answer leaves the jobs' as they were.
+    pub async fn record_gauges(&self) {
+        match self.store.count_jobs().await {
+            Ok(counts) => {
+                // Every combination, so that a count that fell to zero reads 0.
+                for kind in JobKind::ALL {
+                    for status in STATUSES {
+                        let n = counts
+                            .iter()
+                            .find(|(k, s, _)| *k == kind && *s == status)
+                            .map_or(0, |c| c.2);
+                        ::metrics::gauge!(JOBS, "kind" => kind.as_str(), "status" => status.as_str())
+                            .set(n as f64);
+                    }
+                }
+            }
+            Err(e) => tracing::warn!(error = %e, "cannot count jobs for the metrics"),
+        }
+        for (pool, idle, open) in self.store.pool_connections() {
+            ::metrics::gauge!(POOL_CONNECTIONS, "pool" => pool, "state" => "idle").set(idle as f64);
+            ::metrics::gauge!(POOL_CONNECTIONS, "pool" => pool, "state" => "busy")
+                .set(open.saturating_sub(idle) as f64);
+        }
+        record_process_memory();
+    }
+}

@@ -1,0 +1,70 @@
+//! SQLite implementation of [`TokenStore`].
+
+use async_trait::async_trait;
+use sqlx::Row;
+use sqlx::sqlite::SqliteRow;
+
+use super::sqlite::SqliteStore;
+use super::{StoreError, TokenStore};
+use crate::model::{ApiToken, Scope};
+
+fn token(row: &SqliteRow) -> Result<ApiToken, StoreError> {
+    let scope: String = row.try_get("scope")?;
+    Ok(ApiToken {
+        id: row.try_get("id")?,
+        name: row.try_get("name")?,
+        scope: Scope::parse(&scope)
+            .ok_or_else(|| StoreError::Corrupt(format!("token scope '{scope}'")))?,
+        created_at: row.try_get("created_at")?,
+    })
+}
+
+#[async_trait]
+impl TokenStore for SqliteStore {
+    async fn insert_token(&self, token: &ApiToken, secret_sha256: &str) -> Result<(), StoreError> {
+        sqlx::query(
+            "INSERT INTO api_tokens (id, name, scope, secret_sha256, created_at) VALUES (?, ?, ?, ?, ?)",
+        )
+        .bind(&token.id)
+        .bind(&token.name)
+        .bind(token.scope.as_str())
+        .bind(secret_sha256)
+        .bind(&token.created_at)
+        .execute(&self.writer)
+        .await?;
+        Ok(())
+    }
+
+    async fn get_token(&self, id: &str) -> Result<Option<(ApiToken, String)>, StoreError> {
+        let row = sqlx::query(
+            "SELECT id, name, scope, secret_sha256, created_at FROM api_tokens WHERE id = ?",
+        )
+        .bind(id)
+        .fetch_optional(&self.reader)
+        .await?;
+        row.map(|r| Ok((token(&r)?, r.try_get("secret_sha256")?)))
+            .transpose()
+    }
+
+    async fn list_tokens(&self) -> Result<Vec<ApiToken>, StoreError> {
+        let rows = sqlx::query("SELECT id, name, scope, created_at FROM api_tokens ORDER BY seq")
+            .fetch_all(&self.reader)
+            .await?;
+        rows.iter().map(token).collect()
+    }
+
+    async fn delete_token(&self, id: &str) -> Result<bool, StoreError> {
+        let done = sqlx::query("DELETE FROM api_tokens WHERE id = ?")
+            .bind(id)
+            .execute(&self.writer)
+            .await?;
+        Ok(done.rows_affected() > 0)
+    }
+
+    async fn has_tokens(&self) -> Result<bool, StoreError> {
+        let row = sqlx::query("SELECT EXISTS (SELECT 1 FROM api_tokens) AS any")
+            .fetch_one(&self.reader)
+            .await?;
+        Ok(row.try_get::<bool, _>("any")?)
+    }
+}
