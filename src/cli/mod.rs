@@ -5,7 +5,7 @@ mod client;
 mod deep_eval;
 mod image_eval;
 mod local;
-mod resources;
+pub(crate) mod resources;
 mod tokens;
 mod trajectories;
 mod view_eval;
@@ -210,6 +210,9 @@ pub enum BenchCommand {
     /// The server under load: well-behaved clients and SSE watchers, calm and beside a
     /// hostile mix (loopback only, bounded in time).
     Load(crate::bench::load::LoadBench),
+    /// The dashboard's budgets: each page's first-load bytes and time over the tool
+    /// pictures' session and a 7,200-picture set (needs ../shared and the models).
+    Pages(crate::bench::pages::PagesBench),
     /// Deep clustering's speed: DMVC on UMist and COIL-100 with the features cached, where
     /// the time goes (each stage; training, neighbour graphs, merging).
     #[command(name = "deep-clustering")]
@@ -333,6 +336,7 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
                 .await?
         }
         Command::Bench(BenchCommand::Load(b)) => crate::bench::load::run_load(&b).await,
+        Command::Bench(BenchCommand::Pages(b)) => crate::bench::pages::run_pages(&b).await,
         Command::Bench(BenchCommand::Clustering(b)) => {
             let mut extra = Vec::new();
             if let Some(model) = &b.coil_100_model {

@@ -93,8 +93,19 @@ pub enum JobsCommand {
     },
 }
 
+/// The file at `path` as an `image` part of an upload, named by its file name.
+pub(crate) fn picture_part(path: &Path) -> anyhow::Result<reqwest::multipart::Part> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let file_name = path
+        .file_name()
+        .unwrap_or_default()
+        .to_string_lossy()
+        .to_string();
+    Ok(reqwest::multipart::Part::bytes(bytes).file_name(file_name))
+}
+
 /// The pictures under `dir`, sorted by path.
-fn pictures(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
+pub(crate) fn pictures(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     let mut todo = vec![dir.to_path_buf()];
     while let Some(d) = todo.pop() {
@@ -144,7 +155,7 @@ fn metadata_csv(path: &Path) -> anyhow::Result<std::collections::HashMap<String,
 }
 
 /// The metadata of one picture from its path under `dir` and the options.
-fn picture_metadata(
+pub(crate) fn picture_metadata(
     dir: &Path,
     path: &Path,
     label_from_dir: bool,
@@ -201,17 +212,7 @@ pub async fn images(server: &str, json_out: bool, cmd: ImagesCommand) -> anyhow:
             let mut form = reqwest::multipart::Form::new().text("name", name);
             let mut meta = Vec::with_capacity(files.len());
             for path in &files {
-                let bytes = std::fs::read(path)
-                    .with_context(|| format!("cannot read {}", path.display()))?;
-                let file_name = path
-                    .file_name()
-                    .unwrap_or_default()
-                    .to_string_lossy()
-                    .to_string();
-                form = form.part(
-                    "image",
-                    reqwest::multipart::Part::bytes(bytes).file_name(file_name),
-                );
+                form = form.part("image", picture_part(path)?);
                 meta.push(picture_metadata(
                     &dir,
                     path,
