@@ -10,7 +10,7 @@ use tonic::codegen::http;
 
 use crate::model::Scope;
 use crate::service::Ursa;
-use crate::service::auth::Credential;
+use crate::service::auth::{Credential, bearer_token};
 
 /// The scope a method needs, from its name: reading (`Get`, `List`, `Watch`) needs `read`,
 /// deleting `admin`, everything else (create, upload, run, score, cancel, drive) `write`:
@@ -87,12 +87,8 @@ where
                 .headers()
                 .get("authorization")
                 .and_then(|v| v.to_str().ok())
-                .and_then(|v| {
-                    let (scheme, token) = v.trim().split_once(' ')?;
-                    scheme
-                        .eq_ignore_ascii_case("bearer")
-                        .then(|| token.trim().to_string())
-                });
+                .and_then(bearer_token)
+                .map(str::to_string);
             let credential = match &bearer {
                 Some(token) => Credential::Bearer(token),
                 None => Credential::None,

@@ -15,7 +15,7 @@ use axum::response::{IntoResponse, Redirect, Response};
 use super::{ApiError, HttpState};
 use crate::model::Scope;
 use crate::service::UrsaError;
-use crate::service::auth::Credential;
+use crate::service::auth::{Credential, bearer_token};
 
 /// The dashboard's session cookie (the token, `HttpOnly`) and its CSRF cookie (readable by
 /// the pages' script, which sends it back as [`CSRF_HEADER`]).
@@ -64,10 +64,7 @@ fn credential(headers: &HeaderMap) -> Credential<'_> {
     let bearer = headers
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| {
-            let (scheme, token) = v.trim().split_once(' ')?;
-            scheme.eq_ignore_ascii_case("bearer").then(|| token.trim())
-        });
+        .and_then(bearer_token);
     if let Some(token) = bearer {
         return Credential::Bearer(token);
     }

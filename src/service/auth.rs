@@ -75,6 +75,13 @@ fn sha256_hex(text: &str) -> String {
     hex::encode(Sha256::digest(text.as_bytes()))
 }
 
+/// The token of an `authorization` value (`Bearer <token>`, the scheme in any case): the
+/// one reading of HTTP's header and gRPC's metadata.
+pub fn bearer_token(authorization: &str) -> Option<&str> {
+    let (scheme, token) = authorization.trim().split_once(' ')?;
+    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim())
+}
+
 /// The CSRF token that goes with a session cookie holding `token`: derived from it, so the
 /// server keeps no state, and unguessable without it.
 pub fn csrf_token(token: &str) -> String {

@@ -6,15 +6,6 @@ use super::Ursa;
 use crate::model::{JobKind, RunStatus};
 use crate::telemetry::{JOBS, POOL_CONNECTIONS, record_process_memory};
 
-const STATUSES: [RunStatus; 6] = [
-    RunStatus::Queued,
-    RunStatus::Running,
-    RunStatus::Finished,
-    RunStatus::Failed,
-    RunStatus::Cancelled,
-    RunStatus::Interrupted,
-];
-
 impl Ursa {
     /// Sets the state gauges; a store that does not answer leaves the jobs' as they were.
     pub async fn record_gauges(&self) {
@@ -22,7 +13,7 @@ impl Ursa {
             Ok(counts) => {
                 // Every combination, so that a count that fell to zero reads 0.
                 for kind in JobKind::ALL {
-                    for status in STATUSES {
+                    for status in RunStatus::ALL {
                         let n = counts
                             .iter()
                             .find(|(k, s, _)| *k == kind && *s == status)
