@@ -23,6 +23,7 @@ pub const FEATURE_PICTURES: &str = "ursa_feature_pictures_total";
 pub const FEATURE_SECONDS: &str = "ursa_feature_extraction_seconds";
 pub const FEATURE_CACHE: &str = "ursa_feature_cache_lookups_total";
 pub const POOL_CONNECTIONS: &str = "ursa_store_pool_connections";
+pub const POOL_ACQUIRE: &str = "ursa_store_pool_acquire_seconds";
 pub const RESIDENT_MEMORY: &str = "process_resident_memory_bytes";
 pub const VIRTUAL_MEMORY: &str = "process_virtual_memory_bytes";
 
@@ -120,6 +121,11 @@ fn describe() {
     describe_gauge!(
         POOL_CONNECTIONS,
         "database pool connections by pool and state (idle, busy)"
+    );
+    describe_gauge!(
+        POOL_ACQUIRE,
+        Unit::Seconds,
+        "time to take a connection from each pool at the last scrape (1 when none came within a second)"
     );
     describe_gauge!(
         RESIDENT_MEMORY,

@@ -162,6 +162,10 @@ async fn metrics_move_with_requests_and_jobs_keep_their_request_id() {
     );
     assert!(sample(&after, "process_resident_memory_bytes", &[]) > 1e6);
     assert!(after.contains("ursa_store_pool_connections{"));
+    for pool in ["writer", "reader"] {
+        let wait = sample(&after, "ursa_store_pool_acquire_seconds", &[("pool", pool)]);
+        assert!(wait > 0.0 && wait < 1.0, "{pool}: {wait}");
+    }
     s.shutdown().await;
 }
 

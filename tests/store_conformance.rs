@@ -96,6 +96,13 @@ pub async fn conformance(store: Arc<dyn Store>) {
     concurrent_claims(store.clone()).await;
     job_counts(store.as_ref()).await;
     tokens(store.as_ref()).await;
+    // Every pool of an idle store gives a connection at once.
+    let pools = store.pool_state().await;
+    assert!(!pools.is_empty());
+    for p in pools {
+        assert!(p.open >= p.idle, "{p:?}");
+        assert!(p.acquire_seconds.is_some_and(|s| s < 1.0), "{p:?}");
+    }
 }
 
 /// The jobs by kind and status (the metrics' gauge) agree with the listings.

@@ -4,7 +4,7 @@
 
 use super::Ursa;
 use crate::model::{JobKind, RunStatus};
-use crate::telemetry::{JOBS, POOL_CONNECTIONS, record_process_memory};
+use crate::telemetry::{JOBS, POOL_ACQUIRE, POOL_CONNECTIONS, record_process_memory};
 
 impl Ursa {
     /// Sets the state gauges; a store that does not answer leaves the jobs' as they were.
@@ -25,10 +25,14 @@ impl Ursa {
             }
             Err(e) => tracing::warn!(error = %e, "cannot count jobs for the metrics"),
         }
-        for (pool, idle, open) in self.store.pool_connections() {
-            ::metrics::gauge!(POOL_CONNECTIONS, "pool" => pool, "state" => "idle").set(idle as f64);
+        for p in self.store.pool_state().await {
+            let pool = p.pool;
+            ::metrics::gauge!(POOL_CONNECTIONS, "pool" => pool, "state" => "idle")
+                .set(p.idle as f64);
             ::metrics::gauge!(POOL_CONNECTIONS, "pool" => pool, "state" => "busy")
-                .set(open.saturating_sub(idle) as f64);
+                .set(p.open.saturating_sub(p.idle) as f64);
+            // A pool that gave no connection within a second reads 1 (s): saturated.
+            ::metrics::gauge!(POOL_ACQUIRE, "pool" => pool).set(p.acquire_seconds.unwrap_or(1.0));
         }
         record_process_memory();
     }

@@ -39,6 +39,17 @@ pub enum StoreError {
     Corrupt(String),
 }
 
+/// A connection pool as `/metrics` reports it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoolState {
+    pub pool: &'static str,
+    pub idle: u32,
+    pub open: u32,
+    /// Seconds a connection took to acquire when asked for one (a sample of the wait a
+    /// request meets; `None` when none came within a second).
+    pub acquire_seconds: Option<f64>,
+}
+
 /// What a worker learns when it renews its lease.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct LeaseState {
@@ -145,8 +156,9 @@ pub trait Store: JobStore + TokenStore + Send + Sync + 'static {
     /// Succeeds when the database answers and its schema is current.
     async fn ready(&self) -> Result<(), StoreError>;
 
-    /// `(pool, idle, open)` connections of each connection pool, for the metrics.
-    fn pool_connections(&self) -> Vec<(&'static str, u32, u32)>;
+    /// Each connection pool's connections and how long taking one takes now, for the
+    /// metrics.
+    async fn pool_state(&self) -> Vec<PoolState>;
 
     async fn insert_dataset(&self, dataset: &Dataset) -> Result<(), StoreError>;
     async fn get_dataset(&self, id: &str) -> Result<Option<Dataset>, StoreError>;

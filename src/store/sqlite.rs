@@ -261,11 +261,26 @@ impl Store for SqliteStore {
         Ok(())
     }
 
-    fn pool_connections(&self) -> Vec<(&'static str, u32, u32)> {
-        [("writer", &self.writer), ("reader", &self.reader)]
-            .into_iter()
-            .map(|(name, pool)| (name, pool.num_idle() as u32, pool.size()))
-            .collect()
+    async fn pool_state(&self) -> Vec<super::PoolState> {
+        let mut out = Vec::with_capacity(2);
+        for (pool, p) in [("writer", &self.writer), ("reader", &self.reader)] {
+            let (idle, open) = (p.num_idle() as u32, p.size());
+            let started = std::time::Instant::now();
+            // Taken and given back at once: the one writer connection is held for the
+            // microseconds of the acquire only.
+            let acquire_seconds =
+                match tokio::time::timeout(std::time::Duration::from_secs(1), p.acquire()).await {
+                    Ok(Ok(_connection)) => Some(started.elapsed().as_secs_f64()),
+                    Ok(Err(_)) | Err(_) => None,
+                };
+            out.push(super::PoolState {
+                pool,
+                idle,
+                open,
+                acquire_seconds,
+            });
+        }
+        out
     }
 
     async fn insert_dataset(&self, d: &Dataset) -> Result<(), StoreError> {
