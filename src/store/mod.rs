@@ -10,6 +10,7 @@
 pub mod blobs;
 pub mod sqlite;
 mod sqlite_jobs;
+mod sqlite_rows;
 mod sqlite_tokens;
 
 use std::collections::HashMap;

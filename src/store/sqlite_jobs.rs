@@ -9,7 +9,8 @@ use serde_json::json;
 use sqlx::sqlite::SqliteRow;
 use sqlx::{Row, Sqlite, Transaction};
 
-use super::sqlite::{SqliteStore, into_page, json};
+use super::sqlite::SqliteStore;
+use super::sqlite_rows::{into_page, json};
 use super::{JobFilter, JobStore, LeaseState, StoreError};
 use crate::model::{Job, JobEvent, JobKind, Page, PageRequest, RunStatus, now_rfc3339};
 
