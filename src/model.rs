@@ -393,6 +393,10 @@ pub struct Job {
     /// The `x-request-id` of the request that queued it: its worker logs under it.
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub request_id: Option<String>,
+    /// The job this one helps: a child of a sharded job computes pieces of its parent's
+    /// work, and has no result of its own.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub parent_id: Option<String>,
 }
 
 /// One entry of a job's append-only event log; `seq` is the resume point of watchers.

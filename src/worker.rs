@@ -23,7 +23,7 @@ use crate::service::{JobContext, Ursa, UrsaError};
 /// How the workers of a process behave.
 #[derive(Debug, Clone)]
 pub struct WorkerConfig {
-    /// Worker loops in this process (jobs running at once).
+    /// Worker loops in this process (jobs running at once); 0 for an API-only replica.
     pub workers: usize,
     pub lease: Duration,
     /// Attempts of a job before it ends `failed` (attempts handed back on shutdown do not
@@ -33,6 +33,9 @@ pub struct WorkerConfig {
     pub poll: Duration,
     /// Identifies this process in leases.
     pub owner: String,
+    /// Workers a shardable job (view scores, trajectory sweep) is split across: its own and
+    /// `shards - 1` child jobs that any worker leases (1: not split).
+    pub shards: usize,
 }
 
 impl Default for WorkerConfig {
@@ -43,6 +46,7 @@ impl Default for WorkerConfig {
             max_attempts: 3,
             poll: Duration::from_secs(1),
             owner: format!("ursa-{}-{}", std::process::id(), crate::model::new_id()),
+            shards: 1,
         }
     }
 }
@@ -59,7 +63,7 @@ pub fn spawn_workers(
     config: WorkerConfig,
     shutdown: watch::Receiver<bool>,
 ) -> Vec<JoinHandle<()>> {
-    (0..config.workers.max(1))
+    (0..config.workers)
         .map(|i| {
             let worker = Worker {
                 ursa: ursa.clone(),
@@ -79,7 +83,8 @@ struct Worker {
 
 /// How a job's execution ended, from the worker's point of view.
 enum Outcome {
-    Done(Result<serde_json::Value, UrsaError>),
+    /// The result (none for a child of a sharded job), or the error.
+    Done(Result<Option<serde_json::Value>, UrsaError>),
     /// The process is stopping: give the job back.
     ShutDown,
 }
@@ -148,7 +153,14 @@ impl Worker {
     /// `cancelled`, or `released` when the process stops first).
     async fn run_claimed(&self, job: Job, shutdown: &mut watch::Receiver<bool>) -> &'static str {
         tracing::info!(id = %job.id, kind = %job.kind, attempt = job.attempts, "job started");
-        let (ctx, channels) = JobContext::new(&job.id);
+        // A child of a sharded job works on its parent's pieces (checkpoints of the parent).
+        let (ctx, channels) = JobContext::new(job.parent_id.as_deref().unwrap_or(&job.id));
+        let ctx = ctx.with_sharing(crate::service::shards::Sharing {
+            owner_job: job.id.clone(),
+            owner: self.owner.clone(),
+            helper: job.parent_id.is_some(),
+            shards: self.config.shards.max(1),
+        });
         let (done, done_rx) = tokio::sync::oneshot::channel::<()>();
         let heartbeat = tokio::spawn(heartbeat(
             done_rx,
@@ -161,8 +173,13 @@ impl Worker {
         ));
         let outcome = {
             let work = async {
+                if job.parent_id.is_some() {
+                    // A child has no result of its own: the parent's is the job's.
+                    self.ursa.help_job(&job, &ctx).await?;
+                    return Ok(None);
+                }
                 let result = self.ursa.execute_job(&job, &ctx).await?;
-                result.to_json()
+                result.to_json().map(Some)
             };
             tokio::pin!(work);
             tokio::select! {
@@ -196,7 +213,7 @@ impl Worker {
                         &job.id,
                         &self.owner,
                         RunStatus::Finished,
-                        Some(&result),
+                        result.as_ref(),
                         None,
                     )
                     .await

@@ -10,7 +10,6 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 use serde_json::json;
 use ursa::service::{ClusterParams, ClusterRequest, JobContext, NewDataset, UrsaError};
-use ursa::store::Store;
 
 /// Two interleaved half-moons, a ring and the blob inside it, drawn near the pole of a
 /// sphere in 16 dimensions (the plane at height 8, turned by a random rotation): JULE

@@ -61,7 +61,6 @@ fn three_groups() -> Value {
 
 async fn count_rows(core: &common::TestCore) -> (usize, usize) {
     use ursa::model::PageRequest;
-    use ursa::store::Store;
     let page = PageRequest {
         limit: 500,
         after: None,

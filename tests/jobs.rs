@@ -8,8 +8,6 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use serde_json::{Value, json};
 use ursa::model::RunStatus;
 use ursa::server::ServeConfig;
-use ursa::store::JobStore;
-use ursa::store::sqlite::SqliteStore;
 
 use common::Running;
 
@@ -195,9 +193,7 @@ async fn a_job_whose_worker_died_is_resumed_and_a_queued_job_cancels_at_once() {
     let s = start(dir.path()).await;
     let id = dataset(&s.http).await;
     s.shutdown().await;
-    let store = SqliteStore::open(&dir.path().join("ursa.db"))
-        .await
-        .unwrap();
+    let store = common::open_store(&config(dir.path())).await;
     let params = json!({"dataset_id": id, "algorithm": "agglomerative", "k": 2});
     let job = |id: &str| common::queued_job(id, "clustering", params.clone());
     store.insert_job(&job("crashed")).await.unwrap();

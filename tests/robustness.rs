@@ -9,8 +9,8 @@ use std::time::{Duration, Instant};
 use serde_json::{Value, json};
 use ursa::model::{Job, RunStatus};
 use ursa::server::ServeConfig;
-use ursa::store::JobStore;
 use ursa::store::sqlite::SqliteStore;
+use ursa::store::{JobStore, Store};
 
 use common::Running;
 

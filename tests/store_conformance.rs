@@ -1,7 +1,7 @@
 //! The store conformance suite: what every implementation of `Store` and `JobStore` must do,
-//! written once against `&dyn Store` and run for each implementation (SQLite here; the
-//! PostgreSQL store runs the same `conformance` function). Every method, the all-or-nothing
-//! writes, pagination, and job claims by many workers at once.
+//! written once against `&dyn Store` and run for each implementation (SQLite and
+//! PostgreSQL). Every method, the all-or-nothing writes, pagination, and job claims by many
+//! workers at once, in one process and in several.
 
 mod common;
 
@@ -651,4 +651,108 @@ async fn the_sqlite_store_conforms() {
         .await
         .unwrap();
     conformance(Arc::new(store)).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_postgres_store_conforms() {
+    let dir = tempfile::tempdir().unwrap();
+    let Some(url) = common::postgres_or_skip(dir.path()) else {
+        return;
+    };
+    let store: Arc<dyn Store> = Arc::new(
+        ursa::store::postgres::PgStore::open(&url, 16)
+            .await
+            .unwrap(),
+    );
+    conformance(store.clone()).await;
+    store.close().await;
+    common::drop_postgres_database(&url);
+}
+
+/// The child half of [`claims_by_several_processes`]: claims jobs from the store named by
+/// `URSA_CLAIMER_STORE` until none is left, and prints the ids. Does nothing in a normal run.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn claimer_child() {
+    let Ok(url) = std::env::var("URSA_CLAIMER_STORE") else {
+        return;
+    };
+    let owner = std::env::var("URSA_CLAIMER_NAME").unwrap();
+    let location = ursa::store::Location::parse(Some(&url), std::path::Path::new(".")).unwrap();
+    let store = ursa::store::open(&location).await.unwrap();
+    let now = 5_000_000;
+    while let Some(job) = store.claim_job(&owner, now, now + 60_000, 3).await.unwrap() {
+        println!("CLAIMED {}", job.id);
+    }
+    store.close().await;
+}
+
+/// Several processes claim from one queue: every job is claimed once, by one of them.
+async fn claims_by_several_processes(url: &str) {
+    let location = ursa::store::Location::parse(Some(url), std::path::Path::new(".")).unwrap();
+    let store = ursa::store::open(&location).await.unwrap();
+    for i in 0..60 {
+        store
+            .insert_job(&common::queued_job(
+                &format!("p{i:02}"),
+                "features",
+                serde_json::json!({}),
+            ))
+            .await
+            .unwrap();
+    }
+    let children: Vec<_> = (0..4)
+        .map(|w| {
+            std::process::Command::new(std::env::current_exe().unwrap())
+                .args([
+                    "--exact",
+                    "claimer_child",
+                    "--nocapture",
+                    "--test-threads",
+                    "1",
+                ])
+                .env("URSA_CLAIMER_STORE", url)
+                .env("URSA_CLAIMER_NAME", format!("process-{w}"))
+                .stdout(std::process::Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    let mut claimed = Vec::new();
+    for child in children {
+        let out = child.wait_with_output().unwrap();
+        assert!(out.status.success(), "a claimer process failed");
+        let text = String::from_utf8_lossy(&out.stdout).to_string();
+        // The harness prints `test claimer_child ... ` before the test's own output, on
+        // the same line.
+        claimed.extend(
+            text.lines()
+                .filter_map(|l| l.split("CLAIMED ").nth(1))
+                .map(|id| id.trim().to_string()),
+        );
+    }
+    let distinct: HashSet<&String> = claimed.iter().collect();
+    assert_eq!(claimed.len(), 60, "every job claimed: {claimed:?}");
+    assert_eq!(distinct.len(), 60, "no job claimed twice");
+    for i in 0..60 {
+        let job = store.get_job(&format!("p{i:02}")).await.unwrap().unwrap();
+        assert_eq!((job.status, job.attempts), (RunStatus::Running, 1));
+    }
+    store.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sqlite_jobs_are_claimed_once_by_several_processes() {
+    let dir = tempfile::tempdir().unwrap();
+    let url = format!("sqlite://{}", dir.path().join("ursa.db").display());
+    claims_by_several_processes(&url).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn postgres_jobs_are_claimed_once_by_several_processes() {
+    let dir = tempfile::tempdir().unwrap();
+    let Some(url) = common::postgres_or_skip(dir.path()) else {
+        return;
+    };
+    claims_by_several_processes(&url).await;
+    common::drop_postgres_database(&url);
 }

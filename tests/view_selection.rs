@@ -367,7 +367,8 @@ async fn a_trained_scorer_prefers_the_poses_that_show_the_object() {
         .ursa
         .compute_view_scores(&scores_request, &ctx)
         .await
-        .unwrap();
+        .unwrap()
+        .expect("outside a sharded job every piece is computed here");
     let s: Vec<f64> = scores
         .pictures
         .iter()

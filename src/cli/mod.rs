@@ -66,6 +66,10 @@ pub enum LogFormat {
 pub enum Command {
     /// Run the HTTP + gRPC service.
     Serve(ServeConfig),
+    /// Run background jobs only, from a shared database (`--database-url postgres://...`),
+    /// beside API replicas started with `ursa serve --no-workers`; its one listener
+    /// (`--http-addr`) answers /healthz, /readyz and /metrics.
+    Worker(ServeConfig),
     /// Upload, list, show and delete numeric datasets.
     #[command(subcommand)]
     Datasets(DatasetsCommand),
@@ -294,6 +298,9 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve(config) => {
             let server = crate::server::Server::bind(&config).await?;
             server.run(crate::server::shutdown_signal()).await
+        }
+        Command::Worker(config) => {
+            crate::server::run_worker(&config, crate::server::shutdown_signal()).await
         }
         Command::Datasets(cmd) => client::datasets(&server, json, cmd).await,
         Command::Cluster(args) => client::cluster(&server, json, args).await,

@@ -1,5 +1,5 @@
-//! `ursa tokens create|list|revoke`: API tokens, made in the server's data directory (the
-//! first one cannot come through the API, which it is to open). The same core calls as
+//! `ursa tokens create|list|revoke`: API tokens, made in the server's database (the first
+//! one cannot come through the API, which it is to open). The same core calls as
 //! `POST /v1/tokens`; a running server sees a new token on its next request.
 
 use std::path::PathBuf;
@@ -11,8 +11,19 @@ use super::client::print_table;
 use crate::model::Scope;
 use crate::service::auth::NewTokenRequest;
 use crate::service::{Limits, Ursa};
+use crate::store::Location;
 use crate::store::blobs::DiskBlobStore;
-use crate::store::sqlite::SqliteStore;
+
+/// The server's database, named as `ursa serve` names it.
+#[derive(Debug, Clone, clap::Args)]
+pub struct StoreArgs {
+    /// The server's data directory (its SQLite database is DATA_DIR/ursa.db).
+    #[arg(long, env = "URSA_DATA_DIR", default_value = "./var")]
+    data_dir: PathBuf,
+    /// The server's `--database-url`, when it has one (`postgres://...`).
+    #[arg(long, env = "URSA_DATABASE_URL", hide_env_values = true)]
+    database_url: Option<String>,
+}
 
 #[derive(Debug, Subcommand)]
 pub enum TokensCommand {
@@ -24,23 +35,20 @@ pub enum TokensCommand {
         /// Who holds it (`cell-3`).
         #[arg(long)]
         name: String,
-        /// The server's data directory.
-        #[arg(long, env = "URSA_DATA_DIR", default_value = "./var")]
-        data_dir: PathBuf,
+        #[command(flatten)]
+        store: StoreArgs,
     },
     /// List the tokens (never their secrets).
     List {
-        /// The server's data directory.
-        #[arg(long, env = "URSA_DATA_DIR", default_value = "./var")]
-        data_dir: PathBuf,
+        #[command(flatten)]
+        store: StoreArgs,
     },
     /// Revoke a token: requests presenting it fail from now on.
     Revoke {
         /// The token's id (`ursa tokens list`).
         id: String,
-        /// The server's data directory.
-        #[arg(long, env = "URSA_DATA_DIR", default_value = "./var")]
-        data_dir: PathBuf,
+        #[command(flatten)]
+        store: StoreArgs,
     },
 }
 
@@ -48,21 +56,19 @@ fn parse_scope(text: &str) -> Result<Scope, String> {
     Scope::parse(text).ok_or_else(|| format!("'{text}' is not a scope: read, write or admin"))
 }
 
-async fn core(data_dir: &std::path::Path) -> anyhow::Result<Ursa> {
-    std::fs::create_dir_all(data_dir)?;
-    let store = Arc::new(SqliteStore::open(&data_dir.join("ursa.db")).await?);
-    let blobs = Arc::new(DiskBlobStore::new(data_dir.join("blobs")));
+/// A core over the server's database (tokens need no blobs: the data dir's stand in).
+async fn core(args: &StoreArgs) -> anyhow::Result<Ursa> {
+    let location = Location::parse(args.database_url.as_deref(), &args.data_dir)
+        .map_err(anyhow::Error::msg)?;
+    let store = crate::store::open(&location).await?;
+    let blobs = Arc::new(DiskBlobStore::new(args.data_dir.join("blobs")));
     Ok(Ursa::new(store, blobs, Limits::default()))
 }
 
 pub async fn tokens(json: bool, cmd: TokensCommand) -> anyhow::Result<()> {
     match cmd {
-        TokensCommand::Create {
-            scope,
-            name,
-            data_dir,
-        } => {
-            let made = core(&data_dir)
+        TokensCommand::Create { scope, name, store } => {
+            let made = core(&store)
                 .await?
                 .create_token(NewTokenRequest { name, scope })
                 .await?;
@@ -78,8 +84,8 @@ pub async fn tokens(json: bool, cmd: TokensCommand) -> anyhow::Result<()> {
                 println!("{}", made.token);
             }
         }
-        TokensCommand::List { data_dir } => {
-            let tokens = core(&data_dir).await?.list_tokens().await?;
+        TokensCommand::List { store } => {
+            let tokens = core(&store).await?.list_tokens().await?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&tokens)?);
             } else {
@@ -97,8 +103,8 @@ pub async fn tokens(json: bool, cmd: TokensCommand) -> anyhow::Result<()> {
                 print_table(&["id", "name", "scope", "created"], rows);
             }
         }
-        TokensCommand::Revoke { id, data_dir } => {
-            core(&data_dir).await?.revoke_token(&id).await?;
+        TokensCommand::Revoke { id, store } => {
+            core(&store).await?.revoke_token(&id).await?;
             if json {
                 println!("{}", serde_json::json!({ "revoked": id }));
             } else {

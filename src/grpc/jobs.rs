@@ -33,6 +33,7 @@ fn job_to_pb(j: Job) -> Result<pb::Job, UrsaError> {
         started_at,
         finished_at,
         request_id,
+        parent_id,
     } = j;
     let params = spec_to_pb(JobSpec::from_json(kind, &params)?);
     let result = result
@@ -54,6 +55,7 @@ fn job_to_pb(j: Job) -> Result<pb::Job, UrsaError> {
         started_at: started_at.unwrap_or_default(),
         finished_at: finished_at.unwrap_or_default(),
         request_id: request_id.unwrap_or_default(),
+        parent_id: parent_id.unwrap_or_default(),
     })
 }
 

@@ -78,6 +78,26 @@ pub fn router_with(ursa: Ursa, options: &HttpOptions) -> Router {
     }
 }
 
+/// The routes of an `ursa worker` process: health, readiness and metrics (nothing that
+/// reads or writes data, so no token), observed like the API's.
+pub fn health_router(ursa: Ursa) -> Router {
+    let state = Arc::new(HttpState {
+        ursa,
+        max_body_bytes: 0,
+        secure_cookies: false,
+    });
+    let (routes, _) = OpenApiRouter::new()
+        .routes(routes!(healthz))
+        .routes(routes!(readyz))
+        .routes(routes!(metrics))
+        .split_for_parts();
+    routes
+        .route_layer(axum::middleware::from_fn(observe::tag_route))
+        .fallback(|| async { ApiError(UrsaError::not_found("route", "")).into_response() })
+        .layer(axum::middleware::from_fn(observe::observe))
+        .with_state(state)
+}
+
 /// The documented API: every route with its OpenAPI operation, before state and layers.
 pub(crate) fn api() -> OpenApiRouter<Arc<HttpState>> {
     OpenApiRouter::with_openapi(openapi::base())

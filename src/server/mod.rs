@@ -33,9 +33,7 @@ use crate::grpc::pb::view_service_server::ViewServiceServer;
 use crate::grpc::{self, GrpcApi};
 use crate::service::auth::AuthPolicy;
 use crate::service::{DatasetLimits, ImageLimits, Limits, Ursa};
-use crate::store::TokenStore;
-use crate::store::blobs::DiskBlobStore;
-use crate::store::sqlite::SqliteStore;
+use crate::store::{Location, Store};
 
 /// Settings of `ursa serve`; each flag also reads an environment variable.
 #[derive(Debug, Clone, clap::Args)]
@@ -46,9 +44,29 @@ pub struct ServeConfig {
     /// Address of the gRPC API.
     #[arg(long, env = "URSA_GRPC_ADDR", default_value = "127.0.0.1:50051")]
     pub grpc_addr: SocketAddr,
-    /// Directory of the SQLite database (created if missing).
+    /// Directory of the SQLite database and the picture blobs (created if missing), unless
+    /// `--database-url` and `--blob-url` put them elsewhere; also where the models are
+    /// looked for by default.
     #[arg(long, env = "URSA_DATA_DIR", default_value = "./var")]
     pub data_dir: PathBuf,
+    /// The database: `postgres://user:password@host/db` for replicas sharing one store, or
+    /// `sqlite://PATH`; default: the SQLite file DATA_DIR/ursa.db.
+    #[arg(long, env = "URSA_DATABASE_URL", hide_env_values = true)]
+    pub database_url: Option<String>,
+    /// Where picture bytes are kept: `s3://bucket/prefix` (credentials, region and endpoint
+    /// from the AWS environment variables) or `file:///a/folder`; default: DATA_DIR/blobs.
+    #[arg(long, env = "URSA_BLOB_URL")]
+    pub blob_url: Option<String>,
+    /// Workers a long job is split across: a features or view-scores job or a trajectory sweep claimed
+    /// by this process queues N - 1 child jobs that any worker leases, and the pieces of its
+    /// work go to whoever takes them first (the result is the same as with 1). Set it to the
+    /// number of worker processes.
+    #[arg(long, env = "URSA_JOB_SHARDS", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=64))]
+    pub job_shards: u16,
+    /// Run no background jobs in this process (an API replica; `ursa worker` processes run
+    /// them).
+    #[arg(long, env = "URSA_NO_WORKERS")]
+    pub no_workers: bool,
     /// A web origin (`https://dash.example:8443`) whose pages may call the HTTP API, or `*`
     /// for any; repeatable or comma-separated. None by default: then only pages served by
     /// ursa itself may write, and other pages' writes are refused.
@@ -142,6 +160,37 @@ impl ServeConfig {
         <Args as clap::Parser>::parse_from(["ursa"]).serve
     }
 
+    /// Both listeners' TLS, when `--tls-cert` and `--tls-key` are given.
+    fn tls(&self) -> anyhow::Result<Option<tls::Tls>> {
+        match (&self.tls_cert, &self.tls_key) {
+            (Some(cert), Some(key)) => Ok(Some(tls::Tls::load(cert, key)?)),
+            (None, None) => Ok(None),
+            _ => anyhow::bail!("--tls-cert and --tls-key go together"),
+        }
+    }
+
+    fn connection_limits(&self) -> ConnectionLimits {
+        ConnectionLimits {
+            max_connections: self.max_connections,
+            client_timeout: self.client_timeout,
+        }
+    }
+
+    /// How this process's job workers behave (none with `--no-workers`).
+    pub fn worker_config(&self) -> crate::worker::WorkerConfig {
+        crate::worker::WorkerConfig {
+            workers: if self.no_workers {
+                0
+            } else {
+                self.job_workers.max(1)
+            },
+            lease: std::time::Duration::from_secs(self.job_lease_secs.max(1)),
+            max_attempts: self.job_max_attempts.max(1),
+            shards: usize::from(self.job_shards),
+            ..Default::default()
+        }
+    }
+
     /// The ONNX Runtime library to load, by the precedence documented on the flag.
     pub fn onnxruntime_library(&self) -> Option<PathBuf> {
         self.onnxruntime_lib
@@ -208,7 +257,7 @@ pub struct Server {
     pub http: TcpListener,
     pub grpc: TcpListener,
     pub ursa: Ursa,
-    pub store: Arc<SqliteStore>,
+    pub store: Arc<dyn Store>,
     pub max_body_bytes: usize,
     pub origins: crate::http::origin::Origins,
     pub workers: crate::worker::WorkerConfig,
@@ -224,56 +273,14 @@ impl Server {
         crate::telemetry::handle();
         let origins = crate::http::origin::Origins::parse(&config.cors_origins)
             .map_err(anyhow::Error::msg)?;
-        let tls = match (&config.tls_cert, &config.tls_key) {
-            (Some(cert), Some(key)) => Some(tls::Tls::load(cert, key)?),
-            (None, None) => None,
-            _ => anyhow::bail!("--tls-cert and --tls-key go together"),
-        };
-        std::fs::create_dir_all(&config.data_dir)
-            .with_context(|| format!("cannot create data dir {}", config.data_dir.display()))?;
-        let db = config.data_dir.join("ursa.db");
-        let store = Arc::new(
-            SqliteStore::open(&db)
-                .await
-                .with_context(|| format!("cannot open {}", db.display()))?,
-        );
-        let blobs = Arc::new(DiskBlobStore::new(config.data_dir.join("blobs")));
-        let max_request_memory = config
-            .max_request_memory
-            .unwrap_or_else(crate::service::budget::default_request_memory);
-        let limits = Limits {
-            dataset: DatasetLimits {
-                max_values: config.max_dataset_values,
-            },
-            image: ImageLimits {
-                max_bytes: config.max_image_bytes,
-                max_pixels: config.max_image_pixels,
-                max_upload_bytes: config.max_body_bytes,
-                max_decoded_bytes: max_request_memory / rayon::current_num_threads().max(1) as u64,
-            },
-            max_concurrent_jobs: config.max_concurrent_jobs,
-            drive: crate::service::cell::DriveLimits {
-                max_sessions: config.max_drive_sessions.max(1),
-                idle: config.drive_idle_timeout,
-            },
-            budget: crate::service::Budget {
-                max_request_memory,
-                request_deadline: config.request_deadline,
-                refusal_delay: config.refusal_delay,
-            },
-        };
-        let policy = auth_policy(config, store.has_tokens().await?)?;
-        let models = Arc::new(config.model_registry());
-        let ursa = Ursa::new(store.clone(), blobs, limits)
-            .with_models(models)
-            .with_auth(policy);
+        let tls = config.tls()?;
+        let (ursa, store) = open_core(config, true).await?;
         let http = TcpListener::bind(config.http_addr)
             .await
             .with_context(|| format!("cannot bind HTTP {}", config.http_addr))?;
         let grpc = TcpListener::bind(config.grpc_addr)
             .await
             .with_context(|| format!("cannot bind gRPC {}", config.grpc_addr))?;
-        tracing::info!(database = %db.display(), "store ready");
         Ok(Server {
             http,
             grpc,
@@ -281,16 +288,8 @@ impl Server {
             store,
             max_body_bytes: config.max_body_bytes,
             origins,
-            workers: crate::worker::WorkerConfig {
-                workers: config.job_workers,
-                lease: std::time::Duration::from_secs(config.job_lease_secs.max(1)),
-                max_attempts: config.job_max_attempts.max(1),
-                ..Default::default()
-            },
-            connections: ConnectionLimits {
-                max_connections: config.max_connections,
-                client_timeout: config.client_timeout,
-            },
+            workers: config.worker_config(),
+            connections: config.connection_limits(),
             tls,
         })
     }
@@ -428,6 +427,95 @@ impl Server {
         tracing::info!("ursa stopped");
         Ok(())
     }
+}
+
+/// Opens the store and the blobs, loads the models and builds the core with the configured
+/// limits; with `serving`, also decides when requests need a token.
+async fn open_core(config: &ServeConfig, serving: bool) -> anyhow::Result<(Ursa, Arc<dyn Store>)> {
+    std::fs::create_dir_all(&config.data_dir)
+        .with_context(|| format!("cannot create data dir {}", config.data_dir.display()))?;
+    let location = Location::parse(config.database_url.as_deref(), &config.data_dir)
+        .map_err(anyhow::Error::msg)?;
+    let store = crate::store::open(&location)
+        .await
+        .with_context(|| format!("cannot open the database {}", location.display()))?;
+    let blobs = crate::store::blobs::open(config.blob_url.as_deref(), &config.data_dir)
+        .map_err(anyhow::Error::msg)?;
+    let max_request_memory = config
+        .max_request_memory
+        .unwrap_or_else(crate::service::budget::default_request_memory);
+    let limits = Limits {
+        dataset: DatasetLimits {
+            max_values: config.max_dataset_values,
+        },
+        image: ImageLimits {
+            max_bytes: config.max_image_bytes,
+            max_pixels: config.max_image_pixels,
+            max_upload_bytes: config.max_body_bytes,
+            max_decoded_bytes: max_request_memory / rayon::current_num_threads().max(1) as u64,
+        },
+        max_concurrent_jobs: config.max_concurrent_jobs,
+        drive: crate::service::cell::DriveLimits {
+            max_sessions: config.max_drive_sessions.max(1),
+            idle: config.drive_idle_timeout,
+        },
+        budget: crate::service::Budget {
+            max_request_memory,
+            request_deadline: config.request_deadline,
+            refusal_delay: config.refusal_delay,
+        },
+    };
+    let models = Arc::new(config.model_registry());
+    let mut ursa = Ursa::new(store.clone(), blobs, limits).with_models(models);
+    if serving {
+        ursa = ursa.with_auth(auth_policy(config, store.has_tokens().await?)?);
+    }
+    tracing::info!(
+        database = %location.display(),
+        blobs = config.blob_url.as_deref().unwrap_or("data dir"),
+        "store ready"
+    );
+    Ok((ursa, store))
+}
+
+/// `ursa worker`: runs background jobs from the shared store and nothing else, with one
+/// HTTP listener (`--http-addr`) for `/healthz`, `/readyz` and `/metrics`. Stops on
+/// `shutdown`, giving its running jobs back to the queue.
+pub async fn run_worker(
+    config: &ServeConfig,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    crate::telemetry::handle();
+    let tls = config.tls()?;
+    let (ursa, store) = open_core(config, false).await?;
+    let http = TcpListener::bind(config.http_addr)
+        .await
+        .with_context(|| format!("cannot bind HTTP {}", config.http_addr))?;
+    let mut workers = config.worker_config();
+    workers.workers = config.job_workers.max(1);
+    tracing::info!(health = %http.local_addr()?, workers = workers.workers, "ursa worker running");
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let health = serve_http(
+        http,
+        crate::http::health_router(ursa.clone()),
+        stop_rx.clone(),
+        config.connection_limits(),
+        tls.as_ref().map(tls::Tls::acceptor),
+    );
+    let handles = crate::worker::spawn_workers(ursa.clone(), workers, stop_rx);
+    tokio::spawn(async move {
+        shutdown.await;
+        tracing::info!("worker shutting down: handing running jobs back");
+        ursa.begin_shutdown();
+        let _ = stop_tx.send(true);
+    });
+    health.await;
+    for w in handles {
+        let _ = w.await;
+    }
+    store.close().await;
+    tracing::info!("ursa worker stopped");
+    Ok(())
 }
 
 /// When requests need a token, from the listeners' addresses and whether tokens exist:

@@ -146,6 +146,8 @@ pub struct JobContext {
     progress: Arc<tokio::sync::watch::Sender<(f64, String)>>,
     /// Structured events that must all be kept (one per learning iteration), unthrottled.
     log: tokio::sync::mpsc::UnboundedSender<serde_json::Value>,
+    /// How the worker takes part in sharded work (none outside workers).
+    sharing: Option<super::shards::Sharing>,
 }
 
 /// The worker's ends of a [`JobContext`]'s channels.
@@ -165,12 +167,33 @@ impl JobContext {
                 deadline: None,
                 progress: Arc::new(tx),
                 log: log_tx,
+                sharing: None,
             },
             JobChannels {
                 progress: rx,
                 log: log_rx,
             },
         )
+    }
+
+    /// The same context, with the worker's part in sharded work.
+    pub fn with_sharing(mut self, sharing: super::shards::Sharing) -> JobContext {
+        self.sharing = Some(sharing);
+        self
+    }
+
+    pub(crate) fn sharing(&self) -> Option<&super::shards::Sharing> {
+        self.sharing.as_ref()
+    }
+
+    /// The same stop and deadline, with progress and logs going nowhere: for a part of the
+    /// work whose own reports would mislead (the caller reports the whole).
+    pub fn muted(&self) -> JobContext {
+        JobContext {
+            progress: Arc::new(tokio::sync::watch::channel((0.0, String::new())).0),
+            log: tokio::sync::mpsc::unbounded_channel().0,
+            ..self.clone()
+        }
     }
 
     /// Records a structured event in the job's log (every one is kept).
@@ -278,6 +301,7 @@ impl Ursa {
             started_at: None,
             finished_at: None,
             request_id: super::request_context::current(),
+            parent_id: None,
         };
         self.store.insert_job(&job).await?;
         self.job_wake.notify_one();
@@ -459,11 +483,43 @@ impl Ursa {
     }
 
     /// Runs a claimed job to its result. Errors are the job's failure message.
+    /// The work of a child of a sharded job ([`super::shards`]): its share of its parent's
+    /// pieces, stored as the parent's checkpoints. It has no result of its own.
+    pub async fn help_job(&self, job: &Job, ctx: &JobContext) -> Result<(), UrsaError> {
+        match JobSpec::from_json(job.kind, &job.params)? {
+            JobSpec::Features(f) => {
+                let images = self.get_image_set(&f.image_set_id).await?.images;
+                self.share_features(&images, &f.model, ctx).await.map(drop)
+            }
+            JobSpec::TrajectorySweep(request) => self.run_sweep(&request, ctx).await.map(drop),
+            JobSpec::ViewScores(request) => self.compute_view_scores(&request, ctx).await.map(drop),
+            other => Err(UrsaError::Internal(format!(
+                "a {} job has no pieces to share",
+                other.kind()
+            ))),
+        }
+    }
+
     pub async fn execute_job(&self, job: &Job, ctx: &JobContext) -> Result<JobResult, UrsaError> {
         Ok(match JobSpec::from_json(job.kind, &job.params)? {
             JobSpec::Features(f) => {
                 let images = self.get_image_set(&f.image_set_id).await?.images;
-                let out = self.features_with_progress(&images, &f.model, ctx).await?;
+                let out = if ctx.sharing().is_some_and(|s| s.shards > 1) {
+                    self.shard(job, ctx).await?;
+                    let before = self.cached_count(&images, &f.model).await?;
+                    if !self.share_features(&images, &f.model, ctx).await? {
+                        return Err(UrsaError::Internal("the parent left its features".into()));
+                    }
+                    // Every picture's features are cached by now: this assembles them, and
+                    // the summary counts what the job's workers extracted.
+                    let mut out = self.features_with_progress(&images, &f.model, ctx).await?;
+                    out.summary.n_extracted = images.len() - before;
+                    out.summary.n_cached = before;
+                    out.summary.images_per_s = None;
+                    out
+                } else {
+                    self.features_with_progress(&images, &f.model, ctx).await?
+                };
                 JobResult::Features(FeaturesResult {
                     image_set_id: f.image_set_id,
                     model: f.model,
@@ -500,17 +556,22 @@ impl Ursa {
                 JobResult::Trajectory(Box::new(result))
             }
             JobSpec::TrajectorySweep(request) => {
-                let ctx = ctx.clone();
-                let permit = self.compute_permit().await?;
-                let result = permit
-                    .run("sweep", move || {
-                        super::trajectories::run_sweep(&request, &ctx)
-                    })
-                    .await??;
-                JobResult::TrajectorySweep(result)
+                self.shard(job, ctx).await?;
+                JobResult::TrajectorySweep(
+                    self.run_sweep(&request, ctx)
+                        .await?
+                        .ok_or_else(|| UrsaError::Internal("the parent left its sweep".into()))?,
+                )
             }
             JobSpec::ViewScores(request) => {
-                JobResult::ViewScores(self.compute_view_scores(&request, ctx).await?)
+                self.shard(job, ctx).await?;
+                JobResult::ViewScores(
+                    self.compute_view_scores(&request, ctx)
+                        .await?
+                        .ok_or_else(|| {
+                            UrsaError::Internal("the parent left its view scores".into())
+                        })?,
+                )
             }
             JobSpec::ViewScorer(request) => {
                 JobResult::ViewScorer(Box::new(self.train_view_scorer(&request, ctx).await?))

@@ -21,6 +21,7 @@ pub mod job_records;
 pub mod jobs;
 pub mod request_context;
 pub mod review;
+pub mod shards;
 pub mod sorting;
 pub mod thumbnails;
 pub mod trajectories;
@@ -101,7 +102,8 @@ pub struct Ursa {
     blobs: Arc<dyn BlobStore>,
     models: Arc<ModelRegistry>,
     limits: Limits,
-    /// Wakes idle job workers of this process when a job is queued.
+    /// Wakes idle job workers of this process when a job is queued (by this process, or by
+    /// another where the store announces it).
     job_wake: Arc<tokio::sync::Notify>,
     /// Clusterings running at once. Each one already uses every core (rayon), so more would
     /// only add memory (a copy of the data and a distance matrix each), not throughput.
@@ -243,12 +245,17 @@ impl Ursa {
         let compute = Arc::new(tokio::sync::Semaphore::new(
             limits.max_concurrent_jobs.max(1),
         ));
+        // Where the database announces other processes' job changes, those wake this
+        // process's workers too.
+        let job_wake = store
+            .job_signal()
+            .unwrap_or_else(|| Arc::new(tokio::sync::Notify::new()));
         Ursa {
             store,
             blobs,
             models: Arc::new(ModelRegistry::empty()),
             limits,
-            job_wake: Arc::new(tokio::sync::Notify::new()),
+            job_wake,
             compute,
             heavy: Arc::new(tokio::sync::Semaphore::new(
                 limits.max_concurrent_jobs.saturating_sub(1).max(1),

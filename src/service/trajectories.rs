@@ -9,7 +9,7 @@ use super::job_records::{SweepResult, TrajectoryResult};
 use super::{JobContext, UrsaError};
 use crate::model::{JobKind, RunStatus};
 use crate::robot::{Arm, Backend, LaserPointerSim, LaserSetup, PositioningSim, SimSettings};
-use crate::trajopt::sweep::{Grid, SweepRow, sweep};
+use crate::trajopt::sweep::{Grid, SweepRow, sweep_row};
 use crate::trajopt::{CostModel, IterationReport, LearnParams, Update, learn};
 
 /// The simulated arm of that name; another name is refused, naming `robot`.
@@ -523,38 +523,65 @@ impl SweepRequest {
     }
 }
 
-/// Runs a sweep (blocking), one log event per finished combination.
-pub fn run_sweep(request: &SweepRequest, ctx: &JobContext) -> Result<SweepResult, UrsaError> {
-    let plan = request.check()?;
-    let total = request.grid.combinations(&plan.learn).len();
-    let finished = std::sync::atomic::AtomicUsize::new(0);
-    let started = std::time::Instant::now();
-    let rows: Vec<SweepRow> = sweep(
-        &request.grid,
-        &plan.learn,
-        &|| plan.backend(),
-        &|| ctx.should_stop(),
-        &|row| {
-            let n = finished.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+impl super::Ursa {
+    /// Runs a sweep, one piece per combination of the grid ([`super::shards`]: the pieces
+    /// of a sharded sweep are computed by several workers), one log event per combination as
+    /// this worker learns it. None for a child job, whose share is done.
+    pub async fn run_sweep(
+        &self,
+        request: &SweepRequest,
+        ctx: &JobContext,
+    ) -> Result<Option<SweepResult>, UrsaError> {
+        let plan = std::sync::Arc::new(request.check()?);
+        let combinations = std::sync::Arc::new(request.grid.combinations(&plan.learn));
+        let total = combinations.len();
+        let seeds = request.grid.seeds;
+        let started = std::time::Instant::now();
+        let compute = |i: usize| {
+            let (plan, combinations, ctx) = (plan.clone(), combinations.clone(), ctx.clone());
+            async move {
+                let permit = self.compute_permit().await?;
+                let stop = ctx.clone();
+                permit
+                    .run("sweep", move || {
+                        sweep_row(
+                            &combinations[i],
+                            seeds,
+                            plan.learn.seed,
+                            &|| plan.backend(),
+                            &|| stop.should_stop(),
+                        )
+                    })
+                    .await?
+                    .map_err(|e| {
+                        if ctx.should_stop() {
+                            UrsaError::Cancelled
+                        } else {
+                            UrsaError::Internal(format!("sweep: {e}"))
+                        }
+                    })
+            }
+        };
+        let seen = |_: usize, row: &SweepRow, known: usize| {
             ctx.log(json!({"row": row}));
-            ctx.report(n as f64 / total as f64, format!("{n}/{total} combinations"));
-        },
-    )
-    .map_err(|e| {
-        if ctx.should_stop() {
-            UrsaError::Cancelled
-        } else {
-            UrsaError::Internal(format!("sweep: {e}"))
-        }
-    })?;
-    Ok(SweepResult {
-        robot: plan.arm.name.to_string(),
-        seed: plan.learn.seed,
-        params: plan.learn,
-        grid: request.grid.clone(),
-        rows,
-        wall_s: started.elapsed().as_secs_f64(),
-    })
+            ctx.report(
+                known as f64 / total as f64,
+                format!("{known}/{total} combinations"),
+            );
+        };
+        let rows = match self.pieces(ctx, "sweep", total, compute, seen).await? {
+            super::shards::Pieces::All(rows) => rows,
+            super::shards::Pieces::LeftToOthers => return Ok(None),
+        };
+        Ok(Some(SweepResult {
+            robot: plan.arm.name.to_string(),
+            seed: plan.learn.seed,
+            params: plan.learn,
+            grid: request.grid.clone(),
+            rows,
+            wall_s: started.elapsed().as_secs_f64(),
+        }))
+    }
 }
 
 impl super::Ursa {

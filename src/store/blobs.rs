@@ -1,8 +1,9 @@
-//! Content-addressed storage of image bytes, behind a trait (disk now, an S3-compatible store
-//! later). A blob's key is the SHA-256 of its bytes, so storing the same picture twice costs
+//! Content-addressed storage of image bytes, behind a trait: on disk (the embedded default)
+//! or in an S3-compatible object store ([`super::s3`]). A blob's key is the SHA-256 of its bytes, so storing the same picture twice costs
 //! nothing and a key never points at different content.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use async_trait::async_trait;
 
@@ -12,6 +13,20 @@ pub trait BlobStore: Send + Sync + 'static {
     async fn put(&self, sha256: &str, bytes: &[u8]) -> std::io::Result<()>;
     /// The bytes stored under `sha256`, if any.
     async fn get(&self, sha256: &str) -> std::io::Result<Option<Vec<u8>>>;
+}
+
+/// Where the blobs live: `--blob-url`.
+pub fn open(url: Option<&str>, data_dir: &std::path::Path) -> Result<Arc<dyn BlobStore>, String> {
+    match url.filter(|u| !u.is_empty()) {
+        None => Ok(Arc::new(DiskBlobStore::new(data_dir.join("blobs")))),
+        Some(u) if u.starts_with("s3://") => Ok(Arc::new(super::s3::S3BlobStore::from_url(u)?)),
+        Some(u) => match u.strip_prefix("file://") {
+            Some(dir) if !dir.is_empty() => Ok(Arc::new(DiskBlobStore::new(PathBuf::from(dir)))),
+            _ => Err(format!(
+                "unknown blob URL '{u}': expected s3://bucket/prefix or file:///a/folder"
+            )),
+        },
+    }
 }
 
 /// Hex SHA-256 of `bytes`.
@@ -36,7 +51,7 @@ impl DiskBlobStore {
 }
 
 /// Returns true if and only if `s` looks like a hex SHA-256 (guards paths built from keys).
-fn is_sha256(s: &str) -> bool {
+pub(super) fn is_sha256(s: &str) -> bool {
     s.len() == 64 && s.bytes().all(|b| b.is_ascii_hexdigit())
 }
 

@@ -1,19 +1,27 @@
 //! Persistence behind a trait, so that the service core never names a database.
 //!
-//! [`Store`] is what the core needs; [`sqlite::SqliteStore`] implements it today. A PostgreSQL
-//! implementation for replicated deployments would be a second file here (one implementation
-//! per database is simpler than sqlx's `Any` driver; see stack-notes).
+//! [`Store`] is what the core needs. [`sqlite::SqliteStore`] is the embedded default (one
+//! process, one file); [`postgres::PgStore`] serves replicated deployments (any number of API
+//! and worker processes over one database). One implementation per database is simpler than
+//! sqlx's `Any` driver (stack-notes); what they share is the row readers of `rows`, and one
+//! conformance suite (tests/store_conformance.rs) checks both. [`open`] picks one from a URL.
 //!
 //! Architecture invariant: every method is one transaction, so a failure leaves nothing
 //! half-written.
 
 pub mod blobs;
+pub mod postgres;
+mod postgres_jobs;
+mod postgres_tokens;
+mod rows;
+pub mod s3;
 pub mod sqlite;
 mod sqlite_jobs;
-mod sqlite_rows;
 mod sqlite_tokens;
 
 use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use async_trait::async_trait;
 
@@ -21,6 +29,72 @@ use crate::model::{
     ApiToken, ClusteringRun, Dataset, DatasetMeta, ImageRecord, ImageSetMeta, Job, JobEvent,
     JobKind, Page, PageRequest, RunStatus, SortingSession, ViewScorerInfo,
 };
+
+/// Where the records live: `--database-url`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Location {
+    /// An SQLite file (the embedded default: `DATA_DIR/ursa.db`, or `sqlite://PATH`).
+    Sqlite(PathBuf),
+    /// A PostgreSQL database (`postgres://` or `postgresql://` URL).
+    Postgres(String),
+}
+
+impl Location {
+    /// The store named by `url`, or the data dir's SQLite file when there is none.
+    pub fn parse(url: Option<&str>, data_dir: &Path) -> Result<Location, String> {
+        let Some(url) = url.filter(|u| !u.is_empty()) else {
+            return Ok(Location::Sqlite(data_dir.join("ursa.db")));
+        };
+        if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+            Ok(Location::Postgres(url.to_string()))
+        } else if let Some(path) = url.strip_prefix("sqlite://") {
+            if path.is_empty() {
+                return Err("sqlite:// needs a file path (sqlite:///var/lib/ursa/ursa.db)".into());
+            }
+            Ok(Location::Sqlite(PathBuf::from(path)))
+        } else {
+            Err(format!(
+                "unknown database URL '{}': expected postgres://... or sqlite://PATH",
+                redacted(url)
+            ))
+        }
+    }
+
+    /// What logs may show: the file, or the URL without its password.
+    pub fn display(&self) -> String {
+        match self {
+            Location::Sqlite(p) => p.display().to_string(),
+            Location::Postgres(url) => redacted(url),
+        }
+    }
+}
+
+/// `url` with any password replaced by `***`.
+fn redacted(url: &str) -> String {
+    let Some((scheme, rest)) = url.split_once("://") else {
+        return url.to_string();
+    };
+    match rest.split_once('@') {
+        Some((user, host)) if user.contains(':') => {
+            let name = user.split(':').next().unwrap_or_default();
+            format!("{scheme}://{name}:***@{host}")
+        }
+        _ => url.to_string(),
+    }
+}
+
+/// Opens (and migrates) the store at `location`.
+pub async fn open(location: &Location) -> Result<Arc<dyn Store>, StoreError> {
+    Ok(match location {
+        Location::Sqlite(path) => {
+            if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)?;
+            }
+            Arc::new(sqlite::SqliteStore::open(path).await?)
+        }
+        Location::Postgres(url) => Arc::new(postgres::PgStore::open(url, 16).await?),
+    })
+}
 
 /// Which runs a listing shows: all, or those of one dataset or image set.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
@@ -38,6 +112,8 @@ pub enum StoreError {
     Migration(#[from] sqlx::migrate::MigrateError),
     #[error("stored data is corrupt: {0}")]
     Corrupt(String),
+    #[error("storage I/O failed: {0}")]
+    Io(#[from] std::io::Error),
 }
 
 /// A connection pool as `/metrics` reports it.
@@ -126,10 +202,22 @@ pub trait JobStore: Send + Sync + 'static {
     async fn release_job(&self, id: &str, owner: &str) -> Result<bool, StoreError>;
     /// Cancels a queued job at once, or flags a running one for its worker. None: no such job.
     async fn request_cancel(&self, id: &str) -> Result<Option<Job>, StoreError>;
-    /// Events after `after_seq`, oldest first, at most `limit`.
+    /// Claims piece `key` of job `job_id` for the job `owner_job` held by `owner`, unless
+    /// another live claim holds it: one whose job is still running under the same owner with
+    /// its lease unexpired at `now_ms` (a claimer's own claim is no obstacle). True when the
+    /// piece is now this claimer's.
+    async fn claim_piece(
+        &self,
+        job_id: &str,
+        key: &str,
+        owner_job: &str,
+        owner: &str,
+        now_ms: i64,
+    ) -> Result<bool, StoreError>;
     /// How many jobs there are of each kind and status (those with none are left out).
     async fn count_jobs(&self) -> Result<Vec<(JobKind, RunStatus, u64)>, StoreError>;
 
+    /// Events after `after_seq`, oldest first, at most `limit`.
     async fn job_events(
         &self,
         id: &str,
@@ -156,6 +244,16 @@ pub trait TokenStore: Send + Sync + 'static {
 pub trait Store: JobStore + TokenStore + Send + Sync + 'static {
     /// Succeeds when the database answers and its schema is current.
     async fn ready(&self) -> Result<(), StoreError>;
+
+    /// Closes the connections, waiting for those in use (graceful shutdown).
+    async fn close(&self);
+
+    /// Woken when another process changes a job (a new one, one handed back), where the
+    /// database can tell; `None` when only this process writes (then the core's own wake-up
+    /// and the workers' poll suffice).
+    fn job_signal(&self) -> Option<Arc<tokio::sync::Notify>> {
+        None
+    }
 
     /// Each connection pool's connections and how long taking one takes now, for the
     /// metrics.

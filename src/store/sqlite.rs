@@ -17,7 +17,7 @@ use sqlx::sqlite::{
 
 use std::collections::HashMap;
 
-use super::sqlite_rows::*;
+use super::rows::*;
 use super::{RunFilter, Store, StoreError};
 use crate::model::{
     ClusteringRun, Dataset, DatasetMeta, ImageRecord, ImageSetMeta, Page, PageRequest,
@@ -72,12 +72,6 @@ impl SqliteStore {
             .map(|r| Ok((r.try_get::<i64, _>("seq")?, row(r)?)))
             .collect::<Result<Vec<_>, StoreError>>()?;
         Ok(into_page(rows, page.limit))
-    }
-
-    /// Closes both pools, waiting for connections in use (graceful shutdown).
-    pub async fn close(&self) {
-        self.writer.close().await;
-        self.reader.close().await;
     }
 }
 
@@ -153,6 +147,11 @@ impl Store for SqliteStore {
         out
     }
 
+    async fn close(&self) {
+        self.writer.close().await;
+        self.reader.close().await;
+    }
+
     async fn insert_dataset(&self, d: &Dataset) -> Result<(), StoreError> {
         let to_json = |v: &Vec<String>| serde_json::to_string(v).expect("strings serialise");
         sqlx::query(
@@ -182,22 +181,13 @@ impl Store for SqliteStore {
         .fetch_optional(&self.reader)
         .await?;
         let Some(row) = row else { return Ok(None) };
-        let meta = meta_from_row(&row)?;
-        let features = blob_to_features(&row.try_get::<Vec<u8>, _>("features")?)?;
-        if features.len() != meta.n_items * meta.n_features {
-            return Err(StoreError::Corrupt(format!(
-                "dataset {id}: {} values for {} x {}",
-                features.len(),
-                meta.n_items,
-                meta.n_features
-            )));
-        }
-        Ok(Some(Dataset {
-            labels: optional_json(row.try_get("labels")?, "labels")?,
-            object_ids: optional_json(row.try_get("object_ids")?, "object_ids")?,
-            features,
-            meta,
-        }))
+        dataset_from_parts(
+            meta_from_row(&row)?,
+            &row.try_get::<Vec<u8>, _>("features")?,
+            row.try_get("labels")?,
+            row.try_get("object_ids")?,
+        )
+        .map(Some)
     }
 
     async fn get_dataset_meta(&self, id: &str) -> Result<Option<DatasetMeta>, StoreError> {
@@ -294,15 +284,7 @@ impl Store for SqliteStore {
         };
         // Positions continue the set's, read inside the transaction (one writer connection,
         // so concurrent appends cannot interleave).
-        let base = count as usize - images.len();
-        let placed: Vec<ImageRecord> = images
-            .iter()
-            .enumerate()
-            .map(|(i, im)| ImageRecord {
-                position: base + i,
-                ..im.clone()
-            })
-            .collect();
+        let placed = placed_after(images, count as usize - images.len());
         insert_images(&mut tx, &placed).await?;
         tx.commit().await?;
         Ok(Some(count as usize))
@@ -389,11 +371,7 @@ impl Store for SqliteStore {
             .bind(page.limit as i64 + 1)
             .fetch_all(&self.reader)
             .await?;
-        let rows = rows
-            .into_iter()
-            .map(|(seq, t)| Ok((seq, json(&t, "run")?)))
-            .collect::<Result<Vec<_>, StoreError>>()?;
-        Ok(into_page(rows, page.limit))
+        json_page(rows, page.limit, "run")
     }
 
     async fn cached_features(
@@ -413,14 +391,7 @@ impl Store for SqliteStore {
             .fetch_optional(&self.reader)
             .await?;
             if let Some((dim, data)) = row {
-                if data.len() != dim as usize * 4 {
-                    return Err(StoreError::Corrupt(format!("cached features of {hash}")));
-                }
-                let vector = data
-                    .chunks_exact(4)
-                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                    .collect();
-                found.insert(hash.clone(), vector);
+                found.insert(hash.clone(), cached_vector(hash, dim, &data)?);
             }
         }
         Ok(found)
@@ -434,7 +405,6 @@ impl Store for SqliteStore {
         let mut tx = self.writer.begin().await?;
         let now = crate::model::now_rfc3339();
         for (hash, vector) in features {
-            let data: Vec<u8> = vector.iter().flat_map(|v| v.to_le_bytes()).collect();
             sqlx::query(
                 "INSERT OR REPLACE INTO feature_cache (sha256, model_key, dim, data, created_at)
                  VALUES (?, ?, ?, ?, ?)",
@@ -442,7 +412,7 @@ impl Store for SqliteStore {
             .bind(hash)
             .bind(model_key)
             .bind(vector.len() as i64)
-            .bind(data)
+            .bind(vector_to_blob(vector))
             .bind(&now)
             .execute(&mut *tx)
             .await?;
@@ -587,11 +557,7 @@ impl Store for SqliteStore {
             .bind(page.limit as i64 + 1)
             .fetch_all(&self.reader)
             .await?;
-        let rows = rows
-            .into_iter()
-            .map(|(seq, t)| Ok((seq, json(&t, "sorting session")?)))
-            .collect::<Result<Vec<_>, StoreError>>()?;
-        Ok(into_page(rows, page.limit))
+        json_page(rows, page.limit, "sorting session")
     }
 }
 

@@ -6,38 +6,12 @@
 
 use async_trait::async_trait;
 use serde_json::json;
-use sqlx::sqlite::SqliteRow;
 use sqlx::{Row, Sqlite, Transaction};
 
+use super::rows::{into_page, job_from_row, job_kind, json, run_status, status_event};
 use super::sqlite::SqliteStore;
-use super::sqlite_rows::{into_page, json};
 use super::{JobFilter, JobStore, LeaseState, StoreError};
 use crate::model::{Job, JobEvent, JobKind, Page, PageRequest, RunStatus, now_rfc3339};
-
-fn job_from_row(row: &SqliteRow) -> Result<Job, StoreError> {
-    let status: String = row.try_get("status")?;
-    let params: String = row.try_get("params")?;
-    let result: Option<String> = row.try_get("result")?;
-    let kind: String = row.try_get("kind")?;
-    Ok(Job {
-        id: row.try_get("id")?,
-        kind: JobKind::parse(&kind)
-            .ok_or_else(|| StoreError::Corrupt(format!("job kind {kind}")))?,
-        status: RunStatus::parse(&status)
-            .ok_or_else(|| StoreError::Corrupt(format!("job status {status}")))?,
-        params: json(&params, "job params")?,
-        result: result.map(|r| json(&r, "job result")).transpose()?,
-        error: row.try_get("error")?,
-        progress: row.try_get("progress")?,
-        message: row.try_get("message")?,
-        cancel_requested: row.try_get::<i64, _>("cancel_requested")? != 0,
-        attempts: row.try_get::<i64, _>("attempts")? as u32,
-        created_at: row.try_get("created_at")?,
-        started_at: row.try_get("started_at")?,
-        finished_at: row.try_get("finished_at")?,
-        request_id: row.try_get("request_id")?,
-    })
-}
 
 /// Appends an event to a job's log; its sequence number follows the job's last one (safe:
 /// writes go through one connection, inside the caller's transaction).
@@ -61,14 +35,6 @@ async fn append_event(
     Ok(())
 }
 
-fn status_event(status: RunStatus, extra: serde_json::Value) -> serde_json::Value {
-    let mut data = json!({"status": status.as_str()});
-    if let (Some(d), serde_json::Value::Object(e)) = (data.as_object_mut(), extra) {
-        d.extend(e);
-    }
-    data
-}
-
 #[async_trait]
 impl JobStore for SqliteStore {
     async fn count_jobs(&self) -> Result<Vec<(JobKind, RunStatus, u64)>, StoreError> {
@@ -80,10 +46,8 @@ impl JobStore for SqliteStore {
             .map(|r| {
                 let (kind, status): (String, String) = (r.try_get("kind")?, r.try_get("status")?);
                 Ok((
-                    JobKind::parse(&kind)
-                        .ok_or_else(|| StoreError::Corrupt(format!("job kind {kind}")))?,
-                    RunStatus::parse(&status)
-                        .ok_or_else(|| StoreError::Corrupt(format!("job status {status}")))?,
+                    job_kind(&kind)?,
+                    run_status(&status)?,
                     r.try_get::<i64, _>("n")? as u64,
                 ))
             })
@@ -93,8 +57,9 @@ impl JobStore for SqliteStore {
     async fn insert_job(&self, job: &Job) -> Result<(), StoreError> {
         let mut tx = self.writer.begin().await?;
         sqlx::query(
-            "INSERT INTO jobs (id, kind, status, params, progress, message, created_at, request_id)
-             VALUES (?, ?, ?, ?, 0, '', ?, ?)",
+            "INSERT INTO jobs (id, kind, status, params, progress, message, created_at, request_id,
+                               parent_id)
+             VALUES (?, ?, ?, ?, 0, '', ?, ?, ?)",
         )
         .bind(&job.id)
         .bind(job.kind.as_str())
@@ -102,6 +67,7 @@ impl JobStore for SqliteStore {
         .bind(job.params.to_string())
         .bind(&job.created_at)
         .bind(&job.request_id)
+        .bind(&job.parent_id)
         .execute(&mut *tx)
         .await?;
         append_event(
@@ -454,6 +420,35 @@ impl JobStore for SqliteStore {
         let job = row.as_ref().map(job_from_row).transpose()?;
         tx.commit().await?;
         Ok(job)
+    }
+
+    async fn claim_piece(
+        &self,
+        job_id: &str,
+        key: &str,
+        owner_job: &str,
+        owner: &str,
+        now_ms: i64,
+    ) -> Result<bool, StoreError> {
+        let done = sqlx::query(
+            "INSERT INTO job_pieces (job_id, key, owner_job, owner) VALUES (?, ?, ?, ?)
+             ON CONFLICT (job_id, key) DO UPDATE
+               SET owner_job = excluded.owner_job, owner = excluded.owner
+               WHERE (job_pieces.owner_job = excluded.owner_job
+                      AND job_pieces.owner = excluded.owner)
+                  OR NOT EXISTS (
+                 SELECT 1 FROM jobs j WHERE j.id = job_pieces.owner_job
+                   AND j.status = 'running' AND j.lease_owner = job_pieces.owner
+                   AND j.lease_expires_ms >= ?)",
+        )
+        .bind(job_id)
+        .bind(key)
+        .bind(owner_job)
+        .bind(owner)
+        .bind(now_ms)
+        .execute(&self.writer)
+        .await?;
+        Ok(done.rows_affected() > 0)
     }
 
     async fn job_events(

@@ -2,22 +2,11 @@
 
 use async_trait::async_trait;
 use sqlx::Row;
-use sqlx::sqlite::SqliteRow;
 
+use super::rows::token;
 use super::sqlite::SqliteStore;
 use super::{StoreError, TokenStore};
-use crate::model::{ApiToken, Scope};
-
-fn token(row: &SqliteRow) -> Result<ApiToken, StoreError> {
-    let scope: String = row.try_get("scope")?;
-    Ok(ApiToken {
-        id: row.try_get("id")?,
-        name: row.try_get("name")?,
-        scope: Scope::parse(&scope)
-            .ok_or_else(|| StoreError::Corrupt(format!("token scope '{scope}'")))?,
-        created_at: row.try_get("created_at")?,
-    })
-}
+use crate::model::ApiToken;
 
 #[async_trait]
 impl TokenStore for SqliteStore {

@@ -94,47 +94,63 @@ pub fn sweep(
     stop: &(dyn Fn() -> bool + Sync),
     done: &(dyn Fn(&SweepRow) + Sync),
 ) -> Result<Vec<SweepRow>, String> {
-    let seeds = grid.seeds.max(1);
     grid.combinations(base)
         .into_par_iter()
         .map(|p| {
-            let mut finals = Vec::new();
-            let mut iterations = Vec::new();
-            let mut failed = 0;
-            for s in 0..seeds {
-                if stop() {
-                    return Err("stopped".to_string());
-                }
-                let params = LearnParams {
-                    seed: base.seed.wrapping_add(s),
-                    ..p
-                };
-                let mut sim = backend();
-                // A combination that breaks the learner (say sigma_ini = 100 on a joint
-                // range of 340 degrees) is a result of the sweep, not its failure.
-                match learn(sim.as_mut(), &params, &mut |_| !stop()) {
-                    Ok(out) => {
-                        finals.push(out.final_distance_mm);
-                        if out.converged {
-                            iterations.push(out.iterations.len() as f64);
-                        }
-                    }
-                    Err(_) => failed += 1,
-                }
-            }
-            let row = SweepRow {
-                sigma_ini: p.sigma_ini,
-                v: p.v,
-                epsilon_ini: p.epsilon_ini,
-                alpha: p.alpha,
-                converged: iterations.len() as u64,
-                seeds,
-                failed,
-                median_iterations: median(iterations),
-                median_final_mm: median(finals).unwrap_or(f64::NAN),
-            };
+            let row = sweep_row(&p, grid.seeds, base.seed, backend, stop)?;
             done(&row);
             Ok(row)
         })
         .collect()
+}
+
+/// One combination `p` learnt with `seeds` seeds from `base_seed` on, in parallel: the row
+/// of [`sweep`] for it (a piece of a sharded sweep job is one such row).
+pub fn sweep_row(
+    p: &LearnParams,
+    seeds: u64,
+    base_seed: u64,
+    backend: &(dyn Fn() -> Box<dyn Backend> + Sync),
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Result<SweepRow, String> {
+    let seeds = seeds.max(1);
+    // Each seed's outcome, in seed order whatever thread ran it.
+    let outcomes: Vec<Option<(f64, Option<f64>)>> = (0..seeds)
+        .into_par_iter()
+        .map(|s| {
+            if stop() {
+                return Err("stopped".to_string());
+            }
+            let params = LearnParams {
+                seed: base_seed.wrapping_add(s),
+                ..*p
+            };
+            let mut sim = backend();
+            // A combination that breaks the learner (say sigma_ini = 100 on a joint range
+            // of 340 degrees) is a result of the sweep, not its failure.
+            Ok(match learn(sim.as_mut(), &params, &mut |_| !stop()) {
+                Ok(out) => Some((
+                    out.final_distance_mm,
+                    out.converged.then_some(out.iterations.len() as f64),
+                )),
+                Err(_) => None,
+            })
+        })
+        .collect::<Result<_, String>>()?;
+    if stop() {
+        return Err("stopped".to_string());
+    }
+    let finals: Vec<f64> = outcomes.iter().flatten().map(|o| o.0).collect();
+    let iterations: Vec<f64> = outcomes.iter().flatten().filter_map(|o| o.1).collect();
+    Ok(SweepRow {
+        sigma_ini: p.sigma_ini,
+        v: p.v,
+        epsilon_ini: p.epsilon_ini,
+        alpha: p.alpha,
+        converged: iterations.len() as u64,
+        seeds,
+        failed: outcomes.iter().filter(|o| o.is_none()).count() as u64,
+        median_iterations: median(iterations),
+        median_final_mm: median(finals).unwrap_or(f64::NAN),
+    })
 }

@@ -7,12 +7,11 @@ use std::sync::Arc;
 use ursa::features::ModelRegistry;
 use ursa::features::onnx::{OnnxRuntime, find_library};
 use ursa::service::{DatasetLimits, ImageLimits, Limits, UploadedImage, Ursa};
-use ursa::store::blobs::DiskBlobStore;
-use ursa::store::sqlite::SqliteStore;
+use ursa::store::Store;
 
 pub struct TestCore {
     pub ursa: Ursa,
-    pub store: Arc<SqliteStore>,
+    pub store: Arc<dyn Store>,
     pub _dir: tempfile::TempDir,
     /// Where the blob store keeps image bytes.
     pub blob_dir: std::path::PathBuf,
@@ -102,14 +101,102 @@ pub fn provisioned_models() -> Option<Arc<ModelRegistry>> {
     Some(Arc::new(registry))
 }
 
+/// Which store the integration tests run on: SQLite in the test's data dir (the default), or
+/// a fresh PostgreSQL database per data dir when `URSA_TEST_STORE=postgres` (the second pass
+/// of the test command, `scripts/test-replicated.sh`).
+pub fn test_database_url(dir: &std::path::Path) -> Option<String> {
+    if std::env::var("URSA_TEST_STORE").as_deref() != Ok("postgres") {
+        return None;
+    }
+    Some(postgres_database(dir).expect("URSA_TEST_STORE=postgres needs a PostgreSQL server"))
+}
+
+/// Where the integration tests keep picture bytes: the data dir (default), or a prefix of the
+/// bucket `URSA_TEST_BLOB_URL` names (`s3://ursa-test`, on a local S3 server), one per data
+/// dir.
+pub fn test_blob_url(dir: &std::path::Path) -> Option<String> {
+    let base = std::env::var("URSA_TEST_BLOB_URL").ok()?;
+    let key = ursa::store::blobs::sha256_hex(dir.to_string_lossy().as_bytes());
+    Some(format!("{}/{}", base.trim_end_matches('/'), &key[..20]))
+}
+
+/// The PostgreSQL server of the tests: `URSA_TEST_POSTGRES`, or the machine's service.
+pub fn postgres_admin_url() -> String {
+    std::env::var("URSA_TEST_POSTGRES")
+        .unwrap_or_else(|_| "postgres://postgres@127.0.0.1:5432/postgres".into())
+}
+
+/// The URL of an empty PostgreSQL database for the data dir `dir` (the same database each
+/// time for one dir, as a restarted server reopens its file), created with `psql`; None
+/// when no server answers.
+pub fn postgres_database(dir: &std::path::Path) -> Option<String> {
+    let admin = postgres_admin_url();
+    let key = ursa::store::blobs::sha256_hex(dir.to_string_lossy().as_bytes());
+    let name = format!("ursa_t_{}", &key[..20]);
+    let created = std::process::Command::new("psql")
+        .arg(&admin)
+        .args(["-qAt", "-v", "ON_ERROR_STOP=1", "-c"])
+        .arg(format!(
+            "SELECT 1 FROM pg_database WHERE datname = '{name}'"
+        ))
+        .output()
+        .ok()
+        .filter(|o| o.status.success())?;
+    if String::from_utf8_lossy(&created.stdout).trim() != "1" {
+        let made = std::process::Command::new("psql")
+            .arg(&admin)
+            .args(["-q", "-v", "ON_ERROR_STOP=1", "-c"])
+            .arg(format!("CREATE DATABASE {name}"))
+            .output()
+            .ok()?;
+        let err = String::from_utf8_lossy(&made.stderr);
+        if !made.status.success() && !err.contains("already exists") {
+            return None;
+        }
+    }
+    let (base, _) = admin.rsplit_once('/')?;
+    Some(format!("{base}/{name}"))
+}
+
+/// [`postgres_database`], or None after saying why (a skip, or a failure under
+/// [`REQUIRE_FIXTURES`]) when no server answers.
+pub fn postgres_or_skip(dir: &std::path::Path) -> Option<String> {
+    let url = postgres_database(dir);
+    if url.is_none() {
+        skip(&format!(
+            "no PostgreSQL server answers at {}",
+            postgres_admin_url()
+        ));
+    }
+    url
+}
+
+/// Drops the database of `url` (made by [`postgres_database`]), closing its connections.
+pub fn drop_postgres_database(url: &str) {
+    let Some((_, name)) = url.rsplit_once('/') else {
+        return;
+    };
+    let _ = std::process::Command::new("psql")
+        .arg(postgres_admin_url())
+        .args(["-q", "-c"])
+        .arg(format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"))
+        .output();
+}
+
+/// The store a server with `config` uses, opened beside it (a second process, or the same
+/// one after a restart).
+pub async fn open_store(config: &ursa::server::ServeConfig) -> Arc<dyn Store> {
+    let location =
+        ursa::store::Location::parse(config.database_url.as_deref(), &config.data_dir).unwrap();
+    ursa::store::open(&location).await.unwrap()
+}
+
 pub async fn core() -> TestCore {
     let dir = tempfile::tempdir().unwrap();
-    let store = Arc::new(
-        SqliteStore::open(&dir.path().join("ursa.db"))
-            .await
-            .unwrap(),
-    );
-    let blobs = Arc::new(DiskBlobStore::new(dir.path().join("blobs")));
+    let location =
+        ursa::store::Location::parse(test_database_url(dir.path()).as_deref(), dir.path()).unwrap();
+    let store = ursa::store::open(&location).await.unwrap();
+    let blobs = ursa::store::blobs::open(test_blob_url(dir.path()).as_deref(), dir.path()).unwrap();
     let limits = Limits {
         dataset: DatasetLimits {
             max_values: 1_000_000,
@@ -154,6 +241,7 @@ pub fn queued_job(id: &str, kind: &str, params: serde_json::Value) -> ursa::mode
         started_at: None,
         finished_at: None,
         request_id: None,
+        parent_id: None,
     }
 }
 
@@ -172,6 +260,8 @@ pub fn serve_config(dir: &std::path::Path) -> ursa::server::ServeConfig {
     c.models_dir = Some(root.join("var/models"));
     c.onnxruntime_lib = ursa::features::onnx::find_library(&root.join("var/onnxruntime"));
     c.inference_threads = Some(2);
+    c.database_url = test_database_url(dir);
+    c.blob_url = test_blob_url(dir);
     c
 }
 
@@ -289,5 +379,85 @@ impl Running {
     /// The data directory of a server that owns a temporary one.
     pub fn data_dir(&self) -> &std::path::Path {
         self.dir.as_ref().expect("a temporary data dir").path()
+    }
+}
+
+/// A local S3-compatible server (`moto_server`, from PyPI's `moto[server]`) on a free
+/// loopback port, stopped when dropped; None (a skip, or a failure under
+/// [`REQUIRE_FIXTURES`]) when moto is not installed.
+pub struct LocalS3 {
+    pub endpoint: String,
+    child: std::process::Child,
+}
+
+impl LocalS3 {
+    pub async fn start() -> Option<LocalS3> {
+        if !tool(
+            "python3",
+            &["-c", "import moto.server"],
+            "moto[server] is not installed (make python-deps): no local S3",
+        ) {
+            return None;
+        }
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let child = std::process::Command::new("python3")
+            .args([
+                "-m",
+                "moto.server",
+                "-H",
+                "127.0.0.1",
+                "-p",
+                &port.to_string(),
+            ])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("moto_server starts");
+        let s3 = LocalS3 {
+            endpoint: format!("http://127.0.0.1:{port}"),
+            child,
+        };
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+        while reqwest::get(&s3.endpoint).await.is_err() {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "moto_server answers within 30 s"
+            );
+            tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+        }
+        Some(s3)
+    }
+
+    /// Creates the bucket `name` and returns it.
+    pub async fn bucket(&self, name: &str) -> String {
+        let r = reqwest::Client::new()
+            .put(format!("{}/{name}", self.endpoint))
+            .send()
+            .await
+            .unwrap();
+        assert!(r.status().is_success(), "bucket {name}: {}", r.status());
+        name.to_string()
+    }
+
+    /// The `object_store` settings that point an S3 client here.
+    pub fn settings(&self) -> Vec<(&'static str, &str)> {
+        vec![
+            ("aws_endpoint", self.endpoint.as_str()),
+            ("aws_allow_http", "true"),
+            ("aws_access_key_id", "test"),
+            ("aws_secret_access_key", "test"),
+            ("aws_region", "us-east-1"),
+        ]
+    }
+}
+
+impl Drop for LocalS3 {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
     }
 }

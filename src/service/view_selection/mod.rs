@@ -28,6 +28,7 @@ use serde_json::json;
 
 use super::job_records::{ViewScorerResult, ViewScoresResult};
 use super::jobs::JobContext;
+use super::shards::Pieces;
 use super::views::{Candidate, check_candidates};
 use super::{LoadedScorer, UploadedImage, Ursa, UrsaError};
 use crate::model::{ImageRecord, ViewScorerInfo, now_rfc3339};
@@ -42,6 +43,11 @@ use crate::semantic::validation::{
     training_scenes,
 };
 use requests::{catalog_of, ranked};
+
+/// A view-scorer job is not sharded: its Monte Carlo stages always come back whole.
+fn not_shared() -> UrsaError {
+    UrsaError::Internal("a view-scorer job's scores were left to other workers".into())
+}
 
 /// Problems per chunk (one random stream each) and chunks per checkpoint.
 const CHUNK_PROBLEMS: u64 = 2_000;
@@ -91,8 +97,11 @@ impl Ursa {
         })
     }
 
-    /// Monte Carlo sums over `problems` problems, in checkpointed groups of chunks: a group
-    /// stored under `stage` by an earlier run of the same job is read back, not recomputed.
+    /// Monte Carlo sums over `problems` problems, in groups of chunks that are the pieces of
+    /// the job ([`super::shards`]): a group stored under `stage` by an earlier run of the job,
+    /// or by another worker of a sharded job, is read back, not recomputed. The groups are
+    /// added in their order, so the sums are the same whoever computed them. None for a
+    /// child job, whose share is done.
     #[allow(clippy::too_many_arguments)]
     async fn score_sums(
         &self,
@@ -104,67 +113,67 @@ impl Ursa {
         shape: ProblemShape,
         problems: u64,
         seed: u64,
-    ) -> Result<ScoreSums, UrsaError> {
+    ) -> Result<Option<ScoreSums>, UrsaError> {
         let chunks = problems.div_ceil(CHUNK_PROBLEMS);
         let groups = chunks.div_ceil(CHUNKS_PER_CHECKPOINT);
-        let mut total = ScoreSums::zeros(catalog.n_pictures);
         let started = Instant::now();
-        for g in 0..groups {
-            if ctx.should_stop() {
-                return Err(UrsaError::Cancelled);
+        let n_pictures = catalog.n_pictures;
+        let compute = |g: usize| {
+            let (catalog, distances) = (catalog.clone(), distances.clone());
+            async move {
+                let first = g as u64 * CHUNKS_PER_CHECKPOINT;
+                let last = ((g as u64 + 1) * CHUNKS_PER_CHECKPOINT).min(chunks);
+                let permit = self.compute_permit().await?;
+                permit
+                    .run("score", move || {
+                        let setup = ScoreSetup {
+                            catalog: &catalog,
+                            distances: &distances,
+                            method,
+                            shape,
+                            seed,
+                        };
+                        score_chunks(&setup, first..last, CHUNK_PROBLEMS, problems)
+                    })
+                    .await
             }
-            let key = format!("{stage}/{g}");
-            let stored = if ctx.job_id.is_empty() {
-                None
-            } else {
-                self.store.load_checkpoint(&ctx.job_id, &key).await?
-            };
-            let sums = match stored.and_then(|t| serde_json::from_str::<ScoreSums>(&t).ok()) {
-                Some(s) => s,
-                None => {
-                    let (catalog, distances) = (catalog.clone(), distances.clone());
-                    let first = g * CHUNKS_PER_CHECKPOINT;
-                    let last = ((g + 1) * CHUNKS_PER_CHECKPOINT).min(chunks);
-                    let permit = self.compute_permit().await?;
-                    let sums = permit
-                        .run("score", move || {
-                            let setup = ScoreSetup {
-                                catalog: &catalog,
-                                distances: &distances,
-                                method,
-                                shape,
-                                seed,
-                            };
-                            score_chunks(&setup, first..last, CHUNK_PROBLEMS, problems)
-                        })
-                        .await?;
-                    if !ctx.job_id.is_empty() {
-                        let text = serde_json::to_string(&sums)
-                            .map_err(|e| UrsaError::Internal(format!("checkpoint: {e}")))?;
-                        self.store.save_checkpoint(&ctx.job_id, &key, &text).await?;
-                    }
-                    sums
-                }
-            };
-            total.add(&sums);
+        };
+        let solved = std::sync::atomic::AtomicU64::new(0);
+        let seen = |_: usize, sums: &ScoreSums, known: usize| {
+            let total = solved.fetch_add(sums.problems, std::sync::atomic::Ordering::Relaxed)
+                + sums.problems;
             ctx.report(
-                (g + 1) as f64 / groups as f64,
+                known as f64 / groups as f64,
                 format!(
-                    "{stage}: {} problems ({:.0} problems/s)",
-                    total.problems,
-                    total.problems as f64 / started.elapsed().as_secs_f64().max(1e-9)
+                    "{stage}: {total} problems ({:.0} problems/s)",
+                    total as f64 / started.elapsed().as_secs_f64().max(1e-9)
                 ),
             );
-        }
-        Ok(total)
+        };
+        Ok(
+            match self
+                .pieces(ctx, stage, groups as usize, compute, seen)
+                .await?
+            {
+                Pieces::All(parts) => {
+                    let mut total = ScoreSums::zeros(n_pictures);
+                    for part in &parts {
+                        total.add(part);
+                    }
+                    Some(total)
+                }
+                Pieces::LeftToOthers => None,
+            },
+        )
     }
 
-    /// The `view-scores` job: s(I) and S(I) of every picture of the set.
+    /// The `view-scores` job: s(I) and S(I) of every picture of the set; None for a child
+    /// job of a sharded one, whose share of the Monte Carlo is done.
     pub async fn compute_view_scores(
         &self,
         request: &ViewScoresRequest,
         ctx: &JobContext,
-    ) -> Result<ViewScoresResult, UrsaError> {
+    ) -> Result<Option<ViewScoresResult>, UrsaError> {
         request.check()?;
         let images = self.get_image_set(&request.image_set_id).await?.images;
         let catalog = Arc::new(catalog_of(&images, ReferenceView::default())?);
@@ -185,6 +194,9 @@ impl Ursa {
                 request.seed.unwrap_or(0),
             )
             .await?;
+        let Some(sums) = sums else {
+            return Ok(None);
+        };
         let seconds = started.elapsed().as_secs_f64();
         let scores = ViewScores::from_sums(&catalog, &sums);
         let pictures: Vec<PictureScore> = images
@@ -199,7 +211,7 @@ impl Ursa {
                 problems: scores.count[i],
             })
             .collect();
-        Ok(ViewScoresResult {
+        Ok(Some(ViewScoresResult {
             image_set_id: request.image_set_id.clone(),
             pipeline: request.pipeline.clone(),
             problems: sums.problems,
@@ -207,7 +219,7 @@ impl Ursa {
             problems_per_s: sums.problems as f64 / seconds.max(1e-9),
             seed: request.seed.unwrap_or(0),
             pictures,
-        })
+        }))
     }
 
     /// The `view-scorer` job: cross-validate the scorer kinds by category, train the chosen
@@ -266,7 +278,8 @@ impl Ursa {
                     request.problems,
                     stage_seed,
                 )
-                .await?;
+                .await?
+                .ok_or_else(not_shared)?;
             let oracle_sums = self
                 .score_sums(
                     ctx,
@@ -278,7 +291,8 @@ impl Ursa {
                     request.problems,
                     stage_seed ^ 0x5eed,
                 )
-                .await?;
+                .await?
+                .ok_or_else(not_shared)?;
             let report = self
                 .evaluate_fold(
                     request,
@@ -321,7 +335,8 @@ impl Ursa {
                 request.problems,
                 seed,
             )
-            .await?;
+            .await?
+            .ok_or_else(not_shared)?;
         let (features, cat, req) = (main.features.clone(), catalog.clone(), request.clone());
         let kind_for_fit = kind.clone();
         let scorer = tokio::task::spawn_blocking(move || {
