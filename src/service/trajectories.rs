@@ -9,7 +9,7 @@ use super::job_records::{SweepResult, TrajectoryResult};
 use super::{JobContext, UrsaError};
 use crate::model::{JobKind, RunStatus};
 use crate::robot::{Arm, Backend, LaserPointerSim, LaserSetup, PositioningSim, SimSettings};
-use crate::trajopt::sweep::{Grid, SweepRow, sweep_row};
+use crate::trajopt::sweep::{Grid, SweepRow, sweep_rows};
 use crate::trajopt::{CostModel, IterationReport, LearnParams, Update, learn};
 
 /// The simulated arm of that name; another name is refused, naming `robot`.
@@ -523,10 +523,13 @@ impl SweepRequest {
     }
 }
 
+/// Learning runs (combinations x seeds) per piece of a sweep job, at least.
+const SWEEP_RUNS_PER_PIECE: u64 = 16;
+
 impl super::Ursa {
-    /// Runs a sweep, one piece per combination of the grid ([`super::shards`]: the pieces
-    /// of a sharded sweep are computed by several workers), one log event per combination as
-    /// this worker learns it. None for a child job, whose share is done.
+    /// Runs a sweep in pieces of a few combinations ([`super::shards`]: the pieces of a
+    /// sharded sweep are computed by several workers), one log event per combination as this
+    /// worker learns it. None for a child job, whose share is done.
     pub async fn run_sweep(
         &self,
         request: &SweepRequest,
@@ -536,16 +539,22 @@ impl super::Ursa {
         let combinations = std::sync::Arc::new(request.grid.combinations(&plan.learn));
         let total = combinations.len();
         let seeds = request.grid.seeds;
+        // Enough runs per piece to keep a worker's cores busy (its combinations and their
+        // seeds run in parallel); a function of the request only, so that every worker of a
+        // sharded sweep cuts the same pieces.
+        let per_piece = SWEEP_RUNS_PER_PIECE.div_ceil(seeds.max(1)).max(1) as usize;
+        let n_pieces = total.div_ceil(per_piece);
         let started = std::time::Instant::now();
         let compute = |i: usize| {
             let (plan, combinations, ctx) = (plan.clone(), combinations.clone(), ctx.clone());
             async move {
                 let permit = self.compute_permit().await?;
                 let stop = ctx.clone();
+                let cells = i * per_piece..((i + 1) * per_piece).min(total);
                 permit
                     .run("sweep", move || {
-                        sweep_row(
-                            &combinations[i],
+                        sweep_rows(
+                            &combinations[cells],
                             seeds,
                             plan.learn.seed,
                             &|| plan.backend(),
@@ -562,15 +571,20 @@ impl super::Ursa {
                     })
             }
         };
-        let seen = |_: usize, row: &SweepRow, known: usize| {
-            ctx.log(json!({"row": row}));
+        let rows_known = std::sync::atomic::AtomicUsize::new(0);
+        let seen = |_: usize, rows: &Vec<SweepRow>, _: usize| {
+            for row in rows {
+                ctx.log(json!({"row": row}));
+            }
+            let known =
+                rows_known.fetch_add(rows.len(), std::sync::atomic::Ordering::Relaxed) + rows.len();
             ctx.report(
                 known as f64 / total as f64,
                 format!("{known}/{total} combinations"),
             );
         };
-        let rows = match self.pieces(ctx, "sweep", total, compute, seen).await? {
-            super::shards::Pieces::All(rows) => rows,
+        let rows: Vec<SweepRow> = match self.pieces(ctx, "sweep", n_pieces, compute, seen).await? {
+            super::shards::Pieces::All(pieces) => pieces.into_iter().flatten().collect(),
             super::shards::Pieces::LeftToOthers => return Ok(None),
         };
         Ok(Some(SweepResult {

@@ -104,8 +104,23 @@ pub fn sweep(
         .collect()
 }
 
+/// The rows of `cells` (combinations of a grid), learnt in parallel, in their order: a piece
+/// of a sweep job.
+pub fn sweep_rows(
+    cells: &[LearnParams],
+    seeds: u64,
+    base_seed: u64,
+    backend: &(dyn Fn() -> Box<dyn Backend> + Sync),
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Result<Vec<SweepRow>, String> {
+    cells
+        .par_iter()
+        .map(|p| sweep_row(p, seeds, base_seed, backend, stop))
+        .collect()
+}
+
 /// One combination `p` learnt with `seeds` seeds from `base_seed` on, in parallel: the row
-/// of [`sweep`] for it (a piece of a sharded sweep job is one such row).
+/// of [`sweep`] for it.
 pub fn sweep_row(
     p: &LearnParams,
     seeds: u64,
