@@ -19,6 +19,7 @@ pub mod gauges;
 pub mod images;
 pub mod job_records;
 pub mod jobs;
+mod paging;
 pub mod request_context;
 pub mod review;
 pub mod shards;
@@ -52,10 +53,7 @@ use crate::model::{
 };
 use crate::store::blobs::BlobStore;
 use crate::store::{RunFilter, Store};
-
-/// Default and largest page sizes of listings.
-pub const DEFAULT_PAGE_SIZE: usize = 50;
-pub const MAX_PAGE_SIZE: usize = 500;
+pub use paging::{DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE, page_request};
 
 /// A turn on the compute slots, given back when dropped.
 pub(crate) struct ComputePermit<'a> {
@@ -202,27 +200,6 @@ impl Default for Limits {
             drive: cell::DriveLimits::default(),
         }
     }
-}
-
-/// Builds a [`PageRequest`] from the optional size and token of a listing request.
-pub fn page_request(limit: Option<usize>, token: Option<&str>) -> Result<PageRequest, UrsaError> {
-    let limit = match limit {
-        None | Some(0) => DEFAULT_PAGE_SIZE,
-        Some(l) if l > MAX_PAGE_SIZE => {
-            return Err(UrsaError::invalid(
-                "page_size",
-                format!("must be at most {MAX_PAGE_SIZE}"),
-            ));
-        }
-        Some(l) => l,
-    };
-    let after = match token.filter(|t| !t.is_empty()) {
-        None => None,
-        Some(t) => Some(t.parse::<i64>().map_err(|_| {
-            UrsaError::invalid("page_token", "is not a token from a previous page")
-        })?),
-    };
-    Ok(PageRequest { limit, after })
 }
 
 /// What a clustering runs on.
