@@ -399,6 +399,35 @@ pub struct Job {
     pub parent_id: Option<String>,
 }
 
+impl Job {
+    /// A new queued job: nothing run yet.
+    pub fn queued(
+        id: String,
+        kind: JobKind,
+        params: serde_json::Value,
+        request_id: Option<String>,
+        parent_id: Option<String>,
+    ) -> Job {
+        Job {
+            id,
+            kind,
+            status: RunStatus::Queued,
+            params,
+            result: None,
+            error: None,
+            progress: 0.0,
+            message: String::new(),
+            cancel_requested: false,
+            attempts: 0,
+            created_at: now_rfc3339(),
+            started_at: None,
+            finished_at: None,
+            request_id,
+            parent_id,
+        }
+    }
+}
+
 /// One entry of a job's append-only event log; `seq` is the resume point of watchers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct JobEvent {

@@ -30,7 +30,7 @@ use super::job_records::{ClusteringResult, FeaturesResult, JobResult, SortingRes
 use super::trajectories::SweepRequest;
 use super::view_selection::{ViewScorerRequest, ViewScoresRequest};
 use super::{ClusterRequest, SortRequest, TrajectoryRequest, Ursa, UrsaError, parse_json};
-use crate::model::{Job, JobEvent, JobKind, Page, PageRequest, RunStatus, new_id, now_rfc3339};
+use crate::model::{Job, JobEvent, JobKind, Page, PageRequest, new_id, now_rfc3339};
 use crate::store::JobFilter;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -286,23 +286,13 @@ impl Ursa {
         spec.check()?;
         self.admit_job(&spec).await?;
         spec.pin_seed();
-        let job = Job {
-            id: new_id(),
-            kind: spec.kind(),
-            status: RunStatus::Queued,
-            params: spec.to_json()?,
-            result: None,
-            error: None,
-            progress: 0.0,
-            message: String::new(),
-            cancel_requested: false,
-            attempts: 0,
-            created_at: now_rfc3339(),
-            started_at: None,
-            finished_at: None,
-            request_id: super::request_context::current(),
-            parent_id: None,
-        };
+        let job = Job::queued(
+            new_id(),
+            spec.kind(),
+            spec.to_json()?,
+            super::request_context::current(),
+            None,
+        );
         self.store.insert_job(&job).await?;
         self.job_wake.notify_one();
         tracing::info!(id = %job.id, kind = %job.kind, "job queued");

@@ -25,7 +25,7 @@ use serde::de::DeserializeOwned;
 
 use super::jobs::JobContext;
 use super::{Ursa, UrsaError};
-use crate::model::{Job, RunStatus, now_rfc3339};
+use crate::model::Job;
 
 /// How a worker's job takes part in sharded work.
 #[derive(Debug, Clone)]
@@ -87,23 +87,13 @@ impl Ursa {
             if self.store.get_job(&id).await?.is_some() {
                 continue;
             }
-            let child = Job {
+            let child = Job::queued(
                 id,
-                kind: job.kind,
-                status: RunStatus::Queued,
-                params: job.params.clone(),
-                result: None,
-                error: None,
-                progress: 0.0,
-                message: String::new(),
-                cancel_requested: false,
-                attempts: 0,
-                created_at: now_rfc3339(),
-                started_at: None,
-                finished_at: None,
-                request_id: job.request_id.clone(),
-                parent_id: Some(job.id.clone()),
-            };
+                job.kind,
+                job.params.clone(),
+                job.request_id.clone(),
+                Some(job.id.clone()),
+            );
             self.store.insert_job(&child).await?;
         }
         self.job_wake().notify_waiters();

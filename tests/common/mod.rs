@@ -226,23 +226,8 @@ pub async fn core() -> TestCore {
 
 /// A queued job of `kind` with `params`, as the store takes it.
 pub fn queued_job(id: &str, kind: &str, params: serde_json::Value) -> ursa::model::Job {
-    ursa::model::Job {
-        id: id.into(),
-        kind: ursa::model::JobKind::parse(kind).expect("a job kind"),
-        status: ursa::model::RunStatus::Queued,
-        params,
-        result: None,
-        error: None,
-        progress: 0.0,
-        message: String::new(),
-        cancel_requested: false,
-        attempts: 0,
-        created_at: ursa::model::now_rfc3339(),
-        started_at: None,
-        finished_at: None,
-        request_id: None,
-        parent_id: None,
-    }
+    let kind = ursa::model::JobKind::parse(kind).expect("a job kind");
+    ursa::model::Job::queued(id.into(), kind, params, None, None)
 }
 
 /// The settings of `ursa serve` with their defaults, on free loopback ports, over `dir`, with
