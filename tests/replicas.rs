@@ -231,11 +231,13 @@ async fn api_and_worker_replicas_share_postgres_and_s3_and_survive_a_killed_work
             .filter(|j| j["parent_id"] == id)
             .collect();
         assert_eq!(children.len(), 2, "{children:?}");
-        assert!(
-            children
-                .iter()
-                .all(|c| c["status"] == "finished" && c.get("result").is_none())
-        );
+        // A child still queued or running when the parent ends finds nothing left to do
+        // and finishes on its own, without a result.
+        for child in children {
+            let child = child["id"].as_str().unwrap();
+            let done = common::job_reaches(&api[1].http, child, "finished").await;
+            assert!(done.get("result").is_none(), "{done}");
+        }
     }
 
     // A sweep split across the three workers (`--job-shards 3`: the parent and two child
