@@ -2,7 +2,7 @@
 //!
 //! The crate has two halves (see ARCHITECTURE.md):
 //! - science without I/O: [`cluster`], [`metrics`], [`semantic`], [`robot`], [`trajopt`],
-//!   [`views`], [`datagen`], [`work`] (costs and cooperative interruption);
+//!   [`views`], [`stereo`], [`datagen`], [`work`] (costs and cooperative interruption);
 //! - the service around it: [`service`] (the one core both transports call), [`store`]
 //!   (persistence behind a trait), [`http`] and [`grpc`] (the two faces), [`cli`].
 
@@ -21,6 +21,7 @@ pub mod semantic;
 pub mod server;
 pub mod service;
 pub mod sorting;
+pub mod stereo;
 pub mod store;
 pub mod telemetry;
 pub mod trajopt;

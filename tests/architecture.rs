@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 /// without a runtime, a database or a network.
 const PURE: &[&str] = &[
     "cluster", "metrics", "eval", "sorting", "robot", "trajopt", "views", "semantic", "datagen",
-    "work",
+    "work", "stereo",
 ];
 
 /// What a pure module may not name: I/O, async runtimes, SQL, logging, the transports, and
