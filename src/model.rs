@@ -82,10 +82,11 @@ pub enum JobKind {
     TrajectorySweep,
     ViewScores,
     ViewScorer,
+    LocalizationDataset,
 }
 
 impl JobKind {
-    pub const ALL: [JobKind; 8] = [
+    pub const ALL: [JobKind; 9] = [
         JobKind::Features,
         JobKind::Clustering,
         JobKind::Sorting,
@@ -94,6 +95,7 @@ impl JobKind {
         JobKind::TrajectorySweep,
         JobKind::ViewScores,
         JobKind::ViewScorer,
+        JobKind::LocalizationDataset,
     ];
 
     pub fn as_str(self) -> &'static str {
@@ -106,6 +108,7 @@ impl JobKind {
             JobKind::TrajectorySweep => "trajectory-sweep",
             JobKind::ViewScores => "view-scores",
             JobKind::ViewScorer => "view-scorer",
+            JobKind::LocalizationDataset => "localization-dataset",
         }
     }
 
@@ -340,6 +343,16 @@ pub struct ImageMetadata {
     pub condition: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub label: Option<String>,
+    /// The sample of a stereo localisation dataset the picture belongs to (its labels are
+    /// the dataset's `labels.jsonl` line of that sample).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sample_id: Option<u64>,
+    /// The camera of the rig that took it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<String>,
+    /// What it shows: `robot-tool`, `robot`, `background`, `robot-background`, `robot-free`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kind: Option<String>,
 }
 
 /// One stored picture: where its bytes are (`sha256` in the blob store) and what it shows.

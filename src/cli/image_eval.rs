@@ -165,6 +165,7 @@ fn metadata_of(it: &Item) -> ImageMetadata {
         condition: it.condition.clone(),
         scene: it.scene.clone(),
         view: it.view.clone(),
+        ..ImageMetadata::default()
     }
 }
 

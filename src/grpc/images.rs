@@ -63,6 +63,9 @@ pub fn metadata_from_pb(m: pb::ImageMetadata) -> ImageMetadata {
         scene,
         condition,
         label,
+        sample_id,
+        camera,
+        kind,
     } = m;
     ImageMetadata {
         object_id,
@@ -70,6 +73,9 @@ pub fn metadata_from_pb(m: pb::ImageMetadata) -> ImageMetadata {
         scene,
         condition,
         label,
+        sample_id,
+        camera,
+        kind,
     }
 }
 
@@ -80,6 +86,9 @@ fn metadata_to_pb(m: ImageMetadata) -> pb::ImageMetadata {
         scene,
         condition,
         label,
+        sample_id,
+        camera,
+        kind,
     } = m;
     pb::ImageMetadata {
         object_id,
@@ -87,6 +96,9 @@ fn metadata_to_pb(m: ImageMetadata) -> pb::ImageMetadata {
         scene,
         condition,
         label,
+        sample_id,
+        camera,
+        kind,
     }
 }
 

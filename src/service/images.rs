@@ -67,6 +67,8 @@ pub fn check_metadata(i: usize, m: &ImageMetadata) -> Result<(), UrsaError> {
         ("scene", &m.scene),
         ("condition", &m.condition),
         ("label", &m.label),
+        ("camera", &m.camera),
+        ("kind", &m.kind),
     ] {
         if text
             .as_ref()

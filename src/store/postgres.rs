@@ -27,6 +27,8 @@ static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations/postgres
 
 /// The channel on which job changes are announced (`NOTIFY ursa_jobs, '<job id>'`).
 pub(super) const JOB_CHANNEL: &str = "ursa_jobs";
+/// Payload prefix of an announced event of a job's log (`e:<job id>`).
+pub(super) const EVENT_PREFIX: &str = "e:";
 
 pub struct PgStore {
     pub(super) pool: PgPool,
@@ -34,6 +36,9 @@ pub struct PgStore {
     /// instead of at their next poll. A hint only: a notification lost while the listener
     /// reconnects delays nothing by more than the poll interval.
     wake: Arc<tokio::sync::Notify>,
+    /// Woken when any process appends an event to a job's log (or changes a job): watchers
+    /// read the log at once instead of at their next poll. A hint, as `wake`.
+    events: Arc<tokio::sync::Notify>,
     listener: tokio::task::JoinHandle<()>,
 }
 
@@ -50,10 +55,12 @@ impl PgStore {
             .await?;
         MIGRATOR.run(&pool).await?;
         let wake = Arc::new(tokio::sync::Notify::new());
-        let listener = tokio::spawn(listen(pool.clone(), wake.clone()));
+        let events = Arc::new(tokio::sync::Notify::new());
+        let listener = tokio::spawn(listen(pool.clone(), wake.clone(), events.clone()));
         Ok(PgStore {
             pool,
             wake,
+            events,
             listener,
         })
     }
@@ -78,7 +85,7 @@ impl PgStore {
 }
 
 /// Listens on [`JOB_CHANNEL`] for as long as the store lives, reconnecting after errors.
-async fn listen(pool: PgPool, wake: Arc<tokio::sync::Notify>) {
+async fn listen(pool: PgPool, wake: Arc<tokio::sync::Notify>, events: Arc<tokio::sync::Notify>) {
     loop {
         let mut listener = match PgListener::connect_with(&pool).await {
             Ok(l) => l,
@@ -95,11 +102,17 @@ async fn listen(pool: PgPool, wake: Arc<tokio::sync::Notify>) {
         }
         loop {
             match listener.recv().await {
-                Ok(_) => wake.notify_waiters(),
+                Ok(n) => {
+                    events.notify_waiters();
+                    if !n.payload().starts_with(EVENT_PREFIX) {
+                        wake.notify_waiters();
+                    }
+                }
                 Err(e) => {
                     // Notifications sent meanwhile are lost: wake everyone to re-read.
                     tracing::debug!(error = %e, "job listener lost its connection");
                     wake.notify_waiters();
+                    events.notify_waiters();
                     break;
                 }
             }
@@ -125,8 +138,8 @@ async fn insert_images(
             .transpose()?;
         sqlx::query(
             "INSERT INTO images (id, image_set_id, position, file_name, sha256, format, width, height, bytes,
-                                 object_id, view, scene, condition, label)
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14)",
+                                 object_id, view, scene, condition, label, sample_id, camera, kind)
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17)",
         )
         .bind(&im.id)
         .bind(&im.image_set_id)
@@ -142,6 +155,9 @@ async fn insert_images(
         .bind(&im.metadata.scene)
         .bind(&im.metadata.condition)
         .bind(&im.metadata.label)
+        .bind(im.metadata.sample_id.map(|s| s as i64))
+        .bind(&im.metadata.camera)
+        .bind(&im.metadata.kind)
         .execute(&mut *tx)
         .await?;
     }
@@ -179,6 +195,10 @@ impl Store for PgStore {
 
     fn job_signal(&self) -> Option<Arc<tokio::sync::Notify>> {
         Some(self.wake.clone())
+    }
+
+    fn job_events_signal(&self) -> Option<Arc<tokio::sync::Notify>> {
+        Some(self.events.clone())
     }
 
     async fn close(&self) {

@@ -20,6 +20,7 @@ pub(super) trait Cols {
     fn text(&self, col: &str) -> Result<String, sqlx::Error>;
     fn opt_text(&self, col: &str) -> Result<Option<String>, sqlx::Error>;
     fn int(&self, col: &str) -> Result<i64, sqlx::Error>;
+    fn opt_int(&self, col: &str) -> Result<Option<i64>, sqlx::Error>;
     fn real(&self, col: &str) -> Result<f64, sqlx::Error>;
 }
 
@@ -33,6 +34,9 @@ macro_rules! cols_for {
                 self.try_get(col)
             }
             fn int(&self, col: &str) -> Result<i64, sqlx::Error> {
+                self.try_get(col)
+            }
+            fn opt_int(&self, col: &str) -> Result<Option<i64>, sqlx::Error> {
                 self.try_get(col)
             }
             fn real(&self, col: &str) -> Result<f64, sqlx::Error> {
@@ -159,6 +163,9 @@ pub(super) fn image_from_row(row: &impl Cols) -> Result<ImageRecord, StoreError>
             scene: row.opt_text("scene")?,
             condition: row.opt_text("condition")?,
             label: row.opt_text("label")?,
+            sample_id: row.opt_int("sample_id")?.map(|s| s as u64),
+            camera: row.opt_text("camera")?,
+            kind: row.opt_text("kind")?,
         },
     })
 }

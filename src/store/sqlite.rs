@@ -89,8 +89,8 @@ async fn insert_images(
             .transpose()?;
         sqlx::query(
             "INSERT INTO images (id, image_set_id, position, file_name, sha256, format, width, height, bytes,
-                                 object_id, view, scene, condition, label)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                                 object_id, view, scene, condition, label, sample_id, camera, kind)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(&im.id)
         .bind(&im.image_set_id)
@@ -106,6 +106,9 @@ async fn insert_images(
         .bind(&im.metadata.scene)
         .bind(&im.metadata.condition)
         .bind(&im.metadata.label)
+        .bind(im.metadata.sample_id.map(|s| s as i64))
+        .bind(&im.metadata.camera)
+        .bind(&im.metadata.kind)
         .execute(&mut *tx)
         .await?;
     }

@@ -1,0 +1,5 @@
+-- Pictures of stereo localisation datasets (issue 22): the sample they belong to, the camera
+-- that took them and what they show.
+ALTER TABLE images ADD COLUMN sample_id BIGINT;
+ALTER TABLE images ADD COLUMN camera TEXT;
+ALTER TABLE images ADD COLUMN kind TEXT;
