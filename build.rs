@@ -10,6 +10,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "proto/ursa/v1/images.proto",
         "proto/ursa/v1/models.proto",
         "proto/ursa/v1/learning.proto",
+        "proto/ursa/v1/localization.proto",
         "proto/ursa/v1/job_kinds.proto",
         "proto/ursa/v1/jobs.proto",
         "proto/ursa/v1/sorting.proto",

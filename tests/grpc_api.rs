@@ -658,3 +658,94 @@ async fn jobs_have_typed_kinds_and_statuses() {
     assert!(e.message().starts_with("params"), "{e:?}");
     s.shutdown().await;
 }
+
+/// A stereo localisation dataset through the typed job API: the request's messages (a rig,
+/// a tool), a bad one refused naming its field, and the typed result.
+#[tokio::test]
+async fn localization_datasets_are_typed_jobs() {
+    use ursa::grpc::pb::job_params::Kind;
+    use ursa::grpc::pb::job_result::Kind as ResultKind;
+    use ursa::grpc::pb::job_service_client::JobServiceClient;
+    use ursa::grpc::pb::{
+        CameraSpec, CreateJobRequest, GetJobRequest, JobParams, JobStatus,
+        LocalizationDatasetRequest, PictureFormat, Vec3,
+    };
+    let s = start().await;
+    let mut jobs = JobServiceClient::connect(s.grpc.clone()).await.unwrap();
+    let camera = |name: &str, y: f64, look_x: f64| CameraSpec {
+        name: name.into(),
+        width: 160,
+        height: 120,
+        fx: 155.0,
+        fy: 155.0,
+        position_mm: Some(Vec3 {
+            x: 1700.0,
+            y,
+            z: 900.0,
+        }),
+        look_at_mm: Some(Vec3 {
+            x: look_x,
+            y: 0.0,
+            z: 350.0,
+        }),
+        ..Default::default()
+    };
+    let request = |cameras: Vec<CameraSpec>, tools: Vec<String>| CreateJobRequest {
+        params: Some(JobParams {
+            kind: Some(Kind::LocalizationDataset(LocalizationDatasetRequest {
+                cameras,
+                tools,
+                samples: Some(3),
+                seed: Some(2),
+                format: PictureFormat::Png.into(),
+                ..Default::default()
+            })),
+        }),
+    };
+    let rig = || vec![camera("left", -350.0, 550.0), camera("right", 350.0, 550.0)];
+    let e = jobs
+        .create_job(request(rig(), vec!["hammer".into()]))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(
+        e.message()
+            .starts_with("params.localization_dataset.tools[0]"),
+        "{e:?}"
+    );
+    let mut no_pose = rig();
+    no_pose[1].look_at_mm = None;
+    let e = jobs.create_job(request(no_pose, vec![])).await.unwrap_err();
+    assert!(
+        e.message()
+            .starts_with("params.localization_dataset.cameras[1].look_at_mm"),
+        "{e:?}"
+    );
+    let job = jobs
+        .create_job(request(rig(), vec![]))
+        .await
+        .unwrap()
+        .into_inner();
+    let done = loop {
+        let j = jobs
+            .get_job(GetJobRequest { id: job.id.clone() })
+            .await
+            .unwrap()
+            .into_inner();
+        if j.status == JobStatus::Finished as i32 {
+            break j;
+        }
+        assert!(
+            j.status == JobStatus::Queued as i32 || j.status == JobStatus::Running as i32,
+            "{j:?}"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    };
+    let Some(ResultKind::LocalizationDataset(r)) = done.result.and_then(|r| r.kind) else {
+        panic!("a localization result");
+    };
+    assert_eq!((r.samples, r.pictures, r.cameras.len()), (3, 30, 2));
+    assert_eq!(r.rejections.unwrap().kept, 3);
+    assert!(r.triangulation_labels_mm.unwrap().worst < 1e-3);
+    s.shutdown().await;
+}

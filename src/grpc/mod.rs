@@ -17,6 +17,7 @@ mod clustering;
 pub mod images;
 mod job_kinds;
 mod jobs;
+mod localization;
 mod models;
 pub mod observe;
 mod sorting;

@@ -8,6 +8,7 @@ pub(crate) mod auth;
 mod datasets;
 mod images;
 mod jobs;
+mod localization;
 pub(crate) mod observe;
 pub mod openapi;
 pub mod origin;
@@ -107,6 +108,7 @@ pub(crate) fn api() -> OpenApiRouter<Arc<HttpState>> {
         .merge(datasets::routes())
         .merge(images::routes())
         .merge(jobs::routes())
+        .merge(localization::routes())
         .merge(sorting::routes())
         .merge(tokens::routes())
         .merge(trajectories::routes())

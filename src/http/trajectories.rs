@@ -40,6 +40,15 @@ pub(super) struct Queued {
     status: RunStatus,
 }
 
+impl Queued {
+    pub(super) fn of(job: &crate::model::Job) -> Queued {
+        Queued {
+            id: job.id.clone(),
+            status: job.status,
+        }
+    }
+}
+
 /// Queues a trajectory-learning job (thesis chapter 7) against the simulated arm.
 #[utoipa::path(
     post, path = "/v1/trajectory-jobs", tag = "trajectories", request_body = TrajectoryRequest,

@@ -93,6 +93,7 @@ pub enum JobResult {
     TrajectorySweep(SweepResult),
     ViewScores(ViewScoresResult),
     ViewScorer(Box<ViewScorerResult>),
+    LocalizationDataset(Box<super::localization::LocalizationDatasetResult>),
 }
 
 impl JobResult {
@@ -106,6 +107,7 @@ impl JobResult {
             JobResult::TrajectorySweep(_) => JobKind::TrajectorySweep,
             JobResult::ViewScores(_) => JobKind::ViewScores,
             JobResult::ViewScorer(_) => JobKind::ViewScorer,
+            JobResult::LocalizationDataset(_) => JobKind::LocalizationDataset,
         }
     }
 
@@ -120,6 +122,7 @@ impl JobResult {
             JobResult::TrajectorySweep(r) => serde_json::to_value(r),
             JobResult::ViewScores(r) => serde_json::to_value(r),
             JobResult::ViewScorer(r) => serde_json::to_value(r),
+            JobResult::LocalizationDataset(r) => serde_json::to_value(r),
         };
         value.map_err(|e| UrsaError::Internal(format!("job result: {e}")))
     }
@@ -142,6 +145,9 @@ impl JobResult {
             JobKind::TrajectorySweep => JobResult::TrajectorySweep(read(kind, value)?),
             JobKind::ViewScores => JobResult::ViewScores(read(kind, value)?),
             JobKind::ViewScorer => JobResult::ViewScorer(Box::new(read(kind, value)?)),
+            JobKind::LocalizationDataset => {
+                JobResult::LocalizationDataset(Box::new(read(kind, value)?))
+            }
         })
     }
 }

@@ -15,6 +15,8 @@
 //! - `view-scores`: the semantic view scores s(I), S(I) of a set's pictures
 //!   ([`super::view_selection`]); resumable (Monte Carlo chunks are checkpointed).
 //! - `view-scorer`: cross-validated training of a view scorer, stored under its name.
+//! - `localization-dataset`: the body of `POST /v1/localization-datasets`: stereo pictures
+//!   of the simulated robot holding a tool, labelled ([`super::localization`]); resumable.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -27,6 +29,7 @@ use serde_json::json;
 
 use super::evaluation::EvaluationRequest;
 use super::job_records::{ClusteringResult, FeaturesResult, JobResult, SortingResult};
+use super::localization::LocalizationDatasetRequest;
 use super::trajectories::SweepRequest;
 use super::view_selection::{ViewScorerRequest, ViewScoresRequest};
 use super::{ClusterRequest, SortRequest, TrajectoryRequest, Ursa, UrsaError, parse_json};
@@ -53,6 +56,7 @@ pub enum JobSpec {
     TrajectorySweep(SweepRequest),
     ViewScores(ViewScoresRequest),
     ViewScorer(ViewScorerRequest),
+    LocalizationDataset(LocalizationDatasetRequest),
 }
 
 impl JobSpec {
@@ -66,6 +70,7 @@ impl JobSpec {
             JobSpec::TrajectorySweep(_) => JobKind::TrajectorySweep,
             JobSpec::ViewScores(_) => JobKind::ViewScores,
             JobSpec::ViewScorer(_) => JobKind::ViewScorer,
+            JobSpec::LocalizationDataset(_) => JobKind::LocalizationDataset,
         }
     }
 
@@ -84,6 +89,9 @@ impl JobSpec {
             JobKind::TrajectorySweep => JobSpec::TrajectorySweep(parse_json(b, root, prefix)?),
             JobKind::ViewScores => JobSpec::ViewScores(parse_json(b, root, prefix)?),
             JobKind::ViewScorer => JobSpec::ViewScorer(parse_json(b, root, prefix)?),
+            JobKind::LocalizationDataset => {
+                JobSpec::LocalizationDataset(parse_json(b, root, prefix)?)
+            }
         })
     }
 
@@ -98,6 +106,7 @@ impl JobSpec {
             JobSpec::TrajectorySweep(r) => serde_json::to_value(r),
             JobSpec::ViewScores(r) => serde_json::to_value(r),
             JobSpec::ViewScorer(r) => serde_json::to_value(r),
+            JobSpec::LocalizationDataset(r) => serde_json::to_value(r),
         };
         value.map_err(|e| UrsaError::Internal(format!("job parameters: {e}")))
     }
@@ -113,6 +122,7 @@ impl JobSpec {
             JobSpec::TrajectorySweep(r) => r.check().map(drop),
             JobSpec::ViewScores(r) => r.check(),
             JobSpec::ViewScorer(r) => r.check(),
+            JobSpec::LocalizationDataset(r) => r.plan().map(drop),
         }
     }
 
@@ -124,6 +134,7 @@ impl JobSpec {
             JobSpec::TrajectorySweep(r) => &mut r.request.seed,
             JobSpec::ViewScores(r) => &mut r.seed,
             JobSpec::ViewScorer(r) => &mut r.seed,
+            JobSpec::LocalizationDataset(r) => &mut r.seed,
             JobSpec::Features(_)
             | JobSpec::Clustering(_)
             | JobSpec::Sorting(_)
@@ -341,6 +352,7 @@ impl Ursa {
                 let plan = r.check()?;
                 self.admit_learning(&plan, rayon::current_num_threads())?;
             }
+            JobSpec::LocalizationDataset(r) => self.admit_localization(r).await?,
         }
         Ok(())
     }
@@ -417,8 +429,10 @@ impl Ursa {
             done: false,
         };
         let stopping = self.stopping.subscribe();
+        let appended = self.store.job_events_signal();
         let events = futures::stream::unfold(state, move |mut s| {
             let mut stopping = stopping.clone();
+            let appended = appended.clone();
             async move {
                 loop {
                     if let Some(event) = s.buffer.pop_front() {
@@ -450,6 +464,13 @@ impl Ursa {
                     } else if s.buffer.is_empty() {
                         tokio::select! {
                             _ = tokio::time::sleep(WATCH_POLL) => {}
+                            // Another process appended an event (PostgreSQL's NOTIFY).
+                            _ = async {
+                                match &appended {
+                                    Some(n) => n.notified().await,
+                                    None => std::future::pending().await,
+                                }
+                            } => {}
                             _ = async { let _ = stopping.wait_for(|&stop| stop).await; } => {
                                 // The server is stopping: a final event, then the end of the
                                 // stream, so that shutdown does not wait for the watcher.
@@ -563,6 +584,9 @@ impl Ursa {
                         })?,
                 )
             }
+            JobSpec::LocalizationDataset(request) => JobResult::LocalizationDataset(Box::new(
+                self.generate_localization_dataset(&request, ctx).await?,
+            )),
             JobSpec::ViewScorer(request) => {
                 JobResult::ViewScorer(Box::new(self.train_view_scorer(&request, ctx).await?))
             }

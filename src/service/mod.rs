@@ -19,6 +19,8 @@ pub mod gauges;
 pub mod images;
 pub mod job_records;
 pub mod jobs;
+pub mod localization;
+pub mod localization_export;
 mod paging;
 pub mod request_context;
 pub mod review;
@@ -655,6 +657,24 @@ impl Ursa {
         let name = resource_name(name, "images")?;
         let id = new_id();
         let records = self.checked_images(&id, files, metadata).await?;
+        self.insert_image_set(id, name, records).await
+    }
+
+    /// A set with no pictures yet, that work fills (a localisation dataset's).
+    pub(crate) async fn create_empty_image_set(
+        &self,
+        name: Option<String>,
+    ) -> Result<ImageSetMeta, UrsaError> {
+        let name = resource_name(name, "images")?;
+        self.insert_image_set(new_id(), name, Vec::new()).await
+    }
+
+    async fn insert_image_set(
+        &self,
+        id: String,
+        name: String,
+        records: Vec<ImageRecord>,
+    ) -> Result<ImageSetMeta, UrsaError> {
         let meta = ImageSetMeta {
             id,
             name,

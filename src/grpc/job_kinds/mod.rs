@@ -34,6 +34,7 @@ pub(super) fn kind_of(p: &P) -> (JobKind, &'static str) {
         P::TrajectorySweep(_) => (JobKind::TrajectorySweep, "params.trajectory_sweep."),
         P::ViewScores(_) => (JobKind::ViewScores, "params.view_scores."),
         P::ViewScorer(_) => (JobKind::ViewScorer, "params.view_scorer."),
+        P::LocalizationDataset(_) => (JobKind::LocalizationDataset, "params.localization_dataset."),
     }
 }
 
@@ -47,6 +48,7 @@ pub(super) fn kind_to_pb(kind: JobKind) -> pb::JobKind {
         JobKind::TrajectorySweep => pb::JobKind::TrajectorySweep,
         JobKind::ViewScores => pb::JobKind::ViewScores,
         JobKind::ViewScorer => pb::JobKind::ViewScorer,
+        JobKind::LocalizationDataset => pb::JobKind::LocalizationDataset,
     }
 }
 
@@ -62,6 +64,7 @@ pub(super) fn kind_from_pb(kind: pb::JobKind) -> Option<JobKind> {
         pb::JobKind::TrajectorySweep => JobKind::TrajectorySweep,
         pb::JobKind::ViewScores => JobKind::ViewScores,
         pb::JobKind::ViewScorer => JobKind::ViewScorer,
+        pb::JobKind::LocalizationDataset => JobKind::LocalizationDataset,
     })
 }
 
@@ -89,6 +92,9 @@ pub(super) fn spec_from_pb(p: P) -> Result<JobSpec, UrsaError> {
         }
         P::ViewScores(r) => JobSpec::ViewScores(view_scores_from_pb(r)?),
         P::ViewScorer(r) => JobSpec::ViewScorer(view_scorer_from_pb(r)?),
+        P::LocalizationDataset(r) => {
+            JobSpec::LocalizationDataset(super::localization::request_from_pb(r)?)
+        }
     })
 }
 
@@ -114,6 +120,9 @@ pub(super) fn spec_to_pb(s: JobSpec) -> P {
         }
         JobSpec::ViewScores(r) => P::ViewScores(view_scores_to_pb(r)),
         JobSpec::ViewScorer(r) => P::ViewScorer(view_scorer_to_pb(r)),
+        JobSpec::LocalizationDataset(r) => {
+            P::LocalizationDataset(super::localization::request_to_pb(r))
+        }
     }
 }
 
@@ -505,6 +514,19 @@ mod tests {
                 JobKind::ViewScores,
                 r#"{"image_set_id": "s", "pipeline": {"model": "m", "algorithm": "kmeans"},
                     "problems": 50, "seed": 1}"#,
+            ),
+            (
+                JobKind::LocalizationDataset,
+                r#"{"name": "d", "robot": "ur10", "tools": ["marker", "chisel"], "samples": 7,
+                    "cameras": [{"name": "a", "width": 320, "height": 240, "fx": 300, "fy": 300,
+                                 "position_mm": [1500, -300, 900], "look_at_mm": [500, 0, 300]},
+                                {"name": "b", "width": 320, "height": 240, "fx": 300, "fy": 310,
+                                 "cx": 150, "cy": 120, "position_mm": [1500, 300, 900],
+                                 "look_at_mm": [500, 0, 300], "up": [0, 0, 1]}],
+                    "cuboid": {"min_mm": [400, -100, 100], "max_mm": [600, 100, 300]},
+                    "depth_range_mm": [500, 2000], "table_z_mm": -5, "seed": 4,
+                    "distractors": 3, "noise": 2.5, "format": "png",
+                    "lighting": {"gain": [0.9, 1.1], "temperature_k": [4000, 6000], "highlight": false}}"#,
             ),
             (
                 JobKind::ViewScorer,

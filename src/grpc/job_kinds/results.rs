@@ -123,6 +123,9 @@ pub(in crate::grpc) fn result_to_pb(r: JobResult) -> pb::JobResult {
                 report: Some(selection_report_to_pb(report)),
             })
         }
+        JobResult::LocalizationDataset(r) => {
+            R::LocalizationDataset(crate::grpc::localization::result_to_pb(*r))
+        }
     };
     pb::JobResult { kind: Some(kind) }
 }

@@ -1,0 +1,301 @@
+//! Stereo localisation datasets end to end over HTTP (issue 22): bad requests refused naming
+//! their field with nothing stored, a small dataset generated as a job into an image set with
+//! its labels, and its export archive read back.
+
+mod common;
+
+use serde_json::{Value, json};
+
+async fn post(url: &str, body: &Value) -> (u16, Value) {
+    let r = reqwest::Client::new()
+        .post(url)
+        .json(body)
+        .send()
+        .await
+        .unwrap();
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
+async fn get(url: &str) -> Value {
+    reqwest::get(url).await.unwrap().json().await.unwrap()
+}
+
+fn camera(name: &str, y: f64, look_at: [f64; 3]) -> Value {
+    json!({"name": name, "width": 320, "height": 240, "fx": 310, "fy": 310,
+           "position_mm": [1700, y, 900], "look_at_mm": look_at})
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn datasets_are_checked_generated_labelled_and_exported() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = common::start_server(&common::serve_config(dir.path())).await;
+    let url = format!("{}/v1/localization-datasets", server.http);
+    let rig = json!([
+        camera("left", -350.0, [550.0, 0.0, 350.0]),
+        camera("right", 350.0, [550.0, 0.0, 350.0])
+    ]);
+
+    // Bad input: a 400 naming the field, and nothing stored.
+    let bad = [
+        (json!({"robot": "puma560"}), "robot"),
+        (json!({"tools": ["hammer"]}), "tools[0]"),
+        (
+            json!({"cameras": [camera("left", -350.0, [550.0, 0.0, 350.0]), camera("right", 350.0, [3000.0, 350.0, 900.0])]}),
+            "cameras",
+        ),
+        (
+            json!({"cameras": rig, "cuboid": {"min_mm": [3000, 3000, 100], "max_mm": [3100, 3100, 200]}}),
+            "cuboid",
+        ),
+        (
+            json!({"cameras": rig, "depth_range_mm": [900, 1700], "cuboid": {"min_mm": [500, -50, 900], "max_mm": [600, 50, 1000]}}),
+            "cuboid",
+        ),
+        (json!({"samples": 0}), "samples"),
+        (
+            json!({"cameras": [camera("only", 0.0, [550.0, 0.0, 350.0])]}),
+            "cameras",
+        ),
+    ];
+    for (body, field) in bad {
+        let (status, answer) = post(&url, &body).await;
+        assert_eq!(status, 400, "{body}: {answer}");
+        assert_eq!(answer["error"]["field"], field, "{body}: {answer}");
+    }
+    let jobs = get(&format!("{}/v1/jobs", server.http)).await;
+    assert_eq!(jobs["jobs"].as_array().unwrap().len(), 0, "{jobs}");
+    let sets = get(&format!("{}/v1/image-sets", server.http)).await;
+    assert_eq!(sets["image_sets"].as_array().unwrap().len(), 0, "{sets}");
+
+    // A small dataset: 20 samples (two chunks), exact pixels.
+    let body = json!({"name": "stereo", "cameras": rig, "samples": 20, "seed": 5,
+                      "tools": ["screwdriver", "marker"], "format": "png"});
+    let (status, queued) = post(&url, &body).await;
+    assert_eq!(status, 202, "{queued}");
+    let id = queued["id"].as_str().unwrap();
+    let job = common::job_reaches(&server.http, id, "finished").await;
+    let result = &job["result"];
+    assert_eq!(result["samples"], 20);
+    assert_eq!(result["pictures"], 200);
+    assert_eq!(result["rejections"]["kept"], 20, "{result}");
+    assert!(result["rejections"]["draws"].as_u64().unwrap() > 20);
+    assert!(
+        result["mask_iou"]["mean"].as_f64().unwrap() >= 0.95,
+        "{result}"
+    );
+    assert!(
+        result["triangulation_labels_mm"]["worst"].as_f64().unwrap() < 1e-3,
+        "{result}"
+    );
+    let same = get(&format!("{url}/{id}")).await;
+    assert_eq!(same["result"], *result);
+
+    // The image set: ten pictures per sample, with their sample, camera and kind.
+    let set_id = result["image_set_id"].as_str().unwrap();
+    let set = get(&format!("{}/v1/image-sets/{set_id}", server.http)).await;
+    let images = set["images"].as_array().unwrap();
+    assert_eq!(images.len(), 200);
+    let mut kinds = std::collections::BTreeMap::new();
+    for im in images {
+        assert_eq!(
+            (im["width"].as_u64(), im["height"].as_u64()),
+            (Some(320), Some(240))
+        );
+        assert!(im["sample_id"].as_u64().unwrap() < 20);
+        *kinds
+            .entry((
+                im["camera"].as_str().unwrap().to_string(),
+                im["kind"].as_str().unwrap().to_string(),
+            ))
+            .or_insert(0) += 1;
+    }
+    assert_eq!(kinds.len(), 10, "{kinds:?}");
+    assert!(kinds.values().all(|&n| n == 20), "{kinds:?}");
+
+    // The export: labels.jsonl with a line per sample, and every picture.
+    let archive = reqwest::get(format!("{url}/{id}/export")).await.unwrap();
+    assert_eq!(archive.status().as_u16(), 200);
+    assert_eq!(archive.headers()["content-type"], "application/x-tar");
+    let bytes = archive.bytes().await.unwrap();
+    let labels = ursa::service::localization_export::labels_of_archive(&bytes).unwrap();
+    assert_eq!(labels.len(), 20);
+    let mut names = std::collections::BTreeSet::new();
+    let mut tar = tar::Archive::new(&bytes[..]);
+    for entry in tar.entries().unwrap() {
+        names.insert(entry.unwrap().path().unwrap().to_string_lossy().to_string());
+    }
+    assert_eq!(
+        names.len(),
+        202,
+        "labels.jsonl, dataset.json and 200 pictures"
+    );
+    for (i, label) in labels.iter().enumerate() {
+        assert_eq!(label.sample_id, i as u64);
+        assert_eq!(label.cameras.len(), 2);
+        for cam in &label.cameras {
+            assert!(
+                cam.pixel[0] >= 0.0
+                    && cam.pixel[0] < 320.0
+                    && cam.pixel[1] >= 0.0
+                    && cam.pixel[1] < 240.0
+            );
+            assert!(cam.tip_mm[2] > 0.0, "in front of the camera");
+            for file in cam.pictures.values() {
+                assert!(names.contains(&format!("pictures/{file}")), "{file}");
+            }
+        }
+    }
+    // Backgrounds from an image set (photographs of a workshop, in a real cell): the
+    // background pictures are crops of them; a set that does not exist is a 400.
+    let (status, answer) = post(
+        &url,
+        &json!({"cameras": rig, "samples": 2, "backgrounds_image_set_id": "nope"}),
+    )
+    .await;
+    assert_eq!(
+        (status, answer["error"]["field"].as_str()),
+        (400, Some("backgrounds_image_set_id")),
+        "{answer}"
+    );
+    let photo = image::RgbImage::from_fn(400, 300, |x, y| {
+        image::Rgb([(x / 2) as u8, (y / 2) as u8, 200])
+    });
+    let form = reqwest::multipart::Form::new().part(
+        "image",
+        reqwest::multipart::Part::bytes(common::png(photo)).file_name("workshop.png"),
+    );
+    let backgrounds: Value = reqwest::Client::new()
+        .post(format!("{}/v1/image-sets", server.http))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let body = json!({"cameras": rig, "samples": 2, "seed": 1, "format": "png",
+                      "backgrounds_image_set_id": backgrounds["id"]});
+    let (status, queued) = post(&url, &body).await;
+    assert_eq!(status, 202, "{queued}");
+    let done = common::job_reaches(&server.http, queued["id"].as_str().unwrap(), "finished").await;
+    let set_id = done["result"]["image_set_id"].as_str().unwrap();
+    let set = get(&format!("{}/v1/image-sets/{set_id}", server.http)).await;
+    let background = set["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|im| im["kind"] == "background")
+        .unwrap();
+    let bytes = reqwest::get(format!(
+        "{}/v1/image-sets/{set_id}/images/{}",
+        server.http,
+        background["id"].as_str().unwrap()
+    ))
+    .await
+    .unwrap()
+    .bytes()
+    .await
+    .unwrap();
+    let picture = image::load_from_memory(&bytes).unwrap().to_rgb8();
+    // The photograph's blue channel is 200 everywhere: so is the backdrop's, lit by the
+    // sample's light (gain and tint), wherever no distractor lies.
+    let blue: Vec<u8> = picture.pixels().map(|p| p.0[2]).collect();
+    let median = {
+        let mut b = blue.clone();
+        b.sort();
+        b[b.len() / 2]
+    };
+    assert!((120..=255).contains(&median), "{median}");
+    assert!(
+        done["result"]["mask_iou"]["mean"].as_f64().unwrap() > 0.9,
+        "{done}"
+    );
+
+    // Not a dataset: 404.
+    let other = reqwest::get(format!("{url}/nope/export")).await.unwrap();
+    assert_eq!(other.status().as_u16(), 404);
+    server.shutdown().await;
+}
+
+/// A dataset whose server stops mid-way is resumed by the next one: every sample stored once,
+/// the labels whole, the same pictures as a run without the stop.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dataset_interrupted_by_a_restart_resumes_without_loss() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = common::serve_config(dir.path());
+    let server = common::start_server(&config).await;
+    let url = format!("{}/v1/localization-datasets", server.http);
+    let rig = json!([
+        camera("left", -350.0, [550.0, 0.0, 350.0]),
+        camera("right", 350.0, [550.0, 0.0, 350.0])
+    ]);
+    let body =
+        json!({"cameras": rig, "samples": 160, "seed": 9, "format": "png", "distractors": 1});
+    let (status, queued) = post(&url, &body).await;
+    assert_eq!(status, 202, "{queued}");
+    let id = queued["id"].as_str().unwrap().to_string();
+    // Stop once some chunks are stored, before the end.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    loop {
+        let job = get(&format!("{url}/{id}")).await;
+        assert_ne!(
+            job["status"], "finished",
+            "the dataset ended before the stop: make it longer"
+        );
+        if job["progress"].as_f64().unwrap_or(0.0) >= 0.2 {
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "{job}");
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    server.shutdown().await;
+
+    let server = common::start_server(&config).await;
+    let url = format!("{}/v1/localization-datasets", server.http);
+    let job = common::job_reaches(&server.http, &id, "finished").await;
+    let result = &job["result"];
+    assert_eq!(result["rejections"]["kept"], 160, "{result}");
+    let set_id = result["image_set_id"].as_str().unwrap();
+    let set = get(&format!("{}/v1/image-sets/{set_id}", server.http)).await;
+    let names: std::collections::BTreeSet<String> = set["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|im| im["file_name"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(
+        set["images"].as_array().unwrap().len(),
+        1600,
+        "every picture once"
+    );
+    assert_eq!(names.len(), 1600);
+    let bytes = reqwest::get(format!("{url}/{id}/export"))
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
+    let labels = ursa::service::localization_export::labels_of_archive(&bytes).unwrap();
+    assert_eq!(labels.len(), 160);
+    assert!(
+        labels
+            .iter()
+            .enumerate()
+            .all(|(i, l)| l.sample_id == i as u64)
+    );
+
+    // The same request from scratch makes the same samples (the seed and the index fix them).
+    let (_, again) = post(&url, &body).await;
+    let again = common::job_reaches(&server.http, again["id"].as_str().unwrap(), "finished").await;
+    let bytes = reqwest::get(format!("{url}/{}/export", again["id"].as_str().unwrap()))
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
+    let fresh = ursa::service::localization_export::labels_of_archive(&bytes).unwrap();
+    assert_eq!(fresh, labels);
+    assert_eq!(again["result"]["rejections"], result["rejections"]);
+    server.shutdown().await;
+}
