@@ -4,6 +4,7 @@
 
 pub mod extraction;
 pub mod load;
+pub mod localization;
 pub mod pages;
 pub mod scorer_training;
 pub mod trajectory;

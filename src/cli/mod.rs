@@ -5,6 +5,7 @@ mod client;
 mod deep_eval;
 mod image_eval;
 mod local;
+mod localization_eval;
 pub(crate) mod resources;
 mod tokens;
 mod trajectories;
@@ -197,6 +198,9 @@ pub enum EvalCommand {
     /// Deep clustering on UMist and COIL-100 (thesis Appendix E): JULE vs ward and gdl.
     #[command(name = "deep-clustering")]
     DeepClustering(deep_eval::DeepEvalArgs),
+    /// Stereo localisation (thesis chapter 8): a generated dataset's classical baselines and
+    /// a regressor from CNN features to the tool tip, against the training samples.
+    Localization(localization_eval::LocalizationEvalArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -224,6 +228,9 @@ pub enum BenchCommand {
     /// The view scorer's MLP: a training step hand-written vs on candle (autodiff).
     #[command(name = "scorer-training")]
     ScorerTraining(crate::bench::scorer_training::ScorerTrainingBench),
+    /// A stereo localisation dataset (3,000 samples, 640 x 480 by default) generated and
+    /// exported by a server on this machine, timed, with its figures.
+    Localization(crate::bench::localization::LocalizationBench),
 }
 
 /// The `--server` value as a base URL: `http://` added when no scheme is given (a newcomer's
@@ -320,6 +327,9 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(EvalCommand::DeepClustering(args)) => {
             deep_eval::deep_clustering(args, json).await
         }
+        Command::Eval(EvalCommand::Localization(args)) => {
+            localization_eval::localization(args, json).await
+        }
         Command::Bench(BenchCommand::Extraction(b)) => {
             tokio::task::spawn_blocking(move || crate::bench::extraction::run_extraction(&b))
                 .await?
@@ -343,6 +353,9 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
                 .await?
         }
         Command::Bench(BenchCommand::Load(b)) => crate::bench::load::run_load(&b).await,
+        Command::Bench(BenchCommand::Localization(b)) => {
+            crate::bench::localization::run_localization(&b).await
+        }
         Command::Bench(BenchCommand::Pages(b)) => crate::bench::pages::run_pages(&b).await,
         Command::Bench(BenchCommand::Clustering(b)) => {
             let mut extra = Vec::new();
