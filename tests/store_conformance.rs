@@ -77,6 +77,9 @@ fn image(id: &str, set: &str, sha: &str) -> ImageRecord {
         metadata: ImageMetadata {
             object_id: Some(format!("o-{id}")),
             label: Some("cup".into()),
+            sample_id: Some(7),
+            camera: Some("left".into()),
+            kind: Some("robot-free".into()),
             ..Default::default()
         },
     }
@@ -665,8 +668,69 @@ async fn the_postgres_store_conforms() {
             .unwrap(),
     );
     conformance(store.clone()).await;
+    events_are_announced_to_other_processes(store.as_ref(), &url).await;
     store.close().await;
     common::drop_postgres_database(&url);
+}
+
+/// An event appended through one store (a worker's process) wakes the watchers of another
+/// (an API replica's) at once, through PostgreSQL's NOTIFY; a progress write too.
+async fn events_are_announced_to_other_processes(store: &dyn Store, url: &str) {
+    let other = ursa::store::postgres::PgStore::open(url, 2).await.unwrap();
+    let signal = other
+        .job_events_signal()
+        .expect("PostgreSQL announces events");
+    store
+        .insert_job(&common::queued_job(
+            "announced",
+            "trajectory",
+            serde_json::json!({}),
+        ))
+        .await
+        .unwrap();
+    // Jobs the suite left queued are claimed first (oldest first): claim until ours.
+    loop {
+        let job = store.claim_job("w", 0, i64::MAX, 3).await.unwrap();
+        if job.expect("the announced job is claimable").id == "announced" {
+            break;
+        }
+    }
+    // The other store's LISTEN starts in the background when it opens: log events until it
+    // hears one; from then on, each write is heard.
+    let mut tries = 0;
+    while !heard(store, &signal, 0).await {
+        tries += 1;
+        assert!(tries < 10, "the other process never heard of an event");
+    }
+    for write in 1..5 {
+        assert!(
+            heard(store, &signal, write).await,
+            "write {write} not heard"
+        );
+    }
+    other.close().await;
+}
+
+/// Whether `signal` wakes within 2 s of a write to job `announced` (a log event for even
+/// `write`, progress for odd).
+async fn heard(store: &dyn Store, signal: &tokio::sync::Notify, write: u32) -> bool {
+    let woken = signal.notified();
+    tokio::pin!(woken);
+    woken.as_mut().enable();
+    if write.is_multiple_of(2) {
+        let data = serde_json::json!({"i": write});
+        assert!(store.job_log("announced", "w", &data).await.unwrap());
+    } else {
+        assert!(
+            store
+                .job_progress("announced", "w", 0.5, "half")
+                .await
+                .unwrap()
+        );
+    }
+    tokio::time::timeout(std::time::Duration::from_secs(2), woken)
+        .await
+        .is_ok()
 }
 
 /// The child half of [`claims_by_several_processes`]: claims jobs from the store named by

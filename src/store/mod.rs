@@ -255,6 +255,13 @@ pub trait Store: JobStore + TokenStore + Send + Sync + 'static {
         None
     }
 
+    /// Woken when any process appends an event to a job's log, where the database can tell:
+    /// the watchers of jobs (SSE, gRPC streams) read the log at once instead of at their
+    /// next poll. `None`: the watchers poll.
+    fn job_events_signal(&self) -> Option<Arc<tokio::sync::Notify>> {
+        None
+    }
+
     /// Each connection pool's connections and how long taking one takes now, for the
     /// metrics.
     async fn pool_state(&self) -> Vec<PoolState>;

@@ -7,13 +7,14 @@
 //! are numbered from `jobs.last_event_seq`, incremented under the job row's lock in the
 //! transaction that appends them, so two writers of one job's log (its worker and a cancel
 //! from another replica) never pick the same number. New, handed-back and finished jobs are
-//! announced on [`JOB_CHANNEL`] at commit.
+//! announced on [`JOB_CHANNEL`] at commit, and so is every appended event (payload
+//! `e:<job id>`: it wakes watchers, not idle workers).
 
 use async_trait::async_trait;
 use serde_json::json;
 use sqlx::{Postgres, Row, Transaction};
 
-use super::postgres::{JOB_CHANNEL, PgStore};
+use super::postgres::{EVENT_PREFIX, JOB_CHANNEL, PgStore};
 use super::rows::{into_page, job_from_row, job_kind, json, run_status, status_event};
 use super::{JobFilter, JobStore, LeaseState, StoreError};
 use crate::model::{Job, JobEvent, JobKind, Page, PageRequest, RunStatus, now_rfc3339};
@@ -40,6 +41,12 @@ async fn append_event(
     .bind(data.to_string())
     .execute(&mut **tx)
     .await?;
+    // Watchers of the job (SSE, gRPC) in any process read its log at once.
+    sqlx::query("SELECT pg_notify($1, $2)")
+        .bind(JOB_CHANNEL)
+        .bind(format!("{EVENT_PREFIX}{job_id}"))
+        .execute(&mut **tx)
+        .await?;
     Ok(())
 }
 
