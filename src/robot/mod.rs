@@ -33,6 +33,21 @@ pub struct DhRow {
     pub alpha: f64,
 }
 
+impl DhRow {
+    /// The link's transform at joint angle `q_deg`: `Rz(q) Tz(d) Tx(a) Rx(alpha)`.
+    #[rustfmt::skip]
+    pub fn transform(&self, q_deg: f64) -> Matrix4<f64> {
+        let (st, ct) = q_deg.to_radians().sin_cos();
+        let (sa, ca) = self.alpha.sin_cos();
+        Matrix4::new(
+            ct, -st * ca,  st * sa, self.a * ct,
+            st,  ct * ca, -ct * sa, self.a * st,
+            0.0,      sa,       ca,      self.d,
+            0.0,     0.0,      0.0,         1.0,
+        )
+    }
+}
+
 /// A serial arm: DH rows and joint limits in degrees.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Arm {
@@ -118,16 +133,7 @@ impl Arm {
     pub fn fk(&self, q_deg: &[f64]) -> Matrix4<f64> {
         let mut t = Matrix4::identity();
         for (row, q) in self.dh.iter().zip(q_deg) {
-            let (st, ct) = q.to_radians().sin_cos();
-            let (sa, ca) = row.alpha.sin_cos();
-            #[rustfmt::skip]
-            let link = Matrix4::new(
-                ct, -st * ca,  st * sa, row.a * ct,
-                st,  ct * ca, -ct * sa, row.a * st,
-                0.0,      sa,       ca,      row.d,
-                0.0,     0.0,      0.0,        1.0,
-            );
-            t *= link;
+            t *= row.transform(*q);
         }
         t
     }

@@ -116,16 +116,7 @@ pub fn arm_capsules(arm: &Arm, q_deg: &[f64]) -> (Vec<Capsule>, Matrix4<f64>) {
         let origin = t.fixed_view::<3, 1>(0, 3).into_owned() * 1000.0;
         let z = t.fixed_view::<3, 1>(0, 2).into_owned();
         points.push(origin + z * (row.d * 1000.0));
-        let (st, ct) = q.to_radians().sin_cos();
-        let (sa, ca) = row.alpha.sin_cos();
-        #[rustfmt::skip]
-        let link = Matrix4::new(
-            ct, -st * ca,  st * sa, row.a * ct,
-            st,  ct * ca, -ct * sa, row.a * st,
-            0.0,      sa,       ca,      row.d,
-            0.0,     0.0,      0.0,        1.0,
-        );
-        t *= link;
+        t *= row.transform(*q);
         points.push(t.fixed_view::<3, 1>(0, 3).into_owned() * 1000.0);
     }
     let n = points.len() - 1;
