@@ -247,13 +247,19 @@ impl LocalizationDatasetRequest {
     }
 
     /// Peak memory of the generation: the raw pictures of the samples made at once and the
-    /// encoded pictures of a chunk, bytes.
-    pub fn memory_bytes(&self, plan: &Plan, threads: usize) -> u64 {
-        let pixels: u64 = plan
-            .cameras
-            .iter()
-            .map(|c| u64::from(c.width) * u64::from(c.height))
-            .sum();
+    /// encoded pictures of a chunk, bytes. From the cameras' sizes alone (the request's, or
+    /// the standard rig's): admission need not build the plan again after its check.
+    pub fn memory_bytes(&self, threads: usize) -> u64 {
+        let pixels: u64 = match &self.cameras {
+            Some(specs) => specs
+                .iter()
+                .map(|c| u64::from(c.width) * u64::from(c.height))
+                .sum(),
+            None => default_rig()
+                .iter()
+                .map(|c| u64::from(c.width) * u64::from(c.height))
+                .sum(),
+        };
         // Per camera: 7 pictures (3 bytes a pixel), 3 layers (21 bytes), masks and the blend.
         let per_sample = pixels * (7 * 3 + 3 * 21 + 12);
         per_sample * threads.min(CHUNK) as u64 + pixels * 3 * 5 * CHUNK as u64
@@ -555,7 +561,7 @@ impl Ursa {
         &self,
         request: &LocalizationDatasetRequest,
     ) -> Result<(), UrsaError> {
-        let plan = request.plan()?;
+        // The plan itself was checked by `JobSpec::check` just before.
         if let Some(id) = &request.backgrounds_image_set_id {
             let set = self.get_image_set_meta(id).await.map_err(|e| match e {
                 UrsaError::NotFound { .. } => {
@@ -570,7 +576,7 @@ impl Ursa {
                 ));
             }
         }
-        let bytes = request.memory_bytes(&plan, rayon::current_num_threads());
+        let bytes = request.memory_bytes(rayon::current_num_threads());
         let limit = self.limits.budget.max_request_memory;
         if bytes > limit {
             return Err(UrsaError::invalid(
