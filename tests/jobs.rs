@@ -31,10 +31,6 @@ async fn post(url: &str, body: Value) -> (u16, Value) {
     (r.status().as_u16(), r.json().await.unwrap())
 }
 
-async fn get(url: &str) -> Value {
-    reqwest::get(url).await.unwrap().json().await.unwrap()
-}
-
 /// The SSE stream of a job, read to its end, as (id, event, data) triples.
 async fn sse(url: &str, last_event_id: Option<u64>) -> Vec<(u64, String, Value)> {
     let mut req = reqwest::Client::new().get(url);
@@ -99,10 +95,10 @@ async fn a_clustering_job_runs_in_the_background_and_streams_its_events() {
     // Resuming after the second event replays exactly the rest.
     let rest = sse(&format!("{}/v1/jobs/{job_id}/events", s.http), Some(2)).await;
     assert_eq!(rest.len(), events.len() - 2);
-    let done = get(&format!("{}/v1/jobs/{job_id}", s.http)).await;
+    let done = common::get_json(&format!("{}/v1/jobs/{job_id}", s.http)).await;
     assert_eq!(done["status"], "finished");
     assert_eq!(done["progress"], 1.0);
-    let run = get(&format!(
+    let run = common::get_json(&format!(
         "{}/v1/clusterings/{}",
         s.http,
         done["result"]["clustering_id"].as_str().unwrap()
@@ -216,9 +212,9 @@ async fn a_job_whose_worker_died_is_resumed_and_a_queued_job_cancels_at_once() {
     let events = sse(&format!("{}/v1/jobs/crashed/events", s.http), None).await;
     let last = &events.last().unwrap().2["data"];
     assert_eq!(last["status"], "finished", "{events:?}");
-    let done = get(&format!("{}/v1/jobs/crashed", s.http)).await;
+    let done = common::get_json(&format!("{}/v1/jobs/crashed", s.http)).await;
     assert_eq!(done["attempts"], 2);
-    let unwanted = get(&format!("{}/v1/jobs/unwanted", s.http)).await;
+    let unwanted = common::get_json(&format!("{}/v1/jobs/unwanted", s.http)).await;
     assert_eq!(unwanted["status"], "cancelled");
     assert!(unwanted.get("result").is_none());
     s.shutdown().await;
@@ -266,7 +262,7 @@ async fn cancelling_a_running_features_job_stops_it_and_keeps_what_was_cached() 
     let url = format!("{}/v1/jobs/{}", s.http, job["id"].as_str().unwrap());
     // Wait for the first chunk, then cancel.
     let deadline = std::time::Instant::now() + Duration::from_secs(60);
-    while get(&url).await["progress"].as_f64().unwrap() == 0.0 {
+    while common::get_json(&url).await["progress"].as_f64().unwrap() == 0.0 {
         assert!(std::time::Instant::now() < deadline, "no progress");
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
@@ -317,7 +313,7 @@ async fn cancelling_a_running_features_job_stops_it_and_keeps_what_was_cached() 
     // A finished job's message is its last step's, not an earlier chunk's (the worker writes
     // the last report when the work ends; the race that lost it is timing-dependent and
     // not forced here).
-    let finished = get(&format!(
+    let finished = common::get_json(&format!(
         "{}/v1/jobs/{}",
         s.http,
         again["id"].as_str().unwrap()
@@ -392,7 +388,7 @@ async fn a_trajectory_job_learns_a_positioning_and_logs_every_iteration() {
         .filter(|e| e.1 == "log")
         .map(|e| &e.2["data"]["iteration"])
         .collect();
-    let view = get(&format!("{url}/{id}")).await;
+    let view = common::get_json(&format!("{url}/{id}")).await;
     assert_eq!(view["status"], "finished", "{view}");
     assert_eq!(view["converged"], true, "{view}");
     let iterations = view["iterations"].as_array().unwrap();
@@ -410,7 +406,7 @@ async fn a_trajectory_job_learns_a_positioning_and_logs_every_iteration() {
         .unwrap();
     assert_eq!(r.status().as_u16(), 404);
     // The generic listing shows it too.
-    let all = get(&format!("{}/v1/jobs?kind=trajectory", s.http)).await;
+    let all = common::get_json(&format!("{}/v1/jobs?kind=trajectory", s.http)).await;
     assert_eq!(all["jobs"].as_array().unwrap().len(), 1);
 
     // Bad requests name their field.
@@ -479,7 +475,7 @@ async fn a_laser_pointer_job_and_a_sweep_run_as_jobs() {
     assert_eq!(code, 202, "{job}");
     let id = job["id"].as_str().unwrap();
     sse(&format!("{url}/{id}/events"), None).await;
-    let view = get(&format!("{url}/{id}")).await;
+    let view = common::get_json(&format!("{url}/{id}")).await;
     assert_eq!(view["converged"], true, "{view}");
     assert!(view["final_distance_mm"].as_f64().unwrap() <= 2.0, "{view}");
 
@@ -494,7 +490,7 @@ async fn a_laser_pointer_job_and_a_sweep_run_as_jobs() {
     let id = job["id"].as_str().unwrap();
     let events = sse(&format!("{url}/{id}/events"), None).await;
     assert_eq!(events.iter().filter(|e| e.1 == "log").count(), 2);
-    let view = get(&format!("{url}/{id}")).await;
+    let view = common::get_json(&format!("{url}/{id}")).await;
     assert_eq!(view["status"], "finished", "{view}");
     assert!(view["request"]["request"]["seed"].is_number(), "{view}");
     let rows = view["rows"].as_array().unwrap();

@@ -17,10 +17,6 @@ async fn post(url: &str, body: &Value) -> (u16, Value) {
     (status, r.json().await.unwrap_or(Value::Null))
 }
 
-async fn get(url: &str) -> Value {
-    reqwest::get(url).await.unwrap().json().await.unwrap()
-}
-
 fn camera(name: &str, y: f64, look_at: [f64; 3]) -> Value {
     json!({"name": name, "width": 320, "height": 240, "fx": 310, "fy": 310,
            "position_mm": [1700, y, 900], "look_at_mm": look_at})
@@ -63,9 +59,9 @@ async fn datasets_are_checked_generated_labelled_and_exported() {
         assert_eq!(status, 400, "{body}: {answer}");
         assert_eq!(answer["error"]["field"], field, "{body}: {answer}");
     }
-    let jobs = get(&format!("{}/v1/jobs", server.http)).await;
+    let jobs = common::get_json(&format!("{}/v1/jobs", server.http)).await;
     assert_eq!(jobs["jobs"].as_array().unwrap().len(), 0, "{jobs}");
-    let sets = get(&format!("{}/v1/image-sets", server.http)).await;
+    let sets = common::get_json(&format!("{}/v1/image-sets", server.http)).await;
     assert_eq!(sets["image_sets"].as_array().unwrap().len(), 0, "{sets}");
 
     // A small dataset: 20 samples (two chunks), exact pixels.
@@ -88,12 +84,12 @@ async fn datasets_are_checked_generated_labelled_and_exported() {
         result["triangulation_labels_mm"]["worst"].as_f64().unwrap() < 1e-3,
         "{result}"
     );
-    let same = get(&format!("{url}/{id}")).await;
+    let same = common::get_json(&format!("{url}/{id}")).await;
     assert_eq!(same["result"], *result);
 
     // The image set: ten pictures per sample, with their sample, camera and kind.
     let set_id = result["image_set_id"].as_str().unwrap();
-    let set = get(&format!("{}/v1/image-sets/{set_id}", server.http)).await;
+    let set = common::get_json(&format!("{}/v1/image-sets/{set_id}", server.http)).await;
     let images = set["images"].as_array().unwrap();
     assert_eq!(images.len(), 200);
     let mut kinds = std::collections::BTreeMap::new();
@@ -180,7 +176,7 @@ async fn datasets_are_checked_generated_labelled_and_exported() {
     assert_eq!(status, 202, "{queued}");
     let done = common::job_reaches(&server.http, queued["id"].as_str().unwrap(), "finished").await;
     let set_id = done["result"]["image_set_id"].as_str().unwrap();
-    let set = get(&format!("{}/v1/image-sets/{set_id}", server.http)).await;
+    let set = common::get_json(&format!("{}/v1/image-sets/{set_id}", server.http)).await;
     let background = set["images"]
         .as_array()
         .unwrap()
@@ -238,7 +234,7 @@ async fn a_dataset_interrupted_by_a_restart_resumes_without_loss() {
     // Stop once some chunks are stored, before the end.
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
     loop {
-        let job = get(&format!("{url}/{id}")).await;
+        let job = common::get_json(&format!("{url}/{id}")).await;
         assert_ne!(
             job["status"], "finished",
             "the dataset ended before the stop: make it longer"
@@ -257,7 +253,7 @@ async fn a_dataset_interrupted_by_a_restart_resumes_without_loss() {
     let result = &job["result"];
     assert_eq!(result["rejections"]["kept"], 160, "{result}");
     let set_id = result["image_set_id"].as_str().unwrap();
-    let set = get(&format!("{}/v1/image-sets/{set_id}", server.http)).await;
+    let set = common::get_json(&format!("{}/v1/image-sets/{set_id}", server.http)).await;
     let names: std::collections::BTreeSet<String> = set["images"]
         .as_array()
         .unwrap()

@@ -86,10 +86,6 @@ impl Cluster {
     }
 }
 
-async fn get(url: &str) -> Value {
-    reqwest::get(url).await.unwrap().json().await.unwrap()
-}
-
 /// Uploads `pictures` (name, bytes) as a new image set through `http`; returns the set.
 async fn upload(http: &str, pictures: impl Iterator<Item = (String, Vec<u8>)>) -> Value {
     let form = pictures.fold(reqwest::multipart::Form::new(), |form, (name, bytes)| {
@@ -153,7 +149,7 @@ async fn api_and_worker_replicas_share_postgres_and_s3_and_survive_a_killed_work
     )
     .await;
     let set_id = set["id"].as_str().expect("an image set").to_string();
-    let images = get(&format!("{}/v1/image-sets/{set_id}", api[1].http)).await;
+    let images = common::get_json(&format!("{}/v1/image-sets/{set_id}", api[1].http)).await;
     let first = images["images"][0]["id"].as_str().unwrap().to_string();
     let bytes = reqwest::get(format!(
         "{}/v1/image-sets/{set_id}/images/{first}",
@@ -223,7 +219,7 @@ async fn api_and_worker_replicas_share_postgres_and_s3_and_survive_a_killed_work
             (Some(600), Some(0)),
             "{done}"
         );
-        let children = get(&format!("{}/v1/jobs?kind=features", api[1].http)).await;
+        let children = common::get_json(&format!("{}/v1/jobs?kind=features", api[1].http)).await;
         let children: Vec<&Value> = children["jobs"]
             .as_array()
             .unwrap()
@@ -325,7 +321,7 @@ async fn api_and_worker_replicas_share_postgres_and_s3_and_survive_a_killed_work
 
     // The same sweep in one process (SQLite, not sharded) gives the same rows: each cell
     // computed once, whoever computed it, none lost to the killed worker, none counted twice.
-    let view = get(&format!("{}/v1/trajectory-sweeps/{sweep_id}", api[0].http)).await;
+    let view = common::get_json(&format!("{}/v1/trajectory-sweeps/{sweep_id}", api[0].http)).await;
     let alone = tempfile::tempdir().unwrap();
     let mut config = common::serve_config(alone.path());
     config.database_url = None;
@@ -336,7 +332,7 @@ async fn api_and_worker_replicas_share_postgres_and_s3_and_survive_a_killed_work
     let reference_id = reference["id"].as_str().unwrap();
     let deadline = Instant::now() + Duration::from_secs(120);
     let reference_view = loop {
-        let v = get(&format!(
+        let v = common::get_json(&format!(
             "{}/v1/trajectory-sweeps/{reference_id}",
             single.http
         ))

@@ -42,6 +42,11 @@ pub fn tool(program: &str, args: &[&str], why: &str) -> bool {
     found
 }
 
+/// GETs `url` and reads its answer as JSON.
+pub async fn get_json(url: &str) -> serde_json::Value {
+    reqwest::get(url).await.unwrap().json().await.unwrap()
+}
+
 /// POSTs `body` as JSON to `url`; the answer must be a success, and is returned.
 pub async fn post_json(url: &str, body: &serde_json::Value) -> serde_json::Value {
     let r = reqwest::Client::new()
