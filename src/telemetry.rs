@@ -24,6 +24,7 @@ pub const FEATURE_SECONDS: &str = "ursa_feature_extraction_seconds";
 pub const FEATURE_CACHE: &str = "ursa_feature_cache_lookups_total";
 pub const POOL_CONNECTIONS: &str = "ursa_store_pool_connections";
 pub const POOL_ACQUIRE: &str = "ursa_store_pool_acquire_seconds";
+pub const POOL_WAIT: &str = "ursa_store_pool_wait_seconds";
 pub const RESIDENT_MEMORY: &str = "process_resident_memory_bytes";
 pub const VIRTUAL_MEMORY: &str = "process_virtual_memory_bytes";
 
@@ -34,6 +35,12 @@ const REQUEST_BUCKETS: [f64; 14] = [
 /// Buckets of jobs' durations and queue waits (seconds): a second to a few hours.
 const JOB_BUCKETS: [f64; 12] = [
     0.1, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0, 900.0, 3600.0, 14400.0,
+];
+
+/// Buckets of the waits for a database connection (seconds): microseconds when a pool has
+/// one idle, up to the pools' acquire timeout.
+const POOL_WAIT_BUCKETS: [f64; 12] = [
+    1e-5, 5e-5, 1e-4, 5e-4, 0.001, 0.005, 0.01, 0.05, 0.1, 0.5, 1.0, 5.0,
 ];
 
 static HANDLE: OnceLock<Option<PrometheusHandle>> = OnceLock::new();
@@ -53,6 +60,9 @@ pub fn handle() -> Option<&'static PrometheusHandle> {
                 })
                 .and_then(|b| {
                     b.set_buckets_for_metric(Matcher::Full(FEATURE_SECONDS.into()), &JOB_BUCKETS)
+                })
+                .and_then(|b| {
+                    b.set_buckets_for_metric(Matcher::Full(POOL_WAIT.into()), &POOL_WAIT_BUCKETS)
                 });
             match builder.and_then(|b| b.install_recorder()) {
                 Ok(handle) => {
@@ -121,6 +131,11 @@ fn describe() {
     describe_gauge!(
         POOL_CONNECTIONS,
         "database pool connections by pool and state (idle, busy)"
+    );
+    describe_histogram!(
+        POOL_WAIT,
+        Unit::Seconds,
+        "wait of each store call for a connection of its pool (and a transaction's BEGIN), by pool"
     );
     describe_gauge!(
         POOL_ACQUIRE,

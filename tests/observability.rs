@@ -166,6 +166,18 @@ async fn metrics_move_with_requests_and_jobs_keep_their_request_id() {
         let wait = sample(&after, "ursa_store_pool_acquire_seconds", &[("pool", pool)]);
         assert!(wait > 0.0 && wait < 1.0, "{pool}: {wait}");
     }
+    // Every store call's wait for its connection, in a histogram per pool: the requests
+    // above read (listings) and wrote (the job).
+    for pool in ["writer", "reader"] {
+        let waits = delta("ursa_store_pool_wait_seconds_count", &[("pool", pool)]);
+        assert!(waits >= 1.0, "{pool}: {waits} waits recorded");
+        assert!(
+            after.contains(&format!(
+                "ursa_store_pool_wait_seconds_bucket{{pool=\"{pool}\",le=\"0.0001\"}}"
+            )),
+            "real buckets for {pool}"
+        );
+    }
     s.shutdown().await;
 }
 

@@ -282,6 +282,30 @@ async fn image_sets(store: &dyn Store) {
     let order: Vec<(&str, usize)> = images.iter().map(|i| (i.id.as_str(), i.position)).collect();
     assert_eq!(order, [("a", 0), ("b", 1), ("d", 2)]);
     assert_eq!(images[1].metadata.object_id.as_deref(), Some("o-b"));
+    // A page of the set from a position on, and its distinct objects.
+    let range = store.list_images_range("s1", 1, 5).await.unwrap();
+    let order: Vec<&str> = range.iter().map(|i| i.id.as_str()).collect();
+    assert_eq!(order, ["b", "d"]);
+    let first = store.list_images_range("s1", 0, 1).await.unwrap();
+    assert_eq!(first.len(), 1);
+    assert_eq!(first[0].id, "a");
+    assert!(
+        store
+            .list_images_range("s1", 3, 5)
+            .await
+            .unwrap()
+            .is_empty()
+    );
+    let distinct: std::collections::BTreeSet<Option<String>> = images
+        .iter()
+        .map(|i| i.metadata.object_id.clone())
+        .filter(Option::is_some)
+        .collect();
+    assert_eq!(
+        store.count_objects("s1").await.unwrap(),
+        distinct.len() as u64
+    );
+    assert_eq!(store.count_objects("none").await.unwrap(), 0);
     assert_eq!(
         store.get_image_set("s1").await.unwrap().unwrap().n_images,
         3

@@ -10,6 +10,7 @@
 //! half-written.
 
 pub mod blobs;
+mod pool_wait;
 pub mod postgres;
 mod postgres_jobs;
 mod postgres_tokens;
@@ -292,6 +293,16 @@ pub trait Store: JobStore + TokenStore + Send + Sync + 'static {
     async fn list_image_sets(&self, page: &PageRequest) -> Result<Page<ImageSetMeta>, StoreError>;
     /// The images of a set in position order.
     async fn list_images(&self, set_id: &str) -> Result<Vec<ImageRecord>, StoreError>;
+    /// At most `limit` images of a set from position `start` on, in position order (a page of
+    /// a contact sheet: a large set's records are not all read).
+    async fn list_images_range(
+        &self,
+        set_id: &str,
+        start: usize,
+        limit: usize,
+    ) -> Result<Vec<ImageRecord>, StoreError>;
+    /// How many distinct `object_id`s the set's images name.
+    async fn count_objects(&self, set_id: &str) -> Result<u64, StoreError>;
     /// One picture of any set, by its id.
     async fn get_image(&self, id: &str) -> Result<Option<ImageRecord>, StoreError>;
     /// Deletes the set and its image records (blobs stay: other sets may share them).

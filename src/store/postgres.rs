@@ -13,8 +13,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use async_trait::async_trait;
-use sqlx::Row;
+use sqlx::pool::PoolConnection;
 use sqlx::postgres::{PgConnectOptions, PgListener, PgPool, PgPoolOptions, PgRow};
+use sqlx::{Postgres, Row};
 
 use super::rows::*;
 use super::{PoolState, RunFilter, Store, StoreError};
@@ -43,6 +44,18 @@ pub struct PgStore {
 }
 
 impl PgStore {
+    /// A connection of the pool, its wait recorded ([`super::pool_wait`]).
+    pub(super) async fn connection(&self) -> Result<PoolConnection<Postgres>, sqlx::Error> {
+        super::pool_wait::connection(&self.pool, "postgres").await
+    }
+
+    /// A transaction on a connection of the pool, its wait recorded.
+    pub(super) async fn transaction(
+        &self,
+    ) -> Result<sqlx::Transaction<'static, Postgres>, sqlx::Error> {
+        super::pool_wait::transaction(&self.pool, "postgres").await
+    }
+
     /// Connects to `url` (`postgres://user@host/db`), applies pending migrations (under
     /// sqlx's advisory lock, so replicas starting together migrate once) and starts
     /// listening for job changes.
@@ -74,7 +87,7 @@ impl PgStore {
         let rows = sqlx::query(sql)
             .bind(page.after.unwrap_or(i64::MAX))
             .bind(page.limit as i64 + 1)
-            .fetch_all(&self.pool)
+            .fetch_all(&mut *self.connection().await?)
             .await?;
         let rows = rows
             .iter()
@@ -169,7 +182,7 @@ impl Store for PgStore {
     async fn ready(&self) -> Result<(), StoreError> {
         let applied: i64 =
             sqlx::query_scalar("SELECT COUNT(*) FROM _sqlx_migrations WHERE success")
-                .fetch_one(&self.pool)
+                .fetch_one(&mut *self.connection().await?)
                 .await?;
         if (applied as usize) < MIGRATOR.iter().count() {
             return Err(StoreError::Corrupt("migrations are not all applied".into()));
@@ -221,7 +234,7 @@ impl Store for PgStore {
         .bind(d.object_ids.as_ref().map(to_json))
         .bind(features_to_blob(&d.features))
         .bind(&d.meta.created_at)
-        .execute(&self.pool)
+        .execute(&mut *self.connection().await?)
         .await?;
         Ok(())
     }
@@ -232,7 +245,7 @@ impl Store for PgStore {
              FROM datasets WHERE id = $1",
         )
         .bind(id)
-        .fetch_optional(&self.pool)
+        .fetch_optional(&mut *self.connection().await?)
         .await?;
         let Some(row) = row else { return Ok(None) };
         dataset_from_parts(
@@ -249,7 +262,7 @@ impl Store for PgStore {
             "SELECT seq, id, name, n_items, n_features, feature_names, labels, created_at FROM datasets WHERE id = $1",
         )
         .bind(id)
-        .fetch_optional(&self.pool)
+        .fetch_optional(&mut *self.connection().await?)
         .await?;
         row.as_ref().map(meta_from_row).transpose()
     }
@@ -267,7 +280,7 @@ impl Store for PgStore {
     async fn delete_dataset(&self, id: &str) -> Result<bool, StoreError> {
         let done = sqlx::query("DELETE FROM datasets WHERE id = $1")
             .bind(id)
-            .execute(&self.pool)
+            .execute(&mut *self.connection().await?)
             .await?;
         Ok(done.rows_affected() > 0)
     }
@@ -288,7 +301,7 @@ impl Store for PgStore {
         .bind(params)
         .bind(result)
         .bind(&run.created_at)
-        .execute(&self.pool)
+        .execute(&mut *self.connection().await?)
         .await?;
         Ok(())
     }
@@ -296,7 +309,7 @@ impl Store for PgStore {
     async fn get_run(&self, id: &str) -> Result<Option<ClusteringRun>, StoreError> {
         let text: Option<String> = sqlx::query_scalar("SELECT result FROM runs WHERE id = $1")
             .bind(id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(&mut *self.connection().await?)
             .await?;
         text.map(|t| json(&t, "run")).transpose()
     }
@@ -306,7 +319,7 @@ impl Store for PgStore {
         set: &ImageSetMeta,
         images: &[ImageRecord],
     ) -> Result<(), StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.transaction().await?;
         sqlx::query(
             "INSERT INTO image_sets (id, name, n_images, created_at) VALUES ($1, $2, $3, $4)",
         )
@@ -326,7 +339,7 @@ impl Store for PgStore {
         set_id: &str,
         images: &[ImageRecord],
     ) -> Result<Option<usize>, StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.transaction().await?;
         // The update locks the set's row until commit: concurrent appends to one set (from
         // any replica) take their positions one after the other.
         let updated: Option<i64> = sqlx::query_scalar(
@@ -349,7 +362,7 @@ impl Store for PgStore {
         let row =
             sqlx::query("SELECT id, name, n_images, created_at FROM image_sets WHERE id = $1")
                 .bind(id)
-                .fetch_optional(&self.pool)
+                .fetch_optional(&mut *self.connection().await?)
                 .await?;
         row.as_ref().map(image_set_from_row).transpose()
     }
@@ -367,15 +380,43 @@ impl Store for PgStore {
     async fn list_images(&self, set_id: &str) -> Result<Vec<ImageRecord>, StoreError> {
         let rows = sqlx::query("SELECT * FROM images WHERE image_set_id = $1 ORDER BY position")
             .bind(set_id)
-            .fetch_all(&self.pool)
+            .fetch_all(&mut *self.connection().await?)
             .await?;
         rows.iter().map(image_from_row).collect()
+    }
+
+    async fn list_images_range(
+        &self,
+        set_id: &str,
+        start: usize,
+        limit: usize,
+    ) -> Result<Vec<ImageRecord>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT * FROM images WHERE image_set_id = $1 AND position >= $2 \
+             ORDER BY position LIMIT $3",
+        )
+        .bind(set_id)
+        .bind(i64::try_from(start).unwrap_or(i64::MAX))
+        .bind(i64::try_from(limit).unwrap_or(i64::MAX))
+        .fetch_all(&mut *self.connection().await?)
+        .await?;
+        rows.iter().map(image_from_row).collect()
+    }
+
+    async fn count_objects(&self, set_id: &str) -> Result<u64, StoreError> {
+        let n: i64 = sqlx::query_scalar(
+            "SELECT COUNT(DISTINCT object_id) FROM images WHERE image_set_id = $1",
+        )
+        .bind(set_id)
+        .fetch_one(&mut *self.connection().await?)
+        .await?;
+        Ok(n.max(0) as u64)
     }
 
     async fn get_image(&self, id: &str) -> Result<Option<ImageRecord>, StoreError> {
         let row = sqlx::query("SELECT * FROM images WHERE id = $1")
             .bind(id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(&mut *self.connection().await?)
             .await?;
         row.as_ref().map(image_from_row).transpose()
     }
@@ -383,7 +424,7 @@ impl Store for PgStore {
     async fn delete_image_set(&self, id: &str) -> Result<bool, StoreError> {
         let done = sqlx::query("DELETE FROM image_sets WHERE id = $1")
             .bind(id)
-            .execute(&self.pool)
+            .execute(&mut *self.connection().await?)
             .await?;
         Ok(done.rows_affected() > 0)
     }
@@ -424,7 +465,7 @@ impl Store for PgStore {
         let rows: Vec<(i64, String)> = query
             .bind(page.after.unwrap_or(i64::MAX))
             .bind(page.limit as i64 + 1)
-            .fetch_all(&self.pool)
+            .fetch_all(&mut *self.connection().await?)
             .await?;
         json_page(rows, page.limit, "run")
     }
@@ -441,7 +482,7 @@ impl Store for PgStore {
         )
         .bind(model_key)
         .bind(hashes)
-        .fetch_all(&self.pool)
+        .fetch_all(&mut *self.connection().await?)
         .await?;
         rows.into_iter()
             .map(|(hash, dim, data)| Ok((hash.clone(), cached_vector(&hash, dim, &data)?)))
@@ -453,7 +494,7 @@ impl Store for PgStore {
         model_key: &str,
         features: &[(String, Vec<f32>)],
     ) -> Result<(), StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.transaction().await?;
         let now = crate::model::now_rfc3339();
         for (hash, vector) in features {
             sqlx::query(
@@ -488,7 +529,7 @@ impl Store for PgStore {
         .bind(info.summary.to_string())
         .bind(scorer)
         .bind(&info.created_at)
-        .execute(&self.pool)
+        .execute(&mut *self.connection().await?)
         .await?;
         Ok(())
     }
@@ -501,7 +542,7 @@ impl Store for PgStore {
             "SELECT name, kind, model, summary, created_at, scorer FROM view_scorers WHERE name = $1",
         )
         .bind(name)
-        .fetch_optional(&self.pool)
+        .fetch_optional(&mut *self.connection().await?)
         .await?;
         row.map(|(name, kind, model, summary, created_at, scorer)| {
             Ok((
@@ -517,7 +558,7 @@ impl Store for PgStore {
             "SELECT name, kind, model, summary, created_at FROM view_scorers WHERE name = $1",
         )
         .bind(name)
-        .fetch_optional(&self.pool)
+        .fetch_optional(&mut *self.connection().await?)
         .await?;
         row.map(view_scorer_info).transpose()
     }
@@ -526,7 +567,7 @@ impl Store for PgStore {
         let rows: Vec<ViewScorerRow> = sqlx::query_as(
             "SELECT name, kind, model, summary, created_at FROM view_scorers ORDER BY name",
         )
-        .fetch_all(&self.pool)
+        .fetch_all(&mut *self.connection().await?)
         .await?;
         rows.into_iter().map(view_scorer_info).collect()
     }
@@ -544,7 +585,7 @@ impl Store for PgStore {
         .bind(job_id)
         .bind(key)
         .bind(value)
-        .execute(&self.pool)
+        .execute(&mut *self.connection().await?)
         .await?;
         Ok(())
     }
@@ -554,7 +595,7 @@ impl Store for PgStore {
             sqlx::query_scalar("SELECT value FROM job_checkpoints WHERE job_id = $1 AND key = $2")
                 .bind(job_id)
                 .bind(key)
-                .fetch_optional(&self.pool)
+                .fetch_optional(&mut *self.connection().await?)
                 .await?,
         )
     }
@@ -574,7 +615,7 @@ impl Store for PgStore {
         )?)
         .bind(result)
         .bind(&s.created_at)
-        .execute(&self.pool)
+        .execute(&mut *self.connection().await?)
         .await?;
         Ok(())
     }
@@ -583,7 +624,7 @@ impl Store for PgStore {
         let text: Option<String> =
             sqlx::query_scalar("SELECT result FROM sorting_sessions WHERE id = $1")
                 .bind(id)
-                .fetch_optional(&self.pool)
+                .fetch_optional(&mut *self.connection().await?)
                 .await?;
         text.map(|t| json(&t, "sorting session")).transpose()
     }
@@ -607,7 +648,7 @@ impl Store for PgStore {
         let rows: Vec<(i64, String)> = query
             .bind(page.after.unwrap_or(i64::MAX))
             .bind(page.limit as i64 + 1)
-            .fetch_all(&self.pool)
+            .fetch_all(&mut *self.connection().await?)
             .await?;
         json_page(rows, page.limit, "sorting session")
     }

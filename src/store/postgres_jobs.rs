@@ -67,7 +67,7 @@ impl JobStore for PgStore {
     async fn count_jobs(&self) -> Result<Vec<(JobKind, RunStatus, u64)>, StoreError> {
         let rows: Vec<(String, String, i64)> =
             sqlx::query_as("SELECT kind, status, COUNT(*) FROM jobs GROUP BY kind, status")
-                .fetch_all(&self.pool)
+                .fetch_all(&mut *self.connection().await?)
                 .await?;
         rows.into_iter()
             .map(|(kind, status, n)| Ok((job_kind(&kind)?, run_status(&status)?, n as u64)))
@@ -75,7 +75,7 @@ impl JobStore for PgStore {
     }
 
     async fn insert_job(&self, job: &Job) -> Result<(), StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.transaction().await?;
         sqlx::query(
             "INSERT INTO jobs (id, kind, status, params, progress, message, created_at, request_id,
                                parent_id)
@@ -105,7 +105,7 @@ impl JobStore for PgStore {
     async fn get_job(&self, id: &str) -> Result<Option<Job>, StoreError> {
         let row = sqlx::query("SELECT * FROM jobs WHERE id = $1")
             .bind(id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(&mut *self.connection().await?)
             .await?;
         row.as_ref().map(job_from_row).transpose()
     }
@@ -143,7 +143,7 @@ impl JobStore for PgStore {
         let rows = query
             .bind(page.after.unwrap_or(i64::MAX))
             .bind(page.limit as i64 + 1)
-            .fetch_all(&self.pool)
+            .fetch_all(&mut *self.connection().await?)
             .await?;
         let rows = rows
             .iter()
@@ -159,7 +159,7 @@ impl JobStore for PgStore {
         expires_ms: i64,
         max_attempts: u32,
     ) -> Result<Option<Job>, StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.transaction().await?;
         // Orphans whose cancellation was asked for while nobody held them: cancel, not rerun.
         let orphans: Vec<String> = sqlx::query_scalar(
             "UPDATE jobs SET status = 'cancelled', finished_at = $1, lease_owner = NULL
@@ -273,7 +273,7 @@ impl JobStore for PgStore {
         .bind(expires_ms)
         .bind(id)
         .bind(owner)
-        .fetch_optional(&self.pool)
+        .fetch_optional(&mut *self.connection().await?)
         .await?;
         Ok(LeaseState {
             held: row.is_some(),
@@ -288,7 +288,7 @@ impl JobStore for PgStore {
         progress: f64,
         message: &str,
     ) -> Result<bool, StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.transaction().await?;
         let done = sqlx::query(
             "UPDATE jobs SET progress = $1, message = $2
              WHERE id = $3 AND lease_owner = $4 AND status = 'running'",
@@ -319,7 +319,7 @@ impl JobStore for PgStore {
         owner: &str,
         data: &serde_json::Value,
     ) -> Result<bool, StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.transaction().await?;
         let held: Option<i32> = sqlx::query_scalar(
             "SELECT 1 FROM jobs WHERE id = $1 AND lease_owner = $2 AND status = 'running'
              FOR UPDATE",
@@ -343,7 +343,7 @@ impl JobStore for PgStore {
         result: Option<&serde_json::Value>,
         error: Option<&str>,
     ) -> Result<bool, StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.transaction().await?;
         let progress = if status == RunStatus::Finished {
             1.0
         } else {
@@ -379,7 +379,7 @@ impl JobStore for PgStore {
     }
 
     async fn release_job(&self, id: &str, owner: &str) -> Result<bool, StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.transaction().await?;
         let done = sqlx::query(
             "UPDATE jobs SET status = 'queued', lease_owner = NULL, lease_expires_ms = NULL,
                     attempts = GREATEST(attempts - 1, 0)
@@ -406,7 +406,7 @@ impl JobStore for PgStore {
     }
 
     async fn request_cancel(&self, id: &str) -> Result<Option<Job>, StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.transaction().await?;
         let queued = sqlx::query(
             "UPDATE jobs SET status = 'cancelled', cancel_requested = 1, finished_at = $1
              WHERE id = $2 AND status = 'queued'",
@@ -477,7 +477,7 @@ impl JobStore for PgStore {
         .bind(owner_job)
         .bind(owner)
         .bind(now_ms)
-        .execute(&self.pool)
+        .execute(&mut *self.connection().await?)
         .await?;
         Ok(done.rows_affected() > 0)
     }
@@ -495,7 +495,7 @@ impl JobStore for PgStore {
         .bind(id)
         .bind(after_seq as i64)
         .bind(limit as i64)
-        .fetch_all(&self.pool)
+        .fetch_all(&mut *self.connection().await?)
         .await?;
         rows.into_iter()
             .map(|(seq, at, kind, data)| {

@@ -20,7 +20,7 @@ impl TokenStore for PgStore {
         .bind(token.scope.as_str())
         .bind(secret_sha256)
         .bind(&token.created_at)
-        .execute(&self.pool)
+        .execute(&mut *self.connection().await?)
         .await?;
         Ok(())
     }
@@ -30,7 +30,7 @@ impl TokenStore for PgStore {
             "SELECT id, name, scope, secret_sha256, created_at FROM api_tokens WHERE id = $1",
         )
         .bind(id)
-        .fetch_optional(&self.pool)
+        .fetch_optional(&mut *self.connection().await?)
         .await?;
         row.map(|r| Ok((token(&r)?, r.try_get("secret_sha256")?)))
             .transpose()
@@ -38,7 +38,7 @@ impl TokenStore for PgStore {
 
     async fn list_tokens(&self) -> Result<Vec<ApiToken>, StoreError> {
         let rows = sqlx::query("SELECT id, name, scope, created_at FROM api_tokens ORDER BY seq")
-            .fetch_all(&self.pool)
+            .fetch_all(&mut *self.connection().await?)
             .await?;
         rows.iter().map(token).collect()
     }
@@ -46,7 +46,7 @@ impl TokenStore for PgStore {
     async fn delete_token(&self, id: &str) -> Result<bool, StoreError> {
         let done = sqlx::query("DELETE FROM api_tokens WHERE id = $1")
             .bind(id)
-            .execute(&self.pool)
+            .execute(&mut *self.connection().await?)
             .await?;
         Ok(done.rows_affected() > 0)
     }
@@ -54,7 +54,7 @@ impl TokenStore for PgStore {
     async fn has_tokens(&self) -> Result<bool, StoreError> {
         Ok(
             sqlx::query_scalar("SELECT EXISTS (SELECT 1 FROM api_tokens)")
-                .fetch_one(&self.pool)
+                .fetch_one(&mut *self.connection().await?)
                 .await?,
         )
     }

@@ -9,11 +9,12 @@ use std::str::FromStr;
 use std::time::Duration;
 
 use async_trait::async_trait;
-use sqlx::Row;
+use sqlx::pool::PoolConnection;
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteRow,
     SqliteSynchronous,
 };
+use sqlx::{Row, Sqlite};
 
 use std::collections::HashMap;
 
@@ -32,6 +33,23 @@ pub struct SqliteStore {
 }
 
 impl SqliteStore {
+    /// A reader connection, its wait recorded ([`super::pool_wait`]).
+    pub(super) async fn read(&self) -> Result<PoolConnection<Sqlite>, sqlx::Error> {
+        super::pool_wait::connection(&self.reader, "reader").await
+    }
+
+    /// The writer connection, its wait recorded.
+    pub(super) async fn write(&self) -> Result<PoolConnection<Sqlite>, sqlx::Error> {
+        super::pool_wait::connection(&self.writer, "writer").await
+    }
+
+    /// A transaction on the writer connection, its wait recorded.
+    pub(super) async fn write_transaction(
+        &self,
+    ) -> Result<sqlx::Transaction<'static, Sqlite>, sqlx::Error> {
+        super::pool_wait::transaction(&self.writer, "writer").await
+    }
+
     /// Opens (creating if needed) the database file and applies pending migrations.
     pub async fn open(path: &Path) -> Result<SqliteStore, StoreError> {
         let options = SqliteConnectOptions::from_str("sqlite://")?
@@ -65,7 +83,7 @@ impl SqliteStore {
         let rows = sqlx::query(sql)
             .bind(page.after.unwrap_or(i64::MAX))
             .bind(page.limit as i64 + 1)
-            .fetch_all(&self.reader)
+            .fetch_all(&mut *self.read().await?)
             .await?;
         let rows = rows
             .iter()
@@ -120,7 +138,7 @@ impl Store for SqliteStore {
     async fn ready(&self) -> Result<(), StoreError> {
         let applied: i64 =
             sqlx::query_scalar("SELECT COUNT(*) FROM _sqlx_migrations WHERE success = 1")
-                .fetch_one(&self.reader)
+                .fetch_one(&mut *self.read().await?)
                 .await?;
         if (applied as usize) < MIGRATOR.iter().count() {
             return Err(StoreError::Corrupt("migrations are not all applied".into()));
@@ -170,7 +188,7 @@ impl Store for SqliteStore {
         .bind(d.object_ids.as_ref().map(to_json))
         .bind(features_to_blob(&d.features))
         .bind(&d.meta.created_at)
-        .execute(&self.writer)
+        .execute(&mut *self.write().await?)
         .await?;
         Ok(())
     }
@@ -181,7 +199,7 @@ impl Store for SqliteStore {
              FROM datasets WHERE id = ?",
         )
         .bind(id)
-        .fetch_optional(&self.reader)
+        .fetch_optional(&mut *self.read().await?)
         .await?;
         let Some(row) = row else { return Ok(None) };
         dataset_from_parts(
@@ -198,7 +216,7 @@ impl Store for SqliteStore {
             "SELECT seq, id, name, n_items, n_features, feature_names, labels, created_at FROM datasets WHERE id = ?",
         )
             .bind(id)
-            .fetch_optional(&self.reader)
+            .fetch_optional(&mut *self.read().await?)
             .await?;
         row.as_ref().map(meta_from_row).transpose()
     }
@@ -217,7 +235,7 @@ impl Store for SqliteStore {
         // Runs go with their dataset through ON DELETE CASCADE, in the same statement.
         let done = sqlx::query("DELETE FROM datasets WHERE id = ?")
             .bind(id)
-            .execute(&self.writer)
+            .execute(&mut *self.write().await?)
             .await?;
         Ok(done.rows_affected() > 0)
     }
@@ -238,7 +256,7 @@ impl Store for SqliteStore {
         .bind(params)
         .bind(result)
         .bind(&run.created_at)
-        .execute(&self.writer)
+        .execute(&mut *self.write().await?)
         .await?;
         Ok(())
     }
@@ -246,7 +264,7 @@ impl Store for SqliteStore {
     async fn get_run(&self, id: &str) -> Result<Option<ClusteringRun>, StoreError> {
         let text: Option<String> = sqlx::query_scalar("SELECT result FROM runs WHERE id = ?")
             .bind(id)
-            .fetch_optional(&self.reader)
+            .fetch_optional(&mut *self.read().await?)
             .await?;
         text.map(|t| json(&t, "run")).transpose()
     }
@@ -256,7 +274,7 @@ impl Store for SqliteStore {
         set: &ImageSetMeta,
         images: &[ImageRecord],
     ) -> Result<(), StoreError> {
-        let mut tx = self.writer.begin().await?;
+        let mut tx = self.write_transaction().await?;
         sqlx::query("INSERT INTO image_sets (id, name, n_images, created_at) VALUES (?, ?, ?, ?)")
             .bind(&set.id)
             .bind(&set.name)
@@ -274,7 +292,7 @@ impl Store for SqliteStore {
         set_id: &str,
         images: &[ImageRecord],
     ) -> Result<Option<usize>, StoreError> {
-        let mut tx = self.writer.begin().await?;
+        let mut tx = self.write_transaction().await?;
         let updated: Option<i64> = sqlx::query_scalar(
             "UPDATE image_sets SET n_images = n_images + ? WHERE id = ? RETURNING n_images",
         )
@@ -296,7 +314,7 @@ impl Store for SqliteStore {
     async fn get_image_set(&self, id: &str) -> Result<Option<ImageSetMeta>, StoreError> {
         let row = sqlx::query("SELECT id, name, n_images, created_at FROM image_sets WHERE id = ?")
             .bind(id)
-            .fetch_optional(&self.reader)
+            .fetch_optional(&mut *self.read().await?)
             .await?;
         row.as_ref().map(image_set_from_row).transpose()
     }
@@ -313,15 +331,43 @@ impl Store for SqliteStore {
     async fn list_images(&self, set_id: &str) -> Result<Vec<ImageRecord>, StoreError> {
         let rows = sqlx::query("SELECT * FROM images WHERE image_set_id = ? ORDER BY position")
             .bind(set_id)
-            .fetch_all(&self.reader)
+            .fetch_all(&mut *self.read().await?)
             .await?;
         rows.iter().map(image_from_row).collect()
+    }
+
+    async fn list_images_range(
+        &self,
+        set_id: &str,
+        start: usize,
+        limit: usize,
+    ) -> Result<Vec<ImageRecord>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT * FROM images WHERE image_set_id = ? AND position >= ? \
+             ORDER BY position LIMIT ?",
+        )
+        .bind(set_id)
+        .bind(i64::try_from(start).unwrap_or(i64::MAX))
+        .bind(i64::try_from(limit).unwrap_or(i64::MAX))
+        .fetch_all(&mut *self.read().await?)
+        .await?;
+        rows.iter().map(image_from_row).collect()
+    }
+
+    async fn count_objects(&self, set_id: &str) -> Result<u64, StoreError> {
+        let n: i64 = sqlx::query_scalar(
+            "SELECT COUNT(DISTINCT object_id) FROM images WHERE image_set_id = ?",
+        )
+        .bind(set_id)
+        .fetch_one(&mut *self.read().await?)
+        .await?;
+        Ok(n.max(0) as u64)
     }
 
     async fn get_image(&self, id: &str) -> Result<Option<ImageRecord>, StoreError> {
         let row = sqlx::query("SELECT * FROM images WHERE id = ?")
             .bind(id)
-            .fetch_optional(&self.reader)
+            .fetch_optional(&mut *self.read().await?)
             .await?;
         row.as_ref().map(image_from_row).transpose()
     }
@@ -329,7 +375,7 @@ impl Store for SqliteStore {
     async fn delete_image_set(&self, id: &str) -> Result<bool, StoreError> {
         let done = sqlx::query("DELETE FROM image_sets WHERE id = ?")
             .bind(id)
-            .execute(&self.writer)
+            .execute(&mut *self.write().await?)
             .await?;
         Ok(done.rows_affected() > 0)
     }
@@ -372,7 +418,7 @@ impl Store for SqliteStore {
         let rows: Vec<(i64, String)> = query
             .bind(page.after.unwrap_or(i64::MAX))
             .bind(page.limit as i64 + 1)
-            .fetch_all(&self.reader)
+            .fetch_all(&mut *self.read().await?)
             .await?;
         json_page(rows, page.limit, "run")
     }
@@ -384,14 +430,15 @@ impl Store for SqliteStore {
     ) -> Result<HashMap<String, Vec<f32>>, StoreError> {
         let mut found = HashMap::new();
         // One query per picture on the reader pool: an indexed point lookup costs microseconds,
-        // and literal SQL stays simple (no dynamically sized IN lists).
+        // and literal SQL stays simple (no dynamically sized IN lists). One connection for all.
+        let mut connection = self.read().await?;
         for hash in hashes {
             let row: Option<(i64, Vec<u8>)> = sqlx::query_as(
                 "SELECT dim, data FROM feature_cache WHERE model_key = ? AND sha256 = ?",
             )
             .bind(model_key)
             .bind(hash)
-            .fetch_optional(&self.reader)
+            .fetch_optional(&mut *connection)
             .await?;
             if let Some((dim, data)) = row {
                 found.insert(hash.clone(), cached_vector(hash, dim, &data)?);
@@ -405,7 +452,7 @@ impl Store for SqliteStore {
         model_key: &str,
         features: &[(String, Vec<f32>)],
     ) -> Result<(), StoreError> {
-        let mut tx = self.writer.begin().await?;
+        let mut tx = self.write_transaction().await?;
         let now = crate::model::now_rfc3339();
         for (hash, vector) in features {
             sqlx::query(
@@ -438,7 +485,7 @@ impl Store for SqliteStore {
         .bind(info.summary.to_string())
         .bind(scorer)
         .bind(&info.created_at)
-        .execute(&self.writer)
+        .execute(&mut *self.write().await?)
         .await?;
         Ok(())
     }
@@ -451,7 +498,7 @@ impl Store for SqliteStore {
             "SELECT name, kind, model, summary, created_at, scorer FROM view_scorers WHERE name = ?",
         )
         .bind(name)
-        .fetch_optional(&self.reader)
+        .fetch_optional(&mut *self.read().await?)
         .await?;
         row.map(|(name, kind, model, summary, created_at, scorer)| {
             Ok((
@@ -467,7 +514,7 @@ impl Store for SqliteStore {
             "SELECT name, kind, model, summary, created_at FROM view_scorers WHERE name = ?",
         )
         .bind(name)
-        .fetch_optional(&self.reader)
+        .fetch_optional(&mut *self.read().await?)
         .await?;
         row.map(view_scorer_info).transpose()
     }
@@ -476,7 +523,7 @@ impl Store for SqliteStore {
         let rows: Vec<ViewScorerRow> = sqlx::query_as(
             "SELECT name, kind, model, summary, created_at FROM view_scorers ORDER BY name",
         )
-        .fetch_all(&self.reader)
+        .fetch_all(&mut *self.read().await?)
         .await?;
         rows.into_iter().map(view_scorer_info).collect()
     }
@@ -494,7 +541,7 @@ impl Store for SqliteStore {
         .bind(job_id)
         .bind(key)
         .bind(value)
-        .execute(&self.writer)
+        .execute(&mut *self.write().await?)
         .await?;
         Ok(())
     }
@@ -504,7 +551,7 @@ impl Store for SqliteStore {
             sqlx::query_scalar("SELECT value FROM job_checkpoints WHERE job_id = ? AND key = ?")
                 .bind(job_id)
                 .bind(key)
-                .fetch_optional(&self.reader)
+                .fetch_optional(&mut *self.read().await?)
                 .await?,
         )
     }
@@ -524,7 +571,7 @@ impl Store for SqliteStore {
         )?)
         .bind(result)
         .bind(&s.created_at)
-        .execute(&self.writer)
+        .execute(&mut *self.write().await?)
         .await?;
         Ok(())
     }
@@ -533,7 +580,7 @@ impl Store for SqliteStore {
         let text: Option<String> =
             sqlx::query_scalar("SELECT result FROM sorting_sessions WHERE id = ?")
                 .bind(id)
-                .fetch_optional(&self.reader)
+                .fetch_optional(&mut *self.read().await?)
                 .await?;
         text.map(|t| json(&t, "sorting session")).transpose()
     }
@@ -558,7 +605,7 @@ impl Store for SqliteStore {
         let rows: Vec<(i64, String)> = query
             .bind(page.after.unwrap_or(i64::MAX))
             .bind(page.limit as i64 + 1)
-            .fetch_all(&self.reader)
+            .fetch_all(&mut *self.read().await?)
             .await?;
         json_page(rows, page.limit, "sorting session")
     }

@@ -40,7 +40,7 @@ impl JobStore for SqliteStore {
     async fn count_jobs(&self) -> Result<Vec<(JobKind, RunStatus, u64)>, StoreError> {
         let rows =
             sqlx::query("SELECT kind, status, COUNT(*) AS n FROM jobs GROUP BY kind, status")
-                .fetch_all(&self.reader)
+                .fetch_all(&mut *self.read().await?)
                 .await?;
         rows.iter()
             .map(|r| {
@@ -55,7 +55,7 @@ impl JobStore for SqliteStore {
     }
 
     async fn insert_job(&self, job: &Job) -> Result<(), StoreError> {
-        let mut tx = self.writer.begin().await?;
+        let mut tx = self.write_transaction().await?;
         sqlx::query(
             "INSERT INTO jobs (id, kind, status, params, progress, message, created_at, request_id,
                                parent_id)
@@ -84,7 +84,7 @@ impl JobStore for SqliteStore {
     async fn get_job(&self, id: &str) -> Result<Option<Job>, StoreError> {
         let row = sqlx::query("SELECT * FROM jobs WHERE id = ?")
             .bind(id)
-            .fetch_optional(&self.reader)
+            .fetch_optional(&mut *self.read().await?)
             .await?;
         row.as_ref().map(job_from_row).transpose()
     }
@@ -124,7 +124,7 @@ impl JobStore for SqliteStore {
         let rows = query
             .bind(page.after.unwrap_or(i64::MAX))
             .bind(page.limit as i64 + 1)
-            .fetch_all(&self.reader)
+            .fetch_all(&mut *self.read().await?)
             .await?;
         let rows = rows
             .iter()
@@ -140,7 +140,7 @@ impl JobStore for SqliteStore {
         expires_ms: i64,
         max_attempts: u32,
     ) -> Result<Option<Job>, StoreError> {
-        let mut tx = self.writer.begin().await?;
+        let mut tx = self.write_transaction().await?;
         // Orphans whose cancellation was asked for while nobody held them: cancel, not rerun.
         let orphans: Vec<String> = sqlx::query_scalar(
             "UPDATE jobs SET status = 'cancelled', finished_at = ?, lease_owner = NULL
@@ -248,7 +248,7 @@ impl JobStore for SqliteStore {
         .bind(expires_ms)
         .bind(id)
         .bind(owner)
-        .fetch_optional(&self.writer)
+        .fetch_optional(&mut *self.write().await?)
         .await?;
         Ok(LeaseState {
             held: row.is_some(),
@@ -263,7 +263,7 @@ impl JobStore for SqliteStore {
         progress: f64,
         message: &str,
     ) -> Result<bool, StoreError> {
-        let mut tx = self.writer.begin().await?;
+        let mut tx = self.write_transaction().await?;
         let done = sqlx::query(
             "UPDATE jobs SET progress = ?, message = ?
              WHERE id = ? AND lease_owner = ? AND status = 'running'",
@@ -294,7 +294,7 @@ impl JobStore for SqliteStore {
         owner: &str,
         data: &serde_json::Value,
     ) -> Result<bool, StoreError> {
-        let mut tx = self.writer.begin().await?;
+        let mut tx = self.write_transaction().await?;
         let held: Option<i64> = sqlx::query_scalar(
             "SELECT 1 FROM jobs WHERE id = ? AND lease_owner = ? AND status = 'running'",
         )
@@ -317,7 +317,7 @@ impl JobStore for SqliteStore {
         result: Option<&serde_json::Value>,
         error: Option<&str>,
     ) -> Result<bool, StoreError> {
-        let mut tx = self.writer.begin().await?;
+        let mut tx = self.write_transaction().await?;
         let progress = if status == RunStatus::Finished {
             1.0
         } else {
@@ -352,7 +352,7 @@ impl JobStore for SqliteStore {
     }
 
     async fn release_job(&self, id: &str, owner: &str) -> Result<bool, StoreError> {
-        let mut tx = self.writer.begin().await?;
+        let mut tx = self.write_transaction().await?;
         let done = sqlx::query(
             "UPDATE jobs SET status = 'queued', lease_owner = NULL, lease_expires_ms = NULL,
                     attempts = MAX(attempts - 1, 0)
@@ -379,7 +379,7 @@ impl JobStore for SqliteStore {
     }
 
     async fn request_cancel(&self, id: &str) -> Result<Option<Job>, StoreError> {
-        let mut tx = self.writer.begin().await?;
+        let mut tx = self.write_transaction().await?;
         let queued = sqlx::query(
             "UPDATE jobs SET status = 'cancelled', cancel_requested = 1, finished_at = ?
              WHERE id = ? AND status = 'queued'",
@@ -446,7 +446,7 @@ impl JobStore for SqliteStore {
         .bind(owner_job)
         .bind(owner)
         .bind(now_ms)
-        .execute(&self.writer)
+        .execute(&mut *self.write().await?)
         .await?;
         Ok(done.rows_affected() > 0)
     }
@@ -463,7 +463,7 @@ impl JobStore for SqliteStore {
         .bind(id)
         .bind(after_seq as i64)
         .bind(limit as i64)
-        .fetch_all(&self.reader)
+        .fetch_all(&mut *self.read().await?)
         .await?;
         rows.into_iter()
             .map(|(seq, at, kind, data)| {

@@ -19,7 +19,7 @@ impl TokenStore for SqliteStore {
         .bind(token.scope.as_str())
         .bind(secret_sha256)
         .bind(&token.created_at)
-        .execute(&self.writer)
+        .execute(&mut *self.write().await?)
         .await?;
         Ok(())
     }
@@ -29,7 +29,7 @@ impl TokenStore for SqliteStore {
             "SELECT id, name, scope, secret_sha256, created_at FROM api_tokens WHERE id = ?",
         )
         .bind(id)
-        .fetch_optional(&self.reader)
+        .fetch_optional(&mut *self.read().await?)
         .await?;
         row.map(|r| Ok((token(&r)?, r.try_get("secret_sha256")?)))
             .transpose()
@@ -37,7 +37,7 @@ impl TokenStore for SqliteStore {
 
     async fn list_tokens(&self) -> Result<Vec<ApiToken>, StoreError> {
         let rows = sqlx::query("SELECT id, name, scope, created_at FROM api_tokens ORDER BY seq")
-            .fetch_all(&self.reader)
+            .fetch_all(&mut *self.read().await?)
             .await?;
         rows.iter().map(token).collect()
     }
@@ -45,14 +45,14 @@ impl TokenStore for SqliteStore {
     async fn delete_token(&self, id: &str) -> Result<bool, StoreError> {
         let done = sqlx::query("DELETE FROM api_tokens WHERE id = ?")
             .bind(id)
-            .execute(&self.writer)
+            .execute(&mut *self.write().await?)
             .await?;
         Ok(done.rows_affected() > 0)
     }
 
     async fn has_tokens(&self) -> Result<bool, StoreError> {
         let row = sqlx::query("SELECT EXISTS (SELECT 1 FROM api_tokens) AS any")
-            .fetch_one(&self.reader)
+            .fetch_one(&mut *self.read().await?)
             .await?;
         Ok(row.try_get::<bool, _>("any")?)
     }
