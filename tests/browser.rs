@@ -397,6 +397,36 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
     .await;
     assert_eq!(d.console_errors().await, Vec::<String>::new());
 
+    // A sweep's grid (thesis Table 7.1) fills in on screen without a reload.
+    let sweep: Value = common::post_json(
+        &format!("{http}/v1/trajectory-sweeps"),
+        &json!({"request": {"robot": "irb140", "task": {"kind": "positioning", "target_mm": [400, 100, 300]}, "seed": 11},
+                "grid": {"sigma_ini": [1, 2, 3, 5], "v": [0.05, 0.1], "epsilon_ini": [1000], "alpha": [1e-7], "seeds": 100}}),
+    )
+    .await;
+    let sweep_id = sweep["id"].as_str().unwrap().to_string();
+    d.go(&format!("{http}/trajectory-sweeps/{sweep_id}")).await;
+    mark_page(&d).await;
+    let filled = "document.querySelectorAll('[data-sweep-grid] td[data-cell]').length";
+    let before = d.js(&format!("return {filled};")).await.as_u64().unwrap();
+    assert_eq!(
+        count(&d, "[data-sweep-grid] td").await,
+        json!(8),
+        "the grid's shape at once"
+    );
+    until(
+        &d,
+        &format!("return {filled} > {before};"),
+        "the sweep's grid to fill in",
+    )
+    .await;
+    assert_same_page(&d).await;
+    d.screenshot("sweep-running-light-1280").await;
+    assert_eq!(d.console_errors().await, Vec::<String>::new());
+    d.js("document.querySelector('[data-cancel]').click(); return 0;")
+        .await;
+    common::job_reaches(&http, &sweep_id, "cancelled").await;
+
     // Overview and models render without errors.
     for page in ["/", "/jobs", "/image-sets", "/models"] {
         d.go(&format!("{http}{page}")).await;
@@ -408,6 +438,57 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
     }
     d.go(&format!("{http}/")).await;
     d.screenshot("overview-light-1280").await;
+
+    // The upload form, as a person fills it (the files put into its input, since a headless
+    // browser has no file dialog; such files carry no folder). A label from folders is
+    // refused next to its field; object ids read from the names by the server.
+    d.go(&format!("{http}/image-sets")).await;
+    d.js(r##"
+        const png = (v) => {
+          const c = document.createElement("canvas"); c.width = 8; c.height = 8;
+          const g = c.getContext("2d"); g.fillStyle = `rgb(${v}, 90, 30)`; g.fillRect(0, 0, 8, 8);
+          const b = atob(c.toDataURL("image/png").split(",")[1]);
+          return Uint8Array.from(b, (ch) => ch.charCodeAt(0));
+        };
+        const dt = new DataTransfer();
+        ["11.png", "12.png", "21.png"].forEach((n, i) =>
+          dt.items.add(new File([png(40 * i)], n, { type: "image/png" })));
+        document.querySelector("#upload-files").files = dt.files;
+        document.querySelector("#upload-name").value = "from the browser";
+        document.querySelector("#upload-object").value = "1";
+        document.querySelector("#upload-label").checked = true;
+        document.querySelector("[data-upload]").requestSubmit();
+        return 0;"##)
+        .await;
+    until(
+        &d,
+        "return document.querySelector('[data-error-of=\"label_from_dir\"]').textContent.includes('folder');",
+        "the label rule's error beside its field",
+    )
+    .await;
+    // The refused request is the only thing the console reports.
+    let refused = d.console_errors().await;
+    assert!(refused.iter().all(|e| e.contains("400")), "{refused:?}");
+    d.js("document.querySelector('#upload-label').checked = false; \
+          document.querySelector('[data-upload]').requestSubmit(); return 0;")
+        .await;
+    until(
+        &d,
+        "return /^\\/image-sets\\/[^/]+$/.test(location.pathname);",
+        "the new set's page",
+    )
+    .await;
+    let path = d.js("return location.pathname;").await;
+    let id = path.as_str().unwrap().rsplit('/').next().unwrap();
+    let uploaded = common::get_json(&format!("{http}/v1/image-sets/{id}")).await;
+    let objects: Vec<&str> = uploaded["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|im| im["object_id"].as_str().unwrap_or("none"))
+        .collect();
+    assert_eq!(objects, ["1", "1", "2"], "{uploaded}");
+    assert_eq!(d.console_errors().await, Vec::<String>::new());
     d.quit().await;
 
     // Dark mode at a phone's width: the bins stack and nothing overflows sideways.

@@ -84,10 +84,22 @@ async fn a_folder_uploads_with_metadata_from_its_layout() {
             (f("file_name"), f("label"), f("object_id"))
         })
         .collect();
-    // Sorted by path: cat/ before mug/.
-    assert_eq!(meta[0], ("11.png".into(), "cat".into(), "cat-1".into()));
-    assert_eq!(meta[2], ("21.png".into(), "cat".into(), "cat-2".into()));
-    assert_eq!(meta[5], ("21.png".into(), "mug".into(), "mug-2".into()));
+    // Sorted by path: cat/ before mug/; each picture named by its path from the folder
+    // above the uploaded one (as a browser names a chosen folder's files), the label and
+    // object id read from it by the server.
+    let top = pictures.path().file_name().unwrap().to_str().unwrap();
+    assert_eq!(
+        meta[0],
+        (format!("{top}/cat/11.png"), "cat".into(), "cat-1".into())
+    );
+    assert_eq!(
+        meta[2],
+        (format!("{top}/cat/21.png"), "cat".into(), "cat-2".into())
+    );
+    assert_eq!(
+        meta[5],
+        (format!("{top}/mug/21.png"), "mug".into(), "mug-2".into())
+    );
     let (ok, jobs, err) = tokio::task::spawn_blocking({
         let addr = addr.clone();
         move || ursa(&addr, &["jobs", "list"])

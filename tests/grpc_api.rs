@@ -222,7 +222,7 @@ async fn grpc_streaming_image_upload() {
     let header = |image_set_id: &str| UploadImagesRequest {
         part: Some(Part::Header(UploadHeader {
             image_set_id: image_set_id.into(),
-            name: String::new(),
+            ..Default::default()
         })),
     };
     let image = |name: &str, data: Vec<u8>, object: &str| UploadImagesRequest {
@@ -300,6 +300,50 @@ async fn grpc_streaming_image_upload() {
         .unwrap()
         .into_inner();
     assert_eq!(full.images.len(), 3, "the failed upload stored nothing");
+
+    // Labels and object ids read from the names, the core's rule: the image's own object
+    // id wins, the label comes from its folder.
+    let named = client
+        .upload_images(tokio_stream::iter(vec![
+            UploadImagesRequest {
+                part: Some(Part::Header(UploadHeader {
+                    label_from_dir: true,
+                    object_from_name: 1,
+                    ..Default::default()
+                })),
+            },
+            image("tools/cup/21.png", tiny_png(5), "mine"),
+            UploadImagesRequest {
+                part: Some(Part::Image(ImageUpload {
+                    file_name: "tools/key/34.png".into(),
+                    data: tiny_png(6),
+                    metadata: None,
+                })),
+            },
+        ]))
+        .await
+        .unwrap()
+        .into_inner();
+    let full = client
+        .get_image_set(GetImageSetRequest { id: named.id })
+        .await
+        .unwrap()
+        .into_inner();
+    let read: Vec<(Option<String>, Option<String>)> = full
+        .images
+        .iter()
+        .map(|im| {
+            let m = im.metadata.clone().unwrap();
+            (m.label, m.object_id)
+        })
+        .collect();
+    assert_eq!(
+        read,
+        [
+            (Some("cup".into()), Some("mine".into())),
+            (Some("key".into()), Some("key-3".into())),
+        ]
+    );
 
     s.shutdown().await;
 }

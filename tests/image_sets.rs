@@ -274,6 +274,31 @@ async fn bad_uploads_are_rejected_and_nothing_is_stored() {
             "unknown part 'photo'",
         ),
         (
+            vec![
+                Part::File("image", "a.png", png(1)),
+                Part::Text("object_from_name", "one".into()),
+            ],
+            "object_from_name",
+            "whole number",
+        ),
+        (
+            vec![
+                Part::File("image", "a.png", png(1)),
+                Part::Text("label_from_dir", "yes".into()),
+            ],
+            "label_from_dir",
+            "true or false",
+        ),
+        (
+            vec![
+                Part::File("image", "desk/cat/11.png", png(1)),
+                Part::File("image", "a.png", png(2)),
+                Part::Text("label_from_dir", "true".into()),
+            ],
+            "label_from_dir",
+            "image[1] 'a.png' names no folder",
+        ),
+        (
             vec![Part::Text("name", "empty".into())],
             "image",
             "no part named 'image'",

@@ -25,7 +25,16 @@ async fn a_sweep_is_a_heat_map_and_missing_things_are_404_pages() {
     let queued = common::post_json(&format!("{http}/v1/trajectory-sweeps"), &body).await;
     assert_eq!(queued["status"], "queued");
     let id = queued["id"].as_str().unwrap().to_string();
+    // The grid has the request's shape from the start, cells waiting or done.
+    let (status, html) = page(&format!("{http}/trajectory-sweeps/{id}")).await;
+    assert_eq!(status, 200, "{html}");
+    assert_eq!(html.matches("<td").count(), 4, "{html}");
     common::job_reaches(&http, &id, "finished").await;
+    // The grid alone, which the page's script fetches as combinations finish.
+    let (status, fragment) = page(&format!("{http}/trajectory-sweeps/{id}/grid")).await;
+    assert_eq!(status, 200);
+    assert!(!fragment.contains("<h1>") && fragment.contains("4 of 4 combinations done"));
+    assert_eq!(fragment.matches("data-cell").count(), 4, "{fragment}");
     let (status, html) = page(&format!("{http}/trajectory-sweeps/{id}")).await;
     assert_eq!(status, 200, "{html}");
     assert!(html.contains("<table class=\"heat\">"), "{html}");

@@ -442,7 +442,7 @@ async fn pictures_are_decoded_within_a_memory_limit() {
         file_name: "deep.png".into(),
         bytes: png16.clone(),
     }];
-    let Err(e) = ursa::service::images::check_images("s", files, None, limits) else {
+    let Err(e) = ursa::service::images::check_images("s", files, Default::default(), limits) else {
         panic!("a picture over the decode limit is refused");
     };
     assert!(e.to_string().contains("limit"), "{e}");
@@ -739,7 +739,7 @@ async fn truncated_jpegs_are_refused() {
         }];
         let e = t
             .ursa
-            .create_image_set(None, files, None)
+            .create_image_set(None, files, ursa::service::UploadMetadata::default())
             .await
             .unwrap_err();
         assert!(e.to_string().contains("truncated"), "{cut}: {e}");
@@ -750,7 +750,7 @@ async fn truncated_jpegs_are_refused() {
     }];
     assert_eq!(
         t.ursa
-            .create_image_set(None, ok, None)
+            .create_image_set(None, ok, ursa::service::UploadMetadata::default())
             .await
             .unwrap()
             .n_images,

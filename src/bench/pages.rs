@@ -38,20 +38,6 @@ const LARGE_SET_MS: f64 = 200.0;
 /// Pictures per upload request of the large set.
 const UPLOAD_CHUNK: usize = 600;
 
-fn multipart(
-    files: &[PathBuf],
-    meta: Option<Vec<Value>>,
-) -> anyhow::Result<reqwest::multipart::Form> {
-    let mut form = reqwest::multipart::Form::new();
-    for path in files {
-        form = form.part("image", crate::cli::resources::picture_part(path)?);
-    }
-    if let Some(m) = meta {
-        form = form.text("metadata", Value::Array(m).to_string());
-    }
-    Ok(form)
-}
-
 async fn answer(r: reqwest::RequestBuilder) -> anyhow::Result<Value> {
     let r = r.send().await?;
     let status = r.status();
@@ -165,23 +151,8 @@ pub async fn run_pages(b: &PagesBench) -> anyhow::Result<()> {
 
     // The tool pictures, labelled as the CLI's `--label-from-dir --object-from-name 1`.
     let files = crate::cli::resources::pictures(&tools_dir)?;
-    let meta = files
-        .iter()
-        .map(|p| {
-            crate::cli::resources::picture_metadata(
-                &tools_dir,
-                p,
-                true,
-                Some(1),
-                &Default::default(),
-            )
-        })
-        .collect();
-    let tools = answer(
-        http.post(format!("{base}/v1/image-sets"))
-            .multipart(multipart(&files, Some(meta))?),
-    )
-    .await?;
+    let form = crate::cli::resources::upload_form(&tools_dir, &files, true, Some(1), None)?;
+    let tools = answer(http.post(format!("{base}/v1/image-sets")).multipart(form)).await?;
     let tools = tools["id"].as_str().context("set id")?.to_string();
     let session = answer(
         http.post(format!("{base}/v1/sorting-sessions"))
@@ -203,7 +174,10 @@ pub async fn run_pages(b: &PagesBench) -> anyhow::Result<()> {
         } else {
             format!("{base}/v1/image-sets/{large}/images")
         };
-        let set = answer(http.post(url).multipart(multipart(chunk, None)?)).await?;
+        let set = answer(http.post(url).multipart(crate::cli::resources::upload_form(
+            &coil_dir, chunk, false, None, None,
+        )?))
+        .await?;
         large = set["id"].as_str().context("set id")?.to_string();
     }
     eprintln!(

@@ -93,15 +93,55 @@ pub enum JobsCommand {
     },
 }
 
-/// The file at `path` as an `image` part of an upload, named by its file name.
-pub(crate) fn picture_part(path: &Path) -> anyhow::Result<reqwest::multipart::Part> {
+/// The file at `path` as an `image` part of an upload, named by its path from the folder
+/// above `dir` (`DIR/CLASS/IJ.jpg`, as a browser names the files of a chosen folder): the
+/// server reads labels and object ids from these names when asked ([`upload_form`]).
+pub(crate) fn picture_part(dir: &Path, path: &Path) -> anyhow::Result<reqwest::multipart::Part> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let top = dir.parent().unwrap_or(Path::new(""));
     let file_name = path
-        .file_name()
-        .unwrap_or_default()
-        .to_string_lossy()
-        .to_string();
+        .strip_prefix(top)
+        .unwrap_or(path)
+        .components()
+        .map(|c| c.as_os_str().to_string_lossy())
+        .collect::<Vec<_>>()
+        .join("/");
     Ok(reqwest::multipart::Part::bytes(bytes).file_name(file_name))
+}
+
+/// An upload of `files` (under `dir`): the pictures, the naming rule the server applies
+/// (`label_from_dir`, `object_from_name`; the rule lives in the core, written once), and
+/// the metadata of a CSV, which wins over what the names say.
+pub(crate) fn upload_form(
+    dir: &Path,
+    files: &[PathBuf],
+    label_from_dir: bool,
+    object_from_name: Option<usize>,
+    csv: Option<&std::collections::HashMap<String, Value>>,
+) -> anyhow::Result<reqwest::multipart::Form> {
+    let mut form = reqwest::multipart::Form::new();
+    for path in files {
+        form = form.part("image", picture_part(dir, path)?);
+    }
+    if label_from_dir {
+        form = form.text("label_from_dir", "true");
+    }
+    if let Some(n) = object_from_name {
+        form = form.text("object_from_name", n.to_string());
+    }
+    if let Some(csv) = csv {
+        let meta = files
+            .iter()
+            .map(|path| {
+                let relative = path.strip_prefix(dir).unwrap_or(path).to_string_lossy();
+                csv.get(relative.as_ref())
+                    .cloned()
+                    .unwrap_or_else(|| json!({}))
+            })
+            .collect();
+        form = form.text("metadata", Value::Array(meta).to_string());
+    }
+    Ok(form)
 }
 
 /// The pictures under `dir`, sorted by path.
@@ -154,39 +194,6 @@ fn metadata_csv(path: &Path) -> anyhow::Result<std::collections::HashMap<String,
     Ok(rows)
 }
 
-/// The metadata of one picture from its path under `dir` and the options.
-pub(crate) fn picture_metadata(
-    dir: &Path,
-    path: &Path,
-    label_from_dir: bool,
-    object_from_name: Option<usize>,
-    csv: &std::collections::HashMap<String, Value>,
-) -> Value {
-    let folder = path
-        .parent()
-        .and_then(|p| p.file_name())
-        .and_then(|n| n.to_str())
-        .unwrap_or("");
-    let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
-    let mut meta = serde_json::Map::new();
-    if label_from_dir {
-        meta.insert("label".into(), json!(folder));
-    }
-    if let Some(n) = object_from_name {
-        let prefix: String = stem.chars().take(n).collect();
-        meta.insert("object_id".into(), json!(format!("{folder}-{prefix}")));
-    }
-    let relative = path
-        .strip_prefix(dir)
-        .unwrap_or(path)
-        .to_string_lossy()
-        .to_string();
-    if let Some(Value::Object(extra)) = csv.get(&relative) {
-        meta.extend(extra.clone());
-    }
-    Value::Object(meta)
-}
-
 pub async fn images(server: &str, json_out: bool, cmd: ImagesCommand) -> anyhow::Result<()> {
     let http = super::http_client();
     let body = match cmd {
@@ -201,27 +208,13 @@ pub async fn images(server: &str, json_out: bool, cmd: ImagesCommand) -> anyhow:
             if files.is_empty() {
                 bail!("no .jpg, .jpeg or .png file under {}", dir.display());
             }
-            let csv = match &metadata {
-                Some(path) => metadata_csv(path)?,
-                None => Default::default(),
-            };
+            let csv = metadata.as_deref().map(metadata_csv).transpose()?;
             let name = name.unwrap_or_else(|| {
                 dir.file_name()
                     .map_or("pictures".into(), |n| n.to_string_lossy().to_string())
             });
-            let mut form = reqwest::multipart::Form::new().text("name", name);
-            let mut meta = Vec::with_capacity(files.len());
-            for path in &files {
-                form = form.part("image", picture_part(path)?);
-                meta.push(picture_metadata(
-                    &dir,
-                    path,
-                    label_from_dir,
-                    object_from_name,
-                    &csv,
-                ));
-            }
-            form = form.text("metadata", Value::Array(meta).to_string());
+            let form = upload_form(&dir, &files, label_from_dir, object_from_name, csv.as_ref())?
+                .text("name", name);
             send(http.post(format!("{server}/v1/image-sets")).multipart(form)).await?
         }
         ImagesCommand::List => send(http.get(format!("{server}/v1/image-sets"))).await?,

@@ -7,7 +7,7 @@ use super::pb::image_set_service_server::ImageSetService;
 use super::pb::{self, upload_images_request::Part};
 use super::{GrpcApi, status};
 use crate::model::{ImageMetadata, ImageRecord, ImageSetMeta, View};
-use crate::service::{UploadedImage, UrsaError, page_request};
+use crate::service::{NameRule, UploadMetadata, UploadedImage, UrsaError, page_request};
 
 fn set_to_pb(m: ImageSetMeta) -> pb::ImageSet {
     let ImageSetMeta {
@@ -172,16 +172,26 @@ impl ImageSetService for GrpcApi {
                 }
             }
         }
-        let pb::UploadHeader { image_set_id, name } =
-            header.ok_or_else(|| status(UrsaError::invalid("header", "is required first")))?;
+        let pb::UploadHeader {
+            image_set_id,
+            name,
+            label_from_dir,
+            object_from_name,
+        } = header.ok_or_else(|| status(UrsaError::invalid("header", "is required first")))?;
         let name = (!name.is_empty()).then_some(name);
+        let metadata = UploadMetadata {
+            given: Some(metadata),
+            from_names: NameRule {
+                label_from_dir,
+                object_from_name: NameRule::check_object_from_name(object_from_name as usize)
+                    .map_err(status)?,
+            },
+        };
         let meta = if image_set_id.is_empty() {
-            self.ursa
-                .create_image_set(name, files, Some(metadata))
-                .await
+            self.ursa.create_image_set(name, files, metadata).await
         } else {
             self.ursa
-                .add_images(&image_set_id, name, files, Some(metadata))
+                .add_images(&image_set_id, name, files, metadata)
                 .await
         }
         .map_err(status)?;

@@ -15,8 +15,10 @@ use utoipa_axum::routes;
 
 use super::{ApiError, ApiResult, HttpState, ListQuery, query};
 use crate::features::registry::ModelInfo;
-use crate::model::{ImageMetadata, ImageSet, ImageSetMeta};
-use crate::service::{UploadedImage, UrsaError, page_request, parse_metadata};
+use crate::model::{ImageSet, ImageSetMeta};
+use crate::service::{
+    NameRule, UploadMetadata, UploadedImage, UrsaError, page_request, parse_metadata,
+};
 
 pub(super) fn routes() -> OpenApiRouter<Arc<HttpState>> {
     OpenApiRouter::new()
@@ -56,6 +58,13 @@ pub(super) struct ImageUploadForm {
     /// A JSON array aligned with the pictures: `object_id`, `view`, `scene`, `condition`,
     /// `label` of each.
     metadata: Option<String>,
+    /// `true`: each picture's `label` is the folder in its file name (`CLASS/IJ.jpg`),
+    /// where `metadata` gives none.
+    label_from_dir: Option<bool>,
+    /// N: each picture's `object_id` is its folder, `-` and the first N characters of its
+    /// file stem, where `metadata` gives none (0: none).
+    #[schema(maximum = 255)]
+    object_from_name: Option<u32>,
 }
 
 /// The parts of an image upload: `image` files (in order), an optional `name`, an optional
@@ -63,7 +72,7 @@ pub(super) struct ImageUploadForm {
 pub(super) struct ImageUpload {
     pub name: Option<String>,
     pub files: Vec<UploadedImage>,
-    pub metadata: Option<Vec<ImageMetadata>>,
+    pub metadata: UploadMetadata,
 }
 
 pub(super) async fn read_image_upload(
@@ -74,7 +83,7 @@ pub(super) async fn read_image_upload(
     let mut upload = ImageUpload {
         name: None,
         files: Vec::new(),
-        metadata: None,
+        metadata: UploadMetadata::default(),
     };
     let part_error = |e: axum::extract::multipart::MultipartError| {
         if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
@@ -97,12 +106,25 @@ pub(super) async fn read_image_upload(
             }
             "name" => upload.name = Some(field.text().await.map_err(part_error)?),
             "metadata" => {
-                upload.metadata = Some(parse_metadata(&field.text().await.map_err(part_error)?)?)
+                let text = field.text().await.map_err(part_error)?;
+                upload.metadata.given = Some(parse_metadata(&text)?)
+            }
+            "label_from_dir" => {
+                let text = field.text().await.map_err(part_error)?;
+                upload.metadata.from_names.label_from_dir = NameRule::parse_label_from_dir(&text)?
+            }
+            "object_from_name" => {
+                let text = field.text().await.map_err(part_error)?;
+                upload.metadata.from_names.object_from_name =
+                    NameRule::parse_object_from_name(&text)?
             }
             other => {
                 return Err(UrsaError::invalid(
                     "multipart",
-                    format!("unknown part '{other}': expected image, name or metadata"),
+                    format!(
+                        "unknown part '{other}': expected image, name, metadata, \
+                         label_from_dir or object_from_name"
+                    ),
                 )
                 .into());
             }

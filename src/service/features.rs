@@ -155,7 +155,7 @@ impl Ursa {
     ) -> Result<Vec<f32>, UrsaError> {
         let limits = self.decode_limits();
         let checked = tokio::task::spawn_blocking(move || {
-            super::images::check_images("", vec![file], None, limits)
+            super::images::check_images("", vec![file], Default::default(), limits)
         })
         .await
         .map_err(|e| UrsaError::Internal(format!("image check failed: {e}")))?

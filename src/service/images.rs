@@ -1,10 +1,15 @@
-//! Image sets: validation of uploaded pictures and their metadata.
+//! Image sets: validation of uploaded pictures and their metadata, and pages of a set's
+//! pictures.
 //!
 //! Every file is decoded on upload (in parallel), so that a corrupt, truncated or oversized
 //! picture is refused with its name before anything is stored: an upload is all or nothing.
 
 use image::ImageReader;
 use rayon::prelude::*;
+
+pub mod picture_names;
+
+pub use picture_names::{NameRule, UploadMetadata};
 
 use super::UrsaError;
 use crate::model::{ImageMetadata, ImageRecord, View, new_id};
@@ -103,6 +108,47 @@ pub fn check_metadata(i: usize, m: &ImageMetadata) -> Result<(), UrsaError> {
         }
     }
     Ok(())
+}
+
+/// One page of a set's pictures (a contact sheet), read from the store as a range: a
+/// 7,200-picture set's first page reads 60 records, not 7,200.
+#[derive(Debug, Clone)]
+pub struct ImageSheet {
+    pub meta: crate::model::ImageSetMeta,
+    /// The page's pictures, in position order.
+    pub images: Vec<ImageRecord>,
+    /// Distinct object ids over the whole set.
+    pub n_objects: u64,
+    /// The page shown (1-based, clamped to the pages there are) and the number of pages.
+    pub page: usize,
+    pub pages: usize,
+}
+
+impl super::Ursa {
+    /// Page `page` (1-based; past the end: the last) of `per_page` pictures of set `id`.
+    pub async fn image_sheet(
+        &self,
+        id: &str,
+        page: usize,
+        per_page: usize,
+    ) -> Result<ImageSheet, UrsaError> {
+        let meta = self.get_image_set_meta(id).await?;
+        let per_page = per_page.max(1);
+        let pages = meta.n_images.div_ceil(per_page).max(1);
+        let page = page.clamp(1, pages);
+        let images = self
+            .store
+            .list_images_range(id, (page - 1) * per_page, per_page)
+            .await?;
+        let n_objects = self.store.count_objects(id).await?;
+        Ok(ImageSheet {
+            meta,
+            images,
+            n_objects,
+            page,
+            pages,
+        })
+    }
 }
 
 /// A validated picture ready to store: its record (ids assigned, position within the upload)
@@ -268,7 +314,7 @@ fn check_upload_total_of(files: &[UploadedImage], limits: ImageLimits) -> Result
 pub fn check_images(
     set_id: &str,
     files: Vec<UploadedImage>,
-    metadata: Option<Vec<ImageMetadata>>,
+    metadata: UploadMetadata,
     limits: ImageLimits,
 ) -> Result<Vec<CheckedImage>, UrsaError> {
     if files.is_empty() {
@@ -277,7 +323,7 @@ pub fn check_images(
             "the upload holds no part named 'image'",
         ));
     }
-    let metadata = match metadata {
+    let metadata = match metadata.resolve(&files)? {
         Some(m) if m.len() != files.len() => {
             return Err(UrsaError::invalid(
                 "metadata",
@@ -353,7 +399,7 @@ mod tests {
         let out = check_images(
             "s",
             vec![upload("a.png", png(5, 3))],
-            None,
+            UploadMetadata::default(),
             ImageLimits::default(),
         )
         .unwrap();
@@ -387,7 +433,7 @@ mod tests {
             let msg = message(check_images(
                 "s",
                 vec![upload("ok.png", png(2, 2)), file],
-                None,
+                UploadMetadata::default(),
                 limits,
             ));
             assert!(
@@ -403,7 +449,7 @@ mod tests {
         let msg = message(check_images(
             "s",
             vec![upload("big.png", bytes)],
-            None,
+            UploadMetadata::default(),
             ImageLimits::default(),
         ));
         assert!(msg.contains("50000 x 50000 pixels exceed"), "{msg}");
@@ -418,7 +464,7 @@ mod tests {
         let msg = message(check_images(
             "s",
             vec![upload("a.png", png(2, 2))],
-            Some(meta),
+            Some(meta).into(),
             ImageLimits::default(),
         ));
         assert!(

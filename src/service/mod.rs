@@ -41,7 +41,7 @@ pub use budget::Budget;
 pub use clusterings::{ClusterParams, ClusterRequest, FeatureRequest, Source};
 pub use datasets::{DatasetLimits, NewDataset, parse_csv};
 pub use error::UrsaError;
-pub use images::{ImageLimits, UploadedImage, parse_metadata};
+pub use images::{ImageLimits, NameRule, UploadMetadata, UploadedImage, parse_metadata};
 pub use jobs::{JobContext, JobSpec};
 pub use sorting::SortRequest;
 pub use trajectories::TrajectoryRequest;
@@ -50,8 +50,8 @@ use crate::cluster::dispatch::{Algorithm, cluster_until};
 use crate::features::ModelRegistry;
 use crate::metrics::{self, Scores};
 use crate::model::{
-    ClusteringRun, Dataset, DatasetMeta, FeatureSummary, ImageMetadata, ImageRecord, ImageSet,
-    ImageSetMeta, Page, PageRequest, RunStatus, new_id, now_rfc3339,
+    ClusteringRun, Dataset, DatasetMeta, FeatureSummary, ImageRecord, ImageSet, ImageSetMeta, Page,
+    PageRequest, RunStatus, new_id, now_rfc3339,
 };
 use crate::store::blobs::BlobStore;
 use crate::store::{RunFilter, Store};
@@ -632,7 +632,7 @@ impl Ursa {
         &self,
         set_id: &str,
         files: Vec<UploadedImage>,
-        metadata: Option<Vec<ImageMetadata>>,
+        metadata: UploadMetadata,
     ) -> Result<Vec<ImageRecord>, UrsaError> {
         let (id, limits) = (set_id.to_string(), self.decode_limits());
         let checked =
@@ -652,11 +652,11 @@ impl Ursa {
         &self,
         name: Option<String>,
         files: Vec<UploadedImage>,
-        metadata: Option<Vec<ImageMetadata>>,
+        metadata: impl Into<UploadMetadata>,
     ) -> Result<ImageSetMeta, UrsaError> {
         let name = resource_name(name, "images")?;
         let id = new_id();
-        let records = self.checked_images(&id, files, metadata).await?;
+        let records = self.checked_images(&id, files, metadata.into()).await?;
         self.insert_image_set(id, name, records).await
     }
 
@@ -691,7 +691,7 @@ impl Ursa {
         set_id: &str,
         name: Option<String>,
         files: Vec<UploadedImage>,
-        metadata: Option<Vec<ImageMetadata>>,
+        metadata: impl Into<UploadMetadata>,
     ) -> Result<ImageSetMeta, UrsaError> {
         if name.is_some() {
             return Err(UrsaError::invalid(
@@ -700,7 +700,7 @@ impl Ursa {
             ));
         }
         self.get_image_set_meta(set_id).await?;
-        let records = self.checked_images(set_id, files, metadata).await?;
+        let records = self.checked_images(set_id, files, metadata.into()).await?;
         self.store
             .append_images(set_id, &records)
             .await?

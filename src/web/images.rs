@@ -8,7 +8,7 @@ use axum::extract::{Path, Query, State};
 use axum::routing::get;
 use maud::html;
 
-use super::{PageQuery, PageResult, first, layout, page_range, pager, when};
+use super::{PageQuery, PageResult, first, layout, pager, when};
 use crate::http::{HttpState, picture_url, thumbnail_url};
 
 /// Pictures on one page of a contact sheet: a 7,200-picture set sends 60 thumbnails, not
@@ -42,8 +42,10 @@ async fn list(State(s): State<Arc<HttpState>>) -> PageResult {
                 fieldset {
                     legend { "Metadata from the file names" }
                     label.check { input #upload-label type="checkbox" name="label_from_dir"; " Label = the picture's folder" }
+                    span.error role="alert" data-error-of="label_from_dir" {}
                     label for="upload-object" { "Object id = the folder and the first N characters of the file name (empty: none)" }
-                    input #upload-object name="object_from_name" type="number" min="1" max="64" placeholder="1";
+                    input #upload-object name="object_from_name" type="number" min="1" max="255" placeholder="1";
+                    span.error role="alert" data-error-of="object_from_name" {}
                 }
                 span.error role="alert" data-error-of="metadata" {}
                 span.error role="alert" data-error-of="multipart" {}
@@ -73,18 +75,11 @@ async fn sheet(
     Path(id): Path<String>,
     q: Query<PageQuery>,
 ) -> PageResult {
-    let set = s.ursa.get_image_set(&id).await?;
-    let (range, page, pages) = page_range(&q, set.images.len(), SHEET_PAGE);
-    let objects = {
-        let mut ids: Vec<&str> = set
-            .images
-            .iter()
-            .filter_map(|r| r.metadata.object_id.as_deref())
-            .collect();
-        ids.sort_unstable();
-        ids.dedup();
-        ids.len()
-    };
+    let set = s
+        .ursa
+        .image_sheet(&id, q.page.unwrap_or(1), SHEET_PAGE)
+        .await?;
+    let (page, pages, objects) = (set.page, set.pages, set.n_objects);
     let models = s.ursa.list_models();
     let base = format!("/image-sets/{}", set.meta.id);
     Ok(layout(
@@ -126,7 +121,7 @@ async fn sheet(
             }
             (pager(&base, page, pages))
             ul.sheet {
-                @for r in &set.images[range] {
+                @for r in &set.images {
                     li {
                         a href=(picture_url(&set.meta.id, &r.id)) {
                             img src=(thumbnail_url(&set.meta.id, &r.id, Some(THUMB * 2)))

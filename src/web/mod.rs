@@ -17,7 +17,7 @@ mod views;
 use std::sync::Arc;
 
 use axum::Router;
-use axum::extract::{Query, State};
+use axum::extract::State;
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
@@ -273,19 +273,6 @@ fn asset(content_type: &'static str, body: &'static str) -> Response {
         body,
     )
         .into_response()
-}
-
-/// `?page=N` (1-based) of a list of `len` items, `per` a page: the range shown and the
-/// number of pages.
-fn page_range(
-    q: &Query<PageQuery>,
-    len: usize,
-    per: usize,
-) -> (std::ops::Range<usize>, usize, usize) {
-    let pages = len.div_ceil(per).max(1);
-    let page = q.page.unwrap_or(1).clamp(1, pages);
-    let start = (page - 1) * per;
-    (start..(start + per).min(len), page, pages)
 }
 
 /// Links to the other pages of a paged list.

@@ -1,6 +1,9 @@
 //! A trajectory sweep's page: the grid as a heat map (thesis Table 7.1), one row per
 //! (sigma_ini, v), one column per (epsilon_ini, alpha); each cell the median iterations of
-//! the seeds that converged and the median final distance, coloured by that distance.
+//! the seeds that converged and the median final distance, coloured by that distance. The
+//! grid's shape is the request's from the start; while the sweep runs, the page's script
+//! fetches the grid again (`/trajectory-sweeps/{id}/grid`, the same renderer) as the job's
+//! events announce finished combinations, so the cells fill in without a reload.
 
 use std::sync::Arc;
 
@@ -11,22 +14,21 @@ use maud::html;
 
 use super::{PageResult, layout, progress_bar, status_badge, when};
 use crate::http::HttpState;
-use crate::trajopt::sweep::SweepRow;
 
 pub(super) fn routes() -> Router<Arc<HttpState>> {
-    Router::new().route("/trajectory-sweeps/{id}", get(page))
+    Router::new()
+        .route("/trajectory-sweeps/{id}", get(page))
+        .route("/trajectory-sweeps/{id}/grid", get(grid_fragment))
 }
 
-/// Distinct values of one hyperparameter over the rows, in order.
-fn values(rows: &[SweepRow], of: impl Fn(&SweepRow) -> (f64, f64)) -> Vec<(f64, f64)> {
-    let mut out: Vec<(f64, f64)> = Vec::new();
-    for r in rows {
-        let v = of(r);
-        if !out.contains(&v) {
-            out.push(v);
-        }
-    }
-    out.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+/// The pairs of two hyperparameters' values, in order: the rows or columns of the grid.
+fn pairs(a: &[f64], b: &[f64]) -> Vec<(f64, f64)> {
+    let mut out: Vec<(f64, f64)> = a
+        .iter()
+        .flat_map(|&x| b.iter().map(move |&y| (x, y)))
+        .collect();
+    out.sort_by(|p, q| p.0.total_cmp(&q.0).then(p.1.total_cmp(&q.1)));
+    out.dedup();
     out
 }
 
@@ -43,6 +45,28 @@ fn colour(final_mm: f64, tolerance_mm: f64) -> String {
 
 async fn page(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> PageResult {
     let view = s.ursa.get_sweep_job(&id).await?;
+    let body = html! {
+        h1 { "Trajectory sweep " span data-status-of=(view.id) { (status_badge(view.status)) } }
+        p.muted { (view.request.request.robot) " · " code { (view.id) } " · created " (when(&view.created_at))
+            " · " a href={ "/jobs/" (view.id) } { "job details and events" } }
+        p { (progress_bar(&view.id, view.progress, view.status)) }
+        @if !view.status.is_terminal() {
+            button.danger type="button" data-cancel=(view.id) { "Cancel this sweep" }
+            span.error role="alert" data-error-of="cancel" {}
+        }
+        @if let Some(e) = &view.error { p.error { (e) } }
+        div data-sweep-grid=(view.id) data-live-of=(view.id) data-live-url={ "/trajectory-sweeps/" (view.id) "/grid" }
+            data-status=(view.status.as_str()) { (grid(&view)) }
+    };
+    Ok(layout("Trajectory sweep", body))
+}
+
+/// The grid alone, for the page's script.
+async fn grid_fragment(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> PageResult {
+    Ok(grid(&s.ursa.get_sweep_job(&id).await?))
+}
+
+fn grid(view: &crate::service::trajectories::SweepJobView) -> maud::Markup {
     let rows = &view.rows;
     let tolerance = view
         .request
@@ -51,24 +75,16 @@ async fn page(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> PageRe
         .tolerance_mm
         .unwrap_or(1.0)
         .max(1e-12);
-    let y = values(rows, |r| (r.sigma_ini, r.v));
-    let x = values(rows, |r| (r.epsilon_ini, r.alpha));
+    let g = &view.request.grid;
+    let y = pairs(&g.sigma_ini, &g.v);
+    let x = pairs(&g.epsilon_ini, &g.alpha);
     let cell = |yv: (f64, f64), xv: (f64, f64)| {
         rows.iter()
             .find(|r| (r.sigma_ini, r.v) == yv && (r.epsilon_ini, r.alpha) == xv)
     };
-    let body = html! {
-        h1 { "Trajectory sweep " (status_badge(view.status)) }
-        p.muted { (view.request.request.robot) " · " code { (view.id) } " · created " (when(&view.created_at))
-            " · " (rows.len()) " combinations done · " a href={ "/jobs/" (view.id) } { "job details and events" } }
-        p { (progress_bar(&view.id, view.progress, view.status)) }
-        @if !view.status.is_terminal() {
-            button.danger type="button" data-cancel=(view.id) { "Cancel this sweep" }
-            span.error role="alert" data-error-of="cancel" {}
-        }
-        @if let Some(e) = &view.error { p.error { (e) } }
-        p.muted.small { "Each cell: seeds converged / seeds, median iterations of the converged ones, and the median final distance; green at the tolerance ("
-            (tolerance) " mm), red at 100 mm or more. Reload to see the combinations finished since." }
+    html! {
+        p.muted.small { (rows.len()) " of " (x.len() * y.len()) " combinations done. Each cell: seeds converged / seeds, median iterations of the converged ones, and the median final distance; green at the tolerance ("
+            (tolerance) " mm), red at 100 mm or more." }
         div.scroll {
             table.heat {
                 thead {
@@ -97,6 +113,5 @@ async fn page(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> PageRe
                 }
             }
         }
-    };
-    Ok(layout("Trajectory sweep", body))
+    }
 }

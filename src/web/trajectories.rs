@@ -80,7 +80,8 @@ async fn page(State(s): State<Arc<HttpState>>, Path(id): Path<String>) -> PageRe
                 span.error role="alert" data-error-of="cancel" {}
             }
             @if let Some(e) = &view.error { p.error { (e) } }
-            div data-curves=(view.id) data-status=(view.status.as_str()) { (curves(&view)) }
+            div data-curves=(view.id) data-live-of=(view.id) data-live-url={ "/trajectory-jobs/" (view.id) "/curves" }
+                data-status=(view.status.as_str()) { (curves(&view)) }
         },
     ))
 }

@@ -104,7 +104,7 @@ document.querySelectorAll("[data-cancel]").forEach((button) => {
   });
 });
 
-// Upload: several files or a folder; metadata from folder and file names when asked.
+// Upload: several files or a folder; labels and object ids from the names when asked.
 const upload = document.querySelector("[data-upload]");
 if (upload) {
   const files = upload.querySelector("#upload-files");
@@ -120,22 +120,15 @@ if (upload) {
       showError(upload, { field: "image", message: "choose at least one PNG or JPEG picture" });
       return;
     }
-    const labelFromDir = upload.querySelector("#upload-label").checked;
-    const prefix = parseInt(upload.querySelector("#upload-object").value, 10);
+    // Each file goes with its path in the chosen folder (CLASS/IJ.jpg); labels and object
+    // ids are read from these names by the server, the rule written once in the core.
     const form = new FormData();
     const name = upload.querySelector("#upload-name").value.trim();
     if (name) form.append("name", name);
-    const metadata = chosen.map((f) => {
-      const parts = (f.webkitRelativePath || f.name).split("/");
-      const folder = parts.length > 1 ? parts[parts.length - 2] : "";
-      const stem = f.name.replace(/\.[^.]+$/, "");
-      const m = {};
-      if (labelFromDir && folder) m.label = folder;
-      if (prefix > 0) m.object_id = `${folder}-${stem.slice(0, prefix)}`;
-      return m;
-    });
-    chosen.forEach((f) => form.append("image", f, f.name));
-    if (metadata.some((m) => Object.keys(m).length > 0)) form.append("metadata", JSON.stringify(metadata));
+    if (upload.querySelector("#upload-label").checked) form.append("label_from_dir", "true");
+    const prefix = parseInt(upload.querySelector("#upload-object").value, 10);
+    if (prefix > 0) form.append("object_from_name", String(prefix));
+    chosen.forEach((f) => form.append("image", f, f.webkitRelativePath || f.name));
     const button = upload.querySelector("button");
     button.disabled = true;
     status.textContent = `uploading ${chosen.length} pictures…`;
@@ -178,10 +171,12 @@ if (sort) {
   });
 }
 
-// A trajectory job's charts, redrawn by the server at most once a second while it learns,
-// from the events of the job's progress bar (which `follow` streams).
-document.querySelectorAll("[data-curves]").forEach((box) => {
-  const id = box.dataset.curves;
+// Parts of a page the server redraws while a job runs (a trajectory's charts, a sweep's
+// grid): fetched again from their fragment URL, at most once a second, when the job's
+// events (which `follow` streams for its progress bar) log something new; the page reloads
+// once the job has ended.
+document.querySelectorAll("[data-live-of]").forEach((box) => {
+  const id = box.dataset.liveOf;
   if (TERMINAL.includes(box.dataset.status)) return;
   let pending = false;
   let ended = false;
@@ -190,7 +185,7 @@ document.querySelectorAll("[data-curves]").forEach((box) => {
     pending = true;
     setTimeout(async () => {
       try {
-        const res = await fetch(`/trajectory-jobs/${id}/curves`, { credentials: "same-origin" });
+        const res = await fetch(box.dataset.liveUrl, { credentials: "same-origin" });
         if (res.ok) box.innerHTML = await res.text();
       } finally { pending = false; }
       if (ended) setTimeout(() => window.location.reload(), 300);
