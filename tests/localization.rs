@@ -126,6 +126,29 @@ async fn datasets_are_checked_generated_labelled_and_exported() {
         202,
         "labels.jsonl, dataset.json and 200 pictures"
     );
+    // The same archive over gRPC, in chunks of at most 1 MiB; an unknown id is NOT_FOUND.
+    let mut client =
+        ursa::grpc::pb::localization_service_client::LocalizationServiceClient::connect(
+            server.grpc.clone(),
+        )
+        .await
+        .unwrap();
+    let mut stream = client
+        .get_dataset_archive(ursa::grpc::pb::GetDatasetArchiveRequest { id: id.to_string() })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut over_grpc = Vec::new();
+    while let Some(chunk) = stream.message().await.unwrap() {
+        assert!(chunk.data.len() <= 1 << 20);
+        over_grpc.extend_from_slice(&chunk.data);
+    }
+    assert!(over_grpc == bytes, "the gRPC archive is the HTTP archive");
+    let missing = client
+        .get_dataset_archive(ursa::grpc::pb::GetDatasetArchiveRequest { id: "nope".into() })
+        .await
+        .unwrap_err();
+    assert_eq!(missing.code(), tonic::Code::NotFound);
     for (i, label) in labels.iter().enumerate() {
         assert_eq!(label.sample_id, i as u64);
         assert_eq!(label.cameras.len(), 2);

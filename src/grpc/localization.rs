@@ -1,7 +1,13 @@
 //! Stereo localisation datasets over gRPC: the typed request and result of the
-//! `localization-dataset` job kind, converted to and from the core's.
+//! `localization-dataset` job kind, converted to and from the core's, and the dataset's
+//! archive streamed (`LocalizationService.GetDatasetArchive`).
 
-use super::pb;
+use std::pin::Pin;
+
+use futures::{Stream, StreamExt};
+use tonic::{Request, Response, Status};
+
+use super::{GrpcApi, pb, status};
 use crate::service::UrsaError;
 use crate::service::localization::{
     CameraSpec, CuboidSpec, LightingSpec, LocalizationDatasetRequest, LocalizationDatasetResult,
@@ -248,5 +254,39 @@ pub(in crate::grpc) fn result_to_pb(r: LocalizationDatasetResult) -> pb::Localiz
         removal_error: Some(spread_to_pb(removal_error)),
         triangulation_labels_mm: Some(spread_to_pb(triangulation_labels_mm)),
         triangulation_detector_mm: Some(spread_to_pb(triangulation_detector_mm)),
+    }
+}
+
+/// Largest chunk of the archive in one message (clients decode 4 MiB by default; the
+/// labels of a large dataset come as one archive member of several MiB).
+const ARCHIVE_CHUNK: usize = 1 << 20;
+
+type ArchiveStream = Pin<Box<dyn Stream<Item = Result<pb::ArchiveChunk, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl pb::localization_service_server::LocalizationService for GrpcApi {
+    type GetDatasetArchiveStream = ArchiveStream;
+
+    async fn get_dataset_archive(
+        &self,
+        request: Request<pb::GetDatasetArchiveRequest>,
+    ) -> Result<Response<ArchiveStream>, Status> {
+        let pb::GetDatasetArchiveRequest { id } = request.into_inner();
+        let archive = self
+            .ursa
+            .export_localization_dataset(&id)
+            .await
+            .map_err(status)?;
+        let chunks = archive.flat_map(|part| {
+            let messages: Vec<Result<pb::ArchiveChunk, Status>> = match part {
+                Ok(bytes) => bytes
+                    .chunks(ARCHIVE_CHUNK)
+                    .map(|c| Ok(pb::ArchiveChunk { data: c.to_vec() }))
+                    .collect(),
+                Err(e) => vec![Err(status(e))],
+            };
+            futures::stream::iter(messages)
+        });
+        Ok(Response::new(Box::pin(chunks)))
     }
 }

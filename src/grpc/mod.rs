@@ -36,6 +36,7 @@ use pb::clustering_service_server::ClusteringServiceServer;
 use pb::dataset_service_server::{DatasetService, DatasetServiceServer};
 use pb::image_set_service_server::ImageSetServiceServer;
 use pb::job_service_server::JobServiceServer;
+use pb::localization_service_server::LocalizationServiceServer;
 use pb::model_service_server::ModelServiceServer;
 use pb::sorting_service_server::SortingServiceServer;
 use pb::trajectory_service_server::TrajectoryServiceServer;
@@ -124,6 +125,7 @@ pub struct Services {
     pub sorting: SortingServiceServer<GrpcApi>,
     pub trajectories: TrajectoryServiceServer<GrpcApi>,
     pub views: ViewServiceServer<GrpcApi>,
+    pub localization: LocalizationServiceServer<GrpcApi>,
 }
 
 pub fn services(ursa: Ursa, max_message_bytes: usize) -> Services {
@@ -141,7 +143,8 @@ pub fn services(ursa: Ursa, max_message_bytes: usize) -> Services {
             .max_decoding_message_size(max_message_bytes),
         trajectories: TrajectoryServiceServer::new(api.clone())
             .max_decoding_message_size(max_message_bytes),
-        views: ViewServiceServer::new(api).max_decoding_message_size(max_message_bytes),
+        views: ViewServiceServer::new(api.clone()).max_decoding_message_size(max_message_bytes),
+        localization: LocalizationServiceServer::new(api),
     }
 }
 

@@ -26,6 +26,7 @@ use crate::grpc::pb::clustering_service_server::ClusteringServiceServer;
 use crate::grpc::pb::dataset_service_server::DatasetServiceServer;
 use crate::grpc::pb::image_set_service_server::ImageSetServiceServer;
 use crate::grpc::pb::job_service_server::JobServiceServer;
+use crate::grpc::pb::localization_service_server::LocalizationServiceServer;
 use crate::grpc::pb::model_service_server::ModelServiceServer;
 use crate::grpc::pb::sorting_service_server::SortingServiceServer;
 use crate::grpc::pb::trajectory_service_server::TrajectoryServiceServer;
@@ -349,6 +350,9 @@ impl Server {
         health_reporter
             .set_serving::<ViewServiceServer<GrpcApi>>()
             .await;
+        health_reporter
+            .set_serving::<LocalizationServiceServer<GrpcApi>>()
+            .await;
         // Both reflection protocols: grpcurl speaks v1, Python's grpcio-reflection v1alpha.
         let reflection_builder = || {
             tonic_reflection::server::Builder::configure()
@@ -366,6 +370,7 @@ impl Server {
             sorting,
             trajectories,
             views,
+            localization,
         } = grpc::services(self.ursa.clone(), self.max_body_bytes);
         let mut builder = tonic::transport::Server::builder();
         if let Some(tls) = &self.tls {
@@ -397,6 +402,7 @@ impl Server {
             .add_service(sorting)
             .add_service(trajectories)
             .add_service(views)
+            .add_service(localization)
             .serve_with_incoming_shutdown(
                 // No Nagle delay: a Drive session is a ping-pong of small messages, one
                 // round trip per robot command (40 ms each with Nagle and delayed ACKs).
