@@ -113,22 +113,26 @@ pub fn score_chunk(setup: &ScoreSetup, chunk: u64, problems: u64) -> ScoreSums {
 /// Sums of chunks `chunks` in parallel, out of `total` problems cut into chunks of
 /// `per_chunk`: the last chunk of `total` holds the remainder, so any range of chunks adds
 /// up to exactly the problems it covers.
+///
+/// The chunks are solved in parallel but added in their order, not in rayon's reduction
+/// tree, whose shape follows work stealing: floating-point addition is not associative, and
+/// the same problems must give the same scores bit for bit whatever the threads, in one
+/// process or sharded over several.
 pub fn score_chunks(
     setup: &ScoreSetup,
     chunks: std::ops::Range<u64>,
     per_chunk: u64,
     total: u64,
 ) -> ScoreSums {
-    chunks
+    let parts: Vec<ScoreSums> = chunks
         .into_par_iter()
         .map(|c| score_chunk(setup, c, per_chunk.min(total.saturating_sub(c * per_chunk))))
-        .reduce(
-            || ScoreSums::zeros(setup.catalog.n_pictures),
-            |mut a, b| {
-                a.add(&b);
-                a
-            },
-        )
+        .collect();
+    let mut sums = ScoreSums::zeros(setup.catalog.n_pictures);
+    for part in &parts {
+        sums.add(part);
+    }
+    sums
 }
 
 /// The scores of the pictures of a catalog: raw means and the per-scene rescaling to
@@ -222,6 +226,15 @@ pub(crate) mod tests {
         }
         assert_eq!(sums.count, serial.count);
         assert_eq!(sums.problems, 4000);
+        // Bit for bit, whatever the threads: chunks are added in their order.
+        assert_eq!(sums.individual, serial.individual);
+        assert_eq!(sums.global, serial.global);
+        let one_thread = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+            .install(|| score_chunks(&setup, 0..8, 500, 4000));
+        assert_eq!(one_thread, sums);
         // A total that is no multiple of the chunk: the last chunk holds the remainder.
         assert_eq!(score_chunks(&setup, 0..3, 2000, 4500).problems, 4500);
         let scores = ViewScores::from_sums(&catalog, &sums);
