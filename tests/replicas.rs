@@ -119,6 +119,128 @@ async fn events(http: &str, id: &str) -> Vec<Value> {
         .collect()
 }
 
+/// Monte Carlo problems of the sharded view-score job (pieces of 100,000).
+const VIEW_PROBLEMS: u64 = 1_200_000;
+
+/// Kills (SIGKILL) the worker holding job `id` once the job's piece `checkpoint` is stored;
+/// the killed worker's owner name.
+async fn kill_holder_mid_job(
+    cluster: &Cluster,
+    workers: &mut Vec<Process>,
+    database_url: &str,
+    id: &str,
+    checkpoint: &str,
+) -> String {
+    let location = ursa::store::Location::parse(Some(database_url), cluster.dir.path()).unwrap();
+    let store = ursa::store::open(&location).await.unwrap();
+    // Who holds it, from the database (the API's event stream follows the job to its end).
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let owner = loop {
+        let claim = store
+            .job_events(id, 0, 100)
+            .await
+            .unwrap()
+            .into_iter()
+            .find(|e| e.data["status"] == "running");
+        if let Some(claim) = claim {
+            break claim.data["worker"].as_str().unwrap().to_string();
+        }
+        assert!(Instant::now() < deadline, "job {id} is claimed");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    // Some pieces done (by any worker) before the kill.
+    while store
+        .load_checkpoint(id, checkpoint)
+        .await
+        .unwrap()
+        .is_none()
+    {
+        assert!(Instant::now() < deadline, "pieces of {id} are computed");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    // Owners are `ursa-PID-...`: the process to kill.
+    let pid: u32 = owner.split('-').nth(1).unwrap().parse().unwrap();
+    let victim = workers
+        .iter()
+        .position(|w| w.child.id() == pid)
+        .expect("a worker holds the job");
+    let mut killed = workers.remove(victim);
+    killed.child.kill().unwrap(); // SIGKILL
+    killed.child.wait().unwrap();
+    store.close().await;
+    owner
+}
+
+/// The checks of a sharded job `id` that finished after its first worker (`killed`) was
+/// killed: the second claim says the first attempt was lost and is another worker's; its two
+/// children were leased by the workers and finished without a result; its pieces were
+/// computed by more than one worker process.
+async fn check_children_and_pieces(
+    database_url: &str,
+    cluster: &Cluster,
+    id: &str,
+    killed: String,
+) {
+    let location = ursa::store::Location::parse(Some(database_url), cluster.dir.path()).unwrap();
+    let store = ursa::store::open(&location).await.unwrap();
+    let resumed = store
+        .job_events(id, 0, 1000)
+        .await
+        .unwrap()
+        .into_iter()
+        .find(|e| e.data["previous_attempt"] == "lost")
+        .expect("the second claim says the first attempt was lost");
+    assert_ne!(resumed.data["worker"].as_str(), Some(killed.as_str()));
+    let children = || async {
+        store
+            .list_jobs(
+                &Default::default(),
+                &ursa::model::PageRequest {
+                    limit: 100,
+                    after: None,
+                },
+            )
+            .await
+            .unwrap()
+            .items
+            .into_iter()
+            .filter(|j| j.parent_id.as_deref() == Some(id))
+            .collect::<Vec<ursa::model::Job>>()
+    };
+    // A child still running when the parent ends finds nothing left and finishes on its own.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let children = children().await;
+        assert_eq!(children.len(), 2, "{children:?}");
+        if children
+            .iter()
+            .all(|c| c.status == ursa::model::RunStatus::Finished)
+        {
+            assert!(children.iter().all(|c| c.result.is_none()), "{children:?}");
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the children finish: {children:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let out = std::process::Command::new("psql")
+        .arg(database_url)
+        .args(["-qAt", "-c"])
+        .arg(format!(
+            "SELECT count(DISTINCT split_part(owner, '/', 1)) FROM job_pieces WHERE job_id = '{id}'"
+        ))
+        .output()
+        .unwrap();
+    let processes: u32 = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap();
+    assert!(
+        processes >= 2,
+        "pieces of {id} computed by {processes} process(es)"
+    );
+    store.close().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn api_and_worker_replicas_share_postgres_and_s3_and_survive_a_killed_worker() {
     let dir = tempfile::tempdir().unwrap();
@@ -236,6 +358,75 @@ async fn api_and_worker_replicas_share_postgres_and_s3_and_survive_a_killed_work
         }
     }
 
+    // A view-score Monte Carlo split across the workers, queued through one API replica and
+    // watched through the other; the parent's worker killed in the middle, a new worker
+    // started: the scores equal one process's for the same seed.
+    if common::provisioned_models().is_some() {
+        let (form, _) = ursa::bench::scale_out::multi_view_form();
+        let views = reqwest::Client::new()
+            .post(format!("{}/v1/image-sets", api[0].http))
+            .multipart(form)
+            .send()
+            .await
+            .unwrap();
+        assert!(views.status().is_success());
+        let views: Value = views.json().await.unwrap();
+        let request = json!({"kind": "view-scores", "params": {
+            "image_set_id": views["id"], "problems": VIEW_PROBLEMS, "seed": 5}});
+        let job = common::post_json(&format!("{}/v1/jobs", api[0].http), &request).await;
+        let id = job["id"].as_str().unwrap().to_string();
+        let killed =
+            kill_holder_mid_job(&cluster, &mut workers, &database_url, &id, "scores/1").await;
+        workers.push(cluster.spawn("worker").await);
+        let done = common::job_reaches(&api[1].http, &id, "finished").await;
+        assert_eq!(done["attempts"], 2, "the parent was resumed once: {done}");
+        check_children_and_pieces(&database_url, &cluster, &id, killed).await;
+
+        // The same job in one process (SQLite, not sharded), the same pictures and seed.
+        let alone = tempfile::tempdir().unwrap();
+        let mut config = common::serve_config(alone.path());
+        config.database_url = None;
+        config.blob_url = None;
+        let single = common::start_server(&config).await;
+        let (form, _) = ursa::bench::scale_out::multi_view_form();
+        let set: Value = reqwest::Client::new()
+            .post(format!("{}/v1/image-sets", single.http))
+            .multipart(form)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let mut request = request.clone();
+        request["params"]["image_set_id"] = set["id"].clone();
+        let job = common::post_json(&format!("{}/v1/jobs", single.http), &request).await;
+        let reference =
+            common::job_reaches(&single.http, job["id"].as_str().unwrap(), "finished").await;
+        single.shutdown().await;
+        let scores = |job: &Value| -> Vec<(Value, Value, Value)> {
+            job["result"]["pictures"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|p| {
+                    (
+                        p["individual"].clone(),
+                        p["global"].clone(),
+                        p["problems"].clone(),
+                    )
+                })
+                .collect()
+        };
+        assert_eq!(scores(&done).len(), 288);
+        assert_eq!(
+            scores(&done),
+            scores(&reference),
+            "sharded and single-process scores agree"
+        );
+        assert_eq!(done["result"]["problems"], VIEW_PROBLEMS);
+    }
+
     // A sweep split across the three workers (`--job-shards 3`: the parent and two child
     // jobs), long enough to kill the parent's worker in the middle of it.
     let body = json!({
@@ -244,80 +435,11 @@ async fn api_and_worker_replicas_share_postgres_and_s3_and_survive_a_killed_work
     });
     let sweep = common::post_json(&format!("{}/v1/trajectory-sweeps", api[0].http), &body).await;
     let sweep_id = sweep["id"].as_str().unwrap().to_string();
-    common::job_reaches(&api[0].http, &sweep_id, "running").await;
-    // Who holds it, from the database (the API's event stream follows the job to its end).
-    let location = ursa::store::Location::parse(Some(&database_url), cluster.dir.path()).unwrap();
-    let store = ursa::store::open(&location).await.unwrap();
-    let claim = store
-        .job_events(&sweep_id, 0, 100)
-        .await
-        .unwrap()
-        .into_iter()
-        .find(|e| e.data["status"] == "running")
-        .unwrap();
-    let owner = claim.data["worker"].as_str().unwrap().to_string();
-    // Some pieces done (by any worker) before the kill.
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while store
-        .load_checkpoint(&sweep_id, "sweep/1")
-        .await
-        .unwrap()
-        .is_none()
-    {
-        assert!(Instant::now() < deadline, "pieces are computed");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    // Owners are `ursa-PID-...`: the process to kill.
-    let pid: u32 = owner.split('-').nth(1).unwrap().parse().unwrap();
-    let victim = workers
-        .iter()
-        .position(|w| w.child.id() == pid)
-        .expect("a worker holds the sweep");
-    let mut killed = workers.remove(victim);
-    killed.child.kill().unwrap(); // SIGKILL
-    killed.child.wait().unwrap();
+    let killed =
+        kill_holder_mid_job(&cluster, &mut workers, &database_url, &sweep_id, "sweep/1").await;
     let done = common::job_reaches(&api[1].http, &sweep_id, "finished").await;
     assert_eq!(done["attempts"], 2, "the parent was resumed once: {done}");
-    let resumed = store
-        .job_events(&sweep_id, 0, 1000)
-        .await
-        .unwrap()
-        .into_iter()
-        .find(|e| e.data["previous_attempt"] == "lost")
-        .expect("the second claim says the first attempt was lost");
-    assert_ne!(resumed.data["worker"].as_str(), Some(owner.as_str()));
-    // Its children: queued by the parent, leased by the workers, finished, no result.
-    let children: Vec<ursa::model::Job> = store
-        .list_jobs(
-            &Default::default(),
-            &ursa::model::PageRequest {
-                limit: 100,
-                after: None,
-            },
-        )
-        .await
-        .unwrap()
-        .items
-        .into_iter()
-        .filter(|j| j.parent_id.as_deref() == Some(sweep_id.as_str()))
-        .collect();
-    assert_eq!(children.len(), 2, "{children:?}");
-    for child in &children {
-        assert_eq!(child.status, ursa::model::RunStatus::Finished, "{child:?}");
-        assert!(child.result.is_none());
-    }
-    // The pieces were computed by more than one worker process.
-    let out = std::process::Command::new("psql")
-        .arg(&database_url)
-        .args(["-qAt", "-c"])
-        .arg(format!(
-            "SELECT count(DISTINCT split_part(owner, '/', 1)) FROM job_pieces WHERE job_id = '{sweep_id}'"
-        ))
-        .output()
-        .unwrap();
-    let processes: u32 = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap();
-    assert!(processes >= 2, "pieces computed by {processes} process(es)");
-    store.close().await;
+    check_children_and_pieces(&database_url, &cluster, &sweep_id, killed).await;
 
     // The same sweep in one process (SQLite, not sharded) gives the same rows: each cell
     // computed once, whoever computed it, none lost to the killed worker, none counted twice.

@@ -6,6 +6,7 @@ pub mod extraction;
 pub mod load;
 pub mod localization;
 pub mod pages;
+pub mod scale_out;
 pub mod scorer_training;
 pub mod trajectory;
 pub mod view_scores;

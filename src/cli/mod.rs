@@ -231,6 +231,10 @@ pub enum BenchCommand {
     /// A stereo localisation dataset (3,000 samples, 640 x 480 by default) generated and
     /// exported by a server on this machine, timed, with its figures.
     Localization(crate::bench::localization::LocalizationBench),
+    /// A sharded view-score job run by 1, 2 and 3 worker processes over PostgreSQL, and the
+    /// job and piece claims per second the database sustains.
+    #[command(name = "scale-out")]
+    ScaleOut(crate::bench::scale_out::ScaleOutBench),
 }
 
 /// The `--server` value as a base URL: `http://` added when no scheme is given (a newcomer's
@@ -357,6 +361,9 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
             crate::bench::localization::run_localization(&b).await
         }
         Command::Bench(BenchCommand::Pages(b)) => crate::bench::pages::run_pages(&b).await,
+        Command::Bench(BenchCommand::ScaleOut(b)) => {
+            crate::bench::scale_out::run_scale_out(&b).await
+        }
         Command::Bench(BenchCommand::Clustering(b)) => {
             let mut extra = Vec::new();
             if let Some(model) = &b.coil_100_model {
