@@ -94,15 +94,7 @@ async fn upload(http: &str, pictures: impl Iterator<Item = (String, Vec<u8>)>) -
             reqwest::multipart::Part::bytes(bytes).file_name(name),
         )
     });
-    reqwest::Client::new()
-        .post(format!("{http}/v1/image-sets"))
-        .multipart(form)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap()
+    common::post_form(&format!("{http}/v1/image-sets"), form).await
 }
 
 /// The events of job `id`, as the API shows them (JSON lines of its SSE stream, read once).
@@ -363,14 +355,7 @@ async fn api_and_worker_replicas_share_postgres_and_s3_and_survive_a_killed_work
     // started: the scores equal one process's for the same seed.
     if common::provisioned_models().is_some() {
         let (form, _) = ursa::bench::scale_out::multi_view_form();
-        let views = reqwest::Client::new()
-            .post(format!("{}/v1/image-sets", api[0].http))
-            .multipart(form)
-            .send()
-            .await
-            .unwrap();
-        assert!(views.status().is_success());
-        let views: Value = views.json().await.unwrap();
+        let views = common::post_form(&format!("{}/v1/image-sets", api[0].http), form).await;
         let request = json!({"kind": "view-scores", "params": {
             "image_set_id": views["id"], "problems": VIEW_PROBLEMS, "seed": 5}});
         let job = common::post_json(&format!("{}/v1/jobs", api[0].http), &request).await;
@@ -389,15 +374,7 @@ async fn api_and_worker_replicas_share_postgres_and_s3_and_survive_a_killed_work
         config.blob_url = None;
         let single = common::start_server(&config).await;
         let (form, _) = ursa::bench::scale_out::multi_view_form();
-        let set: Value = reqwest::Client::new()
-            .post(format!("{}/v1/image-sets", single.http))
-            .multipart(form)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let set = common::post_form(&format!("{}/v1/image-sets", single.http), form).await;
         let mut request = request.clone();
         request["params"]["image_set_id"] = set["id"].clone();
         let job = common::post_json(&format!("{}/v1/jobs", single.http), &request).await;
@@ -478,6 +455,15 @@ async fn api_and_worker_replicas_share_postgres_and_s3_and_survive_a_killed_work
     for row in rows {
         assert_eq!(row["seeds"], 100, "{row}");
     }
+    // Nothing left queued or running: every job and child ended.
+    let all = common::get_json(&format!("{}/v1/jobs?page_size=200", api[0].http)).await;
+    let open: Vec<&Value> = all["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|j| j["status"] != "finished")
+        .collect();
+    assert!(open.is_empty(), "jobs not finished: {open:?}");
     drop(workers);
     drop(api);
     common::drop_postgres_database(&database_url);

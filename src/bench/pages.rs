@@ -38,7 +38,8 @@ const LARGE_SET_MS: f64 = 200.0;
 /// Pictures per upload request of the large set.
 const UPLOAD_CHUNK: usize = 600;
 
-async fn answer(r: reqwest::RequestBuilder) -> anyhow::Result<Value> {
+/// The JSON of a successful answer; a failed one is an error with its status and body.
+pub(crate) async fn answer(r: reqwest::RequestBuilder) -> anyhow::Result<Value> {
     let r = r.send().await?;
     let status = r.status();
     let body: Value = r.json().await.unwrap_or(Value::Null);

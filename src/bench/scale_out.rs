@@ -17,6 +17,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use serde_json::{Value, json};
 
+use super::pages::answer;
 use crate::model::{Job, JobKind, RunStatus};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -131,16 +132,6 @@ fn psql(url: &str, sql: &str) -> anyhow::Result<String> {
         bail!("psql: {}", String::from_utf8_lossy(&out.stderr).trim());
     }
     Ok(String::from_utf8_lossy(&out.stdout).trim().to_string())
-}
-
-async fn answer(r: reqwest::RequestBuilder) -> anyhow::Result<Value> {
-    let r = r.send().await?;
-    let status = r.status();
-    let body: Value = r.json().await.unwrap_or(Value::Null);
-    if !status.is_success() {
-        bail!("{status}: {body}");
-    }
-    Ok(body)
 }
 
 /// An upload of multi-view pictures with COIL-like metadata (a `label`, a `scene` and a

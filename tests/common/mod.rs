@@ -61,6 +61,20 @@ pub async fn post_json(url: &str, body: &serde_json::Value) -> serde_json::Value
     v
 }
 
+/// Posts a multipart form to `url`; its JSON answer, which must be a success.
+pub async fn post_form(url: &str, form: reqwest::multipart::Form) -> serde_json::Value {
+    let r = reqwest::Client::new()
+        .post(url)
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    let status = r.status();
+    let v: serde_json::Value = r.json().await.unwrap();
+    assert!(status.is_success(), "{url}: {status} {v}");
+    v
+}
+
 /// Waits (at most 60 s) until the job `id` of the server at `http` has `status`, and
 /// returns it; another final status fails the test.
 pub async fn job_reaches(http: &str, id: &str, status: &str) -> serde_json::Value {
