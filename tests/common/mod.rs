@@ -49,26 +49,17 @@ pub async fn get_json(url: &str) -> serde_json::Value {
 
 /// POSTs `body` as JSON to `url`; the answer must be a success, and is returned.
 pub async fn post_json(url: &str, body: &serde_json::Value) -> serde_json::Value {
-    let r = reqwest::Client::new()
-        .post(url)
-        .json(body)
-        .send()
-        .await
-        .unwrap();
-    let status = r.status();
-    let v: serde_json::Value = r.json().await.unwrap();
-    assert!(status.is_success(), "{url}: {status} {v}");
-    v
+    success(url, reqwest::Client::new().post(url).json(body)).await
 }
 
 /// Posts a multipart form to `url`; its JSON answer, which must be a success.
 pub async fn post_form(url: &str, form: reqwest::multipart::Form) -> serde_json::Value {
-    let r = reqwest::Client::new()
-        .post(url)
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
+    success(url, reqwest::Client::new().post(url).multipart(form)).await
+}
+
+/// Sends `request` (to `url`); its JSON answer, which must be a success.
+async fn success(url: &str, request: reqwest::RequestBuilder) -> serde_json::Value {
+    let r = request.send().await.unwrap();
     let status = r.status();
     let v: serde_json::Value = r.json().await.unwrap();
     assert!(status.is_success(), "{url}: {status} {v}");
