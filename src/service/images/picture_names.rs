@@ -39,12 +39,6 @@ impl From<Option<Vec<ImageMetadata>>> for UploadMetadata {
     }
 }
 
-impl From<Vec<ImageMetadata>> for UploadMetadata {
-    fn from(given: Vec<ImageMetadata>) -> Self {
-        Some(given).into()
-    }
-}
-
 impl NameRule {
     /// Parses the `label_from_dir` part or field: `true` or `false`.
     pub fn parse_label_from_dir(text: &str) -> Result<bool, UrsaError> {
