@@ -318,3 +318,214 @@ async fn a_dataset_interrupted_by_a_restart_resumes_without_loss() {
     assert_eq!(again["result"]["rejections"], result["rejections"]);
     server.shutdown().await;
 }
+
+/// A fake cell for the capture test: the simulator renders what the real cell's cameras
+/// would see at the commanded joints (it builds the same plan from the same request).
+enum CellPlay {
+    /// Answer every command until the stream ends.
+    All,
+    /// Answer up to this sample, then send a picture from a camera the rig lacks.
+    WrongCameraAt(u64),
+    /// Answer up to this sample, then send one camera's pictures of it and break the stream.
+    BreakAt(u64),
+}
+
+struct CellRun {
+    started: Option<ursa::grpc::pb::CaptureStarted>,
+    shot: Vec<u64>,
+    finished: Option<ursa::grpc::pb::LocalizationDatasetResult>,
+    status: Option<tonic::Status>,
+}
+
+async fn play_cell(grpc: &str, job_id: &str, plan: &ursa::stereo::Plan, play: CellPlay) -> CellRun {
+    use ursa::grpc::pb;
+    use ursa::stereo::generate::PictureKind;
+    let mut client =
+        pb::localization_service_client::LocalizationServiceClient::connect(grpc.to_string())
+            .await
+            .unwrap();
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::CaptureMessage>(8);
+    let message = |m| pb::CaptureMessage { message: Some(m) };
+    tx.send(message(pb::capture_message::Message::Hello(
+        pb::CaptureHello {
+            job_id: job_id.to_string(),
+        },
+    )))
+    .await
+    .unwrap();
+    let mut stream = client
+        .capture(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let png = |im: &image::RgbImage| {
+        let mut out = std::io::Cursor::new(Vec::new());
+        im.write_to(&mut out, image::ImageFormat::Png).unwrap();
+        out.into_inner()
+    };
+    let mut run = CellRun {
+        started: None,
+        shot: Vec::new(),
+        finished: None,
+        status: None,
+    };
+    loop {
+        let instruction = match stream.message().await {
+            Ok(Some(i)) => i.instruction.unwrap(),
+            Ok(None) => break,
+            Err(status) => {
+                run.status = Some(status);
+                break;
+            }
+        };
+        let shoot = match instruction {
+            pb::capture_instruction::Instruction::Started(s) => {
+                run.started = Some(s);
+                continue;
+            }
+            pb::capture_instruction::Instruction::Finished(r) => {
+                run.finished = Some(r);
+                continue;
+            }
+            pb::capture_instruction::Instruction::Shoot(s) => s,
+        };
+        let config = plan.configuration(shoot.sample_id as usize).unwrap();
+        assert_eq!(
+            config.joints_deg, shoot.joints_deg,
+            "the plan's configuration"
+        );
+        let sample = plan.render(&config, &[]);
+        run.shot.push(shoot.sample_id);
+        for (k, view) in sample.views.iter().enumerate() {
+            let mut camera = view.camera.clone();
+            match play {
+                CellPlay::WrongCameraAt(s) if s == shoot.sample_id => camera = "top".into(),
+                CellPlay::BreakAt(s) if s == shoot.sample_id && k == 1 => return run,
+                _ => {}
+            }
+            let v = pb::CapturedView {
+                sample_id: shoot.sample_id,
+                camera,
+                joints_deg: shoot.joints_deg.clone(),
+                robot_tool: png(view.picture(PictureKind::RobotTool)),
+                robot: png(view.picture(PictureKind::Robot)),
+                background: png(view.picture(PictureKind::Background)),
+                robot_background: png(view.picture(PictureKind::RobotBackground)),
+            };
+            if tx
+                .send(message(pb::capture_message::Message::View(v)))
+                .await
+                .is_err()
+            {
+                break;
+            }
+        }
+    }
+    run
+}
+
+/// The members of a dataset's archive, by name.
+fn archive_members(bytes: &[u8]) -> std::collections::BTreeMap<String, Vec<u8>> {
+    use std::io::Read;
+    let mut out = std::collections::BTreeMap::new();
+    let mut tar = tar::Archive::new(bytes);
+    for entry in tar.entries().unwrap() {
+        let mut entry = entry.unwrap();
+        let name = entry.path().unwrap().to_string_lossy().to_string();
+        let mut data = Vec::new();
+        entry.read_to_end(&mut data).unwrap();
+        out.insert(name, data);
+    }
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_real_cell_captures_a_dataset_over_grpc_and_resumes_after_a_break() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = common::start_server(&common::serve_config(dir.path())).await;
+    let url = format!("{}/v1/localization-datasets", server.http);
+    let rig = json!([
+        camera("left", -350.0, [550.0, 0.0, 350.0]),
+        camera("right", 350.0, [550.0, 0.0, 350.0])
+    ]);
+    // A cell photographs its own backgrounds.
+    let (status, answer) = post(
+        &url,
+        &json!({"cameras": rig, "backend": "cell", "backgrounds_image_set_id": "x"}),
+    )
+    .await;
+    assert_eq!(status, 400, "{answer}");
+    assert_eq!(answer["error"]["field"], "backgrounds_image_set_id");
+
+    // 20 samples: two chunks of 16 and 4.
+    let body =
+        json!({"cameras": rig, "samples": 20, "seed": 5, "format": "png", "backend": "cell"});
+    let (status, queued) = post(&url, &body).await;
+    assert_eq!(status, 202, "{queued}");
+    let id = queued["id"].as_str().unwrap().to_string();
+    let request: ursa::service::localization::LocalizationDatasetRequest =
+        serde_json::from_value(body.clone()).unwrap();
+    let plan = request.plan().unwrap();
+
+    // A wrong answer in the second chunk: INVALID_ARGUMENT naming the field; the first
+    // chunk is stored, the second is dropped.
+    let first = play_cell(&server.grpc, &id, &plan, CellPlay::WrongCameraAt(18)).await;
+    let started = first.started.expect("started");
+    assert_eq!((started.samples, started.next_sample), (20, 0));
+    assert_eq!(started.cameras, ["left", "right"]);
+    assert_eq!(first.shot, (0..=18).collect::<Vec<u64>>());
+    let status = first.status.expect("refused");
+    assert_eq!(status.code(), tonic::Code::InvalidArgument, "{status:?}");
+    assert!(status.message().contains("sample.camera"), "{status:?}");
+    // A broken stream: the chunk starts again from its first sample on the next one.
+    let second = play_cell(&server.grpc, &id, &plan, CellPlay::BreakAt(17)).await;
+    assert_eq!(second.started.expect("started").next_sample, 16);
+    assert_eq!(second.shot, [16, 17]);
+    let third = play_cell(&server.grpc, &id, &plan, CellPlay::All).await;
+    assert_eq!(third.started.expect("started").next_sample, 16);
+    assert_eq!(third.shot, (16..20).collect::<Vec<u64>>());
+    assert!(third.status.is_none(), "{:?}", third.status);
+    let result = third
+        .finished
+        .expect("the dataset at the end of the stream");
+    assert_eq!(result.samples, 20);
+    assert!(result.mask_iou.is_none(), "no renderer truth for a cell");
+    let job = common::job_reaches(&server.http, &id, "finished").await;
+    assert_eq!(job["result"]["pictures"], 200, "{job}");
+    assert!(job["result"]["mask_iou"].is_null(), "{job}");
+    let labels_mm = job["result"]["triangulation_labels_mm"]["worst"]
+        .as_f64()
+        .unwrap();
+    assert!(labels_mm < 0.01, "the labels triangulate: {job}");
+
+    // The same request simulated (the cell's scene has no simulated distractors) gives the
+    // same archive: labels, and every picture (PNG) byte for byte, robot-free ones included.
+    let mut twin = body.clone();
+    twin["backend"] = json!("simulated");
+    twin["distractors"] = json!(0);
+    let (_, twin) = post(&url, &twin).await;
+    let twin_id = twin["id"].as_str().unwrap();
+    common::job_reaches(&server.http, twin_id, "finished").await;
+    let archive = |id: String| {
+        let url = url.clone();
+        async move {
+            let bytes = reqwest::get(format!("{url}/{id}/export"))
+                .await
+                .unwrap()
+                .bytes()
+                .await
+                .unwrap();
+            archive_members(&bytes)
+        }
+    };
+    let mut captured = archive(id.clone()).await;
+    let mut simulated = archive(twin_id.to_string()).await;
+    assert_eq!(captured.len(), 202);
+    captured.remove("dataset.json");
+    simulated.remove("dataset.json");
+    assert!(
+        captured == simulated,
+        "the captured dataset is the simulated one"
+    );
+    server.shutdown().await;
+}

@@ -9,9 +9,10 @@ use tonic::{Request, Response, Status};
 
 use super::{GrpcApi, pb, status};
 use crate::service::UrsaError;
+use crate::service::capture::{CaptureOutput, CapturedView};
 use crate::service::localization::{
     CameraSpec, CuboidSpec, LightingSpec, LocalizationDatasetRequest, LocalizationDatasetResult,
-    PictureFormat, RejectionCounts, Spread,
+    PictureFormat, RejectionCounts, SampleBackend, Spread,
 };
 
 fn vec3(v: Option<pb::Vec3>) -> Option<[f64; 3]> {
@@ -53,6 +54,7 @@ pub(in crate::grpc) fn request_from_pb(
         lighting,
         noise,
         format,
+        backend,
     } = r;
     let defaults: LocalizationDatasetRequest =
         serde_json::from_str("{}").expect("every field has a default");
@@ -107,7 +109,20 @@ pub(in crate::grpc) fn request_from_pb(
             ));
         }
     };
+    let backend = match pb::LocalizationBackend::try_from(backend) {
+        Ok(pb::LocalizationBackend::Unspecified | pb::LocalizationBackend::Simulated) => {
+            SampleBackend::Simulated
+        }
+        Ok(pb::LocalizationBackend::Cell) => SampleBackend::Cell,
+        Err(_) => {
+            return Err(UrsaError::invalid(
+                "backend",
+                format!("unknown backend {backend}"),
+            ));
+        }
+    };
     Ok(LocalizationDatasetRequest {
+        backend,
         name,
         robot: robot.unwrap_or(defaults.robot),
         tools: if tools.is_empty() {
@@ -160,6 +175,7 @@ pub(in crate::grpc) fn request_to_pb(
         lighting,
         noise,
         format,
+        backend,
     } = r;
     pb::LocalizationDatasetRequest {
         name,
@@ -200,6 +216,10 @@ pub(in crate::grpc) fn request_to_pb(
         format: match format {
             PictureFormat::Jpeg => pb::PictureFormat::Jpeg,
             PictureFormat::Png => pb::PictureFormat::Png,
+        } as i32,
+        backend: match backend {
+            SampleBackend::Simulated => pb::LocalizationBackend::Simulated,
+            SampleBackend::Cell => pb::LocalizationBackend::Cell,
         } as i32,
     }
 }
@@ -250,8 +270,8 @@ pub(in crate::grpc) fn result_to_pb(r: LocalizationDatasetResult) -> pb::Localiz
             tool_hidden,
             arm_behind_tool,
         }),
-        mask_iou: Some(spread_to_pb(mask_iou)),
-        removal_error: Some(spread_to_pb(removal_error)),
+        mask_iou: mask_iou.map(spread_to_pb),
+        removal_error: removal_error.map(spread_to_pb),
         triangulation_labels_mm: Some(spread_to_pb(triangulation_labels_mm)),
         triangulation_detector_mm: Some(spread_to_pb(triangulation_detector_mm)),
     }
@@ -263,9 +283,103 @@ const ARCHIVE_CHUNK: usize = 1 << 20;
 
 type ArchiveStream = Pin<Box<dyn Stream<Item = Result<pb::ArchiveChunk, Status>> + Send>>;
 
+type CaptureStream = Pin<Box<dyn Stream<Item = Result<pb::CaptureInstruction, Status>> + Send>>;
+
+fn view_from_pb(v: pb::CapturedView) -> CapturedView {
+    let pb::CapturedView {
+        sample_id,
+        camera,
+        joints_deg,
+        robot_tool,
+        robot,
+        background,
+        robot_background,
+    } = v;
+    CapturedView {
+        sample_id,
+        camera,
+        joints_deg,
+        robot_tool,
+        robot,
+        background,
+        robot_background,
+    }
+}
+
+/// One message for the cell, or the status that ends its stream.
+fn output_to_pb(out: CaptureOutput) -> Result<pb::CaptureInstruction, Status> {
+    use pb::capture_instruction::Instruction;
+    let instruction = match out {
+        CaptureOutput::Started {
+            job_id,
+            samples,
+            next_sample,
+            cameras,
+        } => Instruction::Started(pb::CaptureStarted {
+            job_id,
+            samples,
+            next_sample,
+            cameras,
+        }),
+        CaptureOutput::Shoot(c) => Instruction::Shoot(pb::ShootSample {
+            sample_id: c.sample_id,
+            tool: c.tool,
+            joints_deg: c.joints_deg,
+        }),
+        CaptureOutput::Finished(Ok(result)) => Instruction::Finished(result_to_pb(result)),
+        CaptureOutput::Finished(Err(e)) | CaptureOutput::Refused(e) => return Err(status(e)),
+    };
+    Ok(pb::CaptureInstruction {
+        instruction: Some(instruction),
+    })
+}
+
 #[tonic::async_trait]
 impl pb::localization_service_server::LocalizationService for GrpcApi {
     type GetDatasetArchiveStream = ArchiveStream;
+    type CaptureStream = CaptureStream;
+
+    async fn capture(
+        &self,
+        request: Request<tonic::Streaming<pb::CaptureMessage>>,
+    ) -> Result<Response<CaptureStream>, Status> {
+        use pb::capture_message::Message;
+        let mut messages = request.into_inner();
+        let job_id = match messages.message().await? {
+            Some(pb::CaptureMessage {
+                message: Some(Message::Hello(pb::CaptureHello { job_id })),
+            }) => job_id,
+            _ => {
+                return Err(status(UrsaError::invalid(
+                    "hello",
+                    "the first message names the job (CaptureHello)",
+                )));
+            }
+        };
+        // The cell's answers until its stream ends or breaks, or a message is not a view.
+        let views = futures::stream::unfold(messages, |mut messages| async move {
+            match messages.message().await {
+                Ok(Some(pb::CaptureMessage {
+                    message: Some(Message::View(v)),
+                })) => Some((view_from_pb(v), messages)),
+                _ => None,
+            }
+        });
+        let outputs = self
+            .ursa
+            .attach_cell(&job_id, views)
+            .await
+            .map_err(status)?;
+        // Nothing follows an error status: the stream ends with it.
+        let instructions = outputs.map(output_to_pb).scan(false, |ended, item| {
+            let out = if *ended { None } else { Some(item) };
+            if let Some(Err(_)) = &out {
+                *ended = true;
+            }
+            futures::future::ready(out)
+        });
+        Ok(Response::new(Box::pin(instructions)))
+    }
 
     async fn get_dataset_archive(
         &self,

@@ -8,6 +8,7 @@
 pub mod assign;
 pub mod auth;
 pub mod budget;
+pub mod capture;
 pub mod cell;
 pub mod clusterings;
 pub mod datasets;
@@ -117,6 +118,8 @@ pub struct Ursa {
     stopping: Arc<tokio::sync::watch::Sender<bool>>,
     /// Drive sessions: one permit each.
     drive_sessions: Arc<tokio::sync::Semaphore>,
+    /// Cell-backed dataset jobs waiting for their cell's stream.
+    capture_cells: Arc<capture::CaptureCells>,
     /// Parsed view scorers by name with the `created_at` they were stored with: a kNN
     /// scorer is tens of megabytes, too much to read and parse on every scoring request.
     view_scorers: Arc<std::sync::Mutex<HashMap<String, LoadedScorer>>>,
@@ -242,6 +245,7 @@ impl Ursa {
             compute_waiting: Default::default(),
             stopping: Arc::new(tokio::sync::watch::channel(false).0),
             drive_sessions: cell::drive_semaphore(limits.drive),
+            capture_cells: Default::default(),
             view_scorers: Default::default(),
             dataset_shapes: Default::default(),
             thumbnails: Default::default(),

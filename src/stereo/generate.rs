@@ -359,7 +359,7 @@ impl Plan {
         } else {
             &backdrops[rng.random_range(0..backdrops.len())]
         };
-        let threshold = (5.0 * self.noise).clamp(6.0, 250.0) as u8;
+        let threshold = self.removal_threshold();
         let views = self
             .cameras
             .iter()
@@ -382,40 +382,70 @@ impl Plan {
                 // The truth of the robot removal: the scene without the arm, with the same
                 // sensor noise as the robot-with-tool picture.
                 let (truth, _) = shoot(&[&tool, &dis], &light_a, 0);
-                let mask = removal::robot_mask(&robot, &robot_background, threshold);
                 let true_mask: Vec<bool> = shown
                     .iter()
                     .map(|m| m.is_some_and(Material::is_arm))
                     .collect();
-                let robot_free = removal::remove(&robot_tool, &background, &mask, 2);
-                let (error_image, removal_error) =
-                    removal::error_image(&robot_free, &truth, &mask, &true_mask);
-                let tip_camera = cam.to_camera(&pose.tip);
-                let pixel = cam.project_camera(&tip_camera).unwrap_or([f64::NAN; 2]);
-                SampleView {
-                    camera: cam.name.clone(),
-                    tip_camera_mm: tip_camera.into(),
-                    axis_camera: cam.direction_to_camera(&pose.axis).into(),
-                    pixel,
-                    pictures: vec![
-                        (PictureKind::RobotTool, robot_tool),
-                        (PictureKind::Robot, robot),
-                        (PictureKind::Background, background),
-                        (PictureKind::RobotBackground, robot_background),
-                        (PictureKind::RobotFree, robot_free),
-                    ],
-                    mask_iou: removal::iou(&mask, &true_mask),
-                    robot_mask: mask,
-                    removal_error,
-                    error_image,
-                    tool_pixels: tool.mask(),
-                }
+                let shots = Shots {
+                    robot_tool,
+                    robot,
+                    background,
+                    robot_background,
+                };
+                let mut view = view_of(cam, pose, shots, threshold, tool.mask());
+                let (error_image, removal_error) = removal::error_image(
+                    view.picture(PictureKind::RobotFree),
+                    &truth,
+                    &view.robot_mask,
+                    &true_mask,
+                );
+                view.mask_iou = removal::iou(&view.robot_mask, &true_mask);
+                view.removal_error = removal_error;
+                view.error_image = error_image;
+                view
             })
             .collect();
         Sample {
             index: config.index,
             tool: self.tools[config.tool].name.to_string(),
             joints_deg: config.joints_deg.clone(),
+            tip_mm: pose.tip.into(),
+            axis: pose.axis.into(),
+            views,
+            rejections: config.rejections,
+        }
+    }
+
+    /// The grey-level difference above which a pixel of the robot-alone picture is robot.
+    fn removal_threshold(&self) -> u8 {
+        (5.0 * self.noise).clamp(6.0, 250.0) as u8
+    }
+
+    /// A sample from pictures a real cell took (one [`Shots`] per camera, in the rig's
+    /// order) at the configuration it reached for `config`: labelled from the reached joints'
+    /// forward kinematics (the robot's own precision), the robot removed as for rendered
+    /// pictures. No renderer truth here: the mask IoU and removal error are NaN.
+    pub fn assemble(
+        &self,
+        config: &Configuration,
+        reached_deg: &[f64],
+        shots: Vec<Shots>,
+    ) -> Sample {
+        let pose = scene::pose(&self.arm, &self.tools[config.tool], reached_deg);
+        let threshold = self.removal_threshold();
+        let views = self
+            .cameras
+            .iter()
+            .zip(shots)
+            .map(|(cam, shots)| {
+                let tool = render::draw(cam, &pose.tool).mask();
+                view_of(cam, &pose, shots, threshold, tool)
+            })
+            .collect();
+        Sample {
+            index: config.index,
+            tool: self.tools[config.tool].name.to_string(),
+            joints_deg: reached_deg.to_vec(),
             tip_mm: pose.tip.into(),
             axis: pose.axis.into(),
             views,
@@ -445,6 +475,50 @@ impl Plan {
             }
         }
         (n > 0.0).then(|| [sx / n, sy / n])
+    }
+}
+
+/// The four pictures a camera takes of a sample (section 8.3.2): the robot holding the tool,
+/// the robot alone, and the scene without the robot at the time of each.
+#[derive(Debug, Clone)]
+pub struct Shots {
+    pub robot_tool: RgbImage,
+    pub robot: RgbImage,
+    pub background: RgbImage,
+    pub robot_background: RgbImage,
+}
+
+/// One camera's view of a sample at `pose`: the labels, the robot's mask from the
+/// robot-alone picture against its background, and the robot-free picture (the truth
+/// fields NaN and empty until the renderer fills them in).
+fn view_of(
+    cam: &Camera,
+    pose: &Pose,
+    shots: Shots,
+    threshold: u8,
+    tool_pixels: Vec<bool>,
+) -> SampleView {
+    let mask = removal::robot_mask(&shots.robot, &shots.robot_background, threshold);
+    let robot_free = removal::remove(&shots.robot_tool, &shots.background, &mask, 2);
+    let tip_camera = cam.to_camera(&pose.tip);
+    let pixel = cam.project_camera(&tip_camera).unwrap_or([f64::NAN; 2]);
+    SampleView {
+        camera: cam.name.clone(),
+        tip_camera_mm: tip_camera.into(),
+        axis_camera: cam.direction_to_camera(&pose.axis).into(),
+        pixel,
+        pictures: vec![
+            (PictureKind::RobotTool, shots.robot_tool),
+            (PictureKind::Robot, shots.robot),
+            (PictureKind::Background, shots.background),
+            (PictureKind::RobotBackground, shots.robot_background),
+            (PictureKind::RobotFree, robot_free),
+        ],
+        mask_iou: f64::NAN,
+        robot_mask: mask,
+        removal_error: f64::NAN,
+        error_image: RgbImage::new(0, 0),
+        tool_pixels,
     }
 }
 
@@ -578,11 +652,17 @@ pub struct SampleView {
 
 impl Sample {
     pub fn picture(&self, camera: usize, kind: PictureKind) -> &RgbImage {
-        &self.views[camera]
+        self.views[camera].picture(kind)
+    }
+}
+
+impl SampleView {
+    pub fn picture(&self, kind: PictureKind) -> &RgbImage {
+        &self
             .pictures
             .iter()
             .find(|(k, _)| *k == kind)
-            .expect("every kind is rendered")
+            .expect("every kind is made")
             .1
     }
 }
