@@ -102,28 +102,26 @@ fn kept_samples_meet_every_sampling_rule() {
 
 #[test]
 fn robot_removal_matches_the_scene_without_the_arm() {
+    use rayon::prelude::*;
     let plan = plan(3);
-    let mut ious = Vec::new();
-    for i in 0..10 {
-        let s = plan.sample(i, &[]).unwrap();
-        for v in &s.views {
-            ious.push(v.mask_iou);
-            assert!(
-                v.removal_error < 3.0,
-                "sample {i} {}: {}",
-                v.camera,
-                v.removal_error
-            );
-        }
+    let views: Vec<(usize, String, f64, f64)> = (0..60)
+        .into_par_iter()
+        .flat_map_iter(|i| {
+            let s = plan.sample(i, &[]).unwrap();
+            s.views
+                .iter()
+                .map(|v| (i, v.camera.clone(), v.mask_iou, v.removal_error))
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    for (i, camera, iou, error) in &views {
+        // Camouflage (the robot's shaded side on a background of its colour) is what the
+        // faint differences and the hole filling are for: every view, not only most.
+        assert!(*iou >= 0.95, "sample {i} {camera}: mask IoU {iou}");
+        assert!(*error < 3.0, "sample {i} {camera}: removal error {error}");
     }
-    // The mask fails where the robot's colour matches the background behind it (camouflage):
-    // most views are near 1, a few lower.
-    let mean = ious.iter().sum::<f64>() / ious.len() as f64;
-    let good = ious.iter().filter(|&&v| v >= 0.95).count();
-    assert!(
-        mean >= 0.97 && good * 10 >= ious.len() * 9,
-        "mask IoU {ious:?}"
-    );
+    let mean = views.iter().map(|v| v.2).sum::<f64>() / views.len() as f64;
+    assert!(mean >= 0.99, "mean mask IoU {mean}");
 }
 
 #[test]
