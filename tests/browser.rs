@@ -400,7 +400,11 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
     // A sweep's grid (thesis Table 7.1) fills in on screen without a reload.
     let sweep: Value = common::post_json(
         &format!("{http}/v1/trajectory-sweeps"),
-        &json!({"request": {"robot": "irb140", "task": {"kind": "positioning", "target_mm": [400, 100, 300]}, "seed": 11},
+        // Runs that never meet their tolerance, so that the sweep is still running when it
+        // is cancelled (with the default 16 iterations it ended in 1.5 s on a fast machine,
+        // before the click; here a cell takes about 4 s, the sweep about 30 s).
+        &json!({"request": {"robot": "irb140", "task": {"kind": "positioning", "target_mm": [400, 100, 300]}, "seed": 11,
+                            "max_iterations": 300, "params": {"tolerance_mm": 1e-9}},
                 "grid": {"sigma_ini": [1, 2, 3, 5], "v": [0.05, 0.1], "epsilon_ini": [1000], "alpha": [1e-7], "seeds": 100}}),
     )
     .await;

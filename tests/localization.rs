@@ -22,15 +22,20 @@ fn camera(name: &str, y: f64, look_at: [f64; 3]) -> Value {
            "position_mm": [1700, y, 900], "look_at_mm": look_at})
 }
 
+/// The two 320 x 240 cameras the tests use.
+fn rig() -> Value {
+    json!([
+        camera("left", -350.0, [550.0, 0.0, 350.0]),
+        camera("right", 350.0, [550.0, 0.0, 350.0])
+    ])
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn datasets_are_checked_generated_labelled_and_exported() {
     let dir = tempfile::tempdir().unwrap();
     let server = common::start_server(&common::serve_config(dir.path())).await;
     let url = format!("{}/v1/localization-datasets", server.http);
-    let rig = json!([
-        camera("left", -350.0, [550.0, 0.0, 350.0]),
-        camera("right", 350.0, [550.0, 0.0, 350.0])
-    ]);
+    let rig = rig();
 
     // Bad input: a 400 naming the field, and nothing stored.
     let bad = [
@@ -245,10 +250,7 @@ async fn a_dataset_interrupted_by_a_restart_resumes_without_loss() {
     let config = common::serve_config(dir.path());
     let server = common::start_server(&config).await;
     let url = format!("{}/v1/localization-datasets", server.http);
-    let rig = json!([
-        camera("left", -350.0, [550.0, 0.0, 350.0]),
-        camera("right", 350.0, [550.0, 0.0, 350.0])
-    ]);
+    let rig = rig();
     let body =
         json!({"cameras": rig, "samples": 160, "seed": 9, "format": "png", "distractors": 1});
     let (status, queued) = post(&url, &body).await;
@@ -444,10 +446,7 @@ async fn a_real_cell_captures_a_dataset_over_grpc_and_resumes_after_a_break() {
     let dir = tempfile::tempdir().unwrap();
     let server = common::start_server(&common::serve_config(dir.path())).await;
     let url = format!("{}/v1/localization-datasets", server.http);
-    let rig = json!([
-        camera("left", -350.0, [550.0, 0.0, 350.0]),
-        camera("right", 350.0, [550.0, 0.0, 350.0])
-    ]);
+    let rig = rig();
     // A cell photographs its own backgrounds.
     let (status, answer) = post(
         &url,
