@@ -330,6 +330,8 @@ enum CellPlay {
     WrongCameraAt(u64),
     /// Answer up to this sample, then send one camera's pictures of it and break the stream.
     BreakAt(u64),
+    /// Answer up to this sample, say so, then keep the stream open and answer nothing more.
+    SilentAt(u64, std::sync::mpsc::Sender<()>),
 }
 
 struct CellRun {
@@ -391,13 +393,19 @@ async fn play_cell(grpc: &str, job_id: &str, plan: &ursa::stereo::Plan, play: Ce
             }
             pb::capture_instruction::Instruction::Shoot(s) => s,
         };
+        run.shot.push(shoot.sample_id);
+        if let CellPlay::SilentAt(s, tell) = &play
+            && *s == shoot.sample_id
+        {
+            let _ = tell.send(());
+            continue;
+        }
         let config = plan.configuration(shoot.sample_id as usize).unwrap();
         assert_eq!(
             config.joints_deg, shoot.joints_deg,
             "the plan's configuration"
         );
         let sample = plan.render(&config, &[]);
-        run.shot.push(shoot.sample_id);
         for (k, view) in sample.views.iter().enumerate() {
             let mut camera = view.camera.clone();
             match play {
@@ -526,5 +534,43 @@ async fn a_real_cell_captures_a_dataset_over_grpc_and_resumes_after_a_break() {
         captured == simulated,
         "the captured dataset is the simulated one"
     );
+    server.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cell_dataset_cancelled_while_the_cell_is_silent_stops_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = common::start_server(&common::serve_config(dir.path())).await;
+    let url = format!("{}/v1/localization-datasets", server.http);
+    let body = json!({"cameras": rig(), "samples": 4, "seed": 2, "backend": "cell"});
+    let (status, queued) = post(&url, &body).await;
+    assert_eq!(status, 202, "{queued}");
+    let id = queued["id"].as_str().unwrap().to_string();
+    let request: ursa::service::localization::LocalizationDatasetRequest =
+        serde_json::from_value(body).unwrap();
+    let plan = request.plan().unwrap();
+    // The cell answers samples 0 and 1, then stays silent on 2 (the idle timeout is 60 s).
+    let (tell, silent) = std::sync::mpsc::channel();
+    let cell = {
+        let (grpc, id) = (server.grpc.clone(), id.clone());
+        tokio::spawn(async move { play_cell(&grpc, &id, &plan, CellPlay::SilentAt(2, tell)).await })
+    };
+    tokio::task::spawn_blocking(move || silent.recv_timeout(std::time::Duration::from_secs(60)))
+        .await
+        .unwrap()
+        .expect("the cell reached sample 2");
+    let asked = std::time::Instant::now();
+    let (status, _) = post(&format!("{}/v1/jobs/{id}/cancel", server.http), &json!({})).await;
+    assert!(status < 300, "cancel: {status}");
+    common::job_reaches(&server.http, &id, "cancelled").await;
+    assert!(
+        asked.elapsed() < std::time::Duration::from_secs(10),
+        "cancelled after {:?}, not at once",
+        asked.elapsed()
+    );
+    let run = cell.await.unwrap();
+    assert_eq!(run.shot, [0, 1, 2]);
+    let status = run.status.expect("the stream ends with the reason");
+    assert_eq!(status.code(), tonic::Code::Unavailable, "{status:?}");
     server.shutdown().await;
 }

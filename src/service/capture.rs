@@ -268,6 +268,7 @@ impl Ursa {
         plan: &std::sync::Arc<Plan>,
         index: usize,
         link: &mut CellLink,
+        ctx: &JobContext,
     ) -> Result<crate::stereo::Sample, CaptureFault> {
         let idle = self.limits.drive.idle;
         let p = plan.clone();
@@ -282,10 +283,10 @@ impl Ursa {
             tool: plan.tools[config.tool].name.to_string(),
             joints_deg: config.joints_deg.clone(),
         };
-        match tokio::time::timeout(idle, link.out.send(CaptureOutput::Shoot(command))).await {
-            Ok(Ok(())) => {}
-            Ok(Err(_)) => return Err(CaptureFault::Lost("the cell's stream ended".into())),
-            Err(_) => {
+        match within(ctx, idle, link.out.send(CaptureOutput::Shoot(command))).await? {
+            Some(Ok(())) => {}
+            Some(Err(_)) => return Err(CaptureFault::Lost("the cell's stream ended".into())),
+            None => {
                 return Err(CaptureFault::Lost(
                     "the cell did not read its command".into(),
                 ));
@@ -293,10 +294,10 @@ impl Ursa {
         }
         let mut views: Vec<Option<CapturedView>> = vec![None; plan.cameras.len()];
         for _ in 0..plan.cameras.len() {
-            let view = match tokio::time::timeout(idle, link.views.recv()).await {
-                Ok(Some(view)) => view,
-                Ok(None) => return Err(CaptureFault::Lost("the cell's stream ended".into())),
-                Err(_) => {
+            let view = match within(ctx, idle, link.views.recv()).await? {
+                Some(Some(view)) => view,
+                Some(None) => return Err(CaptureFault::Lost("the cell's stream ended".into())),
+                None => {
                     return Err(CaptureFault::Lost(format!(
                         "the cell sent no pictures of sample {index} within {} s",
                         idle.as_secs()
@@ -351,6 +352,30 @@ impl Ursa {
             .map_err(|e| UrsaError::Internal(format!("sample {index}: {e}")))?
             .map_err(CaptureFault::Wrong)?;
         Ok(sample)
+    }
+}
+
+/// `work`'s output, or none when it takes longer than `idle`; a cancelled job stops waiting
+/// within a fifth of a second (a cell may take seconds per sample).
+async fn within<T>(
+    ctx: &JobContext,
+    idle: Duration,
+    work: impl std::future::Future<Output = T>,
+) -> Result<Option<T>, CaptureFault> {
+    let deadline = Instant::now() + idle;
+    let mut work = std::pin::pin!(work);
+    loop {
+        if ctx.should_stop() {
+            return Err(CaptureFault::Job(UrsaError::Cancelled));
+        }
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Ok(None);
+        }
+        if let Ok(out) = tokio::time::timeout(left.min(Duration::from_millis(200)), &mut work).await
+        {
+            return Ok(Some(out));
+        }
     }
 }
 
@@ -468,14 +493,16 @@ impl Ursa {
                 session.link = Some(link);
                 session.streams += 1;
             }
-            let link = session.link.as_mut().expect("connected just above");
+            let Some(link) = session.link.as_mut() else {
+                continue;
+            };
             let mut made = Vec::with_capacity(range.len());
             let mut fault = None;
             for index in range.clone() {
                 if ctx.should_stop() {
                     return Err(UrsaError::Cancelled);
                 }
-                match self.capture_sample(plan, index, link).await {
+                match self.capture_sample(plan, index, link, ctx).await {
                     Ok(sample) => {
                         let p = plan.clone();
                         let m = tokio::task::spawn_blocking(move || made_of(&p, &sample, format))
@@ -493,15 +520,20 @@ impl Ursa {
                 return Ok(gather(made));
             };
             // The chunk's captures are dropped: it starts again over the next stream.
-            let link = session.link.take().expect("held during the chunk");
             let reason = match fault {
+                // The session keeps the stream: dropping it ends the stream with a reason.
+                CaptureFault::Job(e) => return Err(e),
                 CaptureFault::Wrong(e) => {
                     let reason = e.to_string();
-                    let _ = link.out.send(CaptureOutput::Refused(e)).await;
+                    if let Some(link) = session.link.take() {
+                        let _ = link.out.send(CaptureOutput::Refused(e)).await;
+                    }
                     reason
                 }
-                CaptureFault::Lost(reason) => reason,
-                CaptureFault::Job(e) => return Err(e),
+                CaptureFault::Lost(reason) => {
+                    session.link = None;
+                    reason
+                }
             };
             tracing::warn!(job = %ctx.job_id, chunk_start = range.start, %reason, "cell stream dropped");
             ctx.log(serde_json::json!({
