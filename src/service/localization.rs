@@ -2,10 +2,11 @@
 //! (one owner for both faces), the `localization-dataset` job that renders the samples into an
 //! image set, and the export archive.
 //!
-//! The job is resumable: samples are made in chunks; a chunk's pictures are appended to the
-//! set in one transaction and its labels saved as the checkpoint `chunk/K`. A resumed job
-//! counts the set's pictures to know the chunks done (a chunk whose labels were not saved
-//! before a crash has them made again: every sample is a function of the seed and its index).
+//! The job is resumable: samples are made in chunks (rendered, or captured by a cell:
+//! [`super::capture`]); a chunk's labels are saved as the checkpoint `chunk/K`, then its
+//! pictures appended to the set in one transaction. A resumed job counts the set's pictures
+//! to know the chunks done, and makes the others again (a rendered sample is a function of
+//! the seed and its index; a captured one is captured again).
 
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
@@ -668,7 +669,10 @@ impl Ursa {
         let mut total = ChunkRecord::default();
         let mut cell: Option<super::capture::CellSession> = None;
         let stored = self.get_image_set_meta(&set_id).await?.n_images;
-        let done_chunks = stored / (per_sample * CHUNK);
+        // Chunks whose pictures are all stored (the last one may hold fewer samples).
+        let done_chunks = (0..chunks)
+            .take_while(|k| ((k + 1) * CHUNK).min(n) * per_sample <= stored)
+            .count();
         for k in 0..chunks {
             if ctx.should_stop() {
                 return Err(UrsaError::Cancelled);
@@ -681,8 +685,14 @@ impl Ursa {
                 match self.store.load_checkpoint(&ctx.job_id, &key).await? {
                     Some(text) => serde_json::from_str(&text)
                         .map_err(|e| UrsaError::Internal(format!("checkpoint {key}: {e}")))?,
+                    None if request.backend == SampleBackend::Cell => {
+                        return Err(UrsaError::Internal(format!(
+                            "{key}: pictures stored without their labels"
+                        )));
+                    }
                     None => {
-                        // Stored before its labels were: the labels made again, no pictures.
+                        // Stored before its labels were (by an older version, which saved
+                        // the labels second): the labels made again, no pictures.
                         let record = tokio::task::spawn_blocking(move || {
                             chunk(&plan, range, &backdrops, format).map(|(_, r)| r)
                         })
@@ -705,9 +715,12 @@ impl Ursa {
                     }
                 };
                 let (files, metadata): (Vec<_>, Vec<_>) = files.into_iter().unzip();
+                // The labels first: a chunk whose pictures are stored always has them (a
+                // cell's cannot be made again). Labels without pictures are overwritten
+                // when the chunk is made again after a crash.
+                self.save_chunk(&ctx.job_id, &key, &record).await?;
                 self.add_images(&set_id, None, files, Some(metadata))
                     .await?;
-                self.save_chunk(&ctx.job_id, &key, &record).await?;
                 record
             };
             total.add(record);
