@@ -1,10 +1,12 @@
-//! Numeric datasets: the upload request, its validation, and CSV parsing.
+//! Numeric datasets: the upload request, its validation, CSV parsing, and the core's
+//! operations on them.
 
 use serde::Deserialize;
 use serde_json::Value;
 
-use super::UrsaError;
+use super::{Ursa, UrsaError};
 use crate::model::{Dataset, DatasetMeta, new_id, now_rfc3339};
+use crate::model::{Page, PageRequest};
 
 /// An upload of a numeric dataset (the JSON body of `POST /v1/datasets`).
 #[derive(Debug, Clone, Default, Deserialize, utoipa::ToSchema)]
@@ -227,6 +229,42 @@ impl super::Ursa {
         self.dataset_shapes
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+}
+
+impl Ursa {
+    pub async fn create_dataset(&self, upload: NewDataset) -> Result<DatasetMeta, UrsaError> {
+        let dataset = upload.validate(self.limits.dataset)?;
+        self.store.insert_dataset(&dataset).await?;
+        tracing::info!(id = %dataset.meta.id, n_items = dataset.meta.n_items, n_features = dataset.meta.n_features, "dataset created");
+        Ok(dataset.meta)
+    }
+
+    pub async fn get_dataset(&self, id: &str) -> Result<Dataset, UrsaError> {
+        self.store
+            .get_dataset(id)
+            .await?
+            .ok_or_else(|| UrsaError::not_found("dataset", id))
+    }
+
+    pub async fn get_dataset_meta(&self, id: &str) -> Result<DatasetMeta, UrsaError> {
+        self.store
+            .get_dataset_meta(id)
+            .await?
+            .ok_or_else(|| UrsaError::not_found("dataset", id))
+    }
+
+    pub async fn list_datasets(&self, page: PageRequest) -> Result<Page<DatasetMeta>, UrsaError> {
+        Ok(self.store.list_datasets(&page).await?)
+    }
+
+    pub async fn delete_dataset(&self, id: &str) -> Result<(), UrsaError> {
+        self.forget_dataset_shape(id);
+        if self.store.delete_dataset(id).await? {
+            Ok(())
+        } else {
+            Err(UrsaError::not_found("dataset", id))
+        }
     }
 }
 

@@ -22,6 +22,7 @@ pub mod job_records;
 pub mod jobs;
 pub mod localization;
 pub mod localization_export;
+pub mod localization_request;
 mod paging;
 pub mod request_context;
 pub mod review;
@@ -51,8 +52,8 @@ use crate::cluster::dispatch::{Algorithm, cluster_until};
 use crate::features::ModelRegistry;
 use crate::metrics::{self, Scores};
 use crate::model::{
-    ClusteringRun, Dataset, DatasetMeta, FeatureSummary, ImageRecord, ImageSet, ImageSetMeta, Page,
-    PageRequest, RunStatus, new_id, now_rfc3339,
+    ClusteringRun, FeatureSummary, ImageRecord, ImageSet, ImageSetMeta, Page, PageRequest,
+    RunStatus, new_id, now_rfc3339,
 };
 use crate::store::blobs::BlobStore;
 use crate::store::{RunFilter, Store};
@@ -341,40 +342,6 @@ impl Ursa {
             )));
         }
         Ok(r)
-    }
-
-    pub async fn create_dataset(&self, upload: NewDataset) -> Result<DatasetMeta, UrsaError> {
-        let dataset = upload.validate(self.limits.dataset)?;
-        self.store.insert_dataset(&dataset).await?;
-        tracing::info!(id = %dataset.meta.id, n_items = dataset.meta.n_items, n_features = dataset.meta.n_features, "dataset created");
-        Ok(dataset.meta)
-    }
-
-    pub async fn get_dataset(&self, id: &str) -> Result<Dataset, UrsaError> {
-        self.store
-            .get_dataset(id)
-            .await?
-            .ok_or_else(|| UrsaError::not_found("dataset", id))
-    }
-
-    pub async fn get_dataset_meta(&self, id: &str) -> Result<DatasetMeta, UrsaError> {
-        self.store
-            .get_dataset_meta(id)
-            .await?
-            .ok_or_else(|| UrsaError::not_found("dataset", id))
-    }
-
-    pub async fn list_datasets(&self, page: PageRequest) -> Result<Page<DatasetMeta>, UrsaError> {
-        Ok(self.store.list_datasets(&page).await?)
-    }
-
-    pub async fn delete_dataset(&self, id: &str) -> Result<(), UrsaError> {
-        self.forget_dataset_shape(id);
-        if self.store.delete_dataset(id).await? {
-            Ok(())
-        } else {
-            Err(UrsaError::not_found("dataset", id))
-        }
     }
 
     /// The data a clustering request names, as a row-major matrix with its labels.
