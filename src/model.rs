@@ -187,7 +187,7 @@ pub struct JuleResolved {
     pub negatives: String,
     pub affine_clusters: usize,
     pub retrain: bool,
-    /// dmvc: mvnet, mvnet-fix or cc.
+    /// dmvc: mvnet, mvnet-fix, cc or views.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub variant: Option<String>,
 }

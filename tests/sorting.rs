@@ -268,6 +268,58 @@ async fn dmvc_sessions_decide_objects_by_their_pictures_and_keep_their_run() {
 }
 
 #[tokio::test]
+async fn dmvc_views_merges_the_trained_views_side_by_side() {
+    let Some((_core, ursa, set)) = table().await else {
+        return;
+    };
+    let cluster = |variant: &str, seed: u64| ClusterRequest {
+        dataset_id: None,
+        image_set_id: Some(set.id.clone()),
+        features: Some(FeatureRequest {
+            model: None,
+            models: vec!["efficientnet-lite0".into(), "efficientnet-lite1".into()],
+        }),
+        algorithm: "dmvc".into(),
+        k: 3,
+        params: ursa::service::ClusterParams {
+            variant: Some(variant.into()),
+            seed: Some(seed),
+            epochs: Some(3),
+            ..Default::default()
+        },
+    };
+    let run = ursa.create_clustering(cluster("views", 1)).await.unwrap();
+    let resolved = run.params.jule.as_ref().expect("a dmvc run's parameters");
+    assert_eq!(resolved.variant.as_deref(), Some("views"));
+    let m = run.metrics.as_ref().expect("every picture is labelled");
+    assert!(m.nmi > 0.8, "NMI {}", m.nmi);
+    // Its network is the two views' MLPs, no output MLP; its space the two embeddings.
+    let learned = run.learned.as_ref().expect("a deep run keeps its network");
+    assert_eq!(
+        learned.dims,
+        vec![vec![1280, 160, 160], vec![1280, 160, 160]]
+    );
+    let (_, space) = ursa.clustering_embedding(&run.id).await.unwrap();
+    assert_eq!(space.dim(), (run.assignments.len(), 320));
+    for row in space.rows() {
+        assert!((row.dot(&row) - 1.0).abs() < 1e-4, "unit rows");
+    }
+    // The run's report is that merging step: no training.
+    let merging = run.merging.as_ref().unwrap();
+    assert_eq!(merging.periods.len(), 1);
+    assert_eq!(merging.periods[0].triplets, 0);
+    assert!(run.timings_ms.contains_key("stage view-1"));
+    // The same seed, the same run; an unknown variant names the field.
+    let again = ursa.create_clustering(cluster("views", 1)).await.unwrap();
+    assert_eq!(again.assignments, run.assignments);
+    let e = ursa
+        .create_clustering(cluster("late", 1))
+        .await
+        .unwrap_err();
+    assert_eq!(field_of(e), "params.variant");
+}
+
+#[tokio::test]
 async fn the_evaluation_reports_dmvc_sessions_beside_mvec_pictures() {
     let Some((_core, ursa, set)) = table().await else {
         return;

@@ -46,12 +46,12 @@ pub struct DeepEvalArgs {
     /// Where JULE's negatives come from: any (default) or affine.
     #[arg(long)]
     pub negatives: Option<String>,
-    /// DMVC variants over all the models: mvnet, mvnet-fix, cc, mvnet-retrain (mvnet with
-    /// the final retraining); none: `--variants ''`.
+    /// DMVC variants over all the models: mvnet, mvnet-fix, cc, views, and any of them
+    /// with `-retrain` (JULE's final retraining, thesis MVnet-retrain); none: `--variants ''`.
     #[arg(
         long,
         value_delimiter = ',',
-        default_value = "cc,mvnet-fix,mvnet,mvnet-retrain"
+        default_value = "cc,mvnet-fix,mvnet,mvnet-retrain,views,views-retrain"
     )]
     pub variants: Vec<String>,
     /// Only the DMVC rows (no per-model runs): `ursa bench deep-clustering`.

@@ -596,28 +596,21 @@ impl JuleRun {
             let train_ms = t.elapsed().as_secs_f64() * 1e3;
             let t = Instant::now();
             let z = self.embed()?;
-            let graph = knn_graph_until(z.view(), self.params.neighbours, stop)?;
-            let graph_ms = t.elapsed().as_secs_f64() * 1e3;
-            let t = Instant::now();
-            let again = GdlParams {
-                k: self.params.k,
-                neighbours: self.params.neighbours,
-            }
-            .merge_from(z.view(), &graph, None, stop)?;
-            let (labels, clusters) = renamed(&again.labels);
-            self.state.labels = labels;
+            let embed_ms = t.elapsed().as_secs_f64() * 1e3;
+            let again = cluster_afresh(z.view(), self.params.k, self.params.neighbours, stop)?;
             self.state.history.push(PeriodReport {
                 period,
                 clusters_before: self.state.clusters,
-                clusters_after: clusters,
+                clusters_after: again.clusters,
                 mean_loss,
                 triplets,
                 fallback_merges: again.fallback_merges,
                 train_ms,
-                graph_ms,
-                merge_ms: t.elapsed().as_secs_f64() * 1e3,
+                graph_ms: embed_ms + again.graph_ms,
+                merge_ms: again.merge_ms,
             });
-            self.state.clusters = clusters;
+            self.state.labels = again.labels;
+            self.state.clusters = again.clusters;
             self.state.period += 1;
         }
         let embedding = self.embed()?;
@@ -631,6 +624,41 @@ impl JuleRun {
             history: self.state.history,
         })
     }
+}
+
+/// Clusters found afresh in a space: its `neighbours`-NN graph, the 1-NN initial clusters,
+/// then the merging rule down to `k`.
+pub struct Afresh {
+    /// Labels `0..clusters` in the order of each cluster's first row.
+    pub labels: Vec<usize>,
+    pub clusters: usize,
+    pub initial_clusters: usize,
+    pub fallback_merges: usize,
+    pub graph_ms: f64,
+    pub merge_ms: f64,
+}
+
+/// How JULE's retraining ends, and DMVC's `views` variant ([`super::mvnet`]).
+pub fn cluster_afresh(
+    space: ArrayView2<f64>,
+    k: usize,
+    neighbours: usize,
+    stop: &Stop,
+) -> Result<Afresh, ClusterError> {
+    let t = Instant::now();
+    let graph = knn_graph_until(space, neighbours, stop)?;
+    let graph_ms = t.elapsed().as_secs_f64() * 1e3;
+    let t = Instant::now();
+    let merged = GdlParams { k, neighbours }.merge_from(space, &graph, None, stop)?;
+    let (labels, clusters) = renamed(&merged.labels);
+    Ok(Afresh {
+        labels,
+        clusters,
+        initial_clusters: merged.initial_clusters,
+        fallback_merges: merged.fallback_merges,
+        graph_ms,
+        merge_ms: t.elapsed().as_secs_f64() * 1e3,
+    })
 }
 
 /// Each cluster's `k_c` most affine clusters on `graph` (highest affinity first, ties by

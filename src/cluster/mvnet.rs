@@ -7,6 +7,13 @@
 //!   MVnet (fine-tuning), its initial clusters found in the initialised MVnet's embedding.
 //! - **MVnet_fix**: the clusters of the output MLP's pretraining, without fine-tuning.
 //! - **CC** (concatenate and cluster): JULE on the views' unit rows side by side.
+//! - **Views** (not in the thesis): each view's MLP pretrained by JULE as for MVnet, then the
+//!   merging rule alone ([`super::gdl`]) on the views' embeddings side by side, with no
+//!   output MLP. Measured on UMist, training an MLP over good inputs (the output MLP over the
+//!   learned views, or CC over the features) gained nothing over the merging rule on the
+//!   same inputs: the network learns to keep apart the many small clusters of the early
+//!   periods, some of which should merge later (README, issue 18). This variant keeps what
+//!   the per-view training learned and skips that step.
 //!
 //! Every stage is a [`JuleRun`], so each is checkpointed and resumed period by period like a
 //! single-view run; a finished stage leaves a [`StageResult`] (its clusters and weights)
@@ -16,8 +23,10 @@ use ndarray::{Array2, ArrayView2, Axis, concatenate};
 use serde::{Deserialize, Serialize};
 
 use super::ClusterError;
+use super::gdl::GdlParams;
 use super::jule::{
-    HIDDEN, JuleOutcome, JuleParams, JuleRun, OUTPUT, embed_with, network_inputs, unit_rows,
+    HIDDEN, JuleOutcome, JuleParams, JuleRun, OUTPUT, PeriodReport, cluster_afresh, embed_with,
+    network_inputs, unit_rows,
 };
 use super::network::{Mlp, Net, Snapshot};
 use crate::work::{Cost, Stop};
@@ -27,16 +36,18 @@ pub enum Variant {
     MvNet,
     MvNetFix,
     Cc,
+    Views,
 }
 
 impl Variant {
-    pub const NAMES: [&'static str; 3] = ["mvnet", "mvnet-fix", "cc"];
+    pub const NAMES: [&'static str; 4] = ["mvnet", "mvnet-fix", "cc", "views"];
 
     pub fn name(self) -> &'static str {
         match self {
             Variant::MvNet => "mvnet",
             Variant::MvNetFix => "mvnet-fix",
             Variant::Cc => "cc",
+            Variant::Views => "views",
         }
     }
 
@@ -45,6 +56,7 @@ impl Variant {
             "mvnet" => Some(Variant::MvNet),
             "mvnet-fix" => Some(Variant::MvNetFix),
             "cc" => Some(Variant::Cc),
+            "views" => Some(Variant::Views),
             _ => None,
         }
     }
@@ -123,6 +135,7 @@ impl DmvcParams {
     pub fn stages(&self, views: usize) -> Vec<Stage> {
         match self.variant {
             Variant::Cc => vec![Stage::Concatenated],
+            Variant::Views => (0..views).map(Stage::View).collect(),
             Variant::MvNetFix => (0..views).map(Stage::View).chain([Stage::Output]).collect(),
             Variant::MvNet => (0..views)
                 .map(Stage::View)
@@ -131,13 +144,15 @@ impl DmvcParams {
         }
     }
 
-    /// JULE's parameters for `stage`: its own seed, and no retraining but in the last.
+    /// JULE's parameters for `stage`: its own seed, and no retraining but in the last (in
+    /// every view with [`Variant::Views`], whose views are all last).
     fn stage_params(&self, stage: Stage, views: usize) -> JuleParams {
         let stages = self.stages(views);
         let index = stages.iter().position(|s| *s == stage).unwrap_or(0);
+        let last = index + 1 == stages.len() || self.variant == Variant::Views;
         JuleParams {
             seed: self.jule.seed.wrapping_add(index as u64),
-            retrain: self.jule.retrain && index + 1 == stages.len(),
+            retrain: self.jule.retrain && last,
             ..self.jule.clone()
         }
     }
@@ -155,6 +170,13 @@ impl DmvcParams {
                 Stage::Concatenated => total,
             };
             cost = cost.then(self.jule.cost(n, d));
+        }
+        if self.variant == Variant::Views {
+            cost = cost.then(GdlParams::cost(
+                n,
+                OUTPUT * views.len(),
+                self.jule.neighbours,
+            ));
         }
         cost
     }
@@ -223,6 +245,46 @@ impl DmvcParams {
         concatenate(Axis(1), &views).map_err(|e| ClusterError::Training(e.to_string()))
     }
 
+    /// What [`Variant::Views`] adds after its stages (`done`, one per view): the merging
+    /// rule on the views' embeddings side by side, each on the unit sphere, so each view
+    /// weighs the same. The outcome's embedding is that space (unit rows), its network the
+    /// views' MLPs in order, its history the one merging step.
+    pub fn fuse_views(
+        &self,
+        views: &[ArrayView2<f64>],
+        done: &[StageResult],
+        stop: &Stop,
+    ) -> Result<JuleOutcome, ClusterError> {
+        let space = unit_rows(self.view_embeddings(views, done)?.view());
+        let merged = cluster_afresh(space.view(), self.jule.k, self.jule.neighbours, stop)?;
+        let mut tensors = Vec::new();
+        for r in &done[..views.len()] {
+            tensors.extend(r.network.tensors.iter().cloned());
+        }
+        Ok(JuleOutcome {
+            fallback_merges: merged.fallback_merges,
+            initial_clusters: merged.initial_clusters,
+            history: vec![PeriodReport {
+                period: 0,
+                clusters_before: merged.initial_clusters,
+                clusters_after: merged.clusters,
+                mean_loss: 0.0,
+                triplets: 0,
+                fallback_merges: merged.fallback_merges,
+                train_ms: 0.0,
+                graph_ms: merged.graph_ms,
+                merge_ms: merged.merge_ms,
+            }],
+            labels: merged.labels,
+            embedding: space,
+            dims: done[..views.len()]
+                .iter()
+                .flat_map(|r| r.dims.iter().cloned())
+                .collect(),
+            network: Snapshot { tensors },
+        })
+    }
+
     /// Runs every stage to the end (no checkpoints: the evaluation harness and tests).
     pub fn fit_until(
         &self,
@@ -242,6 +304,9 @@ impl DmvcParams {
             let out = run.finish(stop)?;
             done.push(StageResult::of(&out));
             last = Some(out);
+        }
+        if self.variant == Variant::Views {
+            return self.fuse_views(views, &done, stop);
         }
         last.ok_or_else(|| ClusterError::Training("no stage".into()))
     }
@@ -291,7 +356,12 @@ mod tests {
     #[test]
     fn the_views_together_tell_apart_what_each_confuses() {
         let (a, b, truth) = two_views(40, 1);
-        for variant in [Variant::MvNet, Variant::MvNetFix, Variant::Cc] {
+        for variant in [
+            Variant::MvNet,
+            Variant::MvNetFix,
+            Variant::Cc,
+            Variant::Views,
+        ] {
             let out = params(variant)
                 .fit_until(&[a.view(), b.view()], &Stop::never())
                 .unwrap();
@@ -301,6 +371,7 @@ mod tests {
                 Variant::Cc => vec![vec![24, 160, 160]],
                 Variant::MvNetFix => vec![vec![320, 160, 160]],
                 Variant::MvNet => vec![vec![12, 160, 160], vec![12, 160, 160], vec![320, 160, 160]],
+                Variant::Views => vec![vec![12, 160, 160], vec![12, 160, 160]],
             };
             assert_eq!(out.dims, widths, "{variant:?}");
         }

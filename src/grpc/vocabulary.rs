@@ -76,6 +76,7 @@ pub(crate) const DMVC_VARIANT: Vocabulary = Vocabulary {
         (pb::DmvcVariant::Mvnet as i32, "mvnet"),
         (pb::DmvcVariant::MvnetFix as i32, "mvnet-fix"),
         (pb::DmvcVariant::Cc as i32, "cc"),
+        (pb::DmvcVariant::Views as i32, "views"),
     ],
     defined: |v| pb::DmvcVariant::try_from(v).is_ok(),
 };

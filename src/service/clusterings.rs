@@ -116,8 +116,8 @@ pub struct ClusterParams {
     /// jule: retrain on the final clusters and re-derive them (default false).
     #[serde(default)]
     pub retrain: Option<bool>,
-    /// dmvc: "mvnet" (default), "mvnet-fix" (no fine-tuning) or "cc" (concatenate and
-    /// cluster).
+    /// dmvc: "mvnet" (default), "mvnet-fix" (no fine-tuning), "cc" (concatenate and
+    /// cluster) or "views" (the merging rule over the JULE-trained views, no output MLP).
     #[serde(default)]
     pub variant: Option<String>,
 }

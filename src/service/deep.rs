@@ -14,7 +14,7 @@ use super::job_records::PeriodEvent;
 use super::{ComputePermit, JobContext, Ursa, UrsaError, elapsed_ms};
 use crate::cluster::dispatch::{MergeReport, Outcome};
 use crate::cluster::jule::{JuleOutcome, JuleParams, JuleRun, JuleState};
-use crate::cluster::mvnet::{DmvcParams, StageResult};
+use crate::cluster::mvnet::{DmvcParams, StageResult, Variant};
 use crate::cluster::network::Snapshot;
 use crate::metrics::{self, Scores};
 use crate::model::{ClusteringRun, LearnedNetwork, RunStatus, new_id, now_rfc3339};
@@ -266,6 +266,21 @@ impl Ursa {
             self.save_checkpoint_of(ctx, &result_key, &result).await?;
             done.push(result);
             last = Some(out);
+        }
+        if params.variant == Variant::Views {
+            let (p, v, d, stop) = (params.clone(), views.clone(), done.clone(), ctx.interrupt());
+            let fused = permit
+                .run("dmvc views", move || -> Result<JuleOutcome, UrsaError> {
+                    let mats = v
+                        .iter()
+                        .map(|((n, dim), data)| matrix(*n, *dim, data))
+                        .collect::<Result<Vec<_>, _>>()?;
+                    Ok(p.fuse_views(&mats, &d, &stop)?)
+                })
+                .await??;
+            phase_ms[1] += fused.history.iter().map(|h| h.graph_ms).sum::<f64>();
+            phase_ms[2] += fused.history.iter().map(|h| h.merge_ms).sum::<f64>();
+            last = Some(fused);
         }
         drop(permit);
         let out = last.ok_or_else(|| UrsaError::Internal("dmvc ran no stage".into()))?;
