@@ -209,7 +209,7 @@ impl Ursa {
         samples: usize,
         next_sample: usize,
     ) -> Result<CellLink, UrsaError> {
-        let (tx, mut rx) = oneshot::channel();
+        let (tx, rx) = oneshot::channel();
         {
             let mut waiting = self
                 .capture_cells
@@ -230,24 +230,17 @@ impl Ursa {
             ),
         );
         let limit = self.limits.drive.idle * WAIT_IN_IDLES;
-        let deadline = Instant::now() + limit;
-        let link = loop {
-            if ctx.should_stop() {
-                return Err(UrsaError::Cancelled);
+        let link = match within(ctx, limit, rx).await? {
+            Some(Ok(link)) => link,
+            Some(Err(_)) => {
+                return Err(UrsaError::Internal("the capture wait was dropped".into()));
             }
-            match tokio::time::timeout(Duration::from_millis(200), &mut rx).await {
-                Ok(Ok(link)) => break link,
-                Ok(Err(_)) => {
-                    return Err(UrsaError::Internal("the capture wait was dropped".into()));
-                }
-                Err(_) if Instant::now() >= deadline => {
-                    return Err(UrsaError::Unavailable(format!(
-                        "no cell connected to job {} within {} s",
-                        ctx.job_id,
-                        limit.as_secs()
-                    )));
-                }
-                Err(_) => {}
+            None => {
+                return Err(UrsaError::Unavailable(format!(
+                    "no cell connected to job {} within {} s",
+                    ctx.job_id,
+                    limit.as_secs()
+                )));
             }
         };
         let started = CaptureOutput::Started {
@@ -356,17 +349,17 @@ impl Ursa {
 }
 
 /// `work`'s output, or none when it takes longer than `idle`; a cancelled job stops waiting
-/// within a fifth of a second (a cell may take seconds per sample).
+/// within a fifth of a second (a cell may take seconds per sample, or minutes to connect).
 async fn within<T>(
     ctx: &JobContext,
     idle: Duration,
     work: impl std::future::Future<Output = T>,
-) -> Result<Option<T>, CaptureFault> {
+) -> Result<Option<T>, UrsaError> {
     let deadline = Instant::now() + idle;
     let mut work = std::pin::pin!(work);
     loop {
         if ctx.should_stop() {
-            return Err(CaptureFault::Job(UrsaError::Cancelled));
+            return Err(UrsaError::Cancelled);
         }
         let left = deadline.saturating_duration_since(Instant::now());
         if left.is_zero() {
