@@ -344,6 +344,17 @@ async fn a_person_sees_the_bins_watches_a_job_and_cancels_it() {
     assert_eq!(d.js(ALL_ALT).await, json!(true));
     d.js("window.scrollTo(0, 0); return 0;").await;
     d.screenshot("image-set-light-1280").await;
+    // The DMVC choices show only once the dmvc method is picked.
+    let deep_hidden = "return document.querySelector('#sort-deep').hidden;";
+    assert_eq!(d.js(deep_hidden).await, json!(true));
+    d.js(
+        "const m = document.querySelector('#sort-method'); m.value = 'dmvc'; \
+          m.dispatchEvent(new Event('change')); return 0;",
+    )
+    .await;
+    assert_eq!(d.js(deep_hidden).await, json!(false));
+    d.screenshot("image-set-dmvc-light-1280").await;
+    assert_eq!(d.console_errors().await, Vec::<String>::new());
 
     // The running job: its progress changes on screen without a reload.
     d.go(&format!("{http}/jobs/{job_id}")).await;

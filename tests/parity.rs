@@ -220,6 +220,22 @@ async fn both_faces_refuse_the_same_requests_naming_the_same_field() {
         invalid("bins")
     );
     same!(
+        "a dmvc variant for another method",
+        http(
+            &s.http,
+            "/v1/sorting-sessions",
+            json!({"image_set_id": "nope", "bins": 2, "method": "single-view", "variant": "views"})
+        ),
+        sorting.sort(pb::SortRequest {
+            image_set_id: "nope".into(),
+            bins: 2,
+            method: pb::SortMethod::SingleView as i32,
+            variant: pb::DmvcVariant::Views as i32,
+            ..Default::default()
+        }),
+        invalid("variant")
+    );
+    same!(
         "an unknown image set",
         http(
             &s.http,
@@ -320,7 +336,7 @@ async fn both_faces_refuse_the_same_requests_naming_the_same_field() {
         }),
         invalid("page_size")
     );
-    assert_eq!(checked, 14);
+    assert_eq!(checked, 15);
     // Nothing was stored by any of them: the dataset is still the only thing there.
     let runs: Value = reqwest::get(format!("{}/v1/clusterings", s.http))
         .await

@@ -27,6 +27,8 @@ fn request(set: &str, bins: i64, method: &str) -> SortRequest {
         models: Some(vec!["efficientnet-lite0".into()]),
         draws: Some(200),
         seed: Some(4),
+        variant: None,
+        retrain: None,
     }
 }
 
@@ -265,6 +267,88 @@ async fn dmvc_sessions_decide_objects_by_their_pictures_and_keep_their_run() {
     assert_eq!(again.objects, s.objects);
     let stored = ursa.get_sorting_session(&s.id).await.unwrap();
     assert_eq!(stored.clustering_id, s.clustering_id);
+}
+
+#[tokio::test]
+async fn dmvc_sessions_run_the_variant_asked_for_and_no_other_method_takes_one() {
+    let Some((_core, ursa, set)) = table().await else {
+        return;
+    };
+    let mut r = request(&set.id, 3, "dmvc");
+    r.models = Some(vec![
+        "efficientnet-lite0".into(),
+        "efficientnet-lite1".into(),
+    ]);
+    r.variant = Some("views".into());
+    r.retrain = Some(true);
+    let s = ursa.create_sorting_session(r.clone()).await.unwrap();
+    let jule = s
+        .params
+        .jule
+        .as_ref()
+        .expect("a dmvc session shows JULE's parameters");
+    assert_eq!(
+        (jule.variant.as_deref(), jule.retrain),
+        (Some("views"), true)
+    );
+    let run = ursa
+        .get_clustering(s.clustering_id.as_deref().unwrap())
+        .await
+        .unwrap();
+    assert_eq!(
+        run.params.jule.as_ref(),
+        Some(jule),
+        "the run is what the session says"
+    );
+    assert_eq!(
+        run.learned.as_ref().unwrap().dims.len(),
+        2,
+        "two views, no output MLP"
+    );
+    let m = s.metrics.as_ref().expect("every object is labelled");
+    assert!(m.nmi > 0.8, "NMI {}", m.nmi);
+    // Unset, the run's defaults: MVnet without retraining.
+    r.variant = None;
+    r.retrain = None;
+    let plain = ursa.create_sorting_session(r.clone()).await.unwrap();
+    let jule = plain.params.jule.as_ref().unwrap();
+    assert_eq!(
+        (jule.variant.as_deref(), jule.retrain),
+        (Some("mvnet"), false)
+    );
+    // An unknown variant names the session's field; other methods refuse both fields.
+    r.variant = Some("late".into());
+    assert_eq!(
+        field_of(ursa.create_sorting_session(r).await.unwrap_err()),
+        "variant"
+    );
+    let mut other = request(&set.id, 3, "mvec-pictures");
+    other.variant = Some("views".into());
+    assert_eq!(
+        field_of(ursa.create_sorting_session(other).await.unwrap_err()),
+        "variant"
+    );
+    let mut other = request(&set.id, 3, "single-view");
+    other.retrain = Some(false);
+    assert_eq!(
+        field_of(ursa.create_sorting_session(other).await.unwrap_err()),
+        "retrain"
+    );
+    let sessions = ursa
+        .list_sorting_sessions(
+            Some(&set.id),
+            ursa::model::PageRequest {
+                limit: 10,
+                after: None,
+            },
+        )
+        .await
+        .unwrap();
+    assert_eq!(
+        sessions.items.len(),
+        2,
+        "nothing stored for the refused requests"
+    );
 }
 
 #[tokio::test]

@@ -63,6 +63,12 @@ pub struct SortArgs {
     /// Seed of the picture draws (the server draws one when omitted; the session shows it).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// dmvc only: mvnet (the server's default), mvnet-fix, cc or views.
+    #[arg(long)]
+    pub variant: Option<String>,
+    /// dmvc only: JULE's final retraining on the found clusters.
+    #[arg(long)]
+    pub retrain: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -280,6 +286,12 @@ pub async fn sort(server: &str, json_out: bool, a: SortArgs) -> anyhow::Result<(
     }
     if let Some(seed) = a.seed {
         request["seed"] = json!(seed);
+    }
+    if let Some(variant) = a.variant {
+        request["variant"] = json!(variant);
+    }
+    if a.retrain {
+        request["retrain"] = json!(true);
     }
     let body = send(
         super::http_client()

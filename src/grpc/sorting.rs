@@ -2,7 +2,7 @@
 
 use tonic::{Request, Response, Status};
 
-use super::vocabulary::SORT_METHOD;
+use super::vocabulary::{DMVC_VARIANT, SORT_METHOD};
 use super::{GrpcApi, feature_summary_to_pb, metrics_to_pb, non_empty, pb, status};
 use crate::model::{BinSummary, ObjectDecision, SortingSession};
 use crate::service::{SortRequest, UrsaError, page_request};
@@ -17,6 +17,8 @@ pub(super) fn request_from_pb(r: pb::SortRequest) -> Result<SortRequest, UrsaErr
         models,
         draws,
         seed,
+        variant,
+        retrain,
     } = r;
     Ok(SortRequest {
         image_set_id,
@@ -25,6 +27,8 @@ pub(super) fn request_from_pb(r: pb::SortRequest) -> Result<SortRequest, UrsaErr
         models: non_empty(models),
         draws,
         seed,
+        variant: DMVC_VARIANT.name(variant, "variant")?.map(str::to_string),
+        retrain,
     })
 }
 
@@ -37,6 +41,8 @@ pub(super) fn request_to_pb(r: SortRequest) -> pb::SortRequest {
         models,
         draws,
         seed,
+        variant,
+        retrain,
     } = r;
     pb::SortRequest {
         image_set_id,
@@ -45,6 +51,8 @@ pub(super) fn request_to_pb(r: SortRequest) -> pb::SortRequest {
         models: models.unwrap_or_default(),
         draws,
         seed,
+        variant: DMVC_VARIANT.value(variant.as_deref()),
+        retrain,
     }
 }
 

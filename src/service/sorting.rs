@@ -54,6 +54,13 @@ pub struct SortRequest {
     pub draws: Option<u64>,
     #[serde(default)]
     pub seed: Option<u64>,
+    /// dmvc only: mvnet (default), mvnet-fix, cc or views, as `params.variant` of a dmvc
+    /// clustering.
+    #[serde(default)]
+    pub variant: Option<String>,
+    /// dmvc only: JULE's final retraining on the found clusters (default false).
+    #[serde(default)]
+    pub retrain: Option<bool>,
 }
 
 /// The objects of a set: their ids and the positions of their pictures in the set.
@@ -102,6 +109,9 @@ struct Plan {
     bins: usize,
     draws: u64,
     seed: u64,
+    /// dmvc: the variant and the retraining asked for (the run's defaults when `None`).
+    variant: Option<String>,
+    retrain: Option<bool>,
 }
 
 impl Plan {
@@ -127,8 +137,9 @@ struct Sorted {
     outcome: SortOutcome,
     features: Vec<FeatureSummary>,
     timings_ms: BTreeMap<String, f64>,
-    /// The dmvc run behind the decisions.
+    /// The dmvc run behind the decisions, and its resolved JULE parameters.
     clustering_id: Option<String>,
+    jule: Option<crate::model::JuleResolved>,
 }
 
 impl Ursa {
@@ -184,6 +195,19 @@ impl Ursa {
             ));
         }
         let draws = checked_draws(r.draws, "draws")?;
+        if method != SortMethod::Dmvc {
+            for (field, given) in [
+                ("variant", r.variant.is_some()),
+                ("retrain", r.retrain.is_some()),
+            ] {
+                if given {
+                    return Err(UrsaError::invalid(
+                        field,
+                        format!("only method dmvc takes it, not {}", method.name()),
+                    ));
+                }
+            }
+        }
         let models = r
             .models
             .clone()
@@ -195,6 +219,8 @@ impl Ursa {
             bins: r.bins as usize,
             draws,
             seed: r.seed.unwrap_or_else(super::fresh_seed),
+            variant: r.variant.clone(),
+            retrain: r.retrain,
         })
     }
 
@@ -270,6 +296,7 @@ impl Ursa {
             features,
             timings_ms,
             clustering_id: None,
+            jule: None,
         })
     }
 
@@ -296,6 +323,8 @@ impl Ursa {
             k: plan.bins as i64,
             params: ClusterParams {
                 seed: Some(plan.seed),
+                variant: plan.variant.clone(),
+                retrain: plan.retrain,
                 ..Default::default()
             },
         };
@@ -307,7 +336,11 @@ impl Ursa {
                 UrsaError::InvalidArgument { field, message } => UrsaError::InvalidArgument {
                     field: match field.as_str() {
                         "k" => "bins".to_string(),
-                        f => f.strip_prefix("features.").unwrap_or(f).to_string(),
+                        f => f
+                            .strip_prefix("features.")
+                            .or_else(|| f.strip_prefix("params."))
+                            .unwrap_or(f)
+                            .to_string(),
                     },
                     message,
                 },
@@ -342,6 +375,7 @@ impl Ursa {
             features: run.features.into_iter().collect(),
             timings_ms,
             clustering_id: Some(run.id),
+            jule: run.params.jule.clone(),
         };
         Ok(sorted)
     }
@@ -448,6 +482,8 @@ impl Ursa {
             bins: request.k as usize,
             draws,
             seed: p.seed.unwrap_or_else(super::fresh_seed),
+            variant: None,
+            retrain: None,
         };
         let images = self.pictures_of(&set_id).await?;
         let objects = match method {
@@ -524,6 +560,7 @@ fn session_from(image_set_id: String, plan: &Plan, s: Sorted, started: Instant) 
         features,
         mut timings_ms,
         clustering_id,
+        jule,
     } = s;
     let labels: Vec<Option<String>> = objects
         .pictures
@@ -569,6 +606,7 @@ fn session_from(image_set_id: String, plan: &Plan, s: Sorted, started: Instant) 
             models: plan.models.clone(),
             draws: (plan.method != SortMethod::Dmvc).then_some(plan.draws),
             seed: Some(plan.seed),
+            jule,
             ..Default::default()
         },
         objects: decisions,

@@ -114,6 +114,17 @@ async fn sheet(
                         }
                         span.error role="alert" data-error-of="models" {}
                     }
+                    div #sort-deep hidden {
+                        label for="sort-variant" { "DMVC variant" }
+                        select #sort-variant name="variant" {
+                            option value="mvnet" selected { "MVnet (the thesis)" }
+                            option value="views" { "Merging over the trained views" }
+                            option value="cc" { "Concatenate and cluster" }
+                            option value="mvnet-fix" { "MVnet without fine-tuning" }
+                        }
+                        label { input #sort-retrain name="retrain" type="checkbox"; " retrain on the final bins" }
+                        span.error role="alert" data-error-of="variant" {}
+                    }
                 }
                 span.error role="alert" data-error-of="image_set_id" {}
                 button type="submit" { "Start sorting" }

@@ -146,6 +146,12 @@ if (upload) {
 // Sorting: queued as a job, whose page shows the progress and then links the session.
 const sort = document.querySelector("[data-sort]");
 if (sort) {
+  // The DMVC choices only for the dmvc method (the others refuse them).
+  const method = sort.querySelector("#sort-method");
+  const deep = sort.querySelector("#sort-deep");
+  const showDeep = () => { deep.hidden = method.value !== "dmvc"; };
+  method.addEventListener("change", showDeep);
+  showDeep();
   sort.addEventListener("submit", async (e) => {
     e.preventDefault();
     clearErrors(sort);
@@ -154,9 +160,13 @@ if (sort) {
     const params = {
       image_set_id: sort.dataset.sort,
       bins,
-      method: sort.querySelector("#sort-method").value,
+      method: method.value,
     };
     if (model) params.models = [model];
+    if (method.value === "dmvc") {
+      params.variant = sort.querySelector("#sort-variant").value;
+      if (sort.querySelector("#sort-retrain").checked) params.retrain = true;
+    }
     const button = sort.querySelector("button");
     button.disabled = true;
     try {
