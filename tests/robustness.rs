@@ -239,7 +239,10 @@ async fn a_resumed_trajectory_job_shows_only_its_current_attempt() {
 /// freed the CPU. A synchronous request stops at its deadline and frees its slot.
 #[tokio::test]
 async fn long_synchronous_work_stops_at_its_deadline_and_frees_the_slot() {
-    let s = start_with(|c| c.request_deadline = Duration::from_secs(1)).await;
+    // 5 s: the long request takes about 55 s on this 2-core machine, the small one 40 ms
+    // alone; with 1 s the small one missed its deadline while the other tests of this file
+    // loaded the cores.
+    let s = start_with(|c| c.request_deadline = Duration::from_secs(5)).await;
     let id = csv_dataset(&s.http, blobs_csv(20_000, 1)).await;
     let long = json!({"dataset_id": id, "algorithm": "kmeans", "k": 5000});
     let t = Instant::now();
