@@ -160,3 +160,32 @@ fn pure_modules_do_no_io_and_know_nothing_of_the_service() {
     assert!(checked > 20, "only {checked} files checked");
     assert!(report.is_empty(), "\n{}", report.join("\n"));
 }
+
+/// With `autotests = false` a test file that no target names is never compiled: every file
+/// of `tests/` is a module of `tests/suite.rs`, or one of the targets of its own.
+#[test]
+fn every_test_file_is_compiled() {
+    let tests = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests");
+    let suite = std::fs::read_to_string(tests.join("suite.rs")).unwrap();
+    let manifest =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("Cargo.toml")).unwrap();
+    let mut missing = Vec::new();
+    for entry in std::fs::read_dir(&tests).unwrap() {
+        let path = entry.unwrap().path();
+        let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
+            continue;
+        };
+        let Some(module) = name.strip_suffix(".rs") else {
+            continue;
+        };
+        let own_target = manifest.contains(&format!("path = \"tests/{name}\""));
+        let in_suite = suite.contains(&format!("#[path = \"{name}\"]\nmod {module};"));
+        if !own_target && !in_suite {
+            missing.push(name.to_string());
+        }
+    }
+    assert!(
+        missing.is_empty(),
+        "not compiled by any test target: {missing:?}"
+    );
+}

@@ -4,7 +4,7 @@
 //! `HttpOnly`, `SameSite=Strict` cookie whose writes need the CSRF token; the database keeps
 //! no clear token; and a server off loopback with no token refuses to start.
 
-mod common;
+use crate::common;
 
 use reqwest::StatusCode;
 use serde_json::json;

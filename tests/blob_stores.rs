@@ -1,7 +1,7 @@
 //! The blob store conformance suite, written once against `&dyn BlobStore` and run for the
 //! disk store and the S3-compatible store (against a local `moto_server`, started here).
 
-mod common;
+use crate::common;
 
 use std::sync::Arc;
 

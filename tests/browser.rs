@@ -8,7 +8,7 @@
 //! The WebDriver calls are a few JSON requests over reqwest (already a dependency) rather
 //! than a client crate: the test needs six endpoints of the W3C protocol.
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, Instant};
 

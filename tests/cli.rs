@@ -1,7 +1,7 @@
 //! The `ursa` binary as a client of a live server: a folder of pictures uploaded with
 //! metadata from its layout, image sets listed and shown, jobs listed, errors in one line.
 
-mod common;
+use crate::common;
 
 use serde_json::Value;
 

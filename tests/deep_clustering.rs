@@ -4,7 +4,7 @@
 //! checkpoint and ends as an uninterrupted run; bad parameters name their field and store
 //! nothing.
 
-mod common;
+use crate::common;
 
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};

@@ -4,7 +4,7 @@
 //! declare are those the flags bind, the probes ask ursa's health routes, the worker's
 //! threads follow its CPU limit, and the Dockerfile builds the binary the manifests run.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 

@@ -2,7 +2,7 @@
 //! half-moons, a ring around a blob) the neighbour graph finds them where ward on the raw
 //! coordinates cannot, and the run says what it used.
 
-mod common;
+use crate::common;
 
 use rand::{Rng, SeedableRng};
 use serde_json::json;

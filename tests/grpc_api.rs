@@ -1,7 +1,7 @@
 //! The gRPC API over a real socket: a server bound to 127.0.0.1:0, a tonic client, health
 //! and reflection services present, status codes for bad requests.
 
-mod common;
+use crate::common;
 
 use tonic::Code;
 use ursa::grpc::pb::clustering_service_client::ClusteringServiceClient;

@@ -1,6 +1,6 @@
 //! The HTTP API end to end through the router (no socket), over a real SQLite store.
 
-mod common;
+use crate::common;
 
 use axum::body::Body;
 use axum::http::{Request, StatusCode};

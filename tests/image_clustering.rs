@@ -2,7 +2,7 @@
 //! real network separating generated pictures. The network tests run when `make models` has
 //! provisioned var/ (they skip with a message otherwise).
 
-mod common;
+use crate::common;
 
 use ursa::service::{ClusterRequest, FeatureRequest, UrsaError};
 

@@ -1,6 +1,6 @@
 //! Image sets over HTTP: multipart uploads, content-addressed storage, atomic rejection.
 
-mod common;
+use crate::common;
 
 use axum::body::Body;
 use axum::http::{Request, StatusCode};

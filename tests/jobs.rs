@@ -1,7 +1,7 @@
 //! Background jobs end to end on a running server: queue, claim, progress, SSE, cancellation,
 //! and resumption of a job whose worker died (its lease ran out).
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 

@@ -2,7 +2,7 @@
 //! their field with nothing stored, a small dataset generated as a job into an image set with
 //! its labels, and its export archive read back.
 
-mod common;
+use crate::common;
 
 use serde_json::{Value, json};
 

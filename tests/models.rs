@@ -2,7 +2,7 @@
 //! conversion (weights layout, batch-norm folding, SAME padding) and the preprocessing are
 //! right. Runs when `make models` has provisioned `var/` and `../shared/datasets` is present.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

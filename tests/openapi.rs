@@ -1,7 +1,7 @@
 //! The API described: `/openapi.json` is OpenAPI 3.1, names every route the router serves
 //! and nothing it does not, and `/docs` works offline.
 
-mod common;
+use crate::common;
 
 use axum::body::Body;
 use axum::http::{Request, StatusCode};

@@ -2,7 +2,7 @@
 //! a sweep's grid is a heat map with one cell per combination, and a page for something
 //! that does not exist answers the API's status in an HTML error page.
 
-mod common;
+use crate::common;
 
 async fn page(url: &str) -> (u16, String) {
     let r = reqwest::get(url).await.unwrap();

@@ -3,7 +3,7 @@
 //! INVALID_ARGUMENT, 404 and NOT_FOUND) naming the same field. Each rule lives once in the
 //! core, so a divergence here means a face grew a check of its own.
 
-mod common;
+use crate::common;
 
 use serde_json::{Value, json};
 use tonic::Code;

@@ -2,7 +2,7 @@
 //! server (`tests/python/integrator.py`): what a cell integrator does first, with nothing but
 //! the protos.
 
-mod common;
+use crate::common;
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_python_client_generated_from_the_protos_drives_the_main_flows() {

@@ -4,7 +4,7 @@
 //! worker killed with SIGKILL mid-job loses only its lease: another worker takes the job over
 //! and finishes it.
 
-mod common;
+use crate::common;
 
 use std::time::{Duration, Instant};
 

@@ -3,7 +3,7 @@
 //! extreme, strings long or empty, fields dropped, added or retyped); every answer must be
 //! a success or the documented JSON error with its code, and the core must stay usable.
 
-mod common;
+use crate::common;
 
 use axum::body::Body;
 use axum::http::Request;

@@ -1,7 +1,7 @@
 //! The findings of the attack on the running server (issue 16), one test each: no request
 //! can abort the process, hold it hostage, or store what cannot be read back.
 
-mod common;
+use crate::common;
 
 use std::io::{Read, Write};
 use std::time::{Duration, Instant};

@@ -5,7 +5,7 @@
 //! trajectory and sweep jobs, a sorting session when the models are provisioned), whose ids
 //! are given to schemathesis, so that the 200 answers are checked too, not only the 404s.
 
-mod common;
+use crate::common;
 
 use serde_json::{Value, json};
 

@@ -1,7 +1,7 @@
 //! Sorting sessions and MVEC clusterings: the request rules (always), and real decisions on
 //! generated objects seen in several pictures (when `make models` provisioned var/).
 
-mod common;
+use crate::common;
 
 use ursa::model::ImageMetadata;
 use ursa::service::{ClusterRequest, FeatureRequest, SortRequest, UrsaError};

@@ -3,7 +3,7 @@
 //! PostgreSQL). Every method, the all-or-nothing writes, pagination, and job claims by many
 //! workers at once, in one process and in several.
 
-mod common;
+use crate::common;
 
 use std::collections::{BTreeMap, HashSet};
 use std::sync::Arc;
@@ -788,12 +788,18 @@ async fn claims_by_several_processes(url: &str) {
             .await
             .unwrap();
     }
+    // The child's name in this binary's harness: its module path without the crate's name
+    // (`store_conformance::claimer_child` in the suite).
+    let child_test = match module_path!().split_once("::") {
+        Some((_, module)) => format!("{module}::claimer_child"),
+        None => "claimer_child".to_string(),
+    };
     let children: Vec<_> = (0..4)
         .map(|w| {
             std::process::Command::new(std::env::current_exe().unwrap())
                 .args([
                     "--exact",
-                    "claimer_child",
+                    child_test.as_str(),
                     "--nocapture",
                     "--test-threads",
                     "1",
@@ -810,6 +816,11 @@ async fn claims_by_several_processes(url: &str) {
         let out = child.wait_with_output().unwrap();
         assert!(out.status.success(), "a claimer process failed");
         let text = String::from_utf8_lossy(&out.stdout).to_string();
+        // The child ran: a filter that names no test would pass with no claims.
+        assert!(
+            text.contains("1 passed"),
+            "the claimer test did not run: {text}"
+        );
         // The harness prints `test claimer_child ... ` before the test's own output, on
         // the same line.
         claimed.extend(

@@ -1,7 +1,7 @@
 //! Acceptance: the thesis Table 2.2 protocol on Iris and Wine (200 seeds) lands within 0.02
 //! of scikit-learn's figures for every method. Needs ../shared/datasets/uci; skips without it.
 
-mod common;
+use crate::common;
 
 use ursa::service::{DatasetLimits, parse_csv};
 

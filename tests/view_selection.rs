@@ -2,7 +2,7 @@
 //! a scorer trained on generated multi-view objects that learns which poses show them well
 //! (when `make models` provisioned var/).
 
-mod common;
+use crate::common;
 
 use base64::Engine;
 use serde_json::json;
