@@ -703,6 +703,88 @@ async fn jobs_have_typed_kinds_and_statuses() {
     s.shutdown().await;
 }
 
+/// An evaluation job's dmvc configurations are typed (variant enum, optional retraining,
+/// unset against empty), come back as stored, and are refused naming the field.
+#[tokio::test]
+async fn evaluation_jobs_take_typed_dmvc_configurations() {
+    use ursa::grpc::pb::job_params::Kind;
+    use ursa::grpc::pb::job_service_client::JobServiceClient;
+    use ursa::grpc::pb::{
+        CreateJobRequest, DmvcRun, DmvcRuns, DmvcVariant, EvaluationRequest, JobParams,
+    };
+    let s = start().await;
+    let form = reqwest::multipart::Form::new().part(
+        "image",
+        reqwest::multipart::Part::bytes(tiny_png(90)).file_name("a.png"),
+    );
+    let set = common::post_form(&format!("{}/v1/image-sets", s.http), form).await;
+    let set_id = set["id"].as_str().unwrap().to_string();
+    let mut jobs = JobServiceClient::connect(s.grpc.clone()).await.unwrap();
+    let evaluation = |dmvc: Option<DmvcRuns>| CreateJobRequest {
+        params: Some(JobParams {
+            kind: Some(Kind::Evaluation(EvaluationRequest {
+                image_set_id: set_id.clone(),
+                dmvc,
+                ..Default::default()
+            })),
+        }),
+    };
+    let asked = DmvcRuns {
+        runs: vec![
+            DmvcRun {
+                variant: DmvcVariant::Views.into(),
+                retrain: Some(true),
+            },
+            DmvcRun::default(),
+        ],
+    };
+    let job = jobs
+        .create_job(evaluation(Some(asked.clone())))
+        .await
+        .unwrap()
+        .into_inner();
+    let Some(Kind::Evaluation(shown)) = job.params.and_then(|p| p.kind) else {
+        panic!("evaluation parameters");
+    };
+    assert_eq!(shown.dmvc, Some(asked));
+    assert_eq!((shown.problems, shown.repeats), (Some(1000), Some(5)));
+    // Unset and empty stay apart.
+    for dmvc in [None, Some(DmvcRuns { runs: vec![] })] {
+        let job = jobs
+            .create_job(evaluation(dmvc.clone()))
+            .await
+            .unwrap()
+            .into_inner();
+        let Some(Kind::Evaluation(shown)) = job.params.and_then(|p| p.kind) else {
+            panic!("evaluation parameters");
+        };
+        assert_eq!(shown.dmvc, dmvc);
+    }
+    let refused = [
+        (
+            DmvcRuns {
+                runs: vec![DmvcRun::default(); 9],
+            },
+            "params.evaluation.dmvc:",
+        ),
+        (
+            DmvcRuns {
+                runs: vec![DmvcRun {
+                    variant: 99,
+                    retrain: None,
+                }],
+            },
+            "params.evaluation.dmvc.runs[0].variant:",
+        ),
+    ];
+    for (dmvc, field) in refused {
+        let e = jobs.create_job(evaluation(Some(dmvc))).await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument);
+        assert!(e.message().starts_with(field), "{e:?}");
+    }
+    s.shutdown().await;
+}
+
 /// A stereo localisation dataset through the typed job API: the request's messages (a rig,
 /// a tool), a bad one refused naming its field, and the typed result.
 #[tokio::test]

@@ -445,6 +445,92 @@ async fn the_evaluation_reports_dmvc_sessions_beside_mvec_pictures() {
 }
 
 #[tokio::test]
+async fn the_evaluation_reports_the_dmvc_configurations_asked_for() {
+    use serde_json::json;
+    use ursa::service::evaluation::{DmvcRun, EvaluationRequest, MAX_DMVC_RUNS};
+    let Some((_core, ursa, set)) = table().await else {
+        return;
+    };
+    let two: Vec<String> = vec!["efficientnet-lite0".into(), "efficientnet-lite1".into()];
+    let mut r = EvaluationRequest::new(set.id.clone());
+    r.models = Some(two.clone());
+    (r.problems, r.draws, r.repeats, r.seed) = (2, 20, 1, 6);
+    r.dmvc = Some(vec![
+        DmvcRun::from_label("views-retrain"),
+        DmvcRun::default(),
+    ]);
+    let report = ursa
+        .evaluate_sorting(&r, &ursa::service::JobContext::detached())
+        .await
+        .unwrap();
+    let dmvc: Vec<_> = report
+        .rows
+        .iter()
+        .filter(|row| row.protocol == "dmvc-pictures")
+        .collect();
+    let names: Vec<&str> = dmvc.iter().map(|row| row.algorithm.as_str()).collect();
+    assert_eq!(names, ["dmvc views-retrain", "dmvc mvnet"]);
+    // Each row is what a session with that variant and retraining decides.
+    for (row, (variant, retrain)) in dmvc.iter().zip([(Some("views"), Some(true)), (None, None)]) {
+        let mut session = request(&set.id, 3, "dmvc");
+        session.models = Some(two.clone());
+        session.seed = Some(6);
+        session.variant = variant.map(str::to_string);
+        session.retrain = retrain;
+        let s = ursa.create_sorting_session(session).await.unwrap();
+        let m = s.metrics.expect("every object is labelled");
+        assert!(
+            (row.nmi - m.nmi).abs() < 1e-9,
+            "{}: {} vs {}",
+            row.algorithm,
+            row.nmi,
+            m.nmi
+        );
+    }
+    // No dmvc rows when none are asked for.
+    r.dmvc = Some(Vec::new());
+    let report = ursa
+        .evaluate_sorting(&r, &ursa::service::JobContext::detached())
+        .await
+        .unwrap();
+    assert!(
+        report
+            .rows
+            .iter()
+            .all(|row| row.protocol != "dmvc-pictures")
+    );
+    // An unknown variant and too many configurations are refused when the job is
+    // created, naming the field, and no job is stored.
+    let before = ursa
+        .list_jobs(Default::default(), Default::default())
+        .await
+        .unwrap()
+        .items
+        .len();
+    for (dmvc, field) in [
+        (json!([{}, {"variant": "late"}]), "params.dmvc[1].variant"),
+        (json!(vec![json!({}); MAX_DMVC_RUNS + 1]), "params.dmvc"),
+        (json!([{"variant": "views", "epochs": 3}]), "params.dmvc"),
+    ] {
+        let e = ursa
+            .create_job(
+                "evaluation",
+                json!({"image_set_id": set.id, "models": two, "dmvc": dmvc}),
+            )
+            .await
+            .unwrap_err();
+        assert!(field_of(e).starts_with(field), "{field}");
+    }
+    let after = ursa
+        .list_jobs(Default::default(), Default::default())
+        .await
+        .unwrap()
+        .items
+        .len();
+    assert_eq!(before, after);
+}
+
+#[tokio::test]
 async fn a_session_over_http_links_each_bin_to_its_medoid_picture_and_thumbnail() {
     use http_body_util::BodyExt;
     use tower::ServiceExt;

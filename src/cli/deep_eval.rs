@@ -14,6 +14,7 @@ use comfy_table::Table;
 use super::image_eval::{Item, ensure_set, numbered, open_core};
 use crate::cluster::kmeans::KMeansParams;
 use crate::metrics::{self, Scores};
+use crate::service::evaluation::DmvcRun;
 use crate::service::{ClusterParams, ClusterRequest, FeatureRequest, Ursa};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -282,10 +283,7 @@ async fn dataset_rows(
         });
         for name in a.variants.iter().filter(|v| !v.is_empty()) {
             // `mvnet-retrain` is mvnet with JULE's final retraining (thesis MVnet-retrain).
-            let (variant, retrain) = match name.strip_suffix("-retrain") {
-                Some(base) => (base.to_string(), true),
-                None => (name.clone(), false),
-            };
+            let DmvcRun { variant, retrain } = DmvcRun::from_label(name);
             let (mut nmi, mut purity, mut seconds, mut split) =
                 (Vec::new(), Vec::new(), 0.0, [0.0; 3]);
             for seed in 0..a.seeds {
@@ -302,8 +300,8 @@ async fn dataset_rows(
                         learning_rate: a.learning_rate,
                         margin: a.margin,
                         negatives: a.negatives.clone(),
-                        variant: Some(variant.clone()),
-                        retrain: Some(retrain),
+                        variant: variant.clone(),
+                        retrain,
                         ..Default::default()
                     },
                 );

@@ -16,7 +16,7 @@ use anyhow::{Context, bail};
 use comfy_table::Table;
 
 use crate::model::{ImageMetadata, PageRequest, View};
-use crate::service::evaluation::EvaluationReport;
+use crate::service::evaluation::{DmvcRun, EvaluationReport};
 use crate::service::{ClusterRequest, FeatureRequest, Limits, UploadedImage, Ursa};
 use crate::store::blobs::DiskBlobStore;
 use crate::store::sqlite::SqliteStore;
@@ -61,6 +61,10 @@ pub struct ImageEvalArgs {
     /// Seed of the sampled problems and MVEC draws.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The dmvc sessions reported on each tool condition: mvnet, mvnet-fix, cc, views, and
+    /// any of them with `-retrain`; none: `--dmvc ''`.
+    #[arg(long, value_delimiter = ',', default_value = "mvnet")]
+    pub dmvc: Vec<String>,
 }
 
 /// One picture of a dataset: file, class, physical object (and, for view selection, the
@@ -343,6 +347,12 @@ async fn whole_set(
 /// The chapter 5 protocols on the tool dataset, as an `evaluation` job run by a worker of
 /// this process (so the report is stored like any job's).
 async fn tools(ursa: &Ursa, set: &str, a: &ImageEvalArgs) -> anyhow::Result<Vec<Row>> {
+    let dmvc: Vec<DmvcRun> = a
+        .dmvc
+        .iter()
+        .filter(|v| !v.is_empty())
+        .map(|v| DmvcRun::from_label(v))
+        .collect();
     let params = serde_json::json!({
         "image_set_id": set,
         "models": a.models,
@@ -350,6 +360,7 @@ async fn tools(ursa: &Ursa, set: &str, a: &ImageEvalArgs) -> anyhow::Result<Vec<
         "draws": a.draws,
         "repeats": a.repeats,
         "seed": a.seed,
+        "dmvc": dmvc,
     });
     let report: EvaluationReport =
         serde_json::from_value(run_job_here(ursa, "evaluation", params).await?)?;

@@ -253,6 +253,23 @@ fn jule_params(p: &ClusterParams, k: usize, n_items: usize) -> Result<JuleParams
     Ok(params)
 }
 
+/// The dmvc variant a request names (`mvnet` when it names none); an unknown name is
+/// refused naming `field`. Clusterings, sorting sessions and evaluations all ask here.
+pub fn dmvc_variant(name: Option<&str>, field: &str) -> Result<Variant, UrsaError> {
+    match name {
+        None => Ok(Variant::MvNet),
+        Some(name) => Variant::parse(name).ok_or_else(|| {
+            UrsaError::invalid(
+                field,
+                format!(
+                    "unknown variant '{name}', expected {}",
+                    Variant::NAMES.join(", ")
+                ),
+            )
+        }),
+    }
+}
+
 impl ClusterRequest {
     /// The parameters of a `dmvc` clustering of `n_items` pictures over `models`, and what
     /// to persist.
@@ -279,18 +296,7 @@ impl ClusterRequest {
         let mut allowed = vec!["neighbours", "seed", "variant"];
         allowed.extend(JULE_PARAMS);
         reject_unused(p, "dmvc", &allowed)?;
-        let variant = match p.variant.as_deref() {
-            None => Variant::MvNet,
-            Some(name) => Variant::parse(name).ok_or_else(|| {
-                UrsaError::invalid(
-                    "params.variant",
-                    format!(
-                        "unknown variant '{name}', expected {}",
-                        Variant::NAMES.join(", ")
-                    ),
-                )
-            })?,
-        };
+        let variant = dmvc_variant(p.variant.as_deref(), "params.variant")?;
         let jule = jule_params(p, k, n_items)?;
         let resolved = ResolvedParams {
             neighbours: Some(jule.neighbours),

@@ -9,7 +9,7 @@
 //!   average-linkage consensus), repeated for `repeats` seeds; mean NMI and purity.
 //! - Beside it, the `dmvc` sorting of a session over all the models (deep multi-view
 //!   clustering of every picture, each object in the bin of most of its pictures), for
-//!   `repeats` seeds.
+//!   `repeats` seeds, once per `dmvc` entry (a session's `variant` and `retrain`).
 //!
 //! Runs as the `evaluation` job kind (its report is the job's result) and from the CLI.
 
@@ -19,6 +19,7 @@ use std::time::Instant;
 use ndarray::ArrayView2;
 use serde::{Deserialize, Serialize};
 
+use super::clusterings::dmvc_variant;
 use super::features::SetFeatures;
 use super::{
     ClusterParams, ClusterRequest, FeatureRequest, JobContext, Ursa, UrsaError, elapsed_ms,
@@ -26,6 +27,7 @@ use super::{
 use crate::cluster::agglomerative::Linkage;
 use crate::cluster::dispatch::Algorithm;
 use crate::cluster::kmeans::KMeansParams;
+use crate::cluster::mvnet::Variant;
 use crate::eval::sampled_problems;
 use crate::metrics;
 use crate::model::ImageRecord;
@@ -46,11 +48,52 @@ pub struct EvaluationRequest {
     pub repeats: u64,
     #[serde(default)]
     pub seed: u64,
+    /// The dmvc sessions reported on each condition, by their `variant` and `retrain`.
+    /// Unset: one, a session's defaults (`mvnet`, no retraining); `[]`: none.
+    #[serde(default)]
+    pub dmvc: Option<Vec<DmvcRun>>,
 }
 
-/// Most sampled problems and MVEC repeats of one evaluation.
+/// One dmvc configuration of an evaluation: the `variant` and `retrain` fields of a dmvc
+/// sorting session (unset: the session's defaults).
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct DmvcRun {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub variant: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub retrain: Option<bool>,
+}
+
+impl DmvcRun {
+    /// From the name the evaluation commands and the report use: a variant, `-retrain`
+    /// appended for the retraining (`views-retrain`; thesis "MVnet-retrain").
+    pub fn from_label(label: &str) -> DmvcRun {
+        let (variant, retrain) = match label.strip_suffix("-retrain") {
+            Some(base) => (base, true),
+            None => (label, false),
+        };
+        DmvcRun {
+            variant: Some(variant.to_string()),
+            retrain: Some(retrain),
+        }
+    }
+}
+
+/// The name of a resolved configuration, as [`DmvcRun::from_label`] reads it.
+pub fn dmvc_label(variant: Variant, retrain: bool) -> String {
+    if retrain {
+        format!("{}-retrain", variant.name())
+    } else {
+        variant.name().to_string()
+    }
+}
+
+/// Most sampled problems and MVEC repeats of one evaluation, and most dmvc configurations
+/// (every variant with and without retraining).
 pub const MAX_PROBLEMS: u64 = 1_000_000;
 pub const MAX_REPEATS: u64 = 1_000;
+pub const MAX_DMVC_RUNS: usize = 2 * Variant::NAMES.len();
 
 impl EvaluationRequest {
     /// Every parameter at its default.
@@ -62,7 +105,15 @@ impl EvaluationRequest {
             draws: default_draws(),
             repeats: default_repeats(),
             seed: 0,
+            dmvc: None,
         }
+    }
+
+    /// The dmvc configurations to report (the default one when `dmvc` is unset).
+    pub fn dmvc_runs(&self) -> Vec<DmvcRun> {
+        self.dmvc
+            .clone()
+            .unwrap_or_else(|| vec![DmvcRun::default()])
     }
 
     /// Checks the counts, naming the field.
@@ -85,6 +136,16 @@ impl EvaluationRequest {
                 format!("must be 1 to {MAX_REPEATS}"),
             ));
         }
+        let runs = self.dmvc_runs();
+        if runs.len() > MAX_DMVC_RUNS {
+            return Err(UrsaError::invalid(
+                "dmvc",
+                format!("at most {MAX_DMVC_RUNS} configurations, got {}", runs.len()),
+            ));
+        }
+        for (i, run) in runs.iter().enumerate() {
+            dmvc_variant(run.variant.as_deref(), &format!("dmvc[{i}].variant"))?;
+        }
         Ok(())
     }
 }
@@ -105,7 +166,8 @@ pub struct EvaluationRow {
     pub condition: String,
     pub model: String,
     /// `single-picture` (Table 5.2), `mvec-pictures` (Table 5.4) or `dmvc-pictures` (a
-    /// `dmvc` session over every model: `model` names them joined by `+`).
+    /// `dmvc` session over every model: `model` names them joined by `+`, `algorithm` is
+    /// `dmvc` and the configuration, e.g. `dmvc views-retrain`).
     pub protocol: String,
     pub algorithm: String,
     pub nmi: f64,
@@ -204,7 +266,13 @@ impl Ursa {
         let conditions = conditions(images)?;
         let mut rows = Vec::new();
         let mut features_ms = 0.0;
-        let total = (conditions.len() * models.len()).max(1);
+        let dmvc_runs = if models.len() >= 2 {
+            r.dmvc_runs()
+        } else {
+            Vec::new()
+        };
+        let steps = models.len() + dmvc_runs.len();
+        let total = (conditions.len() * steps).max(1);
         for (ci, c) in conditions.iter().enumerate() {
             let mut views = Vec::with_capacity(models.len());
             for (mi, model) in models.iter().enumerate() {
@@ -247,14 +315,22 @@ impl Ursa {
                     })
                     .await??;
                 rows.extend(new_rows);
-                let done = ci * models.len() + mi + 1;
+                let done = ci * steps + mi + 1;
                 ctx.report(
                     done as f64 / total as f64,
                     format!("{} / {model} done", c.name),
                 );
             }
-            if views.len() >= 2 {
-                rows.push(self.evaluate_dmvc(c, &models, views, r, ctx).await?);
+            for (di, config) in dmvc_runs.iter().enumerate() {
+                let row = self
+                    .evaluate_dmvc(c, &models, views.clone(), config, r, ctx)
+                    .await?;
+                let done = ci * steps + models.len() + di + 1;
+                ctx.report(
+                    done as f64 / total as f64,
+                    format!("{} / {} done", c.name, row.algorithm),
+                );
+                rows.push(row);
             }
         }
         Ok(EvaluationReport {
@@ -271,12 +347,13 @@ impl Ursa {
 impl Ursa {
     /// The `dmvc` sorting of a session (thesis 4.3.3.2 then a majority of each object's
     /// pictures, [`decide_by_pictures`]) over every model at once, `repeats` seeds: the
-    /// parameters a session with default parameters resolves to, the same rules.
+    /// parameters a session with `config`'s variant and retraining resolves to, the same rules.
     async fn evaluate_dmvc(
         &self,
         c: &Condition,
         models: &[String],
         views: Vec<std::sync::Arc<SetFeatures>>,
+        config: &DmvcRun,
         r: &EvaluationRequest,
         ctx: &JobContext,
     ) -> Result<EvaluationRow, UrsaError> {
@@ -292,6 +369,8 @@ impl Ursa {
             k: k as i64,
             params: ClusterParams {
                 seed: Some(r.seed),
+                variant: config.variant.clone(),
+                retrain: config.retrain,
                 ..Default::default()
             },
         };
@@ -307,7 +386,7 @@ impl Ursa {
         );
         let stop = ctx.interrupt();
         let t = Instant::now();
-        let algorithm = format!("dmvc {}", params.variant.name());
+        let algorithm = format!("dmvc {}", dmvc_label(params.variant, params.jule.retrain));
         let (nmi, purity) = permit
             .run("evaluation", move || {
                 let x = views

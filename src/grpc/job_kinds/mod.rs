@@ -8,13 +8,13 @@ mod results;
 pub(super) use events::event_to_pb;
 pub(super) use results::{result_to_pb, view_scorer_info_to_pb};
 
-use super::vocabulary::{PIPELINE_ALGORITHM, SCORER_KIND};
+use super::vocabulary::{DMVC_VARIANT, PIPELINE_ALGORITHM, SCORER_KIND};
 use super::{non_empty, pb};
 use crate::model::JobKind;
 use crate::semantic::problems::ProblemShape;
 use crate::semantic::scorers::{EnsembleParams, KnnParams, MlpParams};
 use crate::service::UrsaError;
-use crate::service::evaluation::EvaluationRequest;
+use crate::service::evaluation::{DmvcRun, EvaluationRequest};
 use crate::service::jobs::{FeaturesJob, JobSpec};
 use crate::service::trajectories::SweepRequest;
 use crate::service::view_selection::{
@@ -81,7 +81,7 @@ pub(super) fn spec_from_pb(p: P) -> Result<JobSpec, UrsaError> {
         }),
         P::Clustering(r) => JobSpec::Clustering(super::clustering::request_from_pb(r)?),
         P::Sorting(r) => JobSpec::Sorting(super::sorting::request_from_pb(r)?),
-        P::Evaluation(r) => JobSpec::Evaluation(evaluation_from_pb(r)),
+        P::Evaluation(r) => JobSpec::Evaluation(evaluation_from_pb(r)?),
         P::Trajectory(r) => JobSpec::Trajectory(super::trajectories::request_from_pb(r)?),
         P::TrajectorySweep(pb::TrajectorySweepRequest { request, grid }) => {
             JobSpec::TrajectorySweep(SweepRequest {
@@ -126,7 +126,7 @@ pub(super) fn spec_to_pb(s: JobSpec) -> P {
     }
 }
 
-fn evaluation_from_pb(r: pb::EvaluationRequest) -> EvaluationRequest {
+fn evaluation_from_pb(r: pb::EvaluationRequest) -> Result<EvaluationRequest, UrsaError> {
     let pb::EvaluationRequest {
         image_set_id,
         models,
@@ -134,16 +134,34 @@ fn evaluation_from_pb(r: pb::EvaluationRequest) -> EvaluationRequest {
         draws,
         repeats,
         seed,
+        dmvc,
     } = r;
     let d = EvaluationRequest::new(image_set_id);
-    EvaluationRequest {
+    let dmvc = match dmvc {
+        None => None,
+        Some(pb::DmvcRuns { runs }) => Some(
+            runs.into_iter()
+                .enumerate()
+                .map(|(i, pb::DmvcRun { variant, retrain })| {
+                    Ok(DmvcRun {
+                        variant: DMVC_VARIANT
+                            .name(variant, &format!("dmvc.runs[{i}].variant"))?
+                            .map(str::to_string),
+                        retrain,
+                    })
+                })
+                .collect::<Result<Vec<_>, UrsaError>>()?,
+        ),
+    };
+    Ok(EvaluationRequest {
         models: non_empty(models),
         problems: problems.unwrap_or(d.problems),
         draws: draws.unwrap_or(d.draws),
         repeats: repeats.unwrap_or(d.repeats),
         seed,
+        dmvc,
         ..d
-    }
+    })
 }
 
 fn evaluation_to_pb(r: EvaluationRequest) -> pb::EvaluationRequest {
@@ -154,6 +172,7 @@ fn evaluation_to_pb(r: EvaluationRequest) -> pb::EvaluationRequest {
         draws,
         repeats,
         seed,
+        dmvc,
     } = r;
     pb::EvaluationRequest {
         image_set_id,
@@ -162,6 +181,15 @@ fn evaluation_to_pb(r: EvaluationRequest) -> pb::EvaluationRequest {
         draws: Some(draws),
         repeats: Some(repeats),
         seed,
+        dmvc: dmvc.map(|runs| pb::DmvcRuns {
+            runs: runs
+                .into_iter()
+                .map(|DmvcRun { variant, retrain }| pb::DmvcRun {
+                    variant: DMVC_VARIANT.value(variant.as_deref()),
+                    retrain,
+                })
+                .collect(),
+        }),
     }
 }
 
