@@ -41,9 +41,11 @@ cluster-demo: models
 	cargo build --release --bin ursa
 	scripts/cluster-demo.sh
 
+# clippy in release, the profile of `make run` and `make test`, so the three share the build
+# scripts and proc macros (.ci/run does the same).
 lint:
 	cargo fmt --all -- --check
-	cargo clippy --all-targets -- -D warnings
+	cargo clippy --release --all-targets -- -D warnings
 
 # Python packages: the reference side of the benchmarks, the fixture script, the ONNX Runtime
 # wheel (its shared library is what ursa loads), the model conversion (numpy + onnx; the
