@@ -186,6 +186,35 @@ def main():
         check(len(session.objects) == 4, f"four objects sorted: {session.objects}")
         bins = {o.object_id: o.bin for o in session.objects}
         check(bins["red-0"] == bins["red-1"] != bins["blue-0"] == bins["blue-1"], f"bins {bins}")
+        # The chapter 5 evaluation as a job with two dmvc configurations, typed (the variant
+        # enum, the optional retraining): its report has one dmvc row for each.
+        runs = job_kinds_pb2.DmvcRuns(
+            runs=[
+                job_kinds_pb2.DmvcRun(variant=clustering_pb2.DMVC_VARIANT_VIEWS, retrain=True),
+                job_kinds_pb2.DmvcRun(),
+            ]
+        )
+        evaluation = jobs.CreateJob(
+            jobs_pb2.CreateJobRequest(
+                params=job_kinds_pb2.JobParams(
+                    evaluation=job_kinds_pb2.EvaluationRequest(
+                        image_set_id=image_set.id,
+                        models=["efficientnet-lite0", "efficientnet-lite1"],
+                        problems=5,
+                        draws=20,
+                        repeats=1,
+                        seed=2,
+                        dmvc=runs,
+                    )
+                )
+            )
+        )
+        list(jobs.WatchJob(jobs_pb2.WatchJobRequest(id=evaluation.id)))
+        done = jobs.GetJob(jobs_pb2.GetJobRequest(id=evaluation.id))
+        check(done.status == jobs_pb2.JOB_STATUS_FINISHED, f"evaluation finished: {done}")
+        check(done.params.evaluation.dmvc == runs, f"the configurations as stored: {done.params}")
+        dmvc = [r.algorithm for r in done.result.evaluation.rows if r.protocol == "dmvc-pictures"]
+        check(dmvc == ["dmvc views-retrain", "dmvc mvnet"], f"one row each: {dmvc}")
 
     # A trajectory job on the simulator, watched to its end.
     trajectories = jobs_pb2_grpc.TrajectoryServiceStub(channel)
@@ -274,7 +303,7 @@ def main():
     print(
         f"ok: dataset, clustering (nmi {run.metrics.nmi:.3f}), "
         f"a typed clustering job ({len(events)} events), stream upload, "
-        f"{'sorting, ' if args.models else ''}trajectory job ({len(done.iterations)} iterations), "
+        f"{'sorting, a dmvc evaluation job, ' if args.models else ''}trajectory job ({len(done.iterations)} iterations), "
         f"Drive ({iterations} iterations, {start_distance:.1f} -> "
         f"{outcome.final_distance_mm:.2f} mm), view scores"
     )
