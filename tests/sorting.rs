@@ -521,6 +521,15 @@ async fn the_evaluation_reports_the_dmvc_configurations_asked_for() {
             .unwrap_err();
         assert!(field_of(e).starts_with(field), "{field}");
     }
+    // dmvc asked for over one model.
+    let e = ursa
+        .create_job(
+            "evaluation",
+            json!({"image_set_id": set.id, "models": ["efficientnet-lite0"], "dmvc": [{}]}),
+        )
+        .await
+        .unwrap_err();
+    assert_eq!(field_of(e), "params.dmvc");
     let after = ursa
         .list_jobs(Default::default(), Default::default())
         .await

@@ -116,6 +116,24 @@ impl EvaluationRequest {
             .unwrap_or_else(|| vec![DmvcRun::default()])
     }
 
+    /// The dmvc configurations to run over `models`: none with fewer than two models (dmvc
+    /// has one view per model), which is refused when the request asked for some.
+    pub fn dmvc_for(&self, models: &[String]) -> Result<Vec<DmvcRun>, UrsaError> {
+        if models.len() >= 2 {
+            return Ok(self.dmvc_runs());
+        }
+        match &self.dmvc {
+            Some(runs) if !runs.is_empty() => Err(UrsaError::invalid(
+                "dmvc",
+                format!(
+                    "dmvc needs two models or more (one view per model), the evaluation has {}",
+                    models.len()
+                ),
+            )),
+            _ => Ok(Vec::new()),
+        }
+    }
+
     /// Checks the counts, naming the field.
     pub fn check(&self) -> Result<(), UrsaError> {
         if !(1..=MAX_PROBLEMS).contains(&self.problems) {
@@ -145,6 +163,10 @@ impl EvaluationRequest {
         }
         for (i, run) in runs.iter().enumerate() {
             dmvc_variant(run.variant.as_deref(), &format!("dmvc[{i}].variant"))?;
+        }
+        // Named models are known now; every ready model, when the job runs.
+        if let Some(models) = &self.models {
+            self.dmvc_for(models)?;
         }
         Ok(())
     }
@@ -266,11 +288,7 @@ impl Ursa {
         let conditions = conditions(images)?;
         let mut rows = Vec::new();
         let mut features_ms = 0.0;
-        let dmvc_runs = if models.len() >= 2 {
-            r.dmvc_runs()
-        } else {
-            Vec::new()
-        };
+        let dmvc_runs = r.dmvc_for(&models)?;
         let steps = models.len() + dmvc_runs.len();
         let total = (conditions.len() * steps).max(1);
         for (ci, c) in conditions.iter().enumerate() {
