@@ -11,7 +11,7 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use comfy_table::Table;
 
-use super::image_eval::{Item, ensure_set, numbered, open_core};
+use super::image_eval::{Item, ensure_set, numbered, open_core, tool_conditions};
 use crate::cluster::kmeans::KMeansParams;
 use crate::metrics::{self, Scores};
 use crate::service::evaluation::DmvcRun;
@@ -19,7 +19,7 @@ use crate::service::{ClusterParams, ClusterRequest, FeatureRequest, Ursa};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct DeepEvalArgs {
-    /// Datasets to run: umist, coil-100.
+    /// Datasets to run: umist, coil-100, tools (each condition's pictures, eta 0.9).
     #[arg(long, value_delimiter = ',', default_value = "umist,coil-100")]
     pub datasets: Vec<String>,
     /// Models of the per-model rows; DMVC uses them all.
@@ -349,7 +349,18 @@ pub async fn deep_clustering(a: DeepEvalArgs, json: bool) -> anyhow::Result<()> 
         let folder = match dataset.as_str() {
             "umist" => "raw",
             "coil-100" => "Images",
-            other => bail!("unknown dataset {other}: expected umist or coil-100"),
+            "tools" => {
+                // Each condition's pictures clustered as a dataset of its own, k = classes.
+                for (name, items) in tool_conditions(&a.shared.join("tools"))? {
+                    let condition = name.trim_start_matches("conditions");
+                    let condition = condition.trim_start_matches("condition");
+                    rows.extend(
+                        dataset_rows(&ursa, &format!("tools-{condition}"), &items, &a).await?,
+                    );
+                }
+                continue;
+            }
+            other => bail!("unknown dataset {other}: expected umist, coil-100 or tools"),
         };
         let items = numbered(&a.shared.join(dataset), folder)?;
         rows.extend(dataset_rows(&ursa, dataset, &items, &a).await?);
@@ -399,7 +410,7 @@ pub async fn deep_clustering(a: DeepEvalArgs, json: bool) -> anyhow::Result<()> 
         ]);
     }
     println!(
-        "Deep clustering (thesis Appendix E layout): last-layer features, JULE eta 0.2 on UMist, 0.9 on COIL-100"
+        "Deep clustering (thesis Appendix E layout): last-layer features, JULE eta 0.2 on UMist, 0.9 on COIL-100 and the tools"
     );
     println!("{table}");
     Ok(())

@@ -124,6 +124,28 @@ pub(crate) async fn coil_100_features(
     })
 }
 
+/// Every `condition*` folder of a sorting dataset (the shared copy has 1 to 3), in name
+/// order: the folder's name and its pictures.
+pub(crate) fn tool_conditions(root: &Path) -> anyhow::Result<Vec<(String, Vec<Item>)>> {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(root)
+        .with_context(|| format!("read {}", root.display()))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.is_dir()
+                && p.file_name()
+                    .is_some_and(|n| n.to_string_lossy().starts_with("condition"))
+        })
+        .collect();
+    dirs.sort();
+    dirs.iter()
+        .map(|dir| {
+            let name = dir.file_name().unwrap_or_default().to_string_lossy();
+            Ok((name.to_string(), tool_condition(dir)?))
+        })
+        .collect()
+}
+
 /// `DIR/CLASS/IJ.jpg` of one condition folder: object I of CLASS, picture J.
 fn tool_condition(dir: &Path) -> anyhow::Result<Vec<Item>> {
     let condition = dir
@@ -453,23 +475,11 @@ pub async fn images(a: ImageEvalArgs, json: bool) -> anyhow::Result<()> {
                 rows.extend(whole_set(&ursa, dataset, &set, &items, &a).await?);
             }
             "tools" => {
-                // Every `condition*` folder of the dataset (the shared copy has 1 to 3).
                 let root = a.tools.clone().unwrap_or_else(|| a.shared.join("tools"));
-                let mut dirs: Vec<PathBuf> = std::fs::read_dir(&root)
-                    .with_context(|| format!("read {}", root.display()))?
-                    .flatten()
-                    .map(|e| e.path())
-                    .filter(|p| {
-                        p.is_dir()
-                            && p.file_name()
-                                .is_some_and(|n| n.to_string_lossy().starts_with("condition"))
-                    })
+                let items: Vec<Item> = tool_conditions(&root)?
+                    .into_iter()
+                    .flat_map(|(_, items)| items)
                     .collect();
-                dirs.sort();
-                let mut items = Vec::new();
-                for dir in &dirs {
-                    items.extend(tool_condition(dir)?);
-                }
                 let set = ensure_set(&ursa, &format!("eval:{}", root.display()), &items).await?;
                 rows.extend(tools(&ursa, &set, &a).await?);
             }
