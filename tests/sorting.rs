@@ -444,6 +444,15 @@ async fn the_evaluation_reports_dmvc_sessions_beside_mvec_pictures() {
     assert_eq!(dmvc.algorithm, "dmvc mvnet");
 }
 
+/// Jobs stored (one page holds them all here).
+async fn job_count(ursa: &ursa::service::Ursa) -> usize {
+    ursa.list_jobs(Default::default(), Default::default())
+        .await
+        .unwrap()
+        .items
+        .len()
+}
+
 #[tokio::test]
 async fn the_evaluation_reports_the_dmvc_configurations_asked_for() {
     use serde_json::json;
@@ -501,12 +510,7 @@ async fn the_evaluation_reports_the_dmvc_configurations_asked_for() {
     );
     // An unknown variant and too many configurations are refused when the job is
     // created, naming the field, and no job is stored.
-    let before = ursa
-        .list_jobs(Default::default(), Default::default())
-        .await
-        .unwrap()
-        .items
-        .len();
+    let before = job_count(&ursa).await;
     for (dmvc, field) in [
         (json!([{}, {"variant": "late"}]), "params.dmvc[1].variant"),
         (json!(vec![json!({}); MAX_DMVC_RUNS + 1]), "params.dmvc"),
@@ -530,12 +534,7 @@ async fn the_evaluation_reports_the_dmvc_configurations_asked_for() {
         .await
         .unwrap_err();
     assert_eq!(field_of(e), "params.dmvc");
-    let after = ursa
-        .list_jobs(Default::default(), Default::default())
-        .await
-        .unwrap()
-        .items
-        .len();
+    let after = job_count(&ursa).await;
     assert_eq!(before, after);
 }
 

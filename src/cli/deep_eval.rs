@@ -11,7 +11,7 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use comfy_table::Table;
 
-use super::image_eval::{Item, ensure_set, numbered, open_core, tool_conditions};
+use super::image_eval::{Item, ensure_set, numbered, open_core, tool_conditions, tools_row_name};
 use crate::cluster::kmeans::KMeansParams;
 use crate::metrics::{self, Scores};
 use crate::service::evaluation::DmvcRun;
@@ -352,11 +352,7 @@ pub async fn deep_clustering(a: DeepEvalArgs, json: bool) -> anyhow::Result<()> 
             "tools" => {
                 // Each condition's pictures clustered as a dataset of its own, k = classes.
                 for (name, items) in tool_conditions(&a.shared.join("tools"))? {
-                    let condition = name.trim_start_matches("conditions");
-                    let condition = condition.trim_start_matches("condition");
-                    rows.extend(
-                        dataset_rows(&ursa, &format!("tools-{condition}"), &items, &a).await?,
-                    );
+                    rows.extend(dataset_rows(&ursa, &tools_row_name(&name), &items, &a).await?);
                 }
                 continue;
             }

@@ -146,6 +146,14 @@ pub(crate) fn tool_conditions(root: &Path) -> anyhow::Result<Vec<(String, Vec<It
         .collect()
 }
 
+/// How a tool condition is named in the evaluation tables: `condition1` is `tools-1`.
+pub(crate) fn tools_row_name(condition: &str) -> String {
+    let number = condition
+        .trim_start_matches("conditions")
+        .trim_start_matches("condition");
+    format!("tools-{number}")
+}
+
 /// `DIR/CLASS/IJ.jpg` of one condition folder: object I of CLASS, picture J.
 fn tool_condition(dir: &Path) -> anyhow::Result<Vec<Item>> {
     let condition = dir
@@ -391,12 +399,7 @@ async fn tools(ursa: &Ursa, set: &str, a: &ImageEvalArgs) -> anyhow::Result<Vec<
         .rows
         .into_iter()
         .map(|r| Row {
-            dataset: format!(
-                "tools-{}",
-                r.condition
-                    .trim_start_matches("conditions")
-                    .trim_start_matches("condition")
-            ),
+            dataset: tools_row_name(&r.condition),
             model: r.model,
             algorithm: if r.protocol == "mvec-pictures" {
                 "mvec-pictures (agg)".to_string()
