@@ -210,6 +210,26 @@ async fn objects_go_to_bins_with_confidence_medoids_and_metrics() {
     assert!(run.metrics.unwrap().nmi > 0.9);
 }
 
+/// Sessions [`assert_well_sorted_over_seeds`] makes (and stores).
+const SEEDS_CHECKED: usize = 5;
+
+/// The quality of `dmvc` sessions on the generated table, over seeds 0-4: JULE's networks
+/// on 27 pictures are seed-dependent (one object of the 9 in the wrong bin is NMI 0.73), so
+/// one seed's NMI would test the seed, not the method. The mean must pass 0.8, and most
+/// seeds must sort every object right.
+async fn assert_well_sorted_over_seeds(ursa: &ursa::service::Ursa, r: &SortRequest) {
+    let mut nmis = Vec::new();
+    for seed in 0..SEEDS_CHECKED as u64 {
+        let mut r = r.clone();
+        r.seed = Some(seed);
+        let s = ursa.create_sorting_session(r).await.unwrap();
+        nmis.push(s.metrics.expect("every object is labelled").nmi);
+    }
+    let mean = nmis.iter().sum::<f64>() / nmis.len() as f64;
+    let perfect = nmis.iter().filter(|&&v| v > 0.999).count();
+    assert!(mean > 0.8 && perfect >= 3, "NMI per seed {nmis:?}");
+}
+
 #[tokio::test]
 async fn dmvc_sessions_decide_objects_by_their_pictures_and_keep_their_run() {
     let Some((_core, ursa, set)) = table().await else {
@@ -238,8 +258,8 @@ async fn dmvc_sessions_decide_objects_by_their_pictures_and_keep_their_run() {
             .iter()
             .all(|o| o.n_pictures == 3 && (0.0..=1.0).contains(&o.confidence))
     );
-    let m = s.metrics.as_ref().expect("every object is labelled");
-    assert!(m.nmi > 0.8, "NMI {}", m.nmi);
+    assert!(s.metrics.is_some(), "every object is labelled");
+    assert_well_sorted_over_seeds(&ursa, &r).await;
     // The run behind it is stored, with its network: newcomers can be assigned.
     let run = ursa
         .get_clustering(
@@ -305,8 +325,8 @@ async fn dmvc_sessions_run_the_variant_asked_for_and_no_other_method_takes_one()
         2,
         "two views, no output MLP"
     );
-    let m = s.metrics.as_ref().expect("every object is labelled");
-    assert!(m.nmi > 0.8, "NMI {}", m.nmi);
+    assert!(s.metrics.is_some(), "every object is labelled");
+    assert_well_sorted_over_seeds(&ursa, &r).await;
     // Unset, the run's defaults: MVnet without retraining.
     r.variant = None;
     r.retrain = None;
@@ -346,7 +366,7 @@ async fn dmvc_sessions_run_the_variant_asked_for_and_no_other_method_takes_one()
         .unwrap();
     assert_eq!(
         sessions.items.len(),
-        2,
+        2 + SEEDS_CHECKED,
         "nothing stored for the refused requests"
     );
 }

@@ -14,9 +14,10 @@
 //!
 //! Where the thesis is silent this follows JULE.torch (jwyang/JULE.torch, `train.lua`): the
 //! embedding is L2-normalised (`nn.Normalize(2)`); triplets are formed inside each mini-batch,
-//! every positive pair with up to 20 distinct negatives; gamma 1 (`gamma_tr`); SGD with
-//! momentum 0.9, weight decay 5e-5 and the learning rate `lr (1 + 1e-4 t)^-0.75` over all
-//! steps `t` (the momentum undamped, see [`MomentumSgd`]).
+//! every positive pair with up to 20 distinct negatives; SGD with momentum 0.9, weight decay
+//! 5e-5 and the learning rate `lr (1 + 1e-4 t)^-0.75` over all steps `t` (the momentum
+//! undamped, see [`MomentumSgd`]). Gamma is the paper's 2, not JULE.torch's `gamma_tr` of 1
+//! (see [`JuleParams::defaults`]).
 //!
 //! Negatives: JULE.torch draws them from any other cluster of the batch; the thesis text
 //! draws them from the `K_c` most affine clusters. The first is the default because it works:
@@ -106,10 +107,10 @@ pub struct JuleParams {
 }
 
 impl JuleParams {
-    /// The paper's defaults (kappa = 20, K_c = 5, margin 0.2, eta = 0.9, learning rate 0.01,
-    /// batch 100, 20 epochs per period) but gamma: 1 as JULE.torch's code (`gamma_tr`), not
-    /// the paper's 2, which was worse on UMist (NMI 0.879 / 0.914 / 0.856 against 0.909 /
-    /// 0.911 / 0.899 for the three default models, 3 seeds; README).
+    /// The paper's defaults (kappa = 20, K_c = 5, gamma = 2, margin 0.2, eta = 0.9, learning
+    /// rate 0.01, batch 100, 20 epochs per period). Gamma is the paper's 2, not JULE.torch's
+    /// `gamma_tr` of 1: with the undamped momentum of [`MomentumSgd`], 2 is better on each
+    /// of UMist's three default models over 20 seeds (README).
     pub fn defaults(k: usize, seed: u64) -> JuleParams {
         JuleParams {
             k,
@@ -118,7 +119,7 @@ impl JuleParams {
             epochs: 20,
             batch: 100,
             learning_rate: 0.01,
-            gamma: 1.0,
+            gamma: 2.0,
             margin: 0.2,
             negatives: Negatives::AnyCluster,
             affine_clusters: 5,
