@@ -2,8 +2,8 @@
 """An independent numpy JULE, to cross-check ursa's (`src/cluster/jule.rs`) on the same
 features: JULE.torch's scheme (train.lua, TripletEmbedding.lua) over an MLP d-160-160 with a
 hand-written backward pass, and the graph-degree-linkage merging rule (eq. 4.5-4.6) recomputed
-per merge. Written in a separate session from the paper and JULE.torch, not from ursa's code;
-its defaults are ursa's (Xavier, undamped momentum 0.9, weight decay 5e-5, JULE.torch's
+per merge. Written from the paper and JULE.torch, not from ursa's code; its defaults are
+ursa's (Xavier, undamped momentum 0.9, weight decay 5e-5, JULE.torch's
 learning-rate decay, in-batch triplets with up to 20 negatives per pair, gamma 2, margin 0.2).
 
 Features are little-endian float32 rows (`benches/extract_reference.py --features-out`, or
@@ -64,68 +64,47 @@ def relabel(labels):
 
 
 def gdl_merge(W, labels, target):
-    """Merge the pair of highest affinity (eq. 4.6) until `target` clusters remain."""
+    """Merge the pair of highest affinity (eq. 4.6) until `target` clusters remain. When no
+    two clusters are linked any more ursa merges by centroids; here the first such pair
+    merges."""
     n = W.shape[0]
     K = labels.max() + 1
-    C = np.zeros((n, K))
+    C = np.zeros((n, K))  # membership, one column per cluster (emptied when merged away)
     C[np.arange(n), labels] = 1
     IN = C.T @ W  # IN[a, j] = sum_{i in a} W(i, j)
     OUT = (W @ C).T  # OUT[a, j] = sum_{i in a} W(j, i)
-    size = C.sum(0)
     P = IN * OUT
     M = P @ C  # M[a, b] = sum_{j in b} in_a(j) out_a(j)
-    alive = np.ones(K, bool)
-    members = [list(np.where(labels == a)[0]) for a in range(K)]
+    size = C.sum(0)
     A = M / size[:, None] ** 2
     A = A + A.T
     np.fill_diagonal(A, -np.inf)
-    left = K
-    fallback = 0
-    while left > target:
-        flat = np.argmax(A)
-        a, b = divmod(flat, K)
-        if A[a, b] <= 0:
-            # no links left: ursa merges by centroids there; here the first pair, counted
-            fallback += 1
-        a, b = min(a, b), max(a, b)
-        members[a] += members[b]
-        members[b] = []
-        alive[b] = False
+    for _ in range(K - target):
+        a, b = sorted(divmod(np.argmax(A), K))
+        C[:, a] += C[:, b]
+        C[:, b] = 0
         IN[a] += IN[b]
         OUT[a] += OUT[b]
-        IN[b] = 0
-        OUT[b] = 0
-        size[a] += size[b]
-        size[b] = 0
+        IN[b] = OUT[b] = P[b] = 0
         P[a] = IN[a] * OUT[a]
-        P[b] = 0
-        # M[a, c] for every c, M[c, a] for every c
-        mem = np.array(members[a])
-        C[mem, a] = 1
-        C[:, b] = 0
+        size = C.sum(0)
+        # Only the affinities of the merged cluster change: M[a, c] and M[c, a] for every c.
         M[a] = P[a] @ C
-        M[:, a] = P[:, mem].sum(1)
-        M[b] = 0
-        M[:, b] = 0
+        M[:, a] = P[:, C[:, a] > 0].sum(1)
+        M[b] = M[:, b] = 0
         with np.errstate(divide="ignore", invalid="ignore"):
             row = M[a] / size[a] ** 2 + M[:, a] / np.where(size > 0, size, 1) ** 2
-        row[~alive] = -np.inf
+        row[size == 0] = -np.inf
         row[a] = -np.inf
-        A[a] = row
-        A[:, a] = row
-        A[b] = -np.inf
-        A[:, b] = -np.inf
-        left -= 1
-    out = np.zeros(n, int)
-    for c, mem in enumerate(members):
-        out[mem] = c
-    return relabel(out), fallback
+        A[a] = A[:, a] = row
+        A[b] = A[:, b] = -np.inf
+    return relabel(C.argmax(1))
 
 
 def gdl(X, k, ks=20):
     idx, d = knn_graph(X, ks)
     W = weights(idx, d, X.shape[0])
-    return gdl_merge(W, init_clusters(idx, X.shape[0]), k)[0]
+    return gdl_merge(W, init_clusters(idx, X.shape[0]), k)
 
 
 class MLP:
@@ -164,12 +143,8 @@ class MLP:
     def step(self, grads, lr, mom=0.9, wd=5e-5, damped=False):
         for p, g, v in zip(self.params, grads, self.vel):
             g = g + wd * p
-            if damped:
-                v *= mom
-                v += (1 - mom) * g
-            else:
-                v *= mom
-                v += g
+            v *= mom
+            v += (1 - mom) * g if damped else g  # torch7's optim.sgd damps, PyTorch does not
             p -= lr * v
 
 
@@ -199,7 +174,7 @@ def triplets(labels_b, rng, per=20):
     return np.concatenate(A), np.concatenate(P), np.concatenate(N)
 
 
-def jule(X, k, seed, eta=0.2, epochs=20, batch=100, lr0=0.01, gamma=2.0, margin=0.2,
+def jule(X, k, seed, eta=0.9, epochs=20, batch=100, lr0=0.01, gamma=2.0, margin=0.2,
          damped=False, init="xavier", inputs="scaled", ks=20, log=None, order_kind="shuffle", per=20):
     rng = np.random.default_rng(seed)
     n, d = X.shape
@@ -251,7 +226,7 @@ def jule(X, k, seed, eta=0.2, epochs=20, batch=100, lr0=0.01, gamma=2.0, margin=
         target = max(K - int(np.ceil(eta * K - 1e-9)), k)
         gi, gd = knn_graph(Z, ks)
         W = weights(gi, gd, n)
-        labels, _ = gdl_merge(W, labels, target)
+        labels = gdl_merge(W, labels, target)
         if log:
             log(f"  K {K} -> {labels.max() + 1}, loss {np.mean(losses) if losses else 0:.4f}")
         K = labels.max() + 1

@@ -108,9 +108,9 @@ pub struct JuleParams {
 
 impl JuleParams {
     /// The paper's defaults (kappa = 20, K_c = 5, gamma = 2, margin 0.2, eta = 0.9, learning
-    /// rate 0.01, batch 100, 20 epochs per period). Gamma is the paper's 2, not JULE.torch's
-    /// `gamma_tr` of 1: with the undamped momentum of [`MomentumSgd`], 2 is better on each
-    /// of UMist's three default models over 20 seeds (README).
+    /// rate 0.01, batch 100, 20 epochs per period). JULE.torch's `gamma_tr` is 1, but with
+    /// the undamped momentum of [`MomentumSgd`] the paper's 2 is better on each of UMist's
+    /// three default models over 20 seeds (README).
     pub fn defaults(k: usize, seed: u64) -> JuleParams {
         JuleParams {
             k,
