@@ -2,9 +2,12 @@
 """An independent numpy JULE, to cross-check ursa's (`src/cluster/jule.rs`) on the same
 features: JULE.torch's scheme (train.lua, TripletEmbedding.lua) over an MLP d-160-160 with a
 hand-written backward pass, and the graph-degree-linkage merging rule (eq. 4.5-4.6) recomputed
-per merge. Written from the paper and JULE.torch, not from ursa's code; its defaults are
-ursa's (Xavier, undamped momentum 0.9, weight decay 5e-5, JULE.torch's
-learning-rate decay, in-batch triplets with up to 20 negatives per pair, gamma 2, margin 0.2).
+per merge. Written from the paper and JULE.torch, not from ursa's code. Its defaults are
+ursa's (undamped momentum 0.9, weight decay 5e-5, JULE.torch's learning-rate decay, in-batch
+triplets with up to 20 negatives per pair, gamma 2, margin 0.2) but for one: its Xavier
+initialisation is the uniform form Glorot and Bengio define, where ursa draws the normal
+form of the same variance that the thesis' text describes (`--init xavier-normal` is
+ursa's; `--init normal` is JULE.torch's N(0, 0.01)). The README compares the two.
 
 Features are little-endian float32 rows (`benches/extract_reference.py --features-out`, or
 ursa's cached features), labels one integer per line. Example, UMist (README, deep clustering):
@@ -115,6 +118,8 @@ class MLP:
             if init == "xavier":
                 lim = np.sqrt(6.0 / (i + o))
                 self.W.append(rng.uniform(-lim, lim, (i, o)))
+            elif init == "xavier-normal":
+                self.W.append(rng.normal(0, np.sqrt(2.0 / (i + o)), (i, o)))
             else:
                 self.W.append(rng.normal(0, 0.01, (i, o)))
             self.b.append(np.zeros(o))
@@ -246,7 +251,8 @@ def main():
     ap.add_argument("--gdl", action="store_true", help="the merging rule alone")
     ap.add_argument("--damped", action="store_true", help="torch7's damped momentum")
     ap.add_argument("--inputs", default="scaled", choices=["scaled", "unit", "raw"])
-    ap.add_argument("--init", default="xavier", choices=["xavier", "normal"])
+    ap.add_argument("--init", default="xavier", choices=["xavier", "xavier-normal", "normal"],
+                    help="Glorot uniform, Glorot normal, or JULE.torch's N(0, 0.01)")
     ap.add_argument("--gamma", type=float, default=2.0)
     ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--lr", type=float, default=0.01)
