@@ -34,11 +34,11 @@ pub struct Mlp {
 }
 
 impl Mlp {
-    /// Xavier (Glorot) normal initialisation, as JULE and the thesis do: weights drawn from
+    /// Xavier (Glorot) normal initialisation, as the thesis describes it: weights drawn from
     /// N(0, 2 / (fan_in + fan_out)), biases zero. Seeded, so a run is reproducible. (The
     /// normal form is the thesis' text; Glorot and Bengio's paper and Keras' default draw
-    /// the same variance uniformly. Measured both ways, the uniform form was worse for MVnet
-    /// on UMist and the tools and no better for JULE beyond a seed's spread: README.)
+    /// the same variance uniformly. Measured both ways, neither JULE nor MVnet gained from
+    /// the uniform form beyond a seed's spread: README.)
     pub fn xavier(dims: &[usize], seed: u64) -> Result<Mlp, ClusterError> {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let mut layers = Vec::with_capacity(dims.len().saturating_sub(1));
