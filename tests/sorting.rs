@@ -210,16 +210,26 @@ async fn objects_go_to_bins_with_confidence_medoids_and_metrics() {
     assert!(run.metrics.unwrap().nmi > 0.9);
 }
 
-/// Sessions [`assert_well_sorted_over_seeds`] makes (and stores).
-const SEEDS_CHECKED: usize = 5;
+/// The seeds [`assert_well_sorted_over_seeds`] checks, 0 to 4.
+const SEEDS_CHECKED: u64 = 5;
 
 /// The quality of `dmvc` sessions on the generated table, over seeds 0-4: JULE's networks
 /// on 27 pictures are seed-dependent (one object of the 9 in the wrong bin is NMI 0.73), so
 /// one seed's NMI would test the seed, not the method. The mean must pass 0.8, and most
-/// seeds must sort every object right.
-async fn assert_well_sorted_over_seeds(ursa: &ursa::service::Ursa, r: &SortRequest) {
-    let mut nmis = Vec::new();
-    for seed in 0..SEEDS_CHECKED as u64 {
+/// seeds must sort every object right. `first_nmi` is that of the session already made for
+/// `r` (its seed one of those); the other seeds' sessions are made (and stored) here.
+async fn assert_well_sorted_over_seeds(
+    ursa: &ursa::service::Ursa,
+    r: &SortRequest,
+    first_nmi: f64,
+) {
+    let first = r.seed.expect("the request's seed");
+    assert!(
+        first < SEEDS_CHECKED,
+        "seed {first} is not among those checked"
+    );
+    let mut nmis = vec![first_nmi];
+    for seed in (0..SEEDS_CHECKED).filter(|&s| s != first) {
         let mut r = r.clone();
         r.seed = Some(seed);
         let s = ursa.create_sorting_session(r).await.unwrap();
@@ -258,8 +268,8 @@ async fn dmvc_sessions_decide_objects_by_their_pictures_and_keep_their_run() {
             .iter()
             .all(|o| o.n_pictures == 3 && (0.0..=1.0).contains(&o.confidence))
     );
-    assert!(s.metrics.is_some(), "every object is labelled");
-    assert_well_sorted_over_seeds(&ursa, &r).await;
+    let m = s.metrics.as_ref().expect("every object is labelled");
+    assert_well_sorted_over_seeds(&ursa, &r, m.nmi).await;
     // The run behind it is stored, with its network: newcomers can be assigned.
     let run = ursa
         .get_clustering(
@@ -325,8 +335,8 @@ async fn dmvc_sessions_run_the_variant_asked_for_and_no_other_method_takes_one()
         2,
         "two views, no output MLP"
     );
-    assert!(s.metrics.is_some(), "every object is labelled");
-    assert_well_sorted_over_seeds(&ursa, &r).await;
+    let m = s.metrics.as_ref().expect("every object is labelled");
+    assert_well_sorted_over_seeds(&ursa, &r, m.nmi).await;
     // Unset, the run's defaults: MVnet without retraining.
     r.variant = None;
     r.retrain = None;
@@ -366,7 +376,7 @@ async fn dmvc_sessions_run_the_variant_asked_for_and_no_other_method_takes_one()
         .unwrap();
     assert_eq!(
         sessions.items.len(),
-        2 + SEEDS_CHECKED,
+        1 + SEEDS_CHECKED as usize,
         "nothing stored for the refused requests"
     );
 }
