@@ -90,7 +90,8 @@ def gdl_merge(W, labels, target):
         OUT[a] += OUT[b]
         IN[b] = OUT[b] = P[b] = 0
         P[a] = IN[a] * OUT[a]
-        size = C.sum(0)
+        size[a] += size[b]
+        size[b] = 0
         # Only the affinities of the merged cluster change: M[a, c] and M[c, a] for every c.
         M[a] = P[a] @ C
         M[:, a] = P[:, C[:, a] > 0].sum(1)
