@@ -41,6 +41,6 @@ export URSA_TEST_STORE=postgres URSA_TEST_BLOB_URL=s3://ursa-test
 export AWS_ENDPOINT_URL="http://127.0.0.1:$PORT" AWS_ALLOW_HTTP=true AWS_REGION=us-east-1
 export AWS_ACCESS_KEY_ID=test AWS_SECRET_ACCESS_KEY=test
 echo "test-replicated: the HTTP, gRPC and job tests on PostgreSQL ($ADMIN) and S3 (moto on port $PORT)"
-# The modules of tests/http_api.rs, grpc_api.rs and jobs.rs in the suite binary; further
-# arguments go to the test harness (more filters, --nocapture).
-cargo test --release --test suite -- http_api:: grpc_api:: jobs:: "$@"
+# The modules of tests/http_api.rs, grpc_api.rs, grpc_jobs.rs and jobs.rs in the suite binary;
+# further arguments go to the test harness (more filters, --nocapture).
+cargo test --release --test suite -- http_api:: grpc_api:: grpc_jobs:: jobs:: "$@"

@@ -33,6 +33,9 @@ mod graph_clustering;
 #[path = "grpc_api.rs"]
 mod grpc_api;
 
+#[path = "grpc_jobs.rs"]
+mod grpc_jobs;
+
 #[path = "http_api.rs"]
 mod http_api;
 
@@ -75,6 +78,9 @@ mod request_properties;
 #[path = "robustness.rs"]
 mod robustness;
 
+#[path = "robustness_time.rs"]
+mod robustness_time;
+
 #[path = "schemathesis.rs"]
 mod schemathesis;
 
@@ -83,6 +89,9 @@ mod sorting;
 
 #[path = "store_conformance.rs"]
 mod store_conformance;
+
+#[path = "store_processes.rs"]
+mod store_processes;
 
 #[path = "table_2_2.rs"]
 mod table_2_2;
