@@ -1,5 +1,6 @@
 //! Invariants of the code's shape (ARCHITECTURE.md), checked on the sources: the science
-//! modules do no I/O and know nothing of the service around them.
+//! modules do no I/O and know nothing of the service around them, every test file is
+//! compiled, and no file grows past about 800 lines.
 
 use std::path::{Path, PathBuf};
 
@@ -187,5 +188,30 @@ fn every_test_file_is_compiled() {
     assert!(
         missing.is_empty(),
         "not compiled by any test target: {missing:?}"
+    );
+}
+
+/// A file that grows past about 800 lines holds more than one concern and is split along
+/// them. The limit has 50 lines of slack so that a file near 800 does not fail on a comment.
+#[test]
+fn no_rust_file_grows_past_about_800_lines() {
+    const LIMIT: usize = 850;
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut files = Vec::new();
+    // `fuzz/fuzz_targets`, not `fuzz/`: a fuzz build keeps generated code under `fuzz/target`.
+    for dir in ["src", "tests", "benches", "fuzz/fuzz_targets"] {
+        rust_files(&root.join(dir), &mut files);
+    }
+    assert!(files.len() > 50, "only {} files found", files.len());
+    let too_long: Vec<String> = files
+        .iter()
+        .filter_map(|path| {
+            let lines = std::fs::read_to_string(path).unwrap().lines().count();
+            (lines > LIMIT).then(|| format!("{} ({lines} lines)", path.display()))
+        })
+        .collect();
+    assert!(
+        too_long.is_empty(),
+        "split along their concerns (over {LIMIT} lines): {too_long:?}"
     );
 }
