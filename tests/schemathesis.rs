@@ -184,13 +184,18 @@ async fn schemathesis_finds_no_server_error_and_no_answer_against_the_document()
                  response_headers_conformance,response_schema_conformance",
             ])
             .args(["--phases", "examples,coverage,fuzzing"])
+            // One worker: with two, schemathesis' threads parse Python source at once
+            // (hypothesis describing its lambdas), and CPython 3.11's AST constructor keeps
+            // its recursion depth per interpreter, not per thread, so it sometimes fails
+            // with "AST constructor recursion depth mismatch" (see CPython gh-106905): a crash
+            // of the tool reported as an error of whichever operation it was fuzzing.
             .args([
                 "--max-examples",
                 "25",
                 "--seed",
                 "20261217",
                 "--workers",
-                "2",
+                "1",
             ])
             .args(["--request-timeout", "30"])
             .arg("--report-dir")
