@@ -157,9 +157,11 @@ impl Driver {
     }
 }
 
-/// Waits until `script` returns true in the page.
+/// Waits until `script` returns true in the page. The deadline is generous because the page
+/// waits on jobs that run at a low priority (nice 10) beside the rest of the suite: on a slow
+/// day of a 2-core machine the sweep's first cell took over 30 s under the suite's load.
 async fn until(d: &Driver, script: &str, what: &str) {
-    let deadline = Instant::now() + Duration::from_secs(30);
+    let deadline = Instant::now() + Duration::from_secs(120);
     while d.js(script).await != json!(true) {
         assert!(Instant::now() < deadline, "timed out waiting for {what}");
         tokio::time::sleep(Duration::from_millis(200)).await;
