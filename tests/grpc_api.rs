@@ -201,10 +201,9 @@ async fn grpc_round_trip_health_and_errors() {
 }
 
 pub(crate) fn tiny_png(shade: u8) -> Vec<u8> {
-    let img = image::RgbImage::from_fn(8, 8, |x, y| image::Rgb([x as u8 * shade, y as u8, shade]));
-    let mut out = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut out, image::ImageFormat::Png).unwrap();
-    out.into_inner()
+    common::png(image::RgbImage::from_fn(8, 8, |x, y| {
+        image::Rgb([x as u8 * shade, y as u8, shade])
+    }))
 }
 
 #[tokio::test]
