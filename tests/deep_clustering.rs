@@ -268,6 +268,22 @@ async fn a_stopped_jule_job_resumes_from_its_checkpoint() {
             .collect::<Vec<_>>()
     };
     assert_eq!(periods(&resumed), periods(&whole));
+    // An attempt that starts from the checkpoint of the last period (a crash between that
+    // checkpoint and the job's end) trains nothing and logs no period a second time.
+    let (ctx, mut channels) = JobContext::new(&job.id);
+    let again = t
+        .ursa
+        .create_clustering_with(request(&ds.id, "jule", quick(9)), &ctx)
+        .await
+        .unwrap();
+    assert_eq!(again.assignments, whole.assignments);
+    assert_eq!(periods(&again), periods(&whole));
+    while let Ok(entry) = channels.log.try_recv() {
+        assert!(
+            entry.get("jule_period").is_none(),
+            "a period logged again: {entry}"
+        );
+    }
 }
 
 #[tokio::test]

@@ -123,20 +123,19 @@ impl Ursa {
         // The run is built once (its inputs prepared, its network restored) and goes back
         // and forth between the blocking pool and this task, a period per trip.
         let mut run = permit.run("jule", move || make(state)).await??;
-        loop {
+        // A run resumed from the checkpoint of its last period is merged already: it goes on
+        // to `finish` without training again or repeating that period's event.
+        while !run.merged() {
             if let Err(why) = stop.check() {
                 return Err(crate::cluster::ClusterError::from(why).into());
             }
             let stop = stop.clone();
-            let (back, next, done, periods, epochs) = permit
+            let (back, next, periods, epochs) = permit
                 .run("jule", move || -> Result<_, UrsaError> {
-                    if !run.merged() {
-                        run.period(&stop)?;
-                    }
+                    run.period(&stop)?;
                     let (periods, epochs) = run.plan();
                     let next = run.state().clone();
-                    let done = run.merged();
-                    Ok((run, next, done, periods, epochs))
+                    Ok((run, next, periods, epochs))
                 })
                 .await??;
             run = back;
@@ -165,9 +164,6 @@ impl Ursa {
                 );
             }
             self.save_checkpoint_of(ctx, part.key, &next).await?;
-            if done {
-                break;
-            }
         }
         permit
             .run("jule", move || -> Result<JuleOutcome, UrsaError> {
