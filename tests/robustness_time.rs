@@ -383,3 +383,67 @@ async fn shutdown_closes_event_streams_with_a_final_event() {
         .unwrap();
     assert!(text.contains("event: shutdown"), "{text}");
 }
+
+/// An assignment is a synchronous request too (it had no deadline and no admission): one
+/// that cannot fit the deadline is refused before any work, and one admitted stops at the
+/// deadline; both say how to make it fit, since there is no assignment job to submit.
+#[tokio::test]
+async fn an_assignment_fits_the_deadline_or_is_refused_saying_how_to_fit() {
+    // 1 ms. 10,000 newcomers against the 20,000 rows of a graph run are at least 3e9
+    // operations: 34 ms at the optimistic rate of 2 cores, still over 1 ms below 64 cores.
+    let s = start_with(|c| c.request_deadline = Duration::from_millis(1)).await;
+    let id = csv_dataset(&s.http, blobs_csv(20_000, 1)).await;
+    // The run comes from a job, which has no deadline.
+    let (code, job) = post(
+        &format!("{}/v1/jobs", s.http),
+        json!({"kind": "clustering", "params": {"dataset_id": id, "algorithm": "gdl", "k": 3}}),
+    )
+    .await;
+    assert_eq!(code, 202, "{job}");
+    let url = format!("{}/v1/jobs/{}", s.http, job["id"].as_str().unwrap());
+    let until = Instant::now() + Duration::from_secs(120);
+    let done = loop {
+        let (_, j) = get(&url).await;
+        if j["status"] == "finished" {
+            break j;
+        }
+        assert!(j["status"] != "failed" && Instant::now() < until, "{j}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let assign = format!(
+        "{}/v1/clusterings/{}/assign",
+        s.http,
+        done["result"]["clustering_id"].as_str().unwrap()
+    );
+    let rows = |m: usize| -> Vec<[f64; 2]> {
+        (0..m)
+            .map(|i| [(i % 7) as f64 - 3.0, (i % 5) as f64 - 2.0])
+            .collect()
+    };
+    let (code, e) = post(&assign, json!({ "rows": rows(10_000) })).await;
+    // (Before, a 200 with 10,000 assignments, after seconds of work.)
+    assert_eq!(
+        (code, e["error"]["code"].as_str()),
+        (413, Some("resource_exhausted")),
+        "{}",
+        e["error"]
+    );
+    let message = e["error"]["message"].as_str().unwrap();
+    assert!(message.contains("deadline"), "{message}");
+    assert!(message.contains("fewer newcomers"), "{message}");
+    // 250 newcomers are 250 passes over the 20,000 rows (tens of milliseconds): refused
+    // below 2 cores, admitted otherwise and stopped at the deadline; never answered late.
+    let (code, e) = post(&assign, json!({ "rows": rows(250) })).await;
+    assert!(code == 413 || code == 504, "{code} {}", e["error"]);
+    assert!(
+        e["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("fewer newcomers"),
+        "{}",
+        e["error"]
+    );
+    let (_, ready) = get(&format!("{}/readyz", s.http)).await;
+    assert_eq!(ready["load"]["compute_busy"], 0, "{ready}");
+    s.shutdown().await;
+}

@@ -375,6 +375,7 @@ impl ClusteringService for GrpcApi {
         &self,
         request: Request<pb::AssignRequest>,
     ) -> Result<Response<pb::AssignResponse>, Status> {
+        let deadline = client_deadline(&request);
         let pb::AssignRequest {
             clustering_id,
             image_ids,
@@ -389,7 +390,7 @@ impl ClusteringService for GrpcApi {
             assignments,
         } = self
             .ursa
-            .assign_to_clustering(&clustering_id, request)
+            .assign_to_clustering_within(&clustering_id, request, deadline)
             .await
             .map_err(status)?;
         Ok(Response::new(pb::AssignResponse {

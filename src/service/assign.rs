@@ -11,10 +11,20 @@
 //! Graph runs (gdl, jule), whose clusters need not be convex, use the same rule made local:
 //! the mean distance to each cluster's few nearest members instead of its centroid; a jule
 //! run in the space it learned (its network embeds its rows and the newcomers).
+//!
+//! An assignment is a synchronous request like a clustering: its cost (the features of the
+//! run's rows and the newcomers, and the distances between them) is admitted into the
+//! budget from the run's record before anything is loaded, and the work stops at the
+//! request's deadline.
+
+use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
 use super::{JobContext, Ursa, UrsaError};
+use crate::cluster::ClusterError;
+use crate::model::ClusteringRun;
+use crate::work::{Cost, Interrupted, Stop};
 
 /// What to assign: pictures already uploaded (any set; for runs of an image set), or rows
 /// (for runs of a dataset).
@@ -29,6 +39,9 @@ pub struct AssignRequest {
 
 /// Most newcomers of one request.
 pub const MAX_ASSIGN: usize = 10_000;
+
+/// What a client refused for an assignment's deadline can do: there is no assignment job.
+const ASSIGN_DEADLINE_HINT: &str = "assign fewer newcomers per request";
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Assigned {
@@ -53,6 +66,35 @@ impl Ursa {
         id: &str,
         request: AssignRequest,
     ) -> Result<AssignAnswer, UrsaError> {
+        self.assign_to_clustering_within(id, request, None).await
+    }
+
+    /// [`Ursa::assign_to_clustering`] within the client's deadline when it gave one (gRPC),
+    /// else within the server's.
+    pub async fn assign_to_clustering_within(
+        &self,
+        id: &str,
+        request: AssignRequest,
+        client_deadline: Option<std::time::Duration>,
+    ) -> Result<AssignAnswer, UrsaError> {
+        let deadline = self
+            .limits
+            .budget
+            .deadline(client_deadline)
+            .with_hint(ASSIGN_DEADLINE_HINT);
+        let ctx = JobContext::with_deadline(deadline);
+        match self.assign_with(id, request, &ctx).await {
+            Ok(answer) => Ok(answer),
+            Err(e) => Err(self.limits.budget.penalise(ctx.explain(e)).await),
+        }
+    }
+
+    async fn assign_with(
+        &self,
+        id: &str,
+        request: AssignRequest,
+        ctx: &JobContext,
+    ) -> Result<AssignAnswer, UrsaError> {
         let AssignRequest { image_ids, rows } = request;
         let given = image_ids.len() + rows.len();
         if given == 0 || given > MAX_ASSIGN || (!image_ids.is_empty() && !rows.is_empty()) {
@@ -62,7 +104,7 @@ impl Ursa {
             ));
         }
         let run = self.get_clustering(id).await?;
-        let ctx = JobContext::detached();
+        self.admit_assignment(&run, given, rows.first().map(Vec::len), ctx)?;
         // The run's own data, and the newcomers in the same space.
         let (data, dim, newcomers, names) = match (&run.image_set_id, &run.dataset_id) {
             (Some(set), _) => {
@@ -82,7 +124,7 @@ impl Ursa {
                     return Err(UrsaError::Internal(format!("run {id} has no features")));
                 };
                 let images = self.get_image_set(set).await?.images;
-                let own = self.features_with_progress(&images, &model, &ctx).await?;
+                let own = self.features_with_progress(&images, &model, ctx).await?;
                 let mut records = Vec::with_capacity(image_ids.len());
                 for (i, image_id) in image_ids.iter().enumerate() {
                     records.push(self.store.get_image(image_id).await?.ok_or_else(|| {
@@ -92,7 +134,7 @@ impl Ursa {
                         )
                     })?);
                 }
-                let new = self.features_with_progress(&records, &model, &ctx).await?;
+                let new = self.features_with_progress(&records, &model, ctx).await?;
                 (own.data, own.dim, new.data, image_ids)
             }
             (None, Some(dataset)) => {
@@ -175,14 +217,16 @@ impl Ursa {
         // neighbour graph, as their rows did. O(n d + m k d) or O(m n d) arithmetic: on the
         // compute pool, not the async executor.
         let neighbours = run.params.neighbours.filter(|_| run.merging.is_some());
+        let stop = ctx.interrupt();
         let nearest = self
             .compute_permit()
             .await?
             .run("assignment", move || match neighbours {
-                Some(kk) => nearest_members(&data, &labels, k, dim, &newcomers, kk),
-                None => nearest_centroids(&data, &labels, k, dim, &newcomers),
+                Some(kk) => nearest_members(&data, &labels, k, dim, &newcomers, kk, &stop),
+                None => nearest_centroids(&data, &labels, k, dim, &newcomers, &stop),
             })
-            .await?;
+            .await?
+            .map_err(|why| UrsaError::from(ClusterError::from(why)))?;
         let assignments = nearest
             .into_iter()
             .zip(names)
@@ -198,6 +242,82 @@ impl Ursa {
             assignments,
         })
     }
+
+    /// Admits assigning `m` newcomers to `run` into the budget, from the run's record alone:
+    /// its rows, its features' width (`row_width` for the rows of a dataset run, which must
+    /// be the dataset's) and the space it assigns in.
+    fn admit_assignment(
+        &self,
+        run: &ClusteringRun,
+        m: usize,
+        row_width: Option<usize>,
+        ctx: &JobContext,
+    ) -> Result<(), UrsaError> {
+        let n = run.assignments.len();
+        let features = run
+            .features
+            .as_ref()
+            .map(|f| f.dim)
+            .or(row_width)
+            .unwrap_or(0);
+        let space = Space {
+            features,
+            network: run.learned.as_ref().map(|l| l.dims.clone()),
+            graph: run.merging.is_some(),
+            k: run.k,
+        };
+        self.limits.budget.admit(
+            &format!("assigning {m} newcomers to a clustering of {n} items"),
+            space.cost(n, m),
+            |limit| {
+                let most = super::budget::largest_fitting(limit, |m| space.cost(n, m));
+                format!("at most {most} newcomers fit one request to this clustering")
+            },
+            ctx.deadline(),
+        )
+    }
+}
+
+/// The space an assignment works in, as the run's record describes it.
+struct Space {
+    /// Width of the features (the run's model's, or the dataset's).
+    features: usize,
+    /// A learned network's layer widths, input first, per MLP (the last one's output is
+    /// the space).
+    network: Option<Vec<Vec<usize>>>,
+    /// A graph run (gdl, jule): newcomers compared with every row, not with centroids.
+    graph: bool,
+    k: usize,
+}
+
+impl Space {
+    /// Assigning `m` newcomers to a run of `n` rows: both sets of features (and their
+    /// embeddings through a learned network) alive at once, one row's distances at a time
+    /// for a graph run; the network's forward passes, then the distances (and one sort of
+    /// `n` per newcomer for a graph run, or the centroids for the others).
+    fn cost(&self, n: usize, m: usize) -> Cost {
+        let (n, m, rows) = (n as f64, m as f64, (n + m) as f64);
+        let mut cost = Cost::values(rows * self.features as f64, 8);
+        let mut width = self.features as f64;
+        if let Some(mlps) = &self.network {
+            let weights: f64 = mlps
+                .iter()
+                .flat_map(|dims| dims.windows(2))
+                .map(|w| (w[0] * w[1]) as f64)
+                .sum();
+            width = mlps.last().and_then(|d| d.last()).copied().unwrap_or(0) as f64;
+            cost = cost
+                .plus(Cost::values(rows * width, 8))
+                .plus(Cost::flops(2.0 * rows * weights));
+        }
+        let distances = if self.graph {
+            Cost::values(n, 16).plus(Cost::flops(m * n * (3.0 * width + n.max(2.0).log2())))
+        } else {
+            Cost::values(self.k as f64 * width, 8)
+                .plus(Cost::flops(n * width + 3.0 * m * self.k as f64 * width))
+        };
+        cost.plus(distances)
+    }
 }
 
 /// For each row of `newcomers`: the cluster whose `m` nearest members (`m` a quarter of the
@@ -211,15 +331,20 @@ fn nearest_members(
     dim: usize,
     newcomers: &[f64],
     kk: usize,
-) -> Vec<(usize, f64, f64)> {
+    stop: &Stop,
+) -> Result<Vec<(usize, f64, f64)>, Interrupted> {
     let m = (kk / 4).max(1);
     let mut size = vec![0usize; k];
     for &c in labels {
         size[c] += 1;
     }
+    let (started, total) = (Instant::now(), newcomers.len() / dim.max(1));
     newcomers
         .chunks_exact(dim)
-        .map(|x| {
+        .enumerate()
+        .map(|(i, x)| {
+            // Each newcomer is a pass over every row: the pace is checked between them.
+            stop.check_pace(started, i, total)?;
             let mut near: Vec<(f64, usize)> = data
                 .chunks_exact(dim)
                 .zip(labels)
@@ -248,7 +373,7 @@ fn nearest_members(
             } else {
                 0.0
             };
-            (cluster, s1, confidence)
+            Ok((cluster, s1, confidence))
         })
         .collect()
 }
@@ -261,7 +386,8 @@ fn nearest_centroids(
     k: usize,
     dim: usize,
     newcomers: &[f64],
-) -> Vec<(usize, f64, f64)> {
+    stop: &Stop,
+) -> Result<Vec<(usize, f64, f64)>, Interrupted> {
     let mut centroids = vec![0.0; k * dim];
     let mut counts = vec![0usize; k];
     for (row, &c) in data.chunks_exact(dim).zip(labels) {
@@ -275,9 +401,12 @@ fn nearest_centroids(
             *v /= n.max(1) as f64;
         }
     }
+    let (started, total) = (Instant::now(), newcomers.len() / dim.max(1));
     newcomers
         .chunks_exact(dim)
-        .map(|x| {
+        .enumerate()
+        .map(|(i, x)| {
+            stop.check_pace(started, i, total)?;
             let mut best = (f64::INFINITY, 0usize);
             let mut second = f64::INFINITY;
             for c in (0..k).filter(|&c| counts[c] > 0) {
@@ -301,7 +430,7 @@ fn nearest_centroids(
             } else {
                 0.0
             };
-            (cluster, d1, confidence)
+            Ok((cluster, d1, confidence))
         })
         .collect()
 }

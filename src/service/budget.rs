@@ -143,6 +143,20 @@ pub fn human_bytes(bytes: f64) -> String {
     }
 }
 
+/// Seconds in the units a person reads (`40 s`, `1.5 s`, `3 ms`, `0.2 ms`).
+pub fn human_seconds(seconds: f64) -> String {
+    let s = seconds.max(0.0);
+    if s >= 10.0 {
+        format!("{s:.0} s")
+    } else if s >= 1.0 {
+        format!("{s:.1} s")
+    } else if s >= 0.01 {
+        format!("{:.0} ms", s * 1e3)
+    } else {
+        format!("{:.1} ms", s * 1e3)
+    }
+}
+
 /// The default [`Budget::refusal_delay`].
 pub const DEFAULT_REFUSAL_DELAY: Duration = Duration::from_millis(250);
 
@@ -197,10 +211,10 @@ impl Budget {
             if seconds > deadline.total.as_secs_f64() {
                 return Err(UrsaError::ResourceExhausted {
                     what: what.to_string(),
-                    needed: format!("at least {seconds:.0} s of computation"),
-                    limit: format!("{:.1} s", deadline.total.as_secs_f64()),
+                    needed: format!("at least {} of computation", human_seconds(seconds)),
+                    limit: human_seconds(deadline.total.as_secs_f64()),
                     flag: "the request's deadline (--request-deadline)",
-                    hint: DEADLINE_HINT.to_string(),
+                    hint: deadline.hint.to_string(),
                 });
             }
         }
@@ -214,6 +228,7 @@ impl Budget {
         Deadline {
             at: Instant::now() + total,
             total,
+            hint: DEADLINE_HINT,
         }
     }
 }
@@ -223,15 +238,23 @@ impl Budget {
 pub struct Deadline {
     pub at: Instant,
     pub total: Duration,
+    /// What a client refused for this deadline can do ([`DEADLINE_HINT`] unless the
+    /// operation has no job to submit instead).
+    pub hint: &'static str,
 }
 
 impl Deadline {
+    /// The same deadline, with `hint` in its refusals.
+    pub fn with_hint(self, hint: &'static str) -> Deadline {
+        Deadline { hint, ..self }
+    }
+
     /// `e` with the deadline's length filled in when it is the deadline's doing (work stopped
     /// by it answers a bare `DeadlineExceeded`, or `Cancelled` once the deadline passed).
     pub fn explain(&self, e: UrsaError) -> UrsaError {
         let exceeded = || UrsaError::DeadlineExceeded {
             seconds: self.total.as_secs_f64(),
-            hint: DEADLINE_HINT.to_string(),
+            hint: self.hint.to_string(),
         };
         match e {
             // Before the deadline too: work whose pace shows it cannot finish in time stops
@@ -317,10 +340,39 @@ mod tests {
         );
         let d = b.deadline(Some(Duration::from_secs(1)));
         assert_eq!(d.total, Duration::from_secs(1));
-        assert!(
-            b.admit("slow", Cost::flops(1e15), |_| String::new(), Some(&d))
-                .is_err()
-        );
+        let slow = b
+            .admit("slow", Cost::flops(1e15), |_| String::new(), Some(&d))
+            .unwrap_err()
+            .to_string();
+        assert!(slow.contains("limit is 1.0 s"), "{slow}");
+        assert!(slow.contains(DEADLINE_HINT), "{slow}");
+        // An operation with no job to submit instead says what else to do.
+        let short = b
+            .deadline(Some(Duration::from_millis(2)))
+            .with_hint("send less");
+        let slow = b
+            .admit("slow", Cost::flops(1e15), |_| String::new(), Some(&short))
+            .unwrap_err()
+            .to_string();
+        assert!(slow.contains("limit is 2.0 ms"), "{slow}");
+        assert!(slow.ends_with("; send less"), "{slow}");
+        assert!(matches!(
+            short.explain(UrsaError::deadline()),
+            UrsaError::DeadlineExceeded { hint, .. } if hint == "send less"
+        ));
+    }
+
+    #[test]
+    fn seconds_read_as_a_person_writes_them() {
+        let cases = [
+            (40.2, "40 s"),
+            (1.5, "1.5 s"),
+            (0.0034, "3.4 ms"),
+            (0.25, "250 ms"),
+        ];
+        for (seconds, text) in cases {
+            assert_eq!(human_seconds(seconds), text);
+        }
     }
 
     #[test]
