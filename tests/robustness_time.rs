@@ -1,6 +1,7 @@
 //! The findings of the attack on the running server (issue 16) about time, one test each: no
 //! request, session, connection or job can hold the server hostage, and shutdown ends what
-//! is open. The findings about sizes and stored data are in `robustness.rs`.
+//! is open. The findings about sizes and stored data are in `robustness.rs`. Gaps of the
+//! same kind found later have their test here too (an assignment's deadline).
 
 use crate::common;
 use crate::robustness::{blobs_csv, csv_dataset, get, job, now_ms, post, start_with};
