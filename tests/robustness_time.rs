@@ -432,8 +432,9 @@ async fn an_assignment_fits_the_deadline_or_is_refused_saying_how_to_fit() {
     let message = e["error"]["message"].as_str().unwrap();
     assert!(message.contains("deadline"), "{message}");
     assert!(message.contains("fewer newcomers"), "{message}");
-    // 250 newcomers are 250 passes over the 20,000 rows (tens of milliseconds): refused
-    // below 2 cores, admitted otherwise and stopped at the deadline; never answered late.
+    // 250 newcomers are 250 passes over the 20,000 rows (tens of milliseconds): refused on
+    // up to 2 cores (1.01 ms at the optimistic rate), admitted on more and stopped at the
+    // deadline; never answered late.
     let (code, e) = post(&assign, json!({ "rows": rows(250) })).await;
     assert!(code == 413 || code == 504, "{code} {}", e["error"]);
     assert!(
