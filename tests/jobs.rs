@@ -222,7 +222,12 @@ async fn a_job_whose_worker_died_is_resumed_and_a_queued_job_cancels_at_once() {
 
 /// Uploads `n` distinct generated pictures as a new set; returns its id.
 async fn picture_set(http: &str, n: u32) -> String {
-    let form = (0..n).fold(reqwest::multipart::Form::new(), |form, i| {
+    picture_set_with(http, n, reqwest::multipart::Form::new()).await
+}
+
+/// [`picture_set`] with the parts of `form` before the pictures (their metadata).
+async fn picture_set_with(http: &str, n: u32, form: reqwest::multipart::Form) -> String {
+    let form = (0..n).fold(form, |form, i| {
         let img = image::RgbImage::from_fn(32, 32, |x, y| {
             image::Rgb([(x * 8) as u8, (y * 8) as u8, (i % 256) as u8])
         });
@@ -325,6 +330,67 @@ async fn cancelling_a_running_features_job_stops_it_and_keeps_what_was_cached() 
             .unwrap()
             .starts_with("256/256 pictures"),
         "{finished}"
+    );
+    s.shutdown().await;
+}
+
+/// An evaluation job cancelled while it extracts the features of its first model stops
+/// between extraction chunks, not after the model's last picture (it extracted with a
+/// context that did not see the cancellation).
+#[tokio::test]
+async fn a_cancelled_evaluation_stops_extracting_at_once() {
+    if common::provisioned_models().is_none() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let s = start(dir.path()).await;
+    // 256 pictures of one condition: 128 objects of two pictures, in 4 classes.
+    let metadata: Vec<Value> = (0..256)
+        .map(|i| json!({"object_id": format!("o{}", i / 2), "label": format!("c{}", i / 2 % 4)}))
+        .collect();
+    let form = reqwest::multipart::Form::new().text("metadata", Value::from(metadata).to_string());
+    let set_id = picture_set_with(&s.http, 256, form).await;
+    let model = "efficientnet-lite2";
+    let (code, job) = post(
+        &format!("{}/v1/jobs", s.http),
+        json!({"kind": "evaluation", "params": {"image_set_id": set_id, "models": [model],
+               "problems": 2, "draws": 2, "repeats": 1}}),
+    )
+    .await;
+    assert_eq!(code, 202, "{job}");
+    let url = format!("{}/v1/jobs/{}", s.http, job["id"].as_str().unwrap());
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    while common::get_json(&url).await["status"] != "running" {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the job did not start"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let (code, _) = post(&format!("{url}/cancel"), json!({})).await;
+    assert_eq!(code, 200);
+    let events = sse(&format!("{url}/events"), None).await;
+    assert_eq!(events.last().unwrap().2["data"]["status"], "cancelled");
+    // What it had extracted stays cached; the rest was never extracted.
+    let (_, again) = post(
+        &format!("{}/v1/jobs", s.http),
+        json!({"kind": "features", "params": {"image_set_id": set_id, "model": model}}),
+    )
+    .await;
+    let events = sse(
+        &format!(
+            "{}/v1/jobs/{}/events",
+            s.http,
+            again["id"].as_str().unwrap()
+        ),
+        None,
+    )
+    .await;
+    let summary = &events.last().unwrap().2["data"]["result"]["features"];
+    let cached = summary["n_cached"].as_u64().unwrap();
+    assert!(
+        cached < 256,
+        "the cancelled evaluation extracted all: {summary}"
     );
     s.shutdown().await;
 }

@@ -295,9 +295,11 @@ impl Ursa {
             let mut views = Vec::with_capacity(models.len());
             for (mi, model) in models.iter().enumerate() {
                 let t = Instant::now();
-                // Shared with the condition's dmvc row below, not copied.
+                // Shared with the condition's dmvc row below, not copied. Muted, not
+                // detached: the extraction stops between chunks when the job is cancelled,
+                // and only the evaluation reports its progress.
                 let f = std::sync::Arc::new(
-                    self.features_with_progress(&c.images, model, &JobContext::detached())
+                    self.features_with_progress(&c.images, model, &ctx.muted())
                         .await?,
                 );
                 features_ms += elapsed_ms(t);
