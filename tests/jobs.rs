@@ -250,6 +250,19 @@ async fn picture_set_with(http: &str, n: u32, form: reqwest::multipart::Form) ->
     set["id"].as_str().unwrap().to_string()
 }
 
+/// Runs a features job of `params` to its end: the job as created, and its events.
+async fn features_job(http: &str, params: &Value) -> (Value, Vec<(u64, String, Value)>) {
+    let (code, job) = post(
+        &format!("{http}/v1/jobs"),
+        json!({"kind": "features", "params": params}),
+    )
+    .await;
+    assert_eq!(code, 202, "{job}");
+    let url = format!("{http}/v1/jobs/{}/events", job["id"].as_str().unwrap());
+    let events = sse(&url, None).await;
+    (job, events)
+}
+
 #[tokio::test]
 async fn cancelling_a_running_features_job_stops_it_and_keeps_what_was_cached() {
     if common::provisioned_models().is_none() {
@@ -281,20 +294,7 @@ async fn cancelling_a_running_features_job_stops_it_and_keeps_what_was_cached() 
         "{events:?}"
     );
     // The chunks done before the cancellation stay cached: a new job extracts only the rest.
-    let (_, again) = post(
-        &format!("{}/v1/jobs", s.http),
-        json!({"kind": "features", "params": params}),
-    )
-    .await;
-    let events = sse(
-        &format!(
-            "{}/v1/jobs/{}/events",
-            s.http,
-            again["id"].as_str().unwrap()
-        ),
-        None,
-    )
-    .await;
+    let (again, events) = features_job(&s.http, &params).await;
     let summary = &events.last().unwrap().2["data"]["result"]["features"];
     let (cached, extracted) = (
         summary["n_cached"].as_u64().unwrap(),
@@ -372,20 +372,8 @@ async fn a_cancelled_evaluation_stops_extracting_at_once() {
     let events = sse(&format!("{url}/events"), None).await;
     assert_eq!(events.last().unwrap().2["data"]["status"], "cancelled");
     // What it had extracted stays cached; the rest was never extracted.
-    let (_, again) = post(
-        &format!("{}/v1/jobs", s.http),
-        json!({"kind": "features", "params": {"image_set_id": set_id, "model": model}}),
-    )
-    .await;
-    let events = sse(
-        &format!(
-            "{}/v1/jobs/{}/events",
-            s.http,
-            again["id"].as_str().unwrap()
-        ),
-        None,
-    )
-    .await;
+    let params = json!({"image_set_id": set_id, "model": model});
+    let (_, events) = features_job(&s.http, &params).await;
     let summary = &events.last().unwrap().2["data"]["result"]["features"];
     let cached = summary["n_cached"].as_u64().unwrap();
     assert!(
