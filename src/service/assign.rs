@@ -83,10 +83,8 @@ impl Ursa {
             .deadline(client_deadline)
             .with_hint(ASSIGN_DEADLINE_HINT);
         let ctx = JobContext::with_deadline(deadline);
-        match self.assign_with(id, request, &ctx).await {
-            Ok(answer) => Ok(answer),
-            Err(e) => Err(self.limits.budget.penalise(ctx.explain(e)).await),
-        }
+        let result = self.assign_with(id, request, &ctx).await;
+        self.settle(&ctx, result).await
     }
 
     async fn assign_with(

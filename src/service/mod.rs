@@ -395,8 +395,20 @@ impl Ursa {
         client_deadline: Option<std::time::Duration>,
     ) -> Result<ClusteringRun, UrsaError> {
         let ctx = JobContext::with_deadline(self.limits.budget.deadline(client_deadline));
-        match self.create_clustering_with(request, &ctx).await {
-            Ok(run) => Ok(run),
+        let result = self.create_clustering_with(request, &ctx).await;
+        self.settle(&ctx, result).await
+    }
+
+    /// How a synchronous request under `ctx`'s deadline ends: its answer, or its error
+    /// explained by the deadline and, when it refuses the request for the budget, answered
+    /// after the refusal delay.
+    pub(crate) async fn settle<T>(
+        &self,
+        ctx: &JobContext,
+        result: Result<T, UrsaError>,
+    ) -> Result<T, UrsaError> {
+        match result {
+            Ok(answer) => Ok(answer),
             Err(e) => Err(self.limits.budget.penalise(ctx.explain(e)).await),
         }
     }

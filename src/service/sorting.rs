@@ -394,10 +394,8 @@ impl Ursa {
         client_deadline: Option<std::time::Duration>,
     ) -> Result<SortingSession, UrsaError> {
         let ctx = JobContext::with_deadline(self.limits.budget.deadline(client_deadline));
-        match self.create_sorting_session_with(r, &ctx).await {
-            Ok(session) => Ok(session),
-            Err(e) => Err(self.limits.budget.penalise(ctx.explain(e)).await),
-        }
+        let result = self.create_sorting_session_with(r, &ctx).await;
+        self.settle(&ctx, result).await
     }
 
     pub async fn create_sorting_session_with(
